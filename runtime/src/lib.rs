@@ -1,0 +1,332 @@
+//! The ONNX Runtime boundary of tpp: load the runtime library once, build sessions from model
+//! bytes, check a model's real tensors against what its manifest declares, and pack images into
+//! input tensors.
+//!
+//! This crate knows no model format (YOLO, SMPL): `detect` and `pose_lift` say what they expect.
+//! It reads no files other than the shared library it is told to load: model bytes come from the
+//! caller, so the caller can hash exactly what it runs.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use ort::session::Session;
+use ort::session::builder::GraphOptimizationLevel;
+use ort::value::ValueType;
+
+pub use ort::environment::Environment;
+pub use ort::session::Session as OrtSession;
+
+/// Errors of this crate; each names the operation that failed.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The shared library could not be loaded.
+    #[error("failed to load the ONNX Runtime library {path}")]
+    LoadLibrary {
+        /// The library path that was tried.
+        path: PathBuf,
+        /// The loader's error.
+        #[source]
+        source: ort::LoadDynamicError,
+    },
+    /// The ONNX Runtime environment could not be created.
+    #[error("failed to create the ONNX Runtime environment")]
+    Environment(#[source] ort::Error),
+    /// A session could not be built from the model bytes.
+    #[error("failed to load the ONNX model `{model}`")]
+    Session {
+        /// The model's name (usually its path).
+        model: String,
+        /// ONNX Runtime's error.
+        #[source]
+        source: ort::Error,
+    },
+    /// The model's tensors disagree with its manifest.
+    #[error("model `{model}` does not match its manifest: {detail}")]
+    Mismatch {
+        /// The model's name (usually its path).
+        model: String,
+        /// Which tensor, what the manifest expects and what the model has.
+        detail: String,
+    },
+    /// Running the model failed.
+    #[error("failed to run the model `{model}`")]
+    Run {
+        /// The model's name (usually its path).
+        model: String,
+        /// ONNX Runtime's error.
+        #[source]
+        source: ort::Error,
+    },
+    /// An output had the wrong shape at run time.
+    #[error("model `{model}`: output `{tensor}` has shape {got:?}, expected {expected}")]
+    OutputShape {
+        /// The model's name (usually its path).
+        model: String,
+        /// The output tensor's name.
+        tensor: String,
+        /// The shape the model returned.
+        got: Vec<usize>,
+        /// The expected shape, written out.
+        expected: String,
+    },
+}
+
+/// Loads the ONNX Runtime shared library at `lib` and creates the process-wide environment.
+/// Call once per process, before any session is built.
+pub fn init(lib: &Path) -> Result<Environment, Error> {
+    let builder = ort::init_from(lib).map_err(|source| Error::LoadLibrary { path: lib.to_path_buf(), source })?;
+    builder.with_name("tpp").build().map_err(Error::Environment)
+}
+
+/// One dimension of a declared tensor shape.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Dim {
+    /// Any size, dynamic or fixed (the batch dimension).
+    Any,
+    /// Exactly this size.
+    Fixed(i64),
+}
+
+/// A declared tensor shape, printed like `[batch, 3, 640, 640]`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Declared(pub Vec<Dim>);
+
+impl fmt::Display for Declared {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let dims: Vec<String> = self
+            .0
+            .iter()
+            .map(|d| match d {
+                Dim::Any => "batch".to_string(),
+                Dim::Fixed(n) => n.to_string(),
+            })
+            .collect();
+        write!(f, "[{}]", dims.join(", "))
+    }
+}
+
+fn show_model_shape(shape: &[i64]) -> String {
+    let dims: Vec<String> = shape.iter().map(|&d| if d < 0 { "?".to_string() } else { d.to_string() }).collect();
+    format!("[{}]", dims.join(", "))
+}
+
+/// Settings for building a session.
+#[derive(Debug, Clone, Copy)]
+pub struct SessionOptions {
+    /// Threads ONNX Runtime may use inside one operator.
+    pub intra_threads: usize,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self { intra_threads: 1 }
+    }
+}
+
+/// A session plus the name it is reported under.
+pub struct Model {
+    /// The name used in messages (usually the model's path).
+    pub name: String,
+    /// The ONNX Runtime session.
+    pub session: Session,
+    /// The fixed batch size of the model's first input, if it has one.
+    pub fixed_batch: Option<usize>,
+}
+
+impl fmt::Debug for Model {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Model").field("name", &self.name).field("fixed_batch", &self.fixed_batch).finish()
+    }
+}
+
+impl Model {
+    /// Builds a session from model bytes.
+    pub fn load(env: &Environment, name: &str, bytes: &[u8], opts: SessionOptions) -> Result<Self, Error> {
+        let err = |source: ort::Error| Error::Session { model: name.to_string(), source };
+        let session = Session::builder(env)
+            .map_err(err)?
+            .with_optimization_level(GraphOptimizationLevel::Level3)
+            .map_err(|e| err(e.into()))?
+            .with_intra_threads(opts.intra_threads.max(1))
+            .map_err(|e| err(e.into()))?
+            .with_inter_threads(1)
+            .map_err(|e| err(e.into()))?
+            .commit_from_memory(bytes)
+            .map_err(err)?;
+        Ok(Self { name: name.to_string(), session, fixed_batch: None })
+    }
+
+    /// Checks that the model has a float input `name` of the declared shape.
+    pub fn check_input(&mut self, name: &str, declared: &Declared) -> Result<(), Error> {
+        let found: Vec<(String, Option<Vec<i64>>)> =
+            self.session.inputs().iter().map(|o| (o.name().to_string(), float_shape(o.dtype()))).collect();
+        let shape = self.check(&found, "input", name, declared)?;
+        if let Some(&b) = shape.first()
+            && b > 0
+        {
+            self.fixed_batch = Some(b as usize);
+        }
+        Ok(())
+    }
+
+    /// Checks that the model has a float output `name` of the declared shape.
+    pub fn check_output(&self, name: &str, declared: &Declared) -> Result<(), Error> {
+        let found: Vec<(String, Option<Vec<i64>>)> =
+            self.session.outputs().iter().map(|o| (o.name().to_string(), float_shape(o.dtype()))).collect();
+        self.check(&found, "output", name, declared).map(|_| ())
+    }
+
+    fn check(
+        &self,
+        found: &[(String, Option<Vec<i64>>)],
+        what: &str,
+        name: &str,
+        declared: &Declared,
+    ) -> Result<Vec<i64>, Error> {
+        let mismatch = |detail: String| Error::Mismatch { model: self.name.clone(), detail };
+        let Some((_, shape)) = found.iter().find(|(n, _)| n == name) else {
+            let names: Vec<&str> = found.iter().map(|(n, _)| n.as_str()).collect();
+            return Err(mismatch(format!(
+                "the manifest names {what} `{name}` {declared}, but the model's {what}s are {names:?}"
+            )));
+        };
+        let Some(shape) = shape else {
+            return Err(mismatch(format!("{what} `{name}` is not a float32 tensor")));
+        };
+        let fits = shape.len() == declared.0.len()
+            && shape.iter().zip(&declared.0).all(|(&got, want)| match want {
+                Dim::Any => true,
+                // A dynamic dimension in the model accepts the declared size.
+                Dim::Fixed(n) => got < 0 || got == *n,
+            });
+        if !fits {
+            return Err(mismatch(format!(
+                "{what} `{name}`: the manifest declares {declared}, the model has {}",
+                show_model_shape(shape)
+            )));
+        }
+        Ok(shape.clone())
+    }
+}
+
+fn float_shape(dtype: &ValueType) -> Option<Vec<i64>> {
+    match dtype {
+        ValueType::Tensor { ty: ort::value::TensorElementType::Float32, shape, .. } => Some(shape.to_vec()),
+        _ => None,
+    }
+}
+
+/// Channel order of a model's input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Color {
+    /// Red, green, blue.
+    Rgb,
+    /// Blue, green, red (OpenCV's order).
+    Bgr,
+}
+
+/// How pixels become input values: `(p / 255 - mean[c]) / std[c]`, channels in `color` order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Normalize {
+    /// Channel order of the model input.
+    pub color: Color,
+    /// Per-channel mean, in the model's channel order, on the [0, 1] scale.
+    pub mean: [f32; 3],
+    /// Per-channel standard deviation, in the model's channel order, on the [0, 1] scale.
+    pub std: [f32; 3],
+}
+
+/// Writes an interleaved 8-bit BGR image (`width × height × 3`, rows `stride` bytes apart) into
+/// `dst` as planar CHW floats (`3 × height × width`), normalised as `norm` says.
+pub fn pack_chw(bgr: &[u8], width: usize, height: usize, stride: usize, norm: &Normalize, dst: &mut [f32]) {
+    let plane = width * height;
+    debug_assert!(dst.len() >= 3 * plane);
+    // Source channel index (in BGR) for each model channel.
+    let src_ch = match norm.color {
+        Color::Rgb => [2, 1, 0],
+        Color::Bgr => [0, 1, 2],
+    };
+    let mut scale = [0f32; 3];
+    let mut offset = [0f32; 3];
+    for c in 0..3 {
+        scale[c] = 1.0 / (255.0 * norm.std[c]);
+        offset[c] = -norm.mean[c] / norm.std[c];
+    }
+    let (d0, rest) = dst.split_at_mut(plane);
+    let (d1, d2) = rest.split_at_mut(plane);
+    for y in 0..height {
+        let row = &bgr[y * stride..y * stride + width * 3];
+        let o = y * width;
+        for (x, px) in row.chunks_exact(3).enumerate() {
+            d0[o + x] = px[src_ch[0]] as f32 * scale[0] + offset[0];
+            d1[o + x] = px[src_ch[1]] as f32 * scale[1] + offset[1];
+            d2[o + x] = px[src_ch[2]] as f32 * scale[2] + offset[2];
+        }
+    }
+}
+
+/// Runs `model` on one float input and returns the named outputs as owned arrays (shape, data).
+pub fn run(
+    model: &mut Model,
+    input: &str,
+    shape: [usize; 4],
+    data: &[f32],
+    outputs: &[&str],
+) -> Result<Vec<(Vec<usize>, Vec<f32>)>, Error> {
+    let err = |source: ort::Error| Error::Run { model: model.name.clone(), source };
+    let tensor = ort::value::TensorRef::from_array_view((shape, data)).map_err(err)?;
+    let result = model.session.run(ort::inputs![input => tensor]).map_err(err)?;
+    let mut out = Vec::with_capacity(outputs.len());
+    for name in outputs {
+        let value = result.get(*name).ok_or_else(|| Error::OutputShape {
+            model: model.name.clone(),
+            tensor: name.to_string(),
+            got: vec![],
+            expected: "an output of this name".into(),
+        })?;
+        let arr = value.try_extract_array::<f32>().map_err(|source| Error::Run { model: model.name.clone(), source })?;
+        out.push((arr.shape().to_vec(), arr.iter().copied().collect()));
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pack_chw_orders_and_normalises_channels() {
+        // 2x1 image, BGR: pixel 0 = (b=10, g=20, r=30), pixel 1 = (b=255, g=0, r=51)
+        let bgr = [10u8, 20, 30, 255, 0, 51];
+        let norm = Normalize { color: Color::Rgb, mean: [0.0; 3], std: [1.0; 3] };
+        let mut out = [0f32; 6];
+        pack_chw(&bgr, 2, 1, 6, &norm, &mut out);
+        let want = [30.0 / 255.0, 51.0 / 255.0, 20.0 / 255.0, 0.0, 10.0 / 255.0, 1.0];
+        for (a, b) in out.iter().zip(want) {
+            assert!((a - b).abs() < 1e-6, "{out:?}");
+        }
+        let norm = Normalize { color: Color::Bgr, mean: [0.5, 0.0, 0.0], std: [0.5, 1.0, 1.0] };
+        pack_chw(&bgr, 2, 1, 6, &norm, &mut out);
+        assert!((out[0] - (10.0 / 255.0 - 0.5) / 0.5).abs() < 1e-6);
+        assert!((out[1] - (255.0 / 255.0 - 0.5) / 0.5).abs() < 1e-6);
+        assert!((out[4] - 30.0 / 255.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn pack_chw_honours_row_stride() {
+        // 1x2 image whose rows are padded to 4 bytes.
+        let bgr = [1u8, 2, 3, 99, 4, 5, 6, 99];
+        let norm = Normalize { color: Color::Bgr, mean: [0.0; 3], std: [1.0 / 255.0; 3] };
+        let mut out = [0f32; 6];
+        pack_chw(&bgr, 1, 2, 4, &norm, &mut out);
+        assert_eq!(out, [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]);
+    }
+
+    #[test]
+    fn declared_shapes_print_readably() {
+        let d = Declared(vec![Dim::Any, Dim::Fixed(3), Dim::Fixed(640)]);
+        assert_eq!(d.to_string(), "[batch, 3, 640]");
+        assert_eq!(show_model_shape(&[-1, 56, 8400]), "[?, 56, 8400]");
+    }
+}

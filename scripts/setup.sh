@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Installs everything tpp needs on a fresh Debian 12 machine (run as root, or with sudo available):
+# Debian's OpenCV + clang (for the opencv crate's bindings), and a Python virtual environment in
+# .cache/venv with the ONNX Runtime wheel (its shared library is what `tpp` loads) and the packages
+# the fixture generator and the tests use (onnx, numpy, pyarrow, scipy).
+# Idempotent: a second run checks and returns quickly.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+venv="$root/.cache/venv"
+
+need_apt=()
+for pkg in libopencv-dev clang libclang-dev pkg-config; do
+  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")
+done
+if [ "${#need_apt[@]}" -gt 0 ]; then
+  echo "setup: installing Debian packages: ${need_apt[*]}" >&2
+  sudo_cmd=""
+  [ "$(id -u)" -eq 0 ] || sudo_cmd="sudo"
+  $sudo_cmd apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq --no-install-recommends "${need_apt[@]}" >/dev/null
+fi
+
+if [ ! -x "$venv/bin/python" ]; then
+  echo "setup: creating $venv" >&2
+  python3 -m venv "$venv"
+fi
+stamp="$venv/.tpp-requirements"
+if ! cmp -s "$root/scripts/requirements.txt" "$stamp" 2>/dev/null; then
+  echo "setup: installing Python packages into $venv" >&2
+  "$venv/bin/pip" install -q --disable-pip-version-check -r "$root/scripts/requirements.txt"
+  cp "$root/scripts/requirements.txt" "$stamp"
+fi
+echo "setup: ok" >&2
