@@ -1,1 +1,72 @@
-//! x
+//! The on-disk dataset of tpp: the Parquet shard schema, a shard writer that never leaves a
+//! half-written file under a final name, the rejected-rows file, the build manifest, and readers.
+//!
+//! `dataset` knows nothing of ONNX, images or models: it stores plain records and whatever JSON
+//! the caller hands it as provenance.
+
+mod manifest;
+mod reader;
+mod schema;
+mod writer;
+
+pub use manifest::{BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, ToolInfo, read_manifest, write_manifest};
+pub use reader::{read_rejected, read_shard};
+pub use schema::{
+    POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc, shard_schema,
+};
+pub use writer::{RejectWriter, ShardConfig, ShardWriter, encode_shard, hash_file, write_atomically};
+
+use std::path::PathBuf;
+
+/// Errors of this crate; each names the operation and the file.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file-system operation failed.
+    #[error("failed to {op} {path}")]
+    Io {
+        /// What was being done ("create", "rename", ...).
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Parquet encoding or decoding failed.
+    #[error("failed to {op} Parquet file {path}")]
+    Parquet {
+        /// What was being done.
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The Parquet error.
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+    /// Building Arrow arrays failed.
+    #[error("failed to build Arrow columns for {path}")]
+    Arrow {
+        /// The file.
+        path: PathBuf,
+        /// The Arrow error.
+        #[source]
+        source: arrow::error::ArrowError,
+    },
+    /// The file's schema or contents are not what tpp writes.
+    #[error("{path}: {detail}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, naming the column or row.
+        detail: String,
+    },
+    /// The manifest could not be (de)serialised.
+    #[error("failed to parse manifest {path}")]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// The JSON error.
+        #[source]
+        source: serde_json::Error,
+    },
+}
