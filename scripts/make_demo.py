@@ -127,7 +127,8 @@ def detector_model():
         return g.op("Reshape", g.op("Mul", s, g.const(float(cell))), i64([0, nanc * nanc]))
 
     x1, x2, y1, y2 = (at_anchors(t) for t in (x1c, x2c, y1c, y2c))
-    occ_a = g.op("Reshape", g.op("Slice", occ, i64([2, 2]), i64([ncell, ncell]), i64([1, 2]), i64([8, 8])),
+    off, step = stride // cell // 2, stride // cell
+    occ_a = g.op("Reshape", g.op("Slice", occ, i64([off, off]), i64([ncell, ncell]), i64([1, 2]), i64([step, step])),
                  i64([0, nanc * nanc]))
     anc_red = g.op("Reshape", g.op("AveragePool", red, kernel_shape=[stride, stride], strides=[stride, stride]),
                    i64([0, nanc * nanc]))
@@ -193,12 +194,15 @@ def rodrigues(g, aa, i64, n):
     return g.op("Add", eye, g.op("Add", g.op("Mul", s, kmat), g.op("Mul", c1, k2)))
 
 
-def lifter_model(layout):
+def lifter_model(layout, poison=False):
+    """`poison` makes every output NaN (a test model for the non_finite_pose path)."""
     g = G()
     size = 224
     n = 24 if layout == "rotmat" else 22
     feats, i64 = lifter_features(g, size)
     w_pose, b_pose, w_betas, w_cam = lifter_weights(n)
+    if poison:
+        feats = g.op("Mul", feats, g.const(np.float32(np.nan)))
     aa = g.op("Add", g.op("MatMul", feats, g.const(w_pose)), g.const(b_pose))
     g.op("MatMul", feats, g.const(w_betas), out="betas")
     cam = g.op("MatMul", feats, g.const(w_cam))
@@ -264,8 +268,17 @@ def make_example(out):
     draw_person(img, 420, 90, 560, 420)
     write_png(os.path.join(out, "images", "two-people.png"), img)
     rows.append(("two-people.png", "two friends talking"))
+    img = np.full((480, 640, 3), 200, np.uint8)
+    draw_person(img, 300, 200, 330, 240)
+    write_png(os.path.join(out, "images", "far-away.png"), img)
+    rows.append(("far-away.png", "a tiny figure in the distance"))
     rows.append(("missing.png", "this image is not there"))
-    rows.append(("person-00.png", "   "))
+    rows.append(("../outside.png", "a path that leaves the images folder"))
+    rows.append(("person-01.png", "the same image again, a duplicate key"))
+    img = np.full((480, 640, 3), 200, np.uint8)
+    draw_person(img, 200, 100, 320, 400)
+    write_png(os.path.join(out, "images", "no-caption.png"), img)
+    rows.append(("no-caption.png", "   "))
     with open(os.path.join(out, "captions.csv"), "w", newline="", encoding="utf-8") as f:
         wr = csv.writer(f)
         wr.writerow(["image", "caption"])
@@ -280,7 +293,8 @@ def main():
     args = ap.parse_args()
     os.makedirs(args.models, exist_ok=True)
     for name, model in (("detector.onnx", detector_model()), ("lifter.onnx", lifter_model("rotmat")),
-                        ("lifter_aa.onnx", lifter_model("axis-angle"))):
+                        ("lifter_aa.onnx", lifter_model("axis-angle")),
+                        ("lifter_nan.onnx", lifter_model("rotmat", poison=True))):
         path = os.path.join(args.models, name)
         tmp = path + ".tmp"
         onnx.save(model, tmp)

@@ -1,0 +1,89 @@
+//! Loading the two models from their TOML manifests: parse, resolve the model path, hash the
+//! exact bytes that are loaded, and check the model against the manifest before any image is read.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use detect::{Detector, DetectorManifest};
+use pose_lift::{Lifter, LifterManifest};
+use runtime::{Environment, SessionOptions};
+use sha2::{Digest, Sha256};
+
+use crate::UserError;
+
+/// Where a model came from, for the build manifest.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ModelInfo {
+    /// The manifest file.
+    pub manifest_path: PathBuf,
+    /// The ONNX file.
+    pub model_path: PathBuf,
+    /// sha256 of the ONNX file.
+    pub sha256: String,
+    /// The manifest's contents.
+    pub manifest: serde_json::Value,
+}
+
+fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, PathBuf)> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| UserError(format!("cannot read model manifest {}: {e}", path.display())))?;
+    let m: T = toml::from_str(&text).map_err(|e| UserError(format!("invalid model manifest {}: {e}", path.display())))?;
+    let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+    Ok((m, dir))
+}
+
+fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8>, String)> {
+    let path = dir.join(rel);
+    let bytes = std::fs::read(&path).map_err(|e| {
+        UserError(format!(
+            "cannot read model {} (named by {}): {e}\nhint: scripts/setup.sh generates the demo models",
+            path.display(),
+            manifest.display()
+        ))
+    })?;
+    let sha: String = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+    Ok((path, bytes, sha))
+}
+
+/// Classifies a model-loading error: a manifest/model mismatch is the user's; the rest is ours.
+fn classify<E: std::error::Error + Send + Sync + 'static>(e: E, is_user: bool) -> anyhow::Error {
+    if is_user { anyhow::Error::new(UserError(error_chain(&e))) } else { anyhow::Error::new(e) }
+}
+
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut src = e.source();
+    while let Some(c) = src {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        src = c.source();
+    }
+    s
+}
+
+/// Loads and checks the detector.
+pub fn load_detector(env: &Environment, manifest_path: &Path, opts: SessionOptions) -> Result<(Detector, ModelInfo)> {
+    let (m, dir): (DetectorManifest, _) = read_manifest(manifest_path)?;
+    let (model_path, bytes, sha256) = read_model(&dir, &m.model, manifest_path)?;
+    let json = serde_json::to_value(&m).context("serialising the detector manifest")?;
+    let name = model_path.display().to_string();
+    let det = Detector::new(env, &name, &bytes, m, opts).map_err(|e| {
+        let user = matches!(e, detect::Error::Manifest(_) | detect::Error::Runtime(runtime::Error::Mismatch { .. }));
+        classify(e, user)
+    })?;
+    Ok((det, ModelInfo { manifest_path: manifest_path.to_path_buf(), model_path, sha256, manifest: json }))
+}
+
+/// Loads and checks the lifter.
+pub fn load_lifter(env: &Environment, manifest_path: &Path, opts: SessionOptions) -> Result<(Lifter, ModelInfo)> {
+    let (m, dir): (LifterManifest, _) = read_manifest(manifest_path)?;
+    let (model_path, bytes, sha256) = read_model(&dir, &m.model, manifest_path)?;
+    let json = serde_json::to_value(&m).context("serialising the lifter manifest")?;
+    let name = model_path.display().to_string();
+    let lifter = Lifter::new(env, &name, &bytes, m, opts).map_err(|e| {
+        let user =
+            matches!(e, pose_lift::Error::Manifest(_) | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. }));
+        classify(e, user)
+    })?;
+    Ok((lifter, ModelInfo { manifest_path: manifest_path.to_path_buf(), model_path, sha256, manifest: json }))
+}
