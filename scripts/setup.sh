@@ -30,4 +30,6 @@ if ! cmp -s "$root/scripts/requirements.txt" "$stamp" 2>/dev/null; then
   "$venv/bin/pip" install -q --disable-pip-version-check -r "$root/scripts/requirements.txt"
   cp "$root/scripts/requirements.txt" "$stamp"
 fi
+# The synthetic demo models (a few KB each, deterministic) that the default manifests point at.
+"$venv/bin/python" "$root/scripts/make_demo.py" --models "$root/manifests/demo"
 echo "setup: ok" >&2

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Installs what is missing (scripts/setup.sh), then runs every test: unit tests of each crate and
+# the end-to-end tests in tests/ (which run the `tpp` binary and the Python oracle).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+bash scripts/setup.sh
+cargo test --workspace --locked "$@"

@@ -1,0 +1,179 @@
+//! Fixtures for the end-to-end tests: images drawn with OpenCV in a fresh temporary folder, a
+//! captions CSV written byte by byte, and a runner for the `tpp` binary.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use opencv::core::{self as cv, Mat, Vector};
+use opencv::imgcodecs;
+use opencv::prelude::*;
+
+/// The checkout's root.
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The set-up script's Python (for the independent oracle).
+pub fn python() -> PathBuf {
+    std::env::var_os("TPP_PYTHON").map(PathBuf::from).unwrap_or_else(|| root().join(".cache/venv/bin/python"))
+}
+
+pub fn demo(name: &str) -> PathBuf {
+    root().join("manifests/demo").join(name)
+}
+
+/// A BGR colour.
+pub type Bgr = (u8, u8, u8);
+pub const RED: Bgr = (0, 0, 255);
+pub const BLUE: Bgr = (255, 0, 0);
+pub const GREY: Bgr = (200, 200, 200);
+
+pub struct Fixture {
+    pub dir: tempfile::TempDir,
+    pub images: PathBuf,
+}
+
+impl Fixture {
+    pub fn new() -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let images = dir.path().join("images");
+        std::fs::create_dir_all(&images).expect("mkdir");
+        Self { dir, images }
+    }
+
+    pub fn path(&self, rel: &str) -> PathBuf {
+        self.dir.path().join(rel)
+    }
+
+    pub fn out(&self) -> PathBuf {
+        self.path("out")
+    }
+
+    /// Writes an image (format from the extension) into the images folder.
+    pub fn image(&self, name: &str, mat: &Mat) {
+        let path = self.images.join(name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).expect("mkdir");
+        }
+        let mut buf = Vector::<u8>::new();
+        let ext = format!(".{}", name.rsplit('.').next().expect("extension"));
+        imgcodecs::imencode(&ext, mat, &mut buf, &Vector::new()).expect("encode");
+        std::fs::write(path, buf.as_slice()).expect("write image");
+    }
+
+    pub fn raw(&self, name: &str, bytes: &[u8]) {
+        std::fs::write(self.images.join(name), bytes).expect("write");
+    }
+
+    /// Writes `captions.csv` from (image, caption) pairs, quoting every field.
+    pub fn csv(&self, header: &str, rows: &[Vec<&[u8]>]) -> PathBuf {
+        let mut out = header.as_bytes().to_vec();
+        out.push(b'\n');
+        for row in rows {
+            let fields: Vec<Vec<u8>> = row
+                .iter()
+                .map(|f| {
+                    let mut q = vec![b'"'];
+                    for &b in f.iter() {
+                        if b == b'"' {
+                            q.push(b'"');
+                        }
+                        q.push(b);
+                    }
+                    q.push(b'"');
+                    q
+                })
+                .collect();
+            out.extend(fields.join(&b","[..]));
+            out.push(b'\n');
+        }
+        let path = self.path("captions.csv");
+        std::fs::write(&path, out).expect("write csv");
+        path
+    }
+
+    /// Runs `tpp build` on this fixture with extra arguments.
+    pub fn build(&self, extra: &[&str]) -> Output {
+        let mut args: Vec<String> = vec![
+            "build".into(),
+            "--images".into(),
+            self.images.display().to_string(),
+            "--captions".into(),
+            self.path("captions.csv").display().to_string(),
+            "--out".into(),
+            self.out().display().to_string(),
+            "-q".into(),
+            "--json".into(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        tpp(&args)
+    }
+}
+
+pub fn tpp<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_tpp")).args(args).output().expect("run tpp")
+}
+
+/// Panics with the command's stderr unless it exited with `code`.
+pub fn expect_code(out: &Output, code: i32) -> serde_json::Value {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(code), "stderr:\n{stderr}");
+    if code == 0 { serde_json::from_slice(&out.stdout).expect("stdout is the JSON summary") } else { serde_json::Value::Null }
+}
+
+pub fn canvas(w: i32, h: i32, c: Bgr) -> Mat {
+    Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, scalar(c)).expect("mat")
+}
+
+fn scalar(c: Bgr) -> cv::Scalar {
+    cv::Scalar::new(c.0 as f64, c.1 as f64, c.2 as f64, 0.0)
+}
+
+/// Fills `x1..x2 × y1..y2` (pixels, end exclusive).
+pub fn fill(m: &mut Mat, x1: i32, y1: i32, x2: i32, y2: i32, c: Bgr) {
+    let mut roi = Mat::roi_mut(m, cv::Rect::new(x1, y1, x2 - x1, y2 - y1)).expect("roi");
+    roi.set_to(&scalar(c), &cv::no_array()).expect("fill");
+}
+
+/// A demo "person": a red box whose lower half is darker, so crops have structure.
+pub fn person(m: &mut Mat, x1: i32, y1: i32, x2: i32, y2: i32) {
+    let ym = (y1 + y2) / 2;
+    fill(m, x1, y1, x2, ym, (40, 0, 255));
+    fill(m, x1, ym, x2, y2, (0, 0, 190));
+}
+
+pub fn read_shards(out: &Path) -> Vec<dataset::PoseRecord> {
+    let m = dataset::read_manifest(out).expect("manifest");
+    m.shards.iter().flat_map(|s| dataset::read_shard(&out.join(&s.path)).expect("shard")).collect()
+}
+
+pub fn read_rejected(out: &Path) -> Vec<dataset::RejectRecord> {
+    dataset::read_rejected(&out.join("rejected.parquet")).expect("rejected")
+}
+
+/// A JPEG with an APP1 EXIF segment carrying `orientation`, inserted after SOI.
+pub fn jpeg_with_orientation(mat: &Mat, orientation: u16) -> Vec<u8> {
+    let mut buf = Vector::<u8>::new();
+    imgcodecs::imencode(".jpg", mat, &mut buf, &Vector::new()).expect("encode");
+    let jpg = buf.to_vec();
+    // TIFF header (little endian), one IFD entry: tag 0x0112 SHORT count 1 value.
+    let mut tiff = b"II*\0\x08\0\0\0".to_vec();
+    tiff.extend_from_slice(&1u16.to_le_bytes());
+    tiff.extend_from_slice(&0x0112u16.to_le_bytes());
+    tiff.extend_from_slice(&3u16.to_le_bytes());
+    tiff.extend_from_slice(&1u32.to_le_bytes());
+    tiff.extend_from_slice(&orientation.to_le_bytes());
+    tiff.extend_from_slice(&[0, 0]);
+    tiff.extend_from_slice(&0u32.to_le_bytes());
+    let mut app1 = b"Exif\0\0".to_vec();
+    app1.extend(tiff);
+    let len = (app1.len() + 2) as u16;
+    let mut out = jpg[..2].to_vec();
+    out.extend_from_slice(&[0xFF, 0xE1]);
+    out.extend_from_slice(&len.to_be_bytes());
+    out.extend(app1);
+    out.extend_from_slice(&jpg[2..]);
+    out
+}
