@@ -82,28 +82,28 @@ impl Detector {
         let err = |source| Error::Letterbox { width, height, source };
         let (dw, dh) = (manifest.input.width, manifest.input.height);
         let lb = Letterbox::new(width as u32, height as u32, dw, dh);
+        // INTER_LINEAR as Ultralytics' LetterBox does.
         let mut resized = Mat::default();
-        let interp = if lb.scale < 1.0 { imgproc::INTER_AREA } else { imgproc::INTER_LINEAR };
-        imgproc::resize(bgr, &mut resized, cv::Size::new(lb.resized.0 as i32, lb.resized.1 as i32), 0.0, 0.0, interp)
-            .map_err(err)?;
-        let mut boxed = Mat::default();
-        let (right, bottom) = (dw - lb.resized.0 - lb.left, dh - lb.resized.1 - lb.top);
-        let pad = manifest.input.pad as f64;
-        cv::copy_make_border(
-            &resized,
-            &mut boxed,
-            lb.top as i32,
-            bottom as i32,
-            lb.left as i32,
-            right as i32,
-            cv::BORDER_CONSTANT,
-            cv::Scalar::new(pad, pad, pad, 0.0),
+        imgproc::resize(
+            bgr,
+            &mut resized,
+            cv::Size::new(lb.resized.0 as i32, lb.resized.1 as i32),
+            0.0,
+            0.0,
+            imgproc::INTER_LINEAR,
         )
         .map_err(err)?;
-        let stride = boxed.step1(0).map_err(err)?;
-        let bytes = boxed.data_bytes().map_err(err)?;
-        let mut tensor = vec![0f32; 3 * (dw * dh) as usize];
-        runtime::pack_chw(bytes, dw as usize, dh as usize, stride, &manifest.normalize(), &mut tensor);
+        let stride = resized.step1(0).map_err(err)?;
+        let bytes = resized.data_bytes().map_err(err)?;
+        let norm = manifest.normalize();
+        let (dw, dh) = (dw as usize, dh as usize);
+        let pad = runtime::normalised_level(manifest.input.pad, &norm);
+        let mut tensor = Vec::with_capacity(3 * dw * dh);
+        for p in pad {
+            tensor.extend(std::iter::repeat_n(p, dw * dh));
+        }
+        let (rw, rh) = (lb.resized.0 as usize, lb.resized.1 as usize);
+        runtime::pack_chw_into(bytes, rw, rh, stride, &norm, &mut tensor, dw, dh, lb.left as usize, lb.top as usize);
         Ok(Prepared { tensor, letterbox: lb, size: (width as u32, height as u32) })
     }
 

@@ -240,30 +240,51 @@ pub struct Normalize {
 /// Writes an interleaved 8-bit BGR image (`width × height × 3`, rows `stride` bytes apart) into
 /// `dst` as planar CHW floats (`3 × height × width`), normalised as `norm` says.
 pub fn pack_chw(bgr: &[u8], width: usize, height: usize, stride: usize, norm: &Normalize, dst: &mut [f32]) {
-    let plane = width * height;
-    debug_assert!(dst.len() >= 3 * plane);
+    pack_chw_into(bgr, width, height, stride, norm, dst, width, height, 0, 0);
+}
+
+/// Like [`pack_chw`], but into a `dst_w × dst_h` canvas at offset (`left`, `top`); the rest of
+/// the canvas is left as it is (the caller fills the padding).
+#[allow(clippy::too_many_arguments)]
+pub fn pack_chw_into(
+    bgr: &[u8],
+    width: usize,
+    height: usize,
+    stride: usize,
+    norm: &Normalize,
+    dst: &mut [f32],
+    dst_w: usize,
+    dst_h: usize,
+    left: usize,
+    top: usize,
+) {
+    let plane = dst_w * dst_h;
+    assert!(dst.len() >= 3 * plane && left + width <= dst_w && top + height <= dst_h);
     // Source channel index (in BGR) for each model channel.
     let src_ch = match norm.color {
         Color::Rgb => [2, 1, 0],
         Color::Bgr => [0, 1, 2],
     };
-    let mut scale = [0f32; 3];
-    let mut offset = [0f32; 3];
-    for c in 0..3 {
-        scale[c] = 1.0 / (255.0 * norm.std[c]);
-        offset[c] = -norm.mean[c] / norm.std[c];
-    }
+    // A lookup table per channel: 256 values instead of a multiply-add per sample.
+    let lut: [[f32; 256]; 3] =
+        std::array::from_fn(|c| std::array::from_fn(|p| (p as f32 / 255.0 - norm.mean[c]) / norm.std[c]));
     let (d0, rest) = dst.split_at_mut(plane);
     let (d1, d2) = rest.split_at_mut(plane);
     for y in 0..height {
         let row = &bgr[y * stride..y * stride + width * 3];
-        let o = y * width;
+        let o = (top + y) * dst_w + left;
+        let (r0, r1, r2) = (&mut d0[o..o + width], &mut d1[o..o + width], &mut d2[o..o + width]);
         for (x, px) in row.chunks_exact(3).enumerate() {
-            d0[o + x] = px[src_ch[0]] as f32 * scale[0] + offset[0];
-            d1[o + x] = px[src_ch[1]] as f32 * scale[1] + offset[1];
-            d2[o + x] = px[src_ch[2]] as f32 * scale[2] + offset[2];
+            r0[x] = lut[0][px[src_ch[0]] as usize];
+            r1[x] = lut[1][px[src_ch[1]] as usize];
+            r2[x] = lut[2][px[src_ch[2]] as usize];
         }
     }
+}
+
+/// The normalised value of an 8-bit level in each model channel (for padding).
+pub fn normalised_level(level: u8, norm: &Normalize) -> [f32; 3] {
+    std::array::from_fn(|c| (level as f32 / 255.0 - norm.mean[c]) / norm.std[c])
 }
 
 /// Runs `model` on one float input and returns the named outputs as owned arrays (shape, data).
@@ -321,6 +342,16 @@ mod tests {
         let mut out = [0f32; 6];
         pack_chw(&bgr, 1, 2, 4, &norm, &mut out);
         assert_eq!(out, [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]);
+    }
+
+    #[test]
+    fn pack_into_a_canvas_leaves_the_padding_alone() {
+        let bgr = [0u8, 0, 255]; // one red pixel
+        let norm = Normalize { color: Color::Rgb, mean: [0.0; 3], std: [1.0; 3] };
+        let mut out = vec![-1f32; 3 * 4];
+        pack_chw_into(&bgr, 1, 1, 3, &norm, &mut out, 2, 2, 1, 1);
+        assert_eq!(out, [-1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0, 0.0, -1.0, -1.0, -1.0, 0.0]);
+        assert_eq!(normalised_level(51, &Normalize { color: Color::Rgb, mean: [0.1; 3], std: [0.5; 3] }), [0.2; 3]);
     }
 
     #[test]
