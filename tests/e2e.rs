@@ -43,7 +43,8 @@ fn every_reason_code_is_produced_and_every_row_lands_exactly_once() {
     let mut jpg = Vec::new();
     {
         let mut buf = opencv::core::Vector::<u8>::new();
-        opencv::imgcodecs::imencode(".jpg", &m, &mut buf, &opencv::core::Vector::new()).expect("enc");
+        opencv::imgcodecs::imencode(".jpg", &m, &mut buf, &opencv::core::Vector::new())
+            .expect("enc");
         jpg.extend_from_slice(&buf.as_slice()[..buf.len() / 2]);
     }
     f.raw("truncated.jpg", &jpg);
@@ -54,24 +55,54 @@ fn every_reason_code_is_produced_and_every_row_lands_exactly_once() {
     let rows: Vec<(Vec<&[u8]>, Option<Reason>)> = vec![
         (vec![b"ok.png", b"a person"], None),
         (vec![b"sub/ok2.jpg", b"a person in a jpeg"], None),
-        (vec![b"two.png", b"two people"], Some(Reason::MultiplePersons)),
-        (vec![b"crowd.png", b"a person and a crowd"], Some(Reason::MultiplePersons)),
+        (
+            vec![b"two.png", b"two people"],
+            Some(Reason::MultiplePersons),
+        ),
+        (
+            vec![b"crowd.png", b"a person and a crowd"],
+            Some(Reason::MultiplePersons),
+        ),
         (vec![b"faint-second.png", b"a person and a shadow"], None),
         (vec![b"blank.png", b"nobody"], Some(Reason::NoPerson)),
-        (vec![b"small.png", b"far away"], Some(Reason::PersonTooSmall)),
-        (vec![b"hidden.png", b"occluded"], Some(Reason::TooFewKeypoints)),
+        (
+            vec![b"small.png", b"far away"],
+            Some(Reason::PersonTooSmall),
+        ),
+        (
+            vec![b"hidden.png", b"occluded"],
+            Some(Reason::TooFewKeypoints),
+        ),
         (vec![b"garbage.jpg", b"text"], Some(Reason::DecodeError)),
         (vec![b"empty.png", b"nothing"], Some(Reason::DecodeError)),
-        (vec![b"truncated.jpg", b"half a file"], Some(Reason::DecodeError)),
+        (
+            vec![b"truncated.jpg", b"half a file"],
+            Some(Reason::DecodeError),
+        ),
         (vec![b"big.png", b"huge"], Some(Reason::ImageTooLarge)),
         (vec![b"missing.png", b"gone"], Some(Reason::MissingImage)),
-        (vec![b"../outside.png", b"escape"], Some(Reason::InvalidPath)),
-        (vec![b"/etc/hostname", b"absolute"], Some(Reason::InvalidPath)),
+        (
+            vec![b"../outside.png", b"escape"],
+            Some(Reason::InvalidPath),
+        ),
+        (
+            vec![b"/etc/hostname", b"absolute"],
+            Some(Reason::InvalidPath),
+        ),
         (vec![b"link.png", b"symlink out"], Some(Reason::InvalidPath)),
         (vec![b"ok.png", b"again"], Some(Reason::DuplicateKey)),
-        (vec![b"faint-second.png", b" \t "], Some(Reason::DuplicateKey)),
-        (vec![b"sub/../blank.png", b"  \n "], Some(Reason::EmptyCaption)),
-        (vec![b"sub/./ok2.jpg", b"caf\xe9 latin-1"], Some(Reason::BadRow)),
+        (
+            vec![b"faint-second.png", b" \t "],
+            Some(Reason::DuplicateKey),
+        ),
+        (
+            vec![b"sub/../blank.png", b"  \n "],
+            Some(Reason::EmptyCaption),
+        ),
+        (
+            vec![b"sub/./ok2.jpg", b"caf\xe9 latin-1"],
+            Some(Reason::BadRow),
+        ),
     ];
     let csv_rows: Vec<Vec<&[u8]>> = rows.iter().map(|r| r.0.clone()).collect();
     f.csv("image,caption", &csv_rows);
@@ -85,17 +116,35 @@ fn every_reason_code_is_produced_and_every_row_lands_exactly_once() {
         .map(|r| String::from_utf8(r.0[0].to_vec()).expect("utf8"))
         .collect();
     assert_eq!(accepted, want_accepted);
-    let rejected: Vec<(i64, Reason)> = read_rejected(&f.out()).into_iter().map(|r| (r.row, r.reason)).collect();
-    let want_rejected: Vec<(i64, Reason)> =
-        rows.iter().enumerate().filter_map(|(i, r)| r.1.map(|why| (i as i64 + 1, why))).collect();
+    let rejected: Vec<(i64, Reason)> = read_rejected(&f.out())
+        .into_iter()
+        .map(|r| (r.row, r.reason))
+        .collect();
+    let want_rejected: Vec<(i64, Reason)> = rows
+        .iter()
+        .enumerate()
+        .filter_map(|(i, r)| r.1.map(|why| (i as i64 + 1, why)))
+        .collect();
     assert_eq!(rejected, want_rejected);
     let manifest = dataset::read_manifest(&f.out()).expect("manifest");
-    assert_eq!(manifest.counts.accepted + manifest.counts.rejected, rows.len() as u64);
+    assert_eq!(
+        manifest.counts.accepted + manifest.counts.rejected,
+        rows.len() as u64
+    );
     assert_eq!(manifest.counts.rejected_by_reason["decode_error"], 3);
     // The rejected file keeps what a person needs to follow up.
-    let bad = read_rejected(&f.out()).into_iter().find(|r| r.reason == Reason::BadRow).expect("bad row");
-    assert!(bad.detail.contains("UTF-8") && bad.image == "sub/./ok2.jpg", "{bad:?}");
-    let big = read_rejected(&f.out()).into_iter().find(|r| r.reason == Reason::ImageTooLarge).expect("big");
+    let bad = read_rejected(&f.out())
+        .into_iter()
+        .find(|r| r.reason == Reason::BadRow)
+        .expect("bad row");
+    assert!(
+        bad.detail.contains("UTF-8") && bad.image == "sub/./ok2.jpg",
+        "{bad:?}"
+    );
+    let big = read_rejected(&f.out())
+        .into_iter()
+        .find(|r| r.reason == Reason::ImageTooLarge)
+        .expect("big");
     assert!(big.detail.contains("3000x2000"), "{big:?}");
 }
 
@@ -106,9 +155,15 @@ fn non_finite_model_output_is_a_rejected_row_not_a_crash() {
     f.csv("image,caption", &[vec![b"ok.png", b"a person"]]);
     let lifter = std::fs::read_to_string(demo("lifter.toml"))
         .expect("lifter manifest")
-        .replace("model = \"lifter.onnx\"", &format!("model = \"{}\"", demo("lifter_nan.onnx").display()));
+        .replace(
+            "model = \"lifter.onnx\"",
+            &format!("model = \"{}\"", demo("lifter_nan.onnx").display()),
+        );
     std::fs::write(f.path("nan.toml"), lifter).expect("write");
-    let summary = expect_code(&f.build(&["--lifter", f.path("nan.toml").to_str().expect("utf8")]), 0);
+    let summary = expect_code(
+        &f.build(&["--lifter", f.path("nan.toml").to_str().expect("utf8")]),
+        0,
+    );
     assert_eq!(summary["accepted"], 0);
     let r = read_rejected(&f.out());
     assert_eq!(r.len(), 1);
@@ -134,13 +189,30 @@ fn tricky_captions_round_trip_byte_exact() {
     // Custom column names, a key column, an extra column, and a BOM before the header.
     let keys: Vec<String> = (0..captions.len()).map(|i| format!("id-{i:03}")).collect();
     let rows: Vec<Vec<&[u8]>> = (0..captions.len())
-        .map(|i| vec![keys[i].as_bytes(), b"ignored, column", names[i].as_bytes(), captions[i].as_bytes()])
+        .map(|i| {
+            vec![
+                keys[i].as_bytes(),
+                b"ignored, column",
+                names[i].as_bytes(),
+                captions[i].as_bytes(),
+            ]
+        })
         .collect();
     f.csv("\u{feff}id,url,path,text", &rows);
-    let out = f.build(&["--image-column", "path", "--caption-column", "text", "--key-column", "id"]);
+    let out = f.build(&[
+        "--image-column",
+        "path",
+        "--caption-column",
+        "text",
+        "--key-column",
+        "id",
+    ]);
     expect_code(&out, 0);
     let got = read_shards(&f.out());
-    assert_eq!(got.iter().map(|r| r.caption.as_str()).collect::<Vec<_>>(), captions);
+    assert_eq!(
+        got.iter().map(|r| r.caption.as_str()).collect::<Vec<_>>(),
+        captions
+    );
     assert_eq!(got.iter().map(|r| r.key.as_str()).collect::<Vec<_>>(), keys);
 }
 
@@ -155,21 +227,37 @@ fn boxes_and_keypoints_map_back_through_the_letterbox() {
     let mut m = canvas(400, 500, GREY);
     person(&mut m, 60, 40, 180, 400);
     f.image("tall.png", &m);
-    f.csv("image,caption", &[vec![b"wide.png", b"w"], vec![b"tall.png", b"t"]]);
+    f.csv(
+        "image,caption",
+        &[vec![b"wide.png", b"w"], vec![b"tall.png", b"t"]],
+    );
     expect_code(&f.build(&[]), 0);
     let got = read_shards(&f.out());
     assert_eq!(got.len(), 2);
     let check = |r: &dataset::PoseRecord, want: [f32; 4], size: (i32, i32), tol: f32| {
         assert_eq!((r.width, r.height), size);
         for (g, w) in r.bbox.iter().zip(want) {
-            assert!((g - w).abs() <= tol, "{}: bbox {:?} vs {want:?}", r.image, r.bbox);
+            assert!(
+                (g - w).abs() <= tol,
+                "{}: bbox {:?} vs {want:?}",
+                r.image,
+                r.bbox
+            );
         }
         // The demo detector puts the nose at (0.5, 0.08) of the box.
         let (bw, bh) = (want[2] - want[0], want[3] - want[1]);
         let nose = (want[0] + 0.5 * bw, want[1] + 0.08 * bh);
-        assert!((r.keypoints[0] - nose.0).abs() <= tol && (r.keypoints[1] - nose.1).abs() <= tol, "{:?}", &r.keypoints[..3]);
+        assert!(
+            (r.keypoints[0] - nose.0).abs() <= tol && (r.keypoints[1] - nose.1).abs() <= tol,
+            "{:?}",
+            &r.keypoints[..3]
+        );
         // Scored 1 - blue: the person's upper half has blue 40.
-        assert!((r.keypoints[2] - (1.0 - 40.0 / 255.0)).abs() < 0.02, "{}", r.keypoints[2]);
+        assert!(
+            (r.keypoints[2] - (1.0 - 40.0 / 255.0)).abs() < 0.02,
+            "{}",
+            r.keypoints[2]
+        );
     };
     // One 4-px cell of the demo model is 8 px at scale 0.5 and ~3 px at 1.28.
     check(&got[0], [500.0, 300.0, 700.0, 800.0], (1280, 960), 8.0);
@@ -183,17 +271,42 @@ fn colour_order_follows_the_manifest() {
     fill(&mut m, 200, 100, 300, 400, BLUE);
     f.image("blue.png", &m);
     ok_person(&f, "red.png");
-    f.csv("image,caption", &[vec![b"blue.png", b"b"], vec![b"red.png", b"r"]]);
+    f.csv(
+        "image,caption",
+        &[vec![b"blue.png", b"b"], vec![b"red.png", b"r"]],
+    );
     expect_code(&f.build(&[]), 0);
-    assert_eq!(read_shards(&f.out()).iter().map(|r| r.image.as_str()).collect::<Vec<_>>(), ["red.png"]);
+    assert_eq!(
+        read_shards(&f.out())
+            .iter()
+            .map(|r| r.image.as_str())
+            .collect::<Vec<_>>(),
+        ["red.png"]
+    );
     // The same model declared as BGR sees blue as red.
     let bgr = std::fs::read_to_string(demo("detector.toml"))
         .expect("manifest")
         .replace("color = \"rgb\"", "color = \"bgr\"")
-        .replace("model = \"detector.onnx\"", &format!("model = \"{}\"", demo("detector.onnx").display()));
+        .replace(
+            "model = \"detector.onnx\"",
+            &format!("model = \"{}\"", demo("detector.onnx").display()),
+        );
     std::fs::write(f.path("bgr.toml"), bgr).expect("write");
-    expect_code(&f.build(&["--overwrite", "--detector", f.path("bgr.toml").to_str().expect("utf8")]), 0);
-    assert_eq!(read_shards(&f.out()).iter().map(|r| r.image.as_str()).collect::<Vec<_>>(), ["blue.png"]);
+    expect_code(
+        &f.build(&[
+            "--overwrite",
+            "--detector",
+            f.path("bgr.toml").to_str().expect("utf8"),
+        ]),
+        0,
+    );
+    assert_eq!(
+        read_shards(&f.out())
+            .iter()
+            .map(|r| r.image.as_str())
+            .collect::<Vec<_>>(),
+        ["blue.png"]
+    );
 }
 
 #[test]
@@ -226,13 +339,26 @@ fn every_supported_format_goes_through_the_pipeline() {
         f.image(&format!("p.{ext}"), &base);
     }
     let mut deep = Mat::default();
-    base.convert_to(&mut deep, cv::CV_16UC3, 257.0, 0.0).expect("16-bit");
+    base.convert_to(&mut deep, cv::CV_16UC3, 257.0, 0.0)
+        .expect("16-bit");
     f.image("p16.png", &deep);
     let mut rgba = Mat::default();
-    opencv::imgproc::cvt_color(&base, &mut rgba, opencv::imgproc::COLOR_BGR2BGRA, 0).expect("alpha");
+    opencv::imgproc::cvt_color(&base, &mut rgba, opencv::imgproc::COLOR_BGR2BGRA, 0)
+        .expect("alpha");
     f.image("alpha.png", &rgba);
-    let names = ["p.jpg", "p.png", "p.webp", "p.bmp", "p.tiff", "p16.png", "alpha.png"];
-    let rows: Vec<Vec<&[u8]>> = names.iter().map(|n| vec![n.as_bytes(), b"a person"]).collect();
+    let names = [
+        "p.jpg",
+        "p.png",
+        "p.webp",
+        "p.bmp",
+        "p.tiff",
+        "p16.png",
+        "alpha.png",
+    ];
+    let rows: Vec<Vec<&[u8]>> = names
+        .iter()
+        .map(|n| vec![n.as_bytes(), b"a person"])
+        .collect();
     f.csv("image,caption", &rows);
     let s = expect_code(&f.build(&[]), 0);
     assert_eq!(s["accepted"], names.len() as u64, "{s}");
@@ -240,8 +366,17 @@ fn every_supported_format_goes_through_the_pipeline() {
     // Lossless formats give the very same pose; JPEG and WebP come close.
     let reference = &got[1].pose;
     for r in &got {
-        let diff = r.pose.iter().zip(reference).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        let tol = if r.image.ends_with("jpg") || r.image.ends_with("webp") { 0.05 } else { 1e-6 };
+        let diff = r
+            .pose
+            .iter()
+            .zip(reference)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let tol = if r.image.ends_with("jpg") || r.image.ends_with("webp") {
+            0.05
+        } else {
+            1e-6
+        };
         assert!(diff <= tol, "{}: pose differs by {diff}", r.image);
     }
 }
@@ -255,23 +390,39 @@ fn a_model_that_disagrees_with_its_manifest_is_refused_before_any_image_is_read(
         .expect("manifest")
         .replace("width = 640", "width = 320")
         .replace("height = 640", "height = 320")
-        .replace("model = \"detector.onnx\"", &format!("model = \"{}\"", demo("detector.onnx").display()));
+        .replace(
+            "model = \"detector.onnx\"",
+            &format!("model = \"{}\"", demo("detector.onnx").display()),
+        );
     std::fs::write(f.path("wrong.toml"), wrong).expect("write");
     let out = f.build(&["--detector", f.path("wrong.toml").to_str().expect("utf8")]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("`images`") && err.contains("[batch, 3, 320, 320]") && err.contains("[?, 3, 640, 640]"), "{err}");
+    assert!(
+        err.contains("`images`")
+            && err.contains("[batch, 3, 320, 320]")
+            && err.contains("[?, 3, 640, 640]"),
+        "{err}"
+    );
     assert!(!f.out().join("manifest.json").exists() && !f.out().join("shards").exists());
 
     let lifter = std::fs::read_to_string(demo("lifter.toml"))
         .expect("manifest")
         .replace("body_model = \"smpl\"", "body_model = \"smplx\"")
-        .replace("model = \"lifter.onnx\"", &format!("model = \"{}\"", demo("lifter.onnx").display()));
+        .replace(
+            "model = \"lifter.onnx\"",
+            &format!("model = \"{}\"", demo("lifter.onnx").display()),
+        );
     std::fs::write(f.path("smplx.toml"), lifter).expect("write");
     let out = f.build(&["--lifter", f.path("smplx.toml").to_str().expect("utf8")]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("`body_pose`") && err.contains("[batch, 21, 3, 3]") && err.contains("[?, 23, 3, 3]"), "{err}");
+    assert!(
+        err.contains("`body_pose`")
+            && err.contains("[batch, 21, 3, 3]")
+            && err.contains("[?, 23, 3, 3]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -301,17 +452,40 @@ fn shards_are_cut_in_csv_order_and_identical_whatever_the_batching() {
             rows_owned.push((format!("missing-{i}.png"), "gone".into()));
         }
     }
-    let rows: Vec<Vec<&[u8]>> = rows_owned.iter().map(|(a, b)| vec![a.as_bytes(), b.as_bytes()]).collect();
+    let rows: Vec<Vec<&[u8]>> = rows_owned
+        .iter()
+        .map(|(a, b)| vec![a.as_bytes(), b.as_bytes()])
+        .collect();
     f.csv("image,caption", &rows);
-    expect_code(&f.build(&["--shard-rows", "10", "--batch-size", "1", "--threads", "1"]), 0);
+    expect_code(
+        &f.build(&["--shard-rows", "10", "--batch-size", "1", "--threads", "1"]),
+        0,
+    );
     let a = dataset::read_manifest(&f.out()).expect("manifest");
-    assert_eq!(a.shards.iter().map(|s| s.rows).collect::<Vec<_>>(), [10, 10, 3]);
+    assert_eq!(
+        a.shards.iter().map(|s| s.rows).collect::<Vec<_>>(),
+        [10, 10, 3]
+    );
     let keys: Vec<String> = read_shards(&f.out()).into_iter().map(|r| r.key).collect();
     let want: Vec<String> = (0..23).map(|i| format!("img-{i:02}.png")).collect();
     assert_eq!(keys, want);
-    expect_code(&f.build(&["--shard-rows", "10", "--batch-size", "7", "--threads", "2", "--overwrite"]), 0);
+    expect_code(
+        &f.build(&[
+            "--shard-rows",
+            "10",
+            "--batch-size",
+            "7",
+            "--threads",
+            "2",
+            "--overwrite",
+        ]),
+        0,
+    );
     let b = dataset::read_manifest(&f.out()).expect("manifest");
-    assert_eq!(a.shards, b.shards, "same inputs must give the same shard bytes");
+    assert_eq!(
+        a.shards, b.shards,
+        "same inputs must give the same shard bytes"
+    );
     assert_eq!(a.rejected.sha256, b.rejected.sha256);
 }
 
@@ -325,12 +499,22 @@ fn shards_match_an_independent_python_reference() {
         let (x1, y1) = (w / 4 + 8 * i as i32, h / 6);
         person(&mut m, x1, y1, x1 + w / 4, y1 + h / 2);
         // Structure inside the person for the lifter to see.
-        fill(&mut m, x1 + 4, y1 + 4, x1 + w / 8, y1 + h / 8, (90, 200, 255));
+        fill(
+            &mut m,
+            x1 + 4,
+            y1 + 4,
+            x1 + w / 8,
+            y1 + h / 8,
+            (90, 200, 255),
+        );
         let name = format!("ref-{i}.png");
         f.image(&name, &m);
         rows_owned.push(name);
     }
-    let rows: Vec<Vec<&[u8]>> = rows_owned.iter().map(|n| vec![n.as_bytes(), b"a person"]).collect();
+    let rows: Vec<Vec<&[u8]>> = rows_owned
+        .iter()
+        .map(|n| vec![n.as_bytes(), b"a person"])
+        .collect();
     f.csv("image,caption", &rows);
     for lifter in ["lifter.toml", "lifter-axis-angle.toml"] {
         let lifter = demo(lifter);
@@ -363,13 +547,27 @@ fn user_errors_exit_1_with_a_message_naming_the_problem() {
     let out = f.build(&[]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no column `image`") && err.contains("captions.csv"), "{err}");
+    assert!(
+        err.contains("no column `image`") && err.contains("captions.csv"),
+        "{err}"
+    );
     f.csv("image,caption", &[vec![b"ok.png", b"a person"]]);
     let out = f.build(&["--ort-lib", "/nonexistent/libonnxruntime.so"]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("/nonexistent/libonnxruntime.so") && err.contains("hint:"), "{err}");
-    let out = tpp(&["build", "--images", "/nonexistent", "--captions", "x.csv", "--out", "o"]);
+    assert!(
+        err.contains("/nonexistent/libonnxruntime.so") && err.contains("hint:"),
+        "{err}"
+    );
+    let out = tpp(&[
+        "build",
+        "--images",
+        "/nonexistent",
+        "--captions",
+        "x.csv",
+        "--out",
+        "o",
+    ]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent"));
 }

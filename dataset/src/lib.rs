@@ -9,12 +9,18 @@ mod reader;
 mod schema;
 mod writer;
 
-pub use manifest::{BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, ToolInfo, read_manifest, write_manifest};
+pub use manifest::{
+    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, ToolInfo, read_manifest,
+    write_manifest,
+};
 pub use reader::{read_rejected, read_shard};
 pub use schema::{
-    POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc, shard_schema,
+    POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc,
+    shard_schema,
 };
-pub use writer::{RejectWriter, ShardConfig, ShardWriter, encode_shard, hash_file, write_atomically};
+pub use writer::{
+    RejectWriter, ShardConfig, ShardWriter, encode_shard, hash_file, write_atomically,
+};
 
 use std::path::PathBuf;
 

@@ -75,7 +75,10 @@ pub struct BuildManifest {
 /// Writes `manifest.json` into `out` atomically.
 pub fn write_manifest(out: &Path, m: &BuildManifest) -> Result<(), Error> {
     let path = out.join("manifest.json");
-    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json { path: path.clone(), source })?;
+    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json {
+        path: path.clone(),
+        source,
+    })?;
     text.push(b'\n');
     write_atomically(&path, &text)
 }
@@ -83,6 +86,10 @@ pub fn write_manifest(out: &Path, m: &BuildManifest) -> Result<(), Error> {
 /// Reads `manifest.json` from `out`.
 pub fn read_manifest(out: &Path) -> Result<BuildManifest, Error> {
     let path = out.join("manifest.json");
-    let text = std::fs::read(&path).map_err(|source| Error::Io { op: "read", path: path.clone(), source })?;
+    let text = std::fs::read(&path).map_err(|source| Error::Io {
+        op: "read",
+        path: path.clone(),
+        source,
+    })?;
     serde_json::from_slice(&text).map_err(|source| Error::Json { path, source })
 }

@@ -11,8 +11,16 @@ use crate::Error;
 use crate::schema::{PoseRecord, Reason, RejectRecord, rejected_schema, shard_schema};
 
 fn open(path: &Path, want: &arrow::datatypes::Schema) -> Result<Vec<RecordBatch>, Error> {
-    let file = File::open(path).map_err(|source| Error::Io { op: "open", path: path.to_path_buf(), source })?;
-    let pq = |source| Error::Parquet { op: "read", path: path.to_path_buf(), source };
+    let file = File::open(path).map_err(|source| Error::Io {
+        op: "open",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let pq = |source| Error::Parquet {
+        op: "read",
+        path: path.to_path_buf(),
+        source,
+    };
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
     let got = builder.schema();
     for (i, w) in want.fields().iter().enumerate() {
@@ -31,14 +39,20 @@ fn open(path: &Path, want: &arrow::datatypes::Schema) -> Result<Vec<RecordBatch>
                 });
             }
             None => {
-                return Err(Error::Invalid { path: path.to_path_buf(), detail: format!("missing column `{}`", w.name()) });
+                return Err(Error::Invalid {
+                    path: path.to_path_buf(),
+                    detail: format!("missing column `{}`", w.name()),
+                });
             }
         }
     }
     let reader = builder.build().map_err(pq)?;
     reader
         .collect::<Result<Vec<_>, _>>()
-        .map_err(|source| Error::Arrow { path: path.to_path_buf(), source })
+        .map_err(|source| Error::Arrow {
+            path: path.to_path_buf(),
+            source,
+        })
 }
 
 fn fixed<const N: usize>(col: &dyn Array, row: usize) -> [f32; N] {
@@ -120,12 +134,23 @@ mod tests {
     #[test]
     fn shards_round_trip_and_cut_at_the_row_limit() {
         let dir = tempfile::tempdir().expect("tmp");
-        let mut w = ShardWriter::new(dir.path(), ShardConfig { rows_per_shard: 3, zstd_level: 3 }, vec![]).expect("w");
+        let mut w = ShardWriter::new(
+            dir.path(),
+            ShardConfig {
+                rows_per_shard: 3,
+                zstd_level: 3,
+            },
+            vec![],
+        )
+        .expect("w");
         for i in 0..7 {
             w.push(rec(i)).expect("push");
         }
         let infos = w.finish().expect("finish");
-        assert_eq!(infos.iter().map(|i| i.rows).collect::<Vec<_>>(), vec![3, 3, 1]);
+        assert_eq!(
+            infos.iter().map(|i| i.rows).collect::<Vec<_>>(),
+            vec![3, 3, 1]
+        );
         assert_eq!(infos[2].path, "shards/shard-00002.parquet");
         let mut all = Vec::new();
         for info in &infos {
@@ -178,7 +203,9 @@ mod tests {
         })
         .expect("push");
         w.finish().expect("finish");
-        let err = read_shard(&dir.path().join("rejected.parquet")).unwrap_err().to_string();
+        let err = read_shard(&dir.path().join("rejected.parquet"))
+            .expect_err("must fail")
+            .to_string();
         assert!(err.contains("column 0 is `row`"), "{err}");
     }
 }

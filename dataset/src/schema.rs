@@ -21,10 +21,26 @@ pub const SHARD_COLUMNS: &[(&str, &str, &str)] = &[
         "6D root orientation, then SMPL body joints 1-21 (6D each, SMPL order), then translation x, y, z; \
          6D = first matrix column then second: R00, R10, R20, R01, R11, R21",
     ),
-    ("betas", "fixed_size_list<float32>[10]", "SMPL shape coefficients"),
-    ("camera", "fixed_size_list<float32>[3]", "weak-perspective s, tx, ty of the crop, as the model gave it"),
-    ("bbox", "fixed_size_list<float32>[4]", "person box x1, y1, x2, y2 in upright-image pixels"),
-    ("keypoints", "fixed_size_list<float32>[51]", "17 COCO keypoints x (x, y, score), upright-image pixels"),
+    (
+        "betas",
+        "fixed_size_list<float32>[10]",
+        "SMPL shape coefficients",
+    ),
+    (
+        "camera",
+        "fixed_size_list<float32>[3]",
+        "weak-perspective s, tx, ty of the crop, as the model gave it",
+    ),
+    (
+        "bbox",
+        "fixed_size_list<float32>[4]",
+        "person box x1, y1, x2, y2 in upright-image pixels",
+    ),
+    (
+        "keypoints",
+        "fixed_size_list<float32>[51]",
+        "17 COCO keypoints x (x, y, score), upright-image pixels",
+    ),
     ("det_score", "float32", "person detection score"),
     ("width", "int32", "upright image width"),
     ("height", "int32", "upright image height"),

@@ -7,12 +7,14 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, FixedSizeListArray, Float32Array, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow::array::{
+    ArrayRef, FixedSizeListArray, Float32Array, Int32Array, Int64Array, RecordBatch, StringArray,
+};
 use arrow::datatypes::{DataType, Field};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::properties::WriterProperties;
 use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
 use sha2::{Digest, Sha256};
 
 use crate::manifest::FileInfo;
@@ -37,7 +39,10 @@ impl ShardConfig {
 
 impl Default for ShardConfig {
     fn default() -> Self {
-        Self { rows_per_shard: Self::ROWS_PER_SHARD, zstd_level: Self::ZSTD_LEVEL }
+        Self {
+            rows_per_shard: Self::ROWS_PER_SHARD,
+            zstd_level: Self::ZSTD_LEVEL,
+        }
     }
 }
 
@@ -45,7 +50,11 @@ impl Default for ShardConfig {
 const REJECT_BATCH: usize = 8192;
 
 fn io<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> Error + 'a {
-    move |source| Error::Io { op, path: path.to_path_buf(), source }
+    move |source| Error::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn tmp_name(path: &Path) -> PathBuf {
@@ -56,7 +65,9 @@ fn tmp_name(path: &Path) -> PathBuf {
 
 /// Makes a rename in `dir` durable.
 fn sync_dir(dir: &Path) -> Result<(), Error> {
-    File::open(dir).and_then(|d| d.sync_all()).map_err(io("fsync directory", dir))
+    File::open(dir)
+        .and_then(|d| d.sync_all())
+        .map_err(io("fsync directory", dir))
 }
 
 /// Writes `bytes` to `path` through a temporary file: write, fsync, rename, fsync the folder.
@@ -70,27 +81,43 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     sync_dir(path.parent().unwrap_or(Path::new(".")))
 }
 
-fn properties(level: i32, metadata: &[(String, String)]) -> Result<WriterProperties, parquet::errors::ParquetError> {
+fn properties(
+    level: i32,
+    metadata: &[(String, String)],
+) -> Result<WriterProperties, parquet::errors::ParquetError> {
     let mut kv = vec![
         KeyValue::new("tpp.schema_version".to_string(), SCHEMA_VERSION.to_string()),
         KeyValue::new("tpp.schema".to_string(), schema_doc()),
     ];
-    kv.extend(metadata.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())));
+    kv.extend(
+        metadata
+            .iter()
+            .map(|(k, v)| KeyValue::new(k.clone(), v.clone())),
+    );
     Ok(WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(level)?))
         .set_key_value_metadata(Some(kv))
         .build())
 }
 
-fn fixed_list<const N: usize>(rows: impl Iterator<Item = [f32; N]>) -> Result<ArrayRef, arrow::error::ArrowError> {
+fn fixed_list<const N: usize>(
+    rows: impl Iterator<Item = [f32; N]>,
+) -> Result<ArrayRef, arrow::error::ArrowError> {
     let values: Vec<f32> = rows.flatten().collect();
     let field = Arc::new(Field::new("item", DataType::Float32, false));
-    Ok(Arc::new(FixedSizeListArray::try_new(field, N as i32, Arc::new(Float32Array::from(values)), None)?))
+    Ok(Arc::new(FixedSizeListArray::try_new(
+        field,
+        N as i32,
+        Arc::new(Float32Array::from(values)),
+        None,
+    )?))
 }
 
 /// The record batch of a shard.
 fn shard_batch(rows: &[PoseRecord]) -> Result<RecordBatch, arrow::error::ArrowError> {
-    let s = |f: fn(&PoseRecord) -> &str| Arc::new(StringArray::from_iter_values(rows.iter().map(f))) as ArrayRef;
+    let s = |f: fn(&PoseRecord) -> &str| {
+        Arc::new(StringArray::from_iter_values(rows.iter().map(f))) as ArrayRef
+    };
     let columns: Vec<ArrayRef> = vec![
         s(|r| &r.key),
         s(|r| &r.caption),
@@ -100,7 +127,9 @@ fn shard_batch(rows: &[PoseRecord]) -> Result<RecordBatch, arrow::error::ArrowEr
         fixed_list(rows.iter().map(|r| r.camera))?,
         fixed_list(rows.iter().map(|r| r.bbox))?,
         fixed_list(rows.iter().map(|r| r.keypoints))?,
-        Arc::new(Float32Array::from_iter_values(rows.iter().map(|r| r.det_score))),
+        Arc::new(Float32Array::from_iter_values(
+            rows.iter().map(|r| r.det_score),
+        )),
         Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.width))),
         Arc::new(Int32Array::from_iter_values(rows.iter().map(|r| r.height))),
     ];
@@ -108,13 +137,20 @@ fn shard_batch(rows: &[PoseRecord]) -> Result<RecordBatch, arrow::error::ArrowEr
 }
 
 /// Encodes rows as one complete Parquet shard in memory.
-pub fn encode_shard(rows: &[PoseRecord], level: i32, metadata: &[(String, String)]) -> Result<Vec<u8>, Error> {
+pub fn encode_shard(
+    rows: &[PoseRecord],
+    level: i32,
+    metadata: &[(String, String)],
+) -> Result<Vec<u8>, Error> {
     let path = PathBuf::from("<shard>");
     let pq = |op| {
         let path = path.clone();
         move |source| Error::Parquet { op, path, source }
     };
-    let batch = shard_batch(rows).map_err(|source| Error::Arrow { path: path.clone(), source })?;
+    let batch = shard_batch(rows).map_err(|source| Error::Arrow {
+        path: path.clone(),
+        source,
+    })?;
     let mut buf = Vec::new();
     let props = properties(level, metadata).map_err(pq("configure"))?;
     let mut w = ArrowWriter::try_new(&mut buf, batch.schema(), Some(props)).map_err(pq("start"))?;
@@ -138,10 +174,22 @@ pub struct ShardWriter {
 impl ShardWriter {
     /// A writer into `out/shards`; file paths in the returned infos are relative to `out`.
     /// `metadata` goes into every shard's key-value metadata; keep it free of timestamps.
-    pub fn new(out: &Path, cfg: ShardConfig, metadata: Vec<(String, String)>) -> Result<Self, Error> {
+    pub fn new(
+        out: &Path,
+        cfg: ShardConfig,
+        metadata: Vec<(String, String)>,
+    ) -> Result<Self, Error> {
         let dir = out.join("shards");
         fs::create_dir_all(&dir).map_err(io("create directory", &dir))?;
-        Ok(Self { dir, prefix: PathBuf::from("shards"), cfg, metadata, buf: Vec::new(), next: 0, written: Vec::new() })
+        Ok(Self {
+            dir,
+            prefix: PathBuf::from("shards"),
+            cfg,
+            metadata,
+            buf: Vec::new(),
+            next: 0,
+            written: Vec::new(),
+        })
     }
 
     /// The final path of shard `index`, relative to the output folder.
@@ -152,7 +200,11 @@ impl ShardWriter {
     /// Adds a row; writes a shard when it is full and returns its info.
     pub fn push(&mut self, rec: PoseRecord) -> Result<Option<FileInfo>, Error> {
         self.buf.push(rec);
-        if self.buf.len() >= self.cfg.rows_per_shard.max(1) { self.flush().map(Some) } else { Ok(None) }
+        if self.buf.len() >= self.cfg.rows_per_shard.max(1) {
+            self.flush().map(Some)
+        } else {
+            Ok(None)
+        }
     }
 
     /// Rows waiting for the next shard.
@@ -210,7 +262,10 @@ pub struct RejectWriter {
 
 impl std::fmt::Debug for RejectWriter {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RejectWriter").field("path", &self.path).field("rows", &self.rows).finish()
+        f.debug_struct("RejectWriter")
+            .field("path", &self.path)
+            .field("rows", &self.rows)
+            .finish()
     }
 }
 
@@ -225,14 +280,25 @@ impl RejectWriter {
             move |source| Error::Parquet { op, path, source }
         };
         let props = properties(level, metadata).map_err(pq("configure"))?;
-        let writer = ArrowWriter::try_new(file, Arc::new(rejected_schema()), Some(props)).map_err(pq("start"))?;
-        Ok(Self { path, tmp, writer, buf: Vec::new(), rows: 0 })
+        let writer = ArrowWriter::try_new(file, Arc::new(rejected_schema()), Some(props))
+            .map_err(pq("start"))?;
+        Ok(Self {
+            path,
+            tmp,
+            writer,
+            buf: Vec::new(),
+            rows: 0,
+        })
     }
 
     /// Adds a rejected row.
     pub fn push(&mut self, rec: RejectRecord) -> Result<(), Error> {
         self.buf.push(rec);
-        if self.buf.len() >= REJECT_BATCH { self.write_batch() } else { Ok(()) }
+        if self.buf.len() >= REJECT_BATCH {
+            self.write_batch()
+        } else {
+            Ok(())
+        }
     }
 
     fn write_batch(&mut self) -> Result<(), Error> {
@@ -240,7 +306,9 @@ impl RejectWriter {
             return Ok(());
         }
         let rows = &self.buf;
-        let s = |f: fn(&RejectRecord) -> &str| Arc::new(StringArray::from_iter_values(rows.iter().map(f))) as ArrayRef;
+        let s = |f: fn(&RejectRecord) -> &str| {
+            Arc::new(StringArray::from_iter_values(rows.iter().map(f))) as ArrayRef
+        };
         let columns: Vec<ArrayRef> = vec![
             Arc::new(Int64Array::from_iter_values(rows.iter().map(|r| r.row))),
             s(|r| &r.key),
@@ -249,9 +317,18 @@ impl RejectWriter {
             s(|r| r.reason.as_str()),
             s(|r| &r.detail),
         ];
-        let batch = RecordBatch::try_new(Arc::new(rejected_schema()), columns)
-            .map_err(|source| Error::Arrow { path: self.tmp.clone(), source })?;
-        self.writer.write(&batch).map_err(|source| Error::Parquet { op: "encode", path: self.tmp.clone(), source })?;
+        let batch =
+            RecordBatch::try_new(Arc::new(rejected_schema()), columns).map_err(|source| {
+                Error::Arrow {
+                    path: self.tmp.clone(),
+                    source,
+                }
+            })?;
+        self.writer.write(&batch).map_err(|source| Error::Parquet {
+            op: "encode",
+            path: self.tmp.clone(),
+            source,
+        })?;
         self.rows += self.buf.len() as u64;
         self.buf.clear();
         Ok(())
@@ -260,13 +337,21 @@ impl RejectWriter {
     /// Closes the file, fsyncs it and moves it into place. The path in the info is relative to `out`.
     pub fn finish(mut self) -> Result<FileInfo, Error> {
         self.write_batch()?;
-        let file = self.writer.into_inner().map_err(|source| Error::Parquet { op: "finish", path: self.tmp.clone(), source })?;
+        let file = self.writer.into_inner().map_err(|source| Error::Parquet {
+            op: "finish",
+            path: self.tmp.clone(),
+            source,
+        })?;
         file.sync_all().map_err(io("fsync", &self.tmp))?;
         drop(file);
         let (bytes, sha256) = hash_file(&self.tmp)?;
         fs::rename(&self.tmp, &self.path).map_err(io("rename into place", &self.path))?;
         sync_dir(self.path.parent().unwrap_or(Path::new(".")))?;
-        Ok(FileInfo { path: "rejected.parquet".into(), rows: self.rows, bytes, sha256 })
+        Ok(FileInfo {
+            path: "rejected.parquet".into(),
+            rows: self.rows,
+            bytes,
+            sha256,
+        })
     }
 }
-

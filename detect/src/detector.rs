@@ -1,8 +1,8 @@
 //! The YOLO-pose detector: preparation (letterbox + normalisation), batched inference, decoding.
 
 use opencv::core::{self as cv, Mat};
-use opencv::prelude::*;
 use opencv::imgproc;
+use opencv::prelude::*;
 use runtime::{Declared, Dim, Environment, Model, SessionOptions};
 
 use crate::letterbox::Letterbox;
@@ -65,8 +65,14 @@ impl Detector {
         manifest.validate().map_err(Error::Manifest)?;
         let mut model = Model::load(env, name, bytes, opts)?;
         let (w, h) = (manifest.input.width as i64, manifest.input.height as i64);
-        model.check_input(&manifest.input.name, &Declared(vec![Dim::Any, Dim::Fixed(3), Dim::Fixed(h), Dim::Fixed(w)]))?;
-        model.check_output(&manifest.output.name, &Declared(vec![Dim::Any, Dim::Fixed(ROWS as i64), Dim::Any]))?;
+        model.check_input(
+            &manifest.input.name,
+            &Declared(vec![Dim::Any, Dim::Fixed(3), Dim::Fixed(h), Dim::Fixed(w)]),
+        )?;
+        model.check_output(
+            &manifest.output.name,
+            &Declared(vec![Dim::Any, Dim::Fixed(ROWS as i64), Dim::Any]),
+        )?;
         Ok(Self { model, manifest })
     }
 
@@ -79,7 +85,11 @@ impl Detector {
     /// Pure CPU work with no shared state: call it from many threads at once.
     pub fn prepare(manifest: &DetectorManifest, bgr: &Mat) -> Result<Prepared, Error> {
         let (width, height) = (bgr.cols(), bgr.rows());
-        let err = |source| Error::Letterbox { width, height, source };
+        let err = |source| Error::Letterbox {
+            width,
+            height,
+            source,
+        };
         let (dw, dh) = (manifest.input.width, manifest.input.height);
         let lb = Letterbox::new(width as u32, height as u32, dw, dh);
         // INTER_LINEAR as Ultralytics' LetterBox does.
@@ -103,14 +113,37 @@ impl Detector {
             tensor.extend(std::iter::repeat_n(p, dw * dh));
         }
         let (rw, rh) = (lb.resized.0 as usize, lb.resized.1 as usize);
-        runtime::pack_chw_into(bytes, rw, rh, stride, &norm, &mut tensor, dw, dh, lb.left as usize, lb.top as usize);
-        Ok(Prepared { tensor, letterbox: lb, size: (width as u32, height as u32) })
+        runtime::pack_chw_into(
+            bytes,
+            rw,
+            rh,
+            stride,
+            &norm,
+            &mut tensor,
+            dw,
+            dh,
+            lb.left as usize,
+            lb.top as usize,
+        );
+        Ok(Prepared {
+            tensor,
+            letterbox: lb,
+            size: (width as u32, height as u32),
+        })
     }
 
     /// Runs the model on a batch and returns, per image, the detections scoring at least
     /// `min_score` after NMS at `nms_iou`, in original-image pixels, sorted by score.
-    pub fn detect(&mut self, batch: &[&Prepared], min_score: f32, nms_iou: f32) -> Result<Vec<Vec<Detection>>, Error> {
-        let (w, h) = (self.manifest.input.width as usize, self.manifest.input.height as usize);
+    pub fn detect(
+        &mut self,
+        batch: &[&Prepared],
+        min_score: f32,
+        nms_iou: f32,
+    ) -> Result<Vec<Vec<Detection>>, Error> {
+        let (w, h) = (
+            self.manifest.input.width as usize,
+            self.manifest.input.height as usize,
+        );
         let per = 3 * w * h;
         let step = self.model.fixed_batch.unwrap_or(batch.len().max(1));
         let mut out = Vec::with_capacity(batch.len());
@@ -123,7 +156,13 @@ impl Detector {
                 input[i * per..(i + 1) * per].copy_from_slice(&p.tensor);
             }
             let name = self.manifest.output.name.clone();
-            let res = runtime::run(&mut self.model, &self.manifest.input.name, [b, 3, h, w], &input, &[&name])?;
+            let res = runtime::run(
+                &mut self.model,
+                &self.manifest.input.name,
+                [b, 3, h, w],
+                &input,
+                &[&name],
+            )?;
             let (shape, data) = &res[0];
             if shape.len() != 3 || shape[0] != b || shape[1] != ROWS {
                 return Err(runtime::Error::OutputShape {
@@ -146,13 +185,19 @@ impl Detector {
 
 /// Decodes one image's `[56, A]` output: candidates at `min_score`, NMS in model space, then
 /// the mapping back to the original image (clipped to it).
-pub(crate) fn decode(out: &[f32], anchors: usize, p: &Prepared, min_score: f32, nms_iou: f32) -> Vec<Detection> {
+pub(crate) fn decode(
+    out: &[f32],
+    anchors: usize,
+    p: &Prepared,
+    min_score: f32,
+    nms_iou: f32,
+) -> Vec<Detection> {
     let at = |row: usize, a: usize| out[row * anchors + a];
     let mut cands = Vec::new();
     for a in 0..anchors {
         let score = at(4, a);
         // NaN scores fail this comparison and are skipped.
-        if !(score >= min_score) {
+        if score.is_nan() || score < min_score {
             continue;
         }
         let (cx, cy, bw, bh) = (at(0, a), at(1, a), at(2, a), at(3, a));
@@ -160,7 +205,11 @@ pub(crate) fn decode(out: &[f32], anchors: usize, p: &Prepared, min_score: f32, 
         for (k, kp) in keypoints.iter_mut().enumerate() {
             *kp = [at(5 + 3 * k, a), at(6 + 3 * k, a), at(7 + 3 * k, a)];
         }
-        cands.push(Detection { bbox: [cx - bw / 2.0, cy - bh / 2.0, cx + bw / 2.0, cy + bh / 2.0], score, keypoints });
+        cands.push(Detection {
+            bbox: [cx - bw / 2.0, cy - bh / 2.0, cx + bw / 2.0, cy + bh / 2.0],
+            score,
+            keypoints,
+        });
     }
     let (iw, ih) = (p.size.0 as f32, p.size.1 as f32);
     let lb = &p.letterbox;
@@ -169,7 +218,12 @@ pub(crate) fn decode(out: &[f32], anchors: usize, p: &Prepared, min_score: f32, 
         .map(|mut d| {
             let (x1, y1) = lb.to_original(d.bbox[0], d.bbox[1]);
             let (x2, y2) = lb.to_original(d.bbox[2], d.bbox[3]);
-            d.bbox = [x1.clamp(0.0, iw), y1.clamp(0.0, ih), x2.clamp(0.0, iw), y2.clamp(0.0, ih)];
+            d.bbox = [
+                x1.clamp(0.0, iw),
+                y1.clamp(0.0, ih),
+                x2.clamp(0.0, iw),
+                y2.clamp(0.0, ih),
+            ];
             for k in d.keypoints.iter_mut() {
                 let (x, y) = lb.to_original(k[0], k[1]);
                 k[0] = x;
@@ -203,7 +257,11 @@ mod tests {
         put(1, [322.0, 320.0, 100.0, 200.0, 0.8], (0.0, 0.0, 0.8));
         put(2, [100.0, 100.0, 50.0, 50.0, 0.1], (0.0, 0.0, 0.8));
         // 1280x960 original: scale 0.5, top pad 80.
-        let p = Prepared { tensor: vec![], letterbox: Letterbox::new(1280, 960, 640, 640), size: (1280, 960) };
+        let p = Prepared {
+            tensor: vec![],
+            letterbox: Letterbox::new(1280, 960, 640, 640),
+            size: (1280, 960),
+        };
         let dets = decode(&out, anchors, &p, 0.3, 0.6);
         assert_eq!(dets.len(), 1);
         let d = dets[0];
@@ -222,7 +280,11 @@ mod tests {
         out[2 * anchors + 1] = 40.0;
         out[3 * anchors + 1] = 40.0;
         out[4 * anchors + 1] = 0.7;
-        let p = Prepared { tensor: vec![], letterbox: Letterbox::new(640, 640, 640, 640), size: (640, 640) };
+        let p = Prepared {
+            tensor: vec![],
+            letterbox: Letterbox::new(640, 640, 640, 640),
+            size: (640, 640),
+        };
         let dets = decode(&out, anchors, &p, 0.3, 0.6);
         assert_eq!(dets.len(), 1);
         assert_eq!(dets[0].bbox, [610.0, 300.0, 640.0, 340.0]);

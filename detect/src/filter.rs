@@ -54,9 +54,13 @@ impl FilterConfig {
             }
         }
         if self.min_keypoints > crate::NUM_KEYPOINTS {
-            return Err(format!("min_keypoints = {} exceeds {}", self.min_keypoints, crate::NUM_KEYPOINTS));
+            return Err(format!(
+                "min_keypoints = {} exceeds {}",
+                self.min_keypoints,
+                crate::NUM_KEYPOINTS
+            ));
         }
-        if !(self.min_box_side >= 0.0) {
+        if self.min_box_side.is_nan() || self.min_box_side < 0.0 {
             return Err(format!("min_box_side = {} must be >= 0", self.min_box_side));
         }
         Ok(())
@@ -102,14 +106,22 @@ pub enum Verdict {
 pub fn judge(dets: &[Detection], cfg: &FilterConfig) -> Verdict {
     let persons = dets.iter().filter(|d| d.score >= cfg.person_score).count();
     let Some(best) = dets.iter().find(|d| d.score >= cfg.person_score) else {
-        let top = dets.first().map_or("no detection".to_string(), |d| format!("best score {:.3}", d.score));
+        let top = dets.first().map_or("no detection".to_string(), |d| {
+            format!("best score {:.3}", d.score)
+        });
         return Verdict::Reject(Rejection::NoPerson, format!("{top} < {}", cfg.person_score));
     };
-    let others = dets.iter().filter(|d| !std::ptr::eq(*d, best) && d.score >= cfg.crowd_score).count();
+    let others = dets
+        .iter()
+        .filter(|d| !std::ptr::eq(*d, best) && d.score >= cfg.crowd_score)
+        .count();
     if persons > 1 || others > 0 {
         return Verdict::Reject(
             Rejection::MultiplePersons,
-            format!("{persons} detections >= {}, {} other(s) >= {}", cfg.person_score, others, cfg.crowd_score),
+            format!(
+                "{persons} detections >= {}, {} other(s) >= {}",
+                cfg.person_score, others, cfg.crowd_score
+            ),
         );
     }
     let (w, h) = best.size();
@@ -119,11 +131,18 @@ pub fn judge(dets: &[Detection], cfg: &FilterConfig) -> Verdict {
             format!("box {w:.0}x{h:.0}, shorter side < {}", cfg.min_box_side),
         );
     }
-    let visible = best.keypoints.iter().filter(|k| k[2] >= cfg.keypoint_score).count();
+    let visible = best
+        .keypoints
+        .iter()
+        .filter(|k| k[2] >= cfg.keypoint_score)
+        .count();
     if visible < cfg.min_keypoints {
         return Verdict::Reject(
             Rejection::TooFewKeypoints,
-            format!("{visible} keypoints >= {}, need {}", cfg.keypoint_score, cfg.min_keypoints),
+            format!(
+                "{visible} keypoints >= {}, need {}",
+                cfg.keypoint_score, cfg.min_keypoints
+            ),
         );
     }
     Verdict::Accept(*best)
@@ -138,7 +157,11 @@ mod tests {
         for k in keypoints.iter_mut().take(visible) {
             k[2] = 0.9;
         }
-        Detection { bbox, score, keypoints }
+        Detection {
+            bbox,
+            score,
+            keypoints,
+        }
     }
 
     fn check(dets: &[Detection], want: Option<Rejection>) {
@@ -156,10 +179,19 @@ mod tests {
         check(&[], Some(Rejection::NoPerson));
         check(&[det(big, 0.49, 17)], Some(Rejection::NoPerson));
         check(&[det(big, 0.5, 17)], None);
-        check(&[det(big, 0.9, 17), det(big, 0.6, 17)], Some(Rejection::MultiplePersons));
-        check(&[det(big, 0.9, 17), det(big, 0.3, 17)], Some(Rejection::MultiplePersons));
+        check(
+            &[det(big, 0.9, 17), det(big, 0.6, 17)],
+            Some(Rejection::MultiplePersons),
+        );
+        check(
+            &[det(big, 0.9, 17), det(big, 0.3, 17)],
+            Some(Rejection::MultiplePersons),
+        );
         check(&[det(big, 0.9, 17), det(big, 0.29, 17)], None);
-        check(&[det([0.0, 0.0, 63.0, 200.0], 0.9, 17)], Some(Rejection::PersonTooSmall));
+        check(
+            &[det([0.0, 0.0, 63.0, 200.0], 0.9, 17)],
+            Some(Rejection::PersonTooSmall),
+        );
         check(&[det([0.0, 0.0, 64.0, 200.0], 0.9, 17)], None);
         check(&[det(big, 0.9, 7)], Some(Rejection::TooFewKeypoints));
         check(&[det(big, 0.9, 8)], None);
@@ -167,10 +199,22 @@ mod tests {
 
     #[test]
     fn thresholds_are_validated() {
-        let cfg = FilterConfig { person_score: 1.5, ..FilterConfig::default() };
-        assert!(cfg.validate().unwrap_err().contains("person_score"));
-        let cfg = FilterConfig { min_keypoints: 18, ..FilterConfig::default() };
+        let cfg = FilterConfig {
+            person_score: 1.5,
+            ..FilterConfig::default()
+        };
+        assert!(
+            cfg.validate()
+                .expect_err("must fail")
+                .contains("person_score")
+        );
+        let cfg = FilterConfig {
+            min_keypoints: 18,
+            ..FilterConfig::default()
+        };
         assert!(cfg.validate().is_err());
-        FilterConfig::default().validate().expect("defaults are valid");
+        FilterConfig::default()
+            .validate()
+            .expect("defaults are valid");
     }
 }

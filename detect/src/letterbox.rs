@@ -25,12 +25,20 @@ impl Letterbox {
         let dh = (dst_h - rh) as f32 / 2.0;
         let left = (dw - 0.1).round().max(0.0) as u32;
         let top = (dh - 0.1).round().max(0.0) as u32;
-        Self { scale, resized: (rw, rh), left, top }
+        Self {
+            scale,
+            resized: (rw, rh),
+            left,
+            top,
+        }
     }
 
     /// Maps a point in model pixels back to original pixels.
     pub fn to_original(&self, x: f32, y: f32) -> (f32, f32) {
-        ((x - self.left as f32) / self.scale, (y - self.top as f32) / self.scale)
+        (
+            (x - self.left as f32) / self.scale,
+            (y - self.top as f32) / self.scale,
+        )
     }
 }
 

@@ -85,7 +85,11 @@ impl DetectorManifest {
 
     /// The input normalisation.
     pub fn normalize(&self) -> Normalize {
-        Normalize { color: self.input.color, mean: self.input.mean, std: self.input.std }
+        Normalize {
+            color: self.input.color,
+            mean: self.input.mean,
+            std: self.input.std,
+        }
     }
 }
 
@@ -121,11 +125,19 @@ name = "output0"
         let bad = toml::from_str::<DetectorManifest>(
             "kind = \"detector\"\nformat = \"yolo-pose\"\nmodel = \"m\"\nthreshold = 1\n[input]\nname=\"i\"\nwidth=1\nheight=1\ncolor=\"rgb\"\n[output]\nname=\"o\"\n",
         );
-        assert!(bad.unwrap_err().to_string().contains("threshold"));
+        assert!(
+            bad.expect_err("must fail")
+                .to_string()
+                .contains("threshold")
+        );
         let m: DetectorManifest = toml::from_str(
             "kind = \"lifter\"\nformat = \"yolo-pose\"\nmodel = \"m\"\n[input]\nname=\"i\"\nwidth=1\nheight=1\ncolor=\"rgb\"\n[output]\nname=\"o\"\n",
         )
         .expect("parses");
-        assert!(m.validate().unwrap_err().contains("expected \"detector\""));
+        assert!(
+            m.validate()
+                .expect_err("must fail")
+                .contains("expected \"detector\"")
+        );
     }
 }

@@ -30,7 +30,11 @@ mod tests {
     use super::*;
 
     fn det(bbox: [f32; 4], score: f32) -> Detection {
-        Detection { bbox, score, keypoints: [[0.0; 3]; 17] }
+        Detection {
+            bbox,
+            score,
+            keypoints: [[0.0; 3]; 17],
+        }
     }
 
     #[test]
@@ -55,7 +59,13 @@ mod tests {
         );
         let scores: Vec<f32> = out.iter().map(|d| d.score).collect();
         assert_eq!(scores, vec![0.9, 0.7, 0.4]);
-        let out = nms(vec![det([0.0, 0.0, 10.0, 10.0], 0.9), det([5.0, 0.0, 15.0, 10.0], 0.7)], 0.3);
+        let out = nms(
+            vec![
+                det([0.0, 0.0, 10.0, 10.0], 0.9),
+                det([5.0, 0.0, 15.0, 10.0], 0.7),
+            ],
+            0.3,
+        );
         assert_eq!(out.len(), 1);
     }
 }

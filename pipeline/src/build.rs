@@ -13,9 +13,12 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
 use dataset::{
-    BuildManifest, Counts, PoseRecord, Reason, RejectRecord, RejectWriter, ShardConfig, ShardWriter, ToolInfo,
+    BuildManifest, Counts, PoseRecord, Reason, RejectRecord, RejectWriter, ShardConfig,
+    ShardWriter, ToolInfo,
 };
-use detect::{Detection, Detector, DetectorManifest, FilterConfig, Prepared, Rejection, Verdict, judge};
+use detect::{
+    Detection, Detector, DetectorManifest, FilterConfig, Prepared, Rejection, Verdict, judge,
+};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use opencv::core::Mat;
 use pose_lift::{Lifter, LifterManifest};
@@ -105,7 +108,11 @@ pub struct Summary {
 /// A row after reading, checking and decoding.
 enum Item {
     Rejected(RejectRecord),
-    Decoded { row: Row, image: Mat, prepared: Prepared },
+    Decoded {
+        row: Row,
+        image: Mat,
+        prepared: Prepared,
+    },
 }
 
 fn reject(row: &Row, reason: Reason, detail: impl Into<String>) -> RejectRecord {
@@ -127,10 +134,18 @@ fn key_hash(key: &str) -> u128 {
 /// Checks the cheap things about a row; on success returns the resolved image path.
 fn check_row(row: &Row, root: &Path, seen: &mut HashSet<u128>) -> Result<PathBuf, RejectRecord> {
     if !seen.insert(key_hash(&row.key)) {
-        return Err(reject(row, Reason::DuplicateKey, format!("key `{}` appeared on an earlier row", row.key)));
+        return Err(reject(
+            row,
+            Reason::DuplicateKey,
+            format!("key `{}` appeared on an earlier row", row.key),
+        ));
     }
     if row.caption.trim().is_empty() {
-        return Err(reject(row, Reason::EmptyCaption, "caption is empty or whitespace"));
+        return Err(reject(
+            row,
+            Reason::EmptyCaption,
+            "caption is empty or whitespace",
+        ));
     }
     resolve(root, &row.image).map_err(|p| match p {
         PathProblem::Invalid(d) => reject(row, Reason::InvalidPath, d),
@@ -141,7 +156,11 @@ fn check_row(row: &Row, root: &Path, seen: &mut HashSet<u128>) -> Result<PathBuf
 fn decode_row(row: Row, path: &Path, max_pixels: u64, det: &DetectorManifest) -> Item {
     match decode(path, max_pixels) {
         Ok(image) => match Detector::prepare(det, &image) {
-            Ok(prepared) => Item::Decoded { row, image, prepared },
+            Ok(prepared) => Item::Decoded {
+                row,
+                image,
+                prepared,
+            },
             Err(e) => Item::Rejected(reject(&row, Reason::DecodeError, e.to_string())),
         },
         Err(DecodeProblem::TooLarge(d)) => Item::Rejected(reject(&row, Reason::ImageTooLarge, d)),
@@ -196,7 +215,10 @@ fn produce(
 
 /// Counts records and hashes the captions file in the background, for the progress bar's
 /// length and the manifest.
-fn survey(path: PathBuf, pb: ProgressBar) -> std::thread::JoinHandle<Result<(u64, String), String>> {
+fn survey(
+    path: PathBuf,
+    pb: ProgressBar,
+) -> std::thread::JoinHandle<Result<(u64, String), String>> {
     std::thread::spawn(move || {
         struct Tee<R> {
             inner: R,
@@ -210,28 +232,46 @@ fn survey(path: PathBuf, pb: ProgressBar) -> std::thread::JoinHandle<Result<(u64
             }
         }
         let f = std::fs::File::open(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        let mut tee = Tee { inner: std::io::BufReader::with_capacity(1 << 20, f), hash: Sha256::new() };
+        let mut tee = Tee {
+            inner: std::io::BufReader::with_capacity(1 << 20, f),
+            hash: Sha256::new(),
+        };
         let mut n = 0u64;
         {
-            let mut r = csv::ReaderBuilder::new().flexible(true).from_reader(&mut tee);
+            let mut r = csv::ReaderBuilder::new()
+                .flexible(true)
+                .from_reader(&mut tee);
             let mut rec = csv::ByteRecord::new();
             loop {
                 match r.read_byte_record(&mut rec) {
                     Ok(true) => n += 1,
                     Ok(false) => break,
-                    Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => return Err(e.to_string()),
+                    Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => {
+                        return Err(e.to_string());
+                    }
                     Err(_) => n += 1,
                 }
             }
         }
         std::io::copy(&mut tee, &mut std::io::sink()).map_err(|e| e.to_string())?;
         pb.set_length(n);
-        Ok((n, tee.hash.finalize().iter().map(|b| format!("{b:02x}")).collect()))
+        Ok((
+            n,
+            tee.hash
+                .finalize()
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect(),
+        ))
     })
 }
 
 fn progress_bar(enabled: bool) -> ProgressBar {
-    let target = if enabled { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() };
+    let target = if enabled {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    };
     let pb = ProgressBar::with_draw_target(None, target);
     pb.set_style(
         ProgressStyle::with_template(
@@ -245,7 +285,11 @@ fn progress_bar(enabled: bool) -> ProgressBar {
 /// Refuses to write over an earlier build unless told to, then clears what `--overwrite` replaces.
 fn prepare_out(out: &Path, overwrite: bool) -> Result<()> {
     let ours = ["manifest.json", "shards", "rejected.parquet"];
-    let present: Vec<&str> = ours.iter().copied().filter(|n| out.join(n).exists()).collect();
+    let present: Vec<&str> = ours
+        .iter()
+        .copied()
+        .filter(|n| out.join(n).exists())
+        .collect();
     if !present.is_empty() {
         if !overwrite {
             return Err(UserError(format!(
@@ -257,18 +301,28 @@ fn prepare_out(out: &Path, overwrite: bool) -> Result<()> {
         }
         for n in present {
             let p = out.join(n);
-            let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            let r = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
             r.with_context(|| format!("removing {}", p.display()))?;
         }
     }
-    std::fs::create_dir_all(out).with_context(|| format!("creating output folder {}", out.display()))
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("creating output folder {}", out.display()))
 }
 
 /// Runs a whole build.
 pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
     let started = Instant::now();
-    let started_unix = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    cfg.filter.validate().map_err(|e| UserError(format!("invalid filter thresholds: {e}")))?;
+    let started_unix = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    cfg.filter
+        .validate()
+        .map_err(|e| UserError(format!("invalid filter thresholds: {e}")))?;
     if cfg.shard.rows_per_shard == 0 {
         return Err(UserError("--shard-rows must be at least 1".into()).into());
     }
@@ -277,16 +331,31 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
         .canonicalize()
         .map_err(|e| UserError(format!("images folder {}: {e}", cfg.images.display())))?;
     if !root.is_dir() {
-        return Err(UserError(format!("images folder {} is not a folder", cfg.images.display())).into());
+        return Err(UserError(format!(
+            "images folder {} is not a folder",
+            cfg.images.display()
+        ))
+        .into());
     }
     let captions = Captions::open(&cfg.captions, &cfg.columns).map_err(UserError)?;
 
-    let threads = if cfg.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.threads };
+    let threads = if cfg.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        cfg.threads
+    };
     let lib = crate::ortlib::find(cfg.ort_lib.as_deref()).map_err(UserError)?;
     let env = runtime::init(&lib.path).map_err(|e| {
-        UserError(format!("{} (found through {})\nhint: pass --ort-lib or run scripts/setup.sh", models_chain(&e), lib.source))
+        UserError(format!(
+            "{} (found through {})\nhint: pass --ort-lib or run scripts/setup.sh",
+            models_chain(&e),
+            lib.source
+        ))
     })?;
-    let opts = SessionOptions { intra_threads: threads };
+    let opts = SessionOptions {
+        intra_threads: threads,
+        spin: false,
+    };
     let (mut detector, det_info) = load_detector(&env, &cfg.detector, opts)?;
     let (mut lifter, lift_info) = load_lifter(&env, &cfg.lifter, opts)?;
     prepare_out(&cfg.out, cfg.overwrite)?;
@@ -326,7 +395,9 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
             &mut counts,
             &pb,
         );
-        let produced = reader.join().map_err(|_| anyhow::anyhow!("the reader thread panicked"))?;
+        let produced = reader
+            .join()
+            .map_err(|_| anyhow::anyhow!("the reader thread panicked"))?;
         consumed?;
         produced
     })?;
@@ -344,7 +415,10 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
     let manifest = BuildManifest {
         format_version: dataset::MANIFEST_FORMAT_VERSION,
         schema_version: dataset::SCHEMA_VERSION,
-        tool: ToolInfo { name: "tpp".into(), version: env!("CARGO_PKG_VERSION").into() },
+        tool: ToolInfo {
+            name: "tpp".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        },
         inputs: serde_json::json!({
             "images": root,
             "captions": cfg.captions.canonicalize().unwrap_or(cfg.captions.clone()),
@@ -373,7 +447,11 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
         rejected_by_reason: counts.rejected_by_reason,
         shards: shard_infos.len(),
         elapsed_s: elapsed,
-        rows_per_s: if elapsed > 0.0 { counts.rows_read as f64 / elapsed } else { 0.0 },
+        rows_per_s: if elapsed > 0.0 {
+            counts.rows_read as f64 / elapsed
+        } else {
+            0.0
+        },
     })
 }
 
@@ -389,7 +467,9 @@ fn models_chain(e: &dyn std::error::Error) -> String {
 }
 
 fn host() -> String {
-    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_default()
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
 }
 
 fn rejection_reason(r: Rejection) -> Reason {
@@ -448,13 +528,25 @@ fn consume(
         let crops: Vec<Result<Vec<f32>, String>> = pool.install(|| {
             accepted
                 .par_iter()
-                .map(|(i, d)| Lifter::prepare(lift_manifest, decoded[*i].1, d.bbox).map_err(|e| models_chain(&e)))
+                .map(|(i, d)| {
+                    Lifter::prepare(lift_manifest, decoded[*i].1, d.bbox)
+                        .map_err(|e| models_chain(&e))
+                })
                 .collect()
         });
-        let ok_crops: Vec<&[f32]> = crops.iter().filter_map(|c| c.as_ref().ok().map(Vec::as_slice)).collect();
-        let mut lifted = if ok_crops.is_empty() { Vec::new() } else { lifter.lift(&ok_crops)? }.into_iter();
+        let ok_crops: Vec<&[f32]> = crops
+            .iter()
+            .filter_map(|c| c.as_ref().ok().map(Vec::as_slice))
+            .collect();
+        let mut lifted = if ok_crops.is_empty() {
+            Vec::new()
+        } else {
+            lifter.lift(&ok_crops)?
+        }
+        .into_iter();
         // Per decoded item: its lift result, if it was accepted.
-        let mut lift_of: Vec<Option<Result<pose_lift::SmplParams, (Reason, String)>>> = vec![None; decoded.len()];
+        let mut lift_of: Vec<Option<Result<pose_lift::SmplParams, (Reason, String)>>> =
+            vec![None; decoded.len()];
         for ((i, _), crop) in accepted.iter().zip(&crops) {
             lift_of[*i] = Some(match crop {
                 Ok(_) => lifted
@@ -474,10 +566,17 @@ fn consume(
                     let i = di;
                     di += 1;
                     match (&verdicts[i], lift_of[i].take()) {
-                        (Verdict::Reject(why, detail), _) => Err(reject(&row, rejection_reason(*why), detail.clone())),
+                        (Verdict::Reject(why, detail), _) => {
+                            Err(reject(&row, rejection_reason(*why), detail.clone()))
+                        }
                         (Verdict::Accept(d), Some(Ok(p))) => Ok(record(row, d, p, &image)),
-                        (Verdict::Accept(_), Some(Err((reason, detail)))) => Err(reject(&row, reason, detail)),
-                        (Verdict::Accept(_), None) => anyhow::bail!("internal: accepted row {} has no lift result", row.record),
+                        (Verdict::Accept(_), Some(Err((reason, detail)))) => {
+                            Err(reject(&row, reason, detail))
+                        }
+                        (Verdict::Accept(_), None) => anyhow::bail!(
+                            "internal: accepted row {} has no lift result",
+                            row.record
+                        ),
                     }
                 }
             };
@@ -488,13 +587,19 @@ fn consume(
                 }
                 Err(r) => {
                     counts.rejected += 1;
-                    *counts.rejected_by_reason.entry(r.reason.as_str().to_string()).or_default() += 1;
+                    *counts
+                        .rejected_by_reason
+                        .entry(r.reason.as_str().to_string())
+                        .or_default() += 1;
                     rejected.push(r)?;
                 }
             }
         }
         pb.set_position(counts.rows_read);
-        pb.set_message(format!("accepted {} · rejected {}", counts.accepted, counts.rejected));
+        pb.set_message(format!(
+            "accepted {} · rejected {}",
+            counts.accepted, counts.rejected
+        ));
     }
     Ok(())
 }

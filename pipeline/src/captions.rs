@@ -18,7 +18,11 @@ pub struct Columns {
 
 impl Default for Columns {
     fn default() -> Self {
-        Self { image: "image".into(), caption: "caption".into(), key: None }
+        Self {
+            image: "image".into(),
+            caption: "caption".into(),
+            key: None,
+        }
     }
 }
 
@@ -62,31 +66,49 @@ pub struct Captions {
 
 impl std::fmt::Debug for Captions {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Captions").field("record", &self.record).finish()
+        f.debug_struct("Captions")
+            .field("record", &self.record)
+            .finish()
     }
 }
 
 /// Opens a CSV reader that skips a UTF-8 BOM and allows ragged records.
 pub fn csv_reader<R: Read + Send + 'static>(r: R) -> csv::Reader<Box<dyn Read + Send>> {
-    csv::ReaderBuilder::new().flexible(true).has_headers(true).from_reader(Box::new(r) as Box<dyn Read + Send>)
+    csv::ReaderBuilder::new()
+        .flexible(true)
+        .has_headers(true)
+        .from_reader(Box::new(r) as Box<dyn Read + Send>)
 }
 
 impl Captions {
     /// Opens `path` and finds the columns in its header.
     pub fn open(path: &Path, cols: &Columns) -> Result<Self, String> {
-        let file = File::open(path).map_err(|e| format!("cannot open captions file {}: {e}", path.display()))?;
+        let file = File::open(path)
+            .map_err(|e| format!("cannot open captions file {}: {e}", path.display()))?;
         Self::from_reader(file, cols).map_err(|e| format!("{}: {e}", path.display()))
     }
 
     /// Reads from any reader (for tests).
     pub fn from_reader<R: Read + Send + 'static>(r: R, cols: &Columns) -> Result<Self, String> {
         let mut reader = csv_reader(r);
-        let header = reader.byte_headers().map_err(|e| format!("cannot read the header row: {e}"))?.clone();
-        let names: Vec<String> =
-            header.iter().map(|h| String::from_utf8_lossy(h).trim_start_matches('\u{feff}').trim().to_string()).collect();
+        let header = reader
+            .byte_headers()
+            .map_err(|e| format!("cannot read the header row: {e}"))?
+            .clone();
+        let names: Vec<String> = header
+            .iter()
+            .map(|h| {
+                String::from_utf8_lossy(h)
+                    .trim_start_matches('\u{feff}')
+                    .trim()
+                    .to_string()
+            })
+            .collect();
         let find = |name: &str| names.iter().position(|n| n == name);
         let need = |name: &str, flag: &str| {
-            find(name).ok_or_else(|| format!("no column `{name}` in the header {names:?} (rename with {flag})"))
+            find(name).ok_or_else(|| {
+                format!("no column `{name}` in the header {names:?} (rename with {flag})")
+            })
         };
         let image = need(&cols.image, "--image-column")?;
         let caption = need(&cols.caption, "--caption-column")?;
@@ -94,7 +116,14 @@ impl Captions {
             Some(k) => Some(need(k, "--key-column")?),
             None => find("key"),
         };
-        Ok(Self { reader, image, caption, key, record: 0, buf: csv::ByteRecord::new() })
+        Ok(Self {
+            reader,
+            image,
+            caption,
+            key,
+            record: 0,
+            buf: csv::ByteRecord::new(),
+        })
     }
 
     /// The next record, `None` at the end. An I/O error is fatal (`Err`); a malformed record is a
@@ -124,7 +153,10 @@ impl Captions {
 
     fn convert(&self) -> Result<Row, BadRow> {
         let get = |i: usize| self.buf.get(i);
-        let lossy = |i: Option<usize>| i.and_then(get).map(|b| String::from_utf8_lossy(b).into_owned());
+        let lossy = |i: Option<usize>| {
+            i.and_then(get)
+                .map(|b| String::from_utf8_lossy(b).into_owned())
+        };
         let bad = |detail: String| BadRow {
             record: self.record,
             key: lossy(self.key.or(Some(self.image))).unwrap_or_default(),
@@ -133,7 +165,12 @@ impl Captions {
             detail,
         };
         let text = |i: usize, what: &str| -> Result<String, BadRow> {
-            let b = get(i).ok_or_else(|| bad(format!("record has {} fields, no {what} column", self.buf.len())))?;
+            let b = get(i).ok_or_else(|| {
+                bad(format!(
+                    "record has {} fields, no {what} column",
+                    self.buf.len()
+                ))
+            })?;
             String::from_utf8(b.to_vec()).map_err(|_| bad(format!("the {what} is not valid UTF-8")))
         };
         let image = text(self.image, "image")?;
@@ -145,7 +182,12 @@ impl Captions {
         if key.is_empty() {
             return Err(bad("the key is empty".into()));
         }
-        Ok(Row { record: self.record, key, image, caption })
+        Ok(Row {
+            record: self.record,
+            key,
+            image,
+            caption,
+        })
     }
 }
 
@@ -154,7 +196,8 @@ mod tests {
     use super::*;
 
     fn rows(csv: &[u8], cols: &Columns) -> Vec<Result<Row, BadRow>> {
-        let mut c = Captions::from_reader(std::io::Cursor::new(csv.to_vec()), cols).expect("header");
+        let mut c =
+            Captions::from_reader(std::io::Cursor::new(csv.to_vec()), cols).expect("header");
         let mut out = vec![];
         while let Some(r) = c.next_row().expect("io") {
             out.push(r);
@@ -167,18 +210,31 @@ mod tests {
         let csv = "\u{feff}url,image,caption\nx,a.jpg,\"one, \"\"two\"\"\nthree\"\ny,b.png,héllo\n";
         let got = rows(csv.as_bytes(), &Columns::default());
         let a = got[0].as_ref().expect("row");
-        assert_eq!((a.record, a.key.as_str(), a.caption.as_str()), (1, "a.jpg", "one, \"two\"\nthree"));
+        assert_eq!(
+            (a.record, a.key.as_str(), a.caption.as_str()),
+            (1, "a.jpg", "one, \"two\"\nthree")
+        );
         assert_eq!(got[1].as_ref().expect("row").caption, "héllo");
     }
 
     #[test]
     fn key_column_is_used_when_present_or_named() {
         let csv = b"key,image,caption\nk1,a.jpg,c\n";
-        assert_eq!(rows(csv, &Columns::default())[0].as_ref().expect("row").key, "k1");
+        assert_eq!(
+            rows(csv, &Columns::default())[0].as_ref().expect("row").key,
+            "k1"
+        );
         let csv = b"id,path,text\n7,a.jpg,c\n";
-        let cols = Columns { image: "path".into(), caption: "text".into(), key: Some("id".into()) };
+        let cols = Columns {
+            image: "path".into(),
+            caption: "text".into(),
+            key: Some("id".into()),
+        };
         let r = rows(csv, &cols)[0].clone().expect("row");
-        assert_eq!((r.key.as_str(), r.image.as_str(), r.caption.as_str()), ("7", "a.jpg", "c"));
+        assert_eq!(
+            (r.key.as_str(), r.image.as_str(), r.caption.as_str()),
+            ("7", "a.jpg", "c")
+        );
     }
 
     #[test]
@@ -187,9 +243,9 @@ mod tests {
         csv.extend_from_slice(b"b.jpg,\xff\xfe\nc.jpg,fine\n");
         let got = rows(&csv, &Columns::default());
         assert_eq!(got.len(), 3);
-        let e = got[0].as_ref().unwrap_err();
+        let e = got[0].as_ref().expect_err("must fail");
         assert!(e.detail.contains("no caption column"), "{e:?}");
-        let e = got[1].as_ref().unwrap_err();
+        let e = got[1].as_ref().expect_err("must fail");
         assert_eq!((e.record, e.image.as_str()), (2, "b.jpg"));
         assert!(e.detail.contains("UTF-8"));
         assert!(got[2].is_ok());
@@ -197,7 +253,11 @@ mod tests {
 
     #[test]
     fn a_missing_column_names_the_header_and_the_flag() {
-        let e = Captions::from_reader(std::io::Cursor::new(b"img,caption\n".to_vec()), &Columns::default()).unwrap_err();
+        let e = Captions::from_reader(
+            std::io::Cursor::new(b"img,caption\n".to_vec()),
+            &Columns::default(),
+        )
+        .expect_err("must fail");
         assert!(e.contains("`image`") && e.contains("--image-column"), "{e}");
     }
 }

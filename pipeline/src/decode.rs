@@ -18,7 +18,8 @@ pub enum DecodeProblem {
 
 /// Reads and decodes `path`, refusing images over `max_pixels` from their header alone.
 pub fn decode(path: &Path, max_pixels: u64) -> Result<Mat, DecodeProblem> {
-    let bytes = std::fs::read(path).map_err(|e| DecodeProblem::Undecodable(format!("cannot read: {e}")))?;
+    let bytes =
+        std::fs::read(path).map_err(|e| DecodeProblem::Undecodable(format!("cannot read: {e}")))?;
     decode_bytes(&bytes, max_pixels)
 }
 
@@ -31,7 +32,9 @@ pub fn decode_bytes(bytes: &[u8], max_pixels: u64) -> Result<Mat, DecodeProblem>
         .map_err(|e| DecodeProblem::Undecodable(format!("not a recognised image header: {e}")))?;
     let pixels = size.width as u64 * size.height as u64;
     if pixels == 0 {
-        return Err(DecodeProblem::Undecodable("header declares a zero-sized image".into()));
+        return Err(DecodeProblem::Undecodable(
+            "header declares a zero-sized image".into(),
+        ));
     }
     if pixels > max_pixels {
         return Err(DecodeProblem::TooLarge(format!(
@@ -44,13 +47,17 @@ pub fn decode_bytes(bytes: &[u8], max_pixels: u64) -> Result<Mat, DecodeProblem>
     }
     if is_jpeg(bytes) && !has_jpeg_end(bytes) {
         // libjpeg fills a truncated scan with grey and calls it a success.
-        return Err(DecodeProblem::Undecodable("truncated JPEG (no end-of-image marker)".into()));
+        return Err(DecodeProblem::Undecodable(
+            "truncated JPEG (no end-of-image marker)".into(),
+        ));
     }
     let buf = Vector::<u8>::from_slice(bytes);
     let mat = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR)
         .map_err(|e| DecodeProblem::Undecodable(format!("OpenCV: {}", e.message)))?;
     if mat.empty() {
-        return Err(DecodeProblem::Undecodable("OpenCV could not decode it (corrupt or unsupported)".into()));
+        return Err(DecodeProblem::Undecodable(
+            "OpenCV could not decode it (corrupt or unsupported)".into(),
+        ));
     }
     Ok(mat)
 }
@@ -77,22 +84,33 @@ mod tests {
     }
 
     fn red(w: i32, h: i32, typ: i32, value: f64) -> Mat {
-        Mat::new_rows_cols_with_default(h, w, typ, cv::Scalar::new(0.0, 0.0, value, value)).expect("mat")
+        Mat::new_rows_cols_with_default(h, w, typ, cv::Scalar::new(0.0, 0.0, value, value))
+            .expect("mat")
     }
 
     #[test]
     fn every_format_decodes_to_8bit_bgr() {
         for ext in [".jpg", ".png", ".webp", ".bmp", ".tiff"] {
-            let m = decode_bytes(&encode(ext, &red(40, 30, cv::CV_8UC3, 255.0)), 1 << 30).expect(ext);
-            assert_eq!((m.cols(), m.rows(), m.typ()), (40, 30, cv::CV_8UC3), "{ext}");
+            let m =
+                decode_bytes(&encode(ext, &red(40, 30, cv::CV_8UC3, 255.0)), 1 << 30).expect(ext);
+            assert_eq!(
+                (m.cols(), m.rows(), m.typ()),
+                (40, 30, cv::CV_8UC3),
+                "{ext}"
+            );
             let px: cv::Vec3b = *m.at_2d(10, 10).expect("px");
             assert!(px.0[2] > 240 && px.0[0] < 15, "{ext}: {px:?}");
         }
         // 16-bit PNG and PNG with alpha.
-        let m = decode_bytes(&encode(".png", &red(20, 10, cv::CV_16UC3, 65535.0)), 1 << 30).expect("16-bit");
+        let m = decode_bytes(
+            &encode(".png", &red(20, 10, cv::CV_16UC3, 65535.0)),
+            1 << 30,
+        )
+        .expect("16-bit");
         assert_eq!(m.typ(), cv::CV_8UC3);
         assert_eq!(m.at_2d::<cv::Vec3b>(5, 5).expect("px").0, [0, 0, 255]);
-        let m = decode_bytes(&encode(".png", &red(20, 10, cv::CV_8UC4, 255.0)), 1 << 30).expect("alpha");
+        let m = decode_bytes(&encode(".png", &red(20, 10, cv::CV_8UC4, 255.0)), 1 << 30)
+            .expect("alpha");
         assert_eq!(m.typ(), cv::CV_8UC3);
     }
 
@@ -108,11 +126,23 @@ mod tests {
 
     #[test]
     fn garbage_empty_and_truncated_files_are_undecodable() {
-        assert!(matches!(decode_bytes(b"", 1 << 30), Err(DecodeProblem::Undecodable(_))));
-        assert!(matches!(decode_bytes(b"hello, this is text", 1 << 30), Err(DecodeProblem::Undecodable(_))));
+        assert!(matches!(
+            decode_bytes(b"", 1 << 30),
+            Err(DecodeProblem::Undecodable(_))
+        ));
+        assert!(matches!(
+            decode_bytes(b"hello, this is text", 1 << 30),
+            Err(DecodeProblem::Undecodable(_))
+        ));
         let jpg = encode(".jpg", &red(200, 200, cv::CV_8UC3, 255.0));
-        assert!(matches!(decode_bytes(&jpg[..jpg.len() / 2], 1 << 30), Err(DecodeProblem::Undecodable(_))));
+        assert!(matches!(
+            decode_bytes(&jpg[..jpg.len() / 2], 1 << 30),
+            Err(DecodeProblem::Undecodable(_))
+        ));
         let png = encode(".png", &red(200, 200, cv::CV_8UC3, 255.0));
-        assert!(matches!(decode_bytes(&png[..png.len() / 2], 1 << 30), Err(DecodeProblem::Undecodable(_))));
+        assert!(matches!(
+            decode_bytes(&png[..png.len() / 2], 1 << 30),
+            Err(DecodeProblem::Undecodable(_))
+        ));
     }
 }

@@ -13,11 +13,18 @@ use detect::FilterConfig;
 use pipeline::captions::Columns;
 use pipeline::{BuildConfig, UserError, run_build};
 
-const DEMO_DETECTOR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/detector.toml");
+const DEMO_DETECTOR: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../manifests/demo/detector.toml"
+);
 const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
 
 #[derive(Parser, Debug)]
-#[command(name = "tpp", version, about = "Build and inspect the Text Pseudo-Pose dataset")]
+#[command(
+    name = "tpp",
+    version,
+    about = "Build and inspect the Text Pseudo-Pose dataset"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -108,8 +115,14 @@ impl BuildArgs {
             images: self.images.clone(),
             captions: self.captions.clone(),
             out: self.out.clone(),
-            detector: self.detector.clone().unwrap_or_else(|| PathBuf::from(DEMO_DETECTOR)),
-            lifter: self.lifter.clone().unwrap_or_else(|| PathBuf::from(DEMO_LIFTER)),
+            detector: self
+                .detector
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(DEMO_DETECTOR)),
+            lifter: self
+                .lifter
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(DEMO_LIFTER)),
             columns: Columns {
                 image: self.image_column.clone(),
                 caption: self.caption_column.clone(),
@@ -124,7 +137,10 @@ impl BuildArgs {
                 min_keypoints: self.min_keypoints,
             },
             max_pixels: (self.max_megapixels * 1e6).round() as u64,
-            shard: ShardConfig { rows_per_shard: self.shard_rows, zstd_level: self.zstd_level },
+            shard: ShardConfig {
+                rows_per_shard: self.shard_rows,
+                zstd_level: self.zstd_level,
+            },
             batch_size: self.batch_size,
             threads: self.threads,
             ort_lib: self.ort_lib.clone(),

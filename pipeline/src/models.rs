@@ -25,9 +25,14 @@ pub struct ModelInfo {
 }
 
 fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, PathBuf)> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| UserError(format!("cannot read model manifest {}: {e}", path.display())))?;
-    let m: T = toml::from_str(&text).map_err(|e| UserError(format!("invalid model manifest {}: {e}", path.display())))?;
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        UserError(format!(
+            "cannot read model manifest {}: {e}",
+            path.display()
+        ))
+    })?;
+    let m: T = toml::from_str(&text)
+        .map_err(|e| UserError(format!("invalid model manifest {}: {e}", path.display())))?;
     let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
     Ok((m, dir))
 }
@@ -41,13 +46,20 @@ fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8
             manifest.display()
         ))
     })?;
-    let sha: String = Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect();
+    let sha: String = Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
     Ok((path, bytes, sha))
 }
 
 /// Classifies a model-loading error: a manifest/model mismatch is the user's; the rest is ours.
 fn classify<E: std::error::Error + Send + Sync + 'static>(e: E, is_user: bool) -> anyhow::Error {
-    if is_user { anyhow::Error::new(UserError(error_chain(&e))) } else { anyhow::Error::new(e) }
+    if is_user {
+        anyhow::Error::new(UserError(error_chain(&e)))
+    } else {
+        anyhow::Error::new(e)
+    }
 }
 
 fn error_chain(e: &dyn std::error::Error) -> String {
@@ -62,28 +74,58 @@ fn error_chain(e: &dyn std::error::Error) -> String {
 }
 
 /// Loads and checks the detector.
-pub fn load_detector(env: &Environment, manifest_path: &Path, opts: SessionOptions) -> Result<(Detector, ModelInfo)> {
+pub fn load_detector(
+    env: &Environment,
+    manifest_path: &Path,
+    opts: SessionOptions,
+) -> Result<(Detector, ModelInfo)> {
     let (m, dir): (DetectorManifest, _) = read_manifest(manifest_path)?;
     let (model_path, bytes, sha256) = read_model(&dir, &m.model, manifest_path)?;
     let json = serde_json::to_value(&m).context("serialising the detector manifest")?;
     let name = model_path.display().to_string();
     let det = Detector::new(env, &name, &bytes, m, opts).map_err(|e| {
-        let user = matches!(e, detect::Error::Manifest(_) | detect::Error::Runtime(runtime::Error::Mismatch { .. }));
+        let user = matches!(
+            e,
+            detect::Error::Manifest(_) | detect::Error::Runtime(runtime::Error::Mismatch { .. })
+        );
         classify(e, user)
     })?;
-    Ok((det, ModelInfo { manifest_path: manifest_path.to_path_buf(), model_path, sha256, manifest: json }))
+    Ok((
+        det,
+        ModelInfo {
+            manifest_path: manifest_path.to_path_buf(),
+            model_path,
+            sha256,
+            manifest: json,
+        },
+    ))
 }
 
 /// Loads and checks the lifter.
-pub fn load_lifter(env: &Environment, manifest_path: &Path, opts: SessionOptions) -> Result<(Lifter, ModelInfo)> {
+pub fn load_lifter(
+    env: &Environment,
+    manifest_path: &Path,
+    opts: SessionOptions,
+) -> Result<(Lifter, ModelInfo)> {
     let (m, dir): (LifterManifest, _) = read_manifest(manifest_path)?;
     let (model_path, bytes, sha256) = read_model(&dir, &m.model, manifest_path)?;
     let json = serde_json::to_value(&m).context("serialising the lifter manifest")?;
     let name = model_path.display().to_string();
     let lifter = Lifter::new(env, &name, &bytes, m, opts).map_err(|e| {
-        let user =
-            matches!(e, pose_lift::Error::Manifest(_) | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. }));
+        let user = matches!(
+            e,
+            pose_lift::Error::Manifest(_)
+                | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. })
+        );
         classify(e, user)
     })?;
-    Ok((lifter, ModelInfo { manifest_path: manifest_path.to_path_buf(), model_path, sha256, manifest: json }))
+    Ok((
+        lifter,
+        ModelInfo {
+            manifest_path: manifest_path.to_path_buf(),
+            model_path,
+            sha256,
+            manifest: json,
+        },
+    ))
 }

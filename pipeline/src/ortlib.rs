@@ -20,21 +20,35 @@ pub struct Found {
 /// Finds the library; the error lists everything that was tried.
 pub fn find(flag: Option<&Path>) -> Result<Found, String> {
     if let Some(p) = flag {
-        return Ok(Found { path: p.to_path_buf(), source: "--ort-lib" });
+        return Ok(Found {
+            path: p.to_path_buf(),
+            source: "--ort-lib",
+        });
     }
     for var in ["TPP_ORT_LIB", "ORT_DYLIB_PATH"] {
         if let Some(v) = std::env::var_os(var).filter(|v| !v.is_empty()) {
-            return Ok(Found { path: PathBuf::from(v), source: if var == "TPP_ORT_LIB" { "TPP_ORT_LIB" } else { "ORT_DYLIB_PATH" } });
+            return Ok(Found {
+                path: PathBuf::from(v),
+                source: if var == "TPP_ORT_LIB" {
+                    "TPP_ORT_LIB"
+                } else {
+                    "ORT_DYLIB_PATH"
+                },
+            });
         }
     }
     let venv = Path::new(CHECKOUT).join(".cache/venv");
     if let Some(p) = in_venv(&venv) {
-        return Ok(Found { path: p, source: "the set-up script's virtual environment" });
+        return Ok(Found {
+            path: p,
+            source: "the set-up script's virtual environment",
+        });
     }
     Err(format!(
         "no ONNX Runtime library found: tried --ort-lib, TPP_ORT_LIB, ORT_DYLIB_PATH and {}\n\
          hint: run scripts/setup.sh, or point --ort-lib at onnxruntime/capi/libonnxruntime.so.* of an onnxruntime wheel",
-        venv.join("lib/python3*/site-packages/onnxruntime/capi").display()
+        venv.join("lib/python3*/site-packages/onnxruntime/capi")
+            .display()
     ))
 }
 
@@ -48,7 +62,10 @@ pub fn in_venv(venv: &Path) -> Option<PathBuf> {
         .filter_map(|e| std::fs::read_dir(e.path().join("site-packages/onnxruntime/capi")).ok())
         .flat_map(|d| d.flatten().map(|e| e.path()))
         .filter(|p| {
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = p
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             // The versioned file, not the providers' libraries.
             name.starts_with("libonnxruntime.so.") && p.is_file()
         })
@@ -64,12 +81,17 @@ mod tests {
     #[test]
     fn finds_the_versioned_library_in_a_venv_layout() {
         let dir = tempfile::tempdir().expect("tmp");
-        let capi = dir.path().join("lib/python3.11/site-packages/onnxruntime/capi");
+        let capi = dir
+            .path()
+            .join("lib/python3.11/site-packages/onnxruntime/capi");
         std::fs::create_dir_all(&capi).expect("mkdir");
         assert_eq!(in_venv(dir.path()), None);
         std::fs::write(capi.join("libonnxruntime_providers_shared.so"), b"").expect("write");
         std::fs::write(capi.join("libonnxruntime.so.1.32.0"), b"").expect("write");
-        assert_eq!(in_venv(dir.path()), Some(capi.join("libonnxruntime.so.1.32.0")));
+        assert_eq!(
+            in_venv(dir.path()),
+            Some(capi.join("libonnxruntime.so.1.32.0"))
+        );
     }
 
     #[test]

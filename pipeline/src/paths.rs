@@ -29,10 +29,14 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
             Component::ParentDir => {
                 depth -= 1;
                 if depth < 0 {
-                    return Err(PathProblem::Invalid("path escapes the images folder".into()));
+                    return Err(PathProblem::Invalid(
+                        "path escapes the images folder".into(),
+                    ));
                 }
             }
-            Component::RootDir | Component::Prefix(_) => return Err(PathProblem::Invalid("absolute path".into())),
+            Component::RootDir | Component::Prefix(_) => {
+                return Err(PathProblem::Invalid("absolute path".into()));
+            }
         }
     }
     let joined = root.join(p);
@@ -44,8 +48,13 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
                 Err(PathProblem::Missing("not a regular file".into()))
             }
         }
-        Ok(real) => Err(PathProblem::Invalid(format!("resolves outside the images folder (to {})", real.display()))),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(PathProblem::Missing("no such file".into())),
+        Ok(real) => Err(PathProblem::Invalid(format!(
+            "resolves outside the images folder (to {})",
+            real.display()
+        ))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(PathProblem::Missing("no such file".into()))
+        }
         Err(e) => Err(PathProblem::Missing(format!("cannot resolve: {e}"))),
     }
 }
@@ -64,15 +73,35 @@ mod tests {
         let root = root.canonicalize().expect("canon");
         assert!(resolve(&root, "sub/a.jpg").is_ok());
         assert!(resolve(&root, "./sub/../sub/a.jpg").is_ok());
-        assert!(matches!(resolve(&root, "/etc/passwd"), Err(PathProblem::Invalid(_))));
-        assert!(matches!(resolve(&root, "../secret.jpg"), Err(PathProblem::Invalid(_))));
-        assert!(matches!(resolve(&root, "sub/../../nothere.jpg"), Err(PathProblem::Invalid(_))));
-        assert!(matches!(resolve(&root, "nothere.jpg"), Err(PathProblem::Missing(_))));
-        assert!(matches!(resolve(&root, "sub"), Err(PathProblem::Missing(_))));
+        assert!(matches!(
+            resolve(&root, "/etc/passwd"),
+            Err(PathProblem::Invalid(_))
+        ));
+        assert!(matches!(
+            resolve(&root, "../secret.jpg"),
+            Err(PathProblem::Invalid(_))
+        ));
+        assert!(matches!(
+            resolve(&root, "sub/../../nothere.jpg"),
+            Err(PathProblem::Invalid(_))
+        ));
+        assert!(matches!(
+            resolve(&root, "nothere.jpg"),
+            Err(PathProblem::Missing(_))
+        ));
+        assert!(matches!(
+            resolve(&root, "sub"),
+            Err(PathProblem::Missing(_))
+        ));
         assert!(matches!(resolve(&root, ""), Err(PathProblem::Invalid(_))));
-        std::os::unix::fs::symlink(dir.path().join("secret.jpg"), root.join("link.jpg")).expect("symlink");
-        assert!(matches!(resolve(&root, "link.jpg"), Err(PathProblem::Invalid(_))));
-        std::os::unix::fs::symlink(root.join("sub/a.jpg"), root.join("inside.jpg")).expect("symlink");
+        std::os::unix::fs::symlink(dir.path().join("secret.jpg"), root.join("link.jpg"))
+            .expect("symlink");
+        assert!(matches!(
+            resolve(&root, "link.jpg"),
+            Err(PathProblem::Invalid(_))
+        ));
+        std::os::unix::fs::symlink(root.join("sub/a.jpg"), root.join("inside.jpg"))
+            .expect("symlink");
         assert!(resolve(&root, "inside.jpg").is_ok());
     }
 }

@@ -4,7 +4,6 @@
 use opencv::core::{self as cv, Mat};
 use opencv::imgproc;
 
-
 /// A crop in original-image pixels: centre and size.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CropBox {
@@ -22,8 +21,17 @@ pub struct CropBox {
 pub fn crop_box(bbox: [f32; 4], crop_scale: f32, in_w: u32, in_h: u32) -> CropBox {
     let side = crop_scale * (bbox[2] - bbox[0]).max(bbox[3] - bbox[1]).max(1.0);
     let aspect = in_w as f32 / in_h as f32;
-    let (width, height) = if aspect >= 1.0 { (side * aspect, side) } else { (side, side / aspect) };
-    CropBox { cx: (bbox[0] + bbox[2]) / 2.0, cy: (bbox[1] + bbox[3]) / 2.0, width, height }
+    let (width, height) = if aspect >= 1.0 {
+        (side * aspect, side)
+    } else {
+        (side, side / aspect)
+    };
+    CropBox {
+        cx: (bbox[0] + bbox[2]) / 2.0,
+        cy: (bbox[1] + bbox[3]) / 2.0,
+        width,
+        height,
+    }
 }
 
 impl CropBox {
@@ -35,7 +43,10 @@ impl CropBox {
         let x0 = self.cx as f64 - self.width as f64 / 2.0;
         let y0 = self.cy as f64 - self.height as f64 / 2.0;
         // Continuous coordinates: u + 0.5 = s · (x + 0.5 − x0).
-        [[s, 0.0, s * (0.5 - x0) - 0.5], [0.0, s, s * (0.5 - y0) - 0.5]]
+        [
+            [s, 0.0, s * (0.5 - x0) - 0.5],
+            [0.0, s, s * (0.5 - y0) - 0.5],
+        ]
     }
 }
 
@@ -73,7 +84,12 @@ mod tests {
 
     #[test]
     fn affine_maps_crop_edges_to_output_edges() {
-        let c = CropBox { cx: 100.0, cy: 60.0, width: 80.0, height: 80.0 };
+        let c = CropBox {
+            cx: 100.0,
+            cy: 60.0,
+            width: 80.0,
+            height: 80.0,
+        };
         let a = c.affine(40);
         // The continuous left edge x = 60 is pixel index 59.5, and must land on index -0.5.
         let u = a[0][0] * 59.5 + a[0][2];
@@ -85,11 +101,23 @@ mod tests {
     #[test]
     fn warp_takes_pixels_from_the_crop() {
         // Left half blue, right half red; a crop centred on the right half sees only red.
-        let mut img = Mat::new_rows_cols_with_default(100, 200, cv::CV_8UC3, cv::Scalar::new(255.0, 0.0, 0.0, 0.0))
-            .expect("mat");
+        let mut img = Mat::new_rows_cols_with_default(
+            100,
+            200,
+            cv::CV_8UC3,
+            cv::Scalar::new(255.0, 0.0, 0.0, 0.0),
+        )
+        .expect("mat");
         let mut right = Mat::roi_mut(&mut img, cv::Rect::new(100, 0, 100, 100)).expect("roi");
-        right.set_to(&cv::Scalar::new(0.0, 0.0, 255.0, 0.0), &cv::no_array()).expect("fill");
-        let c = CropBox { cx: 150.0, cy: 50.0, width: 60.0, height: 60.0 };
+        right
+            .set_to(&cv::Scalar::new(0.0, 0.0, 255.0, 0.0), &cv::no_array())
+            .expect("fill");
+        let c = CropBox {
+            cx: 150.0,
+            cy: 50.0,
+            width: 60.0,
+            height: 60.0,
+        };
         let out = warp_crop(&img, &c, 30, 30).expect("warp");
         let px: cv::Vec3b = *out.at_2d(15, 15).expect("pixel");
         assert_eq!(px.0, [0, 0, 255]);

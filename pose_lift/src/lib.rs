@@ -12,7 +12,9 @@ pub mod rotation;
 
 pub use crop::{CropBox, crop_box, warp_crop};
 pub use lifter::{Error, Lifter, SmplParams};
-pub use manifest::{BodyModel, LifterFormat, LifterInput, LifterManifest, LifterOutputs, RotationFormat};
+pub use manifest::{
+    BodyModel, LifterFormat, LifterInput, LifterManifest, LifterOutputs, RotationFormat,
+};
 
 /// Body joints kept in a pose frame (SMPL joints 1–21; SMPL's two hand joints are dropped).
 pub const BODY_JOINTS: usize = 21;

@@ -60,22 +60,40 @@ impl Lifter {
         let outputs = manifest.validate().map_err(Error::Manifest)?;
         let mut model = Model::load(env, name, bytes, opts)?;
         let (w, h) = (manifest.input.width as i64, manifest.input.height as i64);
-        model.check_input(&manifest.input.name, &Declared(vec![Dim::Any, Dim::Fixed(3), Dim::Fixed(h), Dim::Fixed(w)]))?;
+        model.check_input(
+            &manifest.input.name,
+            &Declared(vec![Dim::Any, Dim::Fixed(3), Dim::Fixed(h), Dim::Fixed(w)]),
+        )?;
         let j = manifest.body_model.body_joints() as i64;
         let rot = |n: i64| match manifest.rotation {
-            RotationFormat::Rotmat => Declared(vec![Dim::Any, Dim::Fixed(n), Dim::Fixed(3), Dim::Fixed(3)]),
+            RotationFormat::Rotmat => {
+                Declared(vec![Dim::Any, Dim::Fixed(n), Dim::Fixed(3), Dim::Fixed(3)])
+            }
             RotationFormat::AxisAngle => Declared(vec![Dim::Any, Dim::Fixed(3 * n)]),
         };
         match &outputs {
-            PoseOutputs::Split { global_orient, body_pose } => {
+            PoseOutputs::Split {
+                global_orient,
+                body_pose,
+            } => {
                 model.check_output(global_orient, &rot(1))?;
                 model.check_output(body_pose, &rot(j))?;
             }
             PoseOutputs::Joined(pose) => model.check_output(pose, &rot(1 + j))?,
         }
-        model.check_output(&manifest.outputs.betas, &Declared(vec![Dim::Any, Dim::Fixed(10)]))?;
-        model.check_output(&manifest.outputs.camera, &Declared(vec![Dim::Any, Dim::Fixed(3)]))?;
-        Ok(Self { model, manifest, outputs })
+        model.check_output(
+            &manifest.outputs.betas,
+            &Declared(vec![Dim::Any, Dim::Fixed(10)]),
+        )?;
+        model.check_output(
+            &manifest.outputs.camera,
+            &Declared(vec![Dim::Any, Dim::Fixed(3)]),
+        )?;
+        Ok(Self {
+            model,
+            manifest,
+            outputs,
+        })
     }
 
     /// The manifest the model was checked against.
@@ -85,7 +103,11 @@ impl Lifter {
 
     /// Crops the person out of an 8-bit BGR image into the model's input tensor (`3 × H × W`).
     /// Pure CPU work with no shared state: call it from many threads at once.
-    pub fn prepare(manifest: &LifterManifest, bgr: &Mat, bbox: [f32; 4]) -> Result<Vec<f32>, Error> {
+    pub fn prepare(
+        manifest: &LifterManifest,
+        bgr: &Mat,
+        bbox: [f32; 4],
+    ) -> Result<Vec<f32>, Error> {
         let (w, h) = (manifest.input.width, manifest.input.height);
         let crop = crop_box(bbox, manifest.input.crop_scale, w, h);
         let err = |source| Error::Crop { bbox, source };
@@ -93,22 +115,38 @@ impl Lifter {
         let stride = patch.step1(0).map_err(err)?;
         let bytes = patch.data_bytes().map_err(err)?;
         let mut tensor = vec![0f32; 3 * (w * h) as usize];
-        runtime::pack_chw(bytes, w as usize, h as usize, stride, &manifest.normalize(), &mut tensor);
+        runtime::pack_chw(
+            bytes,
+            w as usize,
+            h as usize,
+            stride,
+            &manifest.normalize(),
+            &mut tensor,
+        );
         Ok(tensor)
     }
 
     /// Runs the model on prepared crops. Each result is the person's parameters, or why the
     /// model's output for that person cannot be used (non-finite values).
     pub fn lift(&mut self, crops: &[&[f32]]) -> Result<Vec<Result<SmplParams, String>>, Error> {
-        let (w, h) = (self.manifest.input.width as usize, self.manifest.input.height as usize);
+        let (w, h) = (
+            self.manifest.input.width as usize,
+            self.manifest.input.height as usize,
+        );
         let per = 3 * w * h;
         let step = self.model.fixed_batch.unwrap_or(crops.len().max(1));
         let names: Vec<String> = match &self.outputs {
-            PoseOutputs::Split { global_orient, body_pose } => vec![global_orient.clone(), body_pose.clone()],
+            PoseOutputs::Split {
+                global_orient,
+                body_pose,
+            } => vec![global_orient.clone(), body_pose.clone()],
             PoseOutputs::Joined(p) => vec![p.clone()],
         }
         .into_iter()
-        .chain([self.manifest.outputs.betas.clone(), self.manifest.outputs.camera.clone()])
+        .chain([
+            self.manifest.outputs.betas.clone(),
+            self.manifest.outputs.camera.clone(),
+        ])
         .collect();
         let name_refs: Vec<&str> = names.iter().map(String::as_str).collect();
         let mut out = Vec::with_capacity(crops.len());
@@ -120,7 +158,13 @@ impl Lifter {
             for (i, c) in group.iter().enumerate() {
                 input[i * per..(i + 1) * per].copy_from_slice(c);
             }
-            let res = runtime::run(&mut self.model, &self.manifest.input.name, [b, 3, h, w], &input, &name_refs)?;
+            let res = runtime::run(
+                &mut self.model,
+                &self.manifest.input.name,
+                [b, 3, h, w],
+                &input,
+                &name_refs,
+            )?;
             for (k, (shape, data)) in res.iter().enumerate() {
                 let total: usize = shape.iter().product();
                 if shape.first() != Some(&b) || total != data.len() {
@@ -146,7 +190,12 @@ impl Lifter {
                     }
                     PoseOutputs::Joined(_) => (row(0, i).to_vec(), 1),
                 };
-                out.push(assemble(&rots, self.manifest.rotation, row(rest, i), row(rest + 1, i)));
+                out.push(assemble(
+                    &rots,
+                    self.manifest.rotation,
+                    row(rest, i),
+                    row(rest + 1, i),
+                ));
             }
         }
         Ok(out)
@@ -154,9 +203,21 @@ impl Lifter {
 }
 
 /// Builds the shard frame from root-then-body rotations (matrices or axis-angle), betas and camera.
-pub(crate) fn assemble(rots: &[f32], format: RotationFormat, betas: &[f32], camera: &[f32]) -> Result<SmplParams, String> {
-    if let Some(bad) = rots.iter().chain(betas).chain(camera).position(|v| !v.is_finite()) {
-        return Err(format!("model output has a non-finite value (element {bad} of pose, betas, camera)"));
+pub(crate) fn assemble(
+    rots: &[f32],
+    format: RotationFormat,
+    betas: &[f32],
+    camera: &[f32],
+) -> Result<SmplParams, String> {
+    if let Some(bad) = rots
+        .iter()
+        .chain(betas)
+        .chain(camera)
+        .position(|v| !v.is_finite())
+    {
+        return Err(format!(
+            "model output has a non-finite value (element {bad} of pose, betas, camera)"
+        ));
     }
     let mut pose = [0f32; POSE_DIM];
     for j in 0..=BODY_JOINTS {
@@ -165,13 +226,19 @@ pub(crate) fn assemble(rots: &[f32], format: RotationFormat, betas: &[f32], came
                 let r = &rots[9 * j..9 * j + 9];
                 [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]]
             }
-            RotationFormat::AxisAngle => axis_angle_to_matrix([rots[3 * j], rots[3 * j + 1], rots[3 * j + 2]]),
+            RotationFormat::AxisAngle => {
+                axis_angle_to_matrix([rots[3 * j], rots[3 * j + 1], rots[3 * j + 2]])
+            }
         };
         pose[6 * j..6 * j + 6].copy_from_slice(&matrix_to_6d(&m));
     }
     let mut b = [0f32; 10];
     b.copy_from_slice(&betas[..10]);
-    Ok(SmplParams { pose, betas: b, camera: [camera[0], camera[1], camera[2]] })
+    Ok(SmplParams {
+        pose,
+        betas: b,
+        camera: [camera[0], camera[1], camera[2]],
+    })
 }
 
 #[cfg(test)]
@@ -182,10 +249,20 @@ mod tests {
     fn assembles_rotmat_and_axis_angle_alike() {
         // Joint j rotates by 0.1·(j+1) about x; SMPL layout: 24 joints, the last two dropped.
         let aa: Vec<[f32; 3]> = (0..24).map(|j| [0.1 * (j + 1) as f32, 0.0, 0.0]).collect();
-        let mats: Vec<f32> = aa.iter().flat_map(|v| axis_angle_to_matrix(*v).into_iter().flatten()).collect();
+        let mats: Vec<f32> = aa
+            .iter()
+            .flat_map(|v| axis_angle_to_matrix(*v).into_iter().flatten())
+            .collect();
         let flat_aa: Vec<f32> = aa.iter().flatten().copied().collect();
-        let a = assemble(&mats, RotationFormat::Rotmat, &[0.5; 10], &[1.0, 2.0, 3.0]).expect("finite");
-        let b = assemble(&flat_aa, RotationFormat::AxisAngle, &[0.5; 10], &[1.0, 2.0, 3.0]).expect("finite");
+        let a =
+            assemble(&mats, RotationFormat::Rotmat, &[0.5; 10], &[1.0, 2.0, 3.0]).expect("finite");
+        let b = assemble(
+            &flat_aa,
+            RotationFormat::AxisAngle,
+            &[0.5; 10],
+            &[1.0, 2.0, 3.0],
+        )
+        .expect("finite");
         for (x, y) in a.pose.iter().zip(b.pose.iter()) {
             assert!((x - y).abs() < 1e-6);
         }
@@ -203,7 +280,8 @@ mod tests {
     fn non_finite_outputs_are_refused() {
         let mut rots = vec![0f32; 66];
         rots[5] = f32::NAN;
-        let e = assemble(&rots, RotationFormat::AxisAngle, &[0.0; 10], &[0.0; 3]).unwrap_err();
+        let e = assemble(&rots, RotationFormat::AxisAngle, &[0.0; 10], &[0.0; 3])
+            .expect_err("must fail");
         assert!(e.contains("non-finite"));
     }
 }

@@ -130,19 +130,31 @@ impl LifterManifest {
             return Err("input std must be finite and non-zero".into());
         }
         if !(self.input.crop_scale > 0.0 && self.input.crop_scale.is_finite()) {
-            return Err(format!("crop_scale = {} must be positive", self.input.crop_scale));
+            return Err(format!(
+                "crop_scale = {} must be positive",
+                self.input.crop_scale
+            ));
         }
         let o = &self.outputs;
         match (&o.global_orient, &o.body_pose, &o.pose) {
-            (Some(g), Some(b), None) => Ok(PoseOutputs::Split { global_orient: g.clone(), body_pose: b.clone() }),
+            (Some(g), Some(b), None) => Ok(PoseOutputs::Split {
+                global_orient: g.clone(),
+                body_pose: b.clone(),
+            }),
             (None, None, Some(p)) => Ok(PoseOutputs::Joined(p.clone())),
-            _ => Err("[outputs] must name either global_orient and body_pose, or pose (not both)".into()),
+            _ => Err(
+                "[outputs] must name either global_orient and body_pose, or pose (not both)".into(),
+            ),
         }
     }
 
     /// The input normalisation.
     pub fn normalize(&self) -> Normalize {
-        Normalize { color: self.input.color, mean: self.input.mean, std: self.input.std }
+        Normalize {
+            color: self.input.color,
+            mean: self.input.mean,
+            std: self.input.std,
+        }
     }
 }
 
@@ -182,7 +194,7 @@ camera = "pred_cam"
     fn refuses_both_or_neither_layout() {
         let both = HMR2.replace("betas = \"betas\"", "pose = \"p\"\nbetas = \"betas\"");
         let m: LifterManifest = toml::from_str(&both).expect("parses");
-        assert!(m.validate().unwrap_err().contains("either"));
+        assert!(m.validate().expect_err("must fail").contains("either"));
         let neither = HMR2.replace("global_orient = \"global_orient\"\n", "");
         let m: LifterManifest = toml::from_str(&neither).expect("parses");
         assert!(m.validate().is_err());

@@ -39,7 +39,9 @@ pub fn matrix_to_axis_angle(m: &Mat3) -> [f32; 3] {
     if std::f64::consts::PI - theta < 1e-3 {
         // Near π the antisymmetric part vanishes: take the axis from the symmetric part,
         // choosing the largest diagonal for stability and the sign from w.
-        let i = (0..3).max_by(|&a, &b| m[a][a].total_cmp(&m[b][b])).unwrap_or(0);
+        let i = (0..3)
+            .max_by(|&a, &b| m[a][a].total_cmp(&m[b][b]))
+            .unwrap_or(0);
         let mut axis = [0f64; 3];
         for j in 0..3 {
             axis[j] = (m[j][i] + m[i][j]) / 2.0 + if i == j { -cos } else { 0.0 };
@@ -47,7 +49,11 @@ pub fn matrix_to_axis_angle(m: &Mat3) -> [f32; 3] {
         let n = axis.iter().map(|a| a * a).sum::<f64>().sqrt();
         // At exactly π both signs are the same rotation: then make the largest component positive.
         let dot = axis.iter().zip(w).map(|(a, b)| a * b).sum::<f64>();
-        let sign = if dot.abs() > 1e-9 { dot.signum() } else { axis[i].signum() };
+        let sign = if dot.abs() > 1e-9 {
+            dot.signum()
+        } else {
+            axis[i].signum()
+        };
         return axis.map(|a| (sign * a / n * theta) as f32);
     }
     let k = theta / (2.0 * theta.sin());
@@ -65,18 +71,26 @@ pub fn sixd_to_matrix(d: &[f32; 6]) -> Option<Mat3> {
     let a1 = [d[0] as f64, d[1] as f64, d[2] as f64];
     let a2 = [d[3] as f64, d[4] as f64, d[5] as f64];
     let n1 = norm(a1);
-    if !(n1 > 1e-8) || !n1.is_finite() {
+    if !n1.is_finite() || n1 <= 1e-8 {
         return None;
     }
     let b1 = a1.map(|e| e / n1);
     let dot = b1.iter().zip(a2).map(|(a, b)| a * b).sum::<f64>();
-    let u2 = [a2[0] - dot * b1[0], a2[1] - dot * b1[1], a2[2] - dot * b1[2]];
+    let u2 = [
+        a2[0] - dot * b1[0],
+        a2[1] - dot * b1[1],
+        a2[2] - dot * b1[2],
+    ];
     let n2 = norm(u2);
-    if !(n2 > 1e-8) || !n2.is_finite() {
+    if !n2.is_finite() || n2 <= 1e-8 {
         return None;
     }
     let b2 = u2.map(|e| e / n2);
-    let b3 = [b1[1] * b2[2] - b1[2] * b2[1], b1[2] * b2[0] - b1[0] * b2[2], b1[0] * b2[1] - b1[1] * b2[0]];
+    let b3 = [
+        b1[1] * b2[2] - b1[2] * b2[1],
+        b1[2] * b2[0] - b1[0] * b2[2],
+        b1[0] * b2[1] - b1[1] * b2[0],
+    ];
     let c = |i: usize| [b1[i] as f32, b2[i] as f32, b3[i] as f32];
     Some([c(0), c(1), c(2)])
 }
@@ -94,7 +108,8 @@ pub fn rotation_error(m: &Mat3) -> f32 {
             err = err.max((dot - if i == j { 1.0 } else { 0.0 }).abs());
         }
     }
-    let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+    let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
     err.max((det - 1.0).abs())
 }
@@ -115,23 +130,48 @@ mod tests {
     fn hand_derived_matrices() {
         // 90° about z maps x to y: columns (0,1,0), (-1,0,0), (0,0,1).
         let rz = axis_angle_to_matrix([0.0, 0.0, std::f32::consts::FRAC_PI_2]);
-        assert!(close(&flat(&rz), &[0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0], 1e-6), "{rz:?}");
-        assert!(close(&matrix_to_6d(&rz), &[0.0, 1.0, 0.0, -1.0, 0.0, 0.0], 1e-6));
+        assert!(
+            close(
+                &flat(&rz),
+                &[0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                1e-6
+            ),
+            "{rz:?}"
+        );
+        assert!(close(
+            &matrix_to_6d(&rz),
+            &[0.0, 1.0, 0.0, -1.0, 0.0, 0.0],
+            1e-6
+        ));
         // 180° about x: diag(1, -1, -1).
         let rx = axis_angle_to_matrix([std::f32::consts::PI, 0.0, 0.0]);
-        assert!(close(&flat(&rx), &[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0], 1e-6));
+        assert!(close(
+            &flat(&rx),
+            &[1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0],
+            1e-6
+        ));
         // At π the two signs of the axis are one rotation (f32 π is a hair above π, so -x is canonical).
         let back = matrix_to_axis_angle(&rx);
-        assert!(close(&back.map(f32::abs), &[std::f32::consts::PI, 0.0, 0.0], 1e-4), "{back:?}");
+        assert!(
+            close(&back.map(f32::abs), &[std::f32::consts::PI, 0.0, 0.0], 1e-4),
+            "{back:?}"
+        );
         assert!(close(&flat(&axis_angle_to_matrix(back)), &flat(&rx), 1e-6));
-        assert_eq!(flat(&axis_angle_to_matrix([0.0; 3])), flat(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]));
+        assert_eq!(
+            flat(&axis_angle_to_matrix([0.0; 3])),
+            flat(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        );
     }
 
     #[test]
     fn gram_schmidt_orthonormalises_and_refuses_degenerate_input() {
         // Unnormalised, non-orthogonal columns: a1 = (2,0,0), a2 = (1,3,0) -> identity.
         let m = sixd_to_matrix(&[2.0, 0.0, 0.0, 1.0, 3.0, 0.0]).expect("decodes");
-        assert!(close(&flat(&m), &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], 1e-7));
+        assert!(close(
+            &flat(&m),
+            &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            1e-7
+        ));
         assert!(sixd_to_matrix(&[0.0; 6]).is_none());
         assert!(sixd_to_matrix(&[1.0, 0.0, 0.0, 2.0, 0.0, 0.0]).is_none());
         assert!(sixd_to_matrix(&[f32::NAN, 0.0, 0.0, 0.0, 1.0, 0.0]).is_none());
@@ -146,13 +186,21 @@ mod tests {
         assert!(cases.len() >= 20);
         for case in cases {
             let f = |k: &str| -> Vec<f32> {
-                case[k].as_array().expect("array").iter().map(|v| v.as_f64().expect("number") as f32).collect()
+                case[k]
+                    .as_array()
+                    .expect("array")
+                    .iter()
+                    .map(|v| v.as_f64().expect("number") as f32)
+                    .collect()
             };
             let aa = f("rotvec");
             let want_m = f("matrix");
             let want_6d = f("sixd");
             let m = axis_angle_to_matrix([aa[0], aa[1], aa[2]]);
-            assert!(close(&flat(&m), &want_m, 2e-6), "matrix of {aa:?}: {m:?} vs {want_m:?}");
+            assert!(
+                close(&flat(&m), &want_m, 2e-6),
+                "matrix of {aa:?}: {m:?} vs {want_m:?}"
+            );
             assert!(close(&matrix_to_6d(&m), &want_6d, 2e-6));
             let d: [f32; 6] = want_6d.clone().try_into().expect("6");
             let back = sixd_to_matrix(&d).expect("decodes");
@@ -160,7 +208,10 @@ mod tests {
             assert!(rotation_error(&back) < 1e-5);
             let rv = matrix_to_axis_angle(&m);
             let want_rv = f("rotvec_canonical");
-            assert!(close(&rv, &want_rv, 2e-4), "axis-angle of {aa:?}: {rv:?} vs {want_rv:?}");
+            assert!(
+                close(&rv, &want_rv, 2e-4),
+                "axis-angle of {aa:?}: {rv:?} vs {want_rv:?}"
+            );
         }
     }
 

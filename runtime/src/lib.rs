@@ -74,7 +74,10 @@ pub enum Error {
 /// Loads the ONNX Runtime shared library at `lib` and creates the process-wide environment.
 /// Call once per process, before any session is built.
 pub fn init(lib: &Path) -> Result<Environment, Error> {
-    let builder = ort::init_from(lib).map_err(|source| Error::LoadLibrary { path: lib.to_path_buf(), source })?;
+    let builder = ort::init_from(lib).map_err(|source| Error::LoadLibrary {
+        path: lib.to_path_buf(),
+        source,
+    })?;
     builder.with_name("tpp").build().map_err(Error::Environment)
 }
 
@@ -106,7 +109,16 @@ impl fmt::Display for Declared {
 }
 
 fn show_model_shape(shape: &[i64]) -> String {
-    let dims: Vec<String> = shape.iter().map(|&d| if d < 0 { "?".to_string() } else { d.to_string() }).collect();
+    let dims: Vec<String> = shape
+        .iter()
+        .map(|&d| {
+            if d < 0 {
+                "?".to_string()
+            } else {
+                d.to_string()
+            }
+        })
+        .collect();
     format!("[{}]", dims.join(", "))
 }
 
@@ -115,11 +127,16 @@ fn show_model_shape(shape: &[i64]) -> String {
 pub struct SessionOptions {
     /// Threads ONNX Runtime may use inside one operator.
     pub intra_threads: usize,
+    /// Let idle intra-op threads spin (faster alone, slower beside other CPU work).
+    pub spin: bool,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self { intra_threads: 1 }
+        Self {
+            intra_threads: 1,
+            spin: false,
+        }
     }
 }
 
@@ -135,14 +152,25 @@ pub struct Model {
 
 impl fmt::Debug for Model {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Model").field("name", &self.name).field("fixed_batch", &self.fixed_batch).finish()
+        f.debug_struct("Model")
+            .field("name", &self.name)
+            .field("fixed_batch", &self.fixed_batch)
+            .finish()
     }
 }
 
 impl Model {
     /// Builds a session from model bytes.
-    pub fn load(env: &Environment, name: &str, bytes: &[u8], opts: SessionOptions) -> Result<Self, Error> {
-        let err = |source: ort::Error| Error::Session { model: name.to_string(), source };
+    pub fn load(
+        env: &Environment,
+        name: &str,
+        bytes: &[u8],
+        opts: SessionOptions,
+    ) -> Result<Self, Error> {
+        let err = |source: ort::Error| Error::Session {
+            model: name.to_string(),
+            source,
+        };
         let session = Session::builder(env)
             .map_err(err)?
             .with_optimization_level(GraphOptimizationLevel::Level3)
@@ -151,15 +179,26 @@ impl Model {
             .map_err(|e| err(e.into()))?
             .with_inter_threads(1)
             .map_err(|e| err(e.into()))?
+            // Spinning workers would steal the cores that decode the next batch meanwhile.
+            .with_intra_op_spinning(opts.spin)
+            .map_err(|e| err(e.into()))?
             .commit_from_memory(bytes)
             .map_err(err)?;
-        Ok(Self { name: name.to_string(), session, fixed_batch: None })
+        Ok(Self {
+            name: name.to_string(),
+            session,
+            fixed_batch: None,
+        })
     }
 
     /// Checks that the model has a float input `name` of the declared shape.
     pub fn check_input(&mut self, name: &str, declared: &Declared) -> Result<(), Error> {
-        let found: Vec<(String, Option<Vec<i64>>)> =
-            self.session.inputs().iter().map(|o| (o.name().to_string(), float_shape(o.dtype()))).collect();
+        let found: Vec<(String, Option<Vec<i64>>)> = self
+            .session
+            .inputs()
+            .iter()
+            .map(|o| (o.name().to_string(), float_shape(o.dtype())))
+            .collect();
         let shape = self.check(&found, "input", name, declared)?;
         if let Some(&b) = shape.first()
             && b > 0
@@ -171,8 +210,12 @@ impl Model {
 
     /// Checks that the model has a float output `name` of the declared shape.
     pub fn check_output(&self, name: &str, declared: &Declared) -> Result<(), Error> {
-        let found: Vec<(String, Option<Vec<i64>>)> =
-            self.session.outputs().iter().map(|o| (o.name().to_string(), float_shape(o.dtype()))).collect();
+        let found: Vec<(String, Option<Vec<i64>>)> = self
+            .session
+            .outputs()
+            .iter()
+            .map(|o| (o.name().to_string(), float_shape(o.dtype())))
+            .collect();
         self.check(&found, "output", name, declared).map(|_| ())
     }
 
@@ -183,7 +226,10 @@ impl Model {
         name: &str,
         declared: &Declared,
     ) -> Result<Vec<i64>, Error> {
-        let mismatch = |detail: String| Error::Mismatch { model: self.name.clone(), detail };
+        let mismatch = |detail: String| Error::Mismatch {
+            model: self.name.clone(),
+            detail,
+        };
         let Some((_, shape)) = found.iter().find(|(n, _)| n == name) else {
             let names: Vec<&str> = found.iter().map(|(n, _)| n.as_str()).collect();
             return Err(mismatch(format!(
@@ -194,11 +240,14 @@ impl Model {
             return Err(mismatch(format!("{what} `{name}` is not a float32 tensor")));
         };
         let fits = shape.len() == declared.0.len()
-            && shape.iter().zip(&declared.0).all(|(&got, want)| match want {
-                Dim::Any => true,
-                // A dynamic dimension in the model accepts the declared size.
-                Dim::Fixed(n) => got < 0 || got == *n,
-            });
+            && shape
+                .iter()
+                .zip(&declared.0)
+                .all(|(&got, want)| match want {
+                    Dim::Any => true,
+                    // A dynamic dimension in the model accepts the declared size.
+                    Dim::Fixed(n) => got < 0 || got == *n,
+                });
         if !fits {
             return Err(mismatch(format!(
                 "{what} `{name}`: the manifest declares {declared}, the model has {}",
@@ -211,7 +260,11 @@ impl Model {
 
 fn float_shape(dtype: &ValueType) -> Option<Vec<i64>> {
     match dtype {
-        ValueType::Tensor { ty: ort::value::TensorElementType::Float32, shape, .. } => Some(shape.to_vec()),
+        ValueType::Tensor {
+            ty: ort::value::TensorElementType::Float32,
+            shape,
+            ..
+        } => Some(shape.to_vec()),
         _ => None,
     }
 }
@@ -239,7 +292,14 @@ pub struct Normalize {
 
 /// Writes an interleaved 8-bit BGR image (`width × height × 3`, rows `stride` bytes apart) into
 /// `dst` as planar CHW floats (`3 × height × width`), normalised as `norm` says.
-pub fn pack_chw(bgr: &[u8], width: usize, height: usize, stride: usize, norm: &Normalize, dst: &mut [f32]) {
+pub fn pack_chw(
+    bgr: &[u8],
+    width: usize,
+    height: usize,
+    stride: usize,
+    norm: &Normalize,
+    dst: &mut [f32],
+) {
     pack_chw_into(bgr, width, height, stride, norm, dst, width, height, 0, 0);
 }
 
@@ -266,14 +326,19 @@ pub fn pack_chw_into(
         Color::Bgr => [0, 1, 2],
     };
     // A lookup table per channel: 256 values instead of a multiply-add per sample.
-    let lut: [[f32; 256]; 3] =
-        std::array::from_fn(|c| std::array::from_fn(|p| (p as f32 / 255.0 - norm.mean[c]) / norm.std[c]));
+    let lut: [[f32; 256]; 3] = std::array::from_fn(|c| {
+        std::array::from_fn(|p| (p as f32 / 255.0 - norm.mean[c]) / norm.std[c])
+    });
     let (d0, rest) = dst.split_at_mut(plane);
     let (d1, d2) = rest.split_at_mut(plane);
     for y in 0..height {
         let row = &bgr[y * stride..y * stride + width * 3];
         let o = (top + y) * dst_w + left;
-        let (r0, r1, r2) = (&mut d0[o..o + width], &mut d1[o..o + width], &mut d2[o..o + width]);
+        let (r0, r1, r2) = (
+            &mut d0[o..o + width],
+            &mut d1[o..o + width],
+            &mut d2[o..o + width],
+        );
         for (x, px) in row.chunks_exact(3).enumerate() {
             r0[x] = lut[0][px[src_ch[0]] as usize];
             r1[x] = lut[1][px[src_ch[1]] as usize];
@@ -287,6 +352,9 @@ pub fn normalised_level(level: u8, norm: &Normalize) -> [f32; 3] {
     std::array::from_fn(|c| (level as f32 / 255.0 - norm.mean[c]) / norm.std[c])
 }
 
+/// One output tensor, owned: its shape and its values in row-major order.
+pub type Output = (Vec<usize>, Vec<f32>);
+
 /// Runs `model` on one float input and returns the named outputs as owned arrays (shape, data).
 pub fn run(
     model: &mut Model,
@@ -294,10 +362,16 @@ pub fn run(
     shape: [usize; 4],
     data: &[f32],
     outputs: &[&str],
-) -> Result<Vec<(Vec<usize>, Vec<f32>)>, Error> {
-    let err = |source: ort::Error| Error::Run { model: model.name.clone(), source };
+) -> Result<Vec<Output>, Error> {
+    let err = |source: ort::Error| Error::Run {
+        model: model.name.clone(),
+        source,
+    };
     let tensor = ort::value::TensorRef::from_array_view((shape, data)).map_err(err)?;
-    let result = model.session.run(ort::inputs![input => tensor]).map_err(err)?;
+    let result = model
+        .session
+        .run(ort::inputs![input => tensor])
+        .map_err(err)?;
     let mut out = Vec::with_capacity(outputs.len());
     for name in outputs {
         let value = result.get(*name).ok_or_else(|| Error::OutputShape {
@@ -306,7 +380,12 @@ pub fn run(
             got: vec![],
             expected: "an output of this name".into(),
         })?;
-        let arr = value.try_extract_array::<f32>().map_err(|source| Error::Run { model: model.name.clone(), source })?;
+        let arr = value
+            .try_extract_array::<f32>()
+            .map_err(|source| Error::Run {
+                model: model.name.clone(),
+                source,
+            })?;
         out.push((arr.shape().to_vec(), arr.iter().copied().collect()));
     }
     Ok(out)
@@ -320,14 +399,29 @@ mod tests {
     fn pack_chw_orders_and_normalises_channels() {
         // 2x1 image, BGR: pixel 0 = (b=10, g=20, r=30), pixel 1 = (b=255, g=0, r=51)
         let bgr = [10u8, 20, 30, 255, 0, 51];
-        let norm = Normalize { color: Color::Rgb, mean: [0.0; 3], std: [1.0; 3] };
+        let norm = Normalize {
+            color: Color::Rgb,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+        };
         let mut out = [0f32; 6];
         pack_chw(&bgr, 2, 1, 6, &norm, &mut out);
-        let want = [30.0 / 255.0, 51.0 / 255.0, 20.0 / 255.0, 0.0, 10.0 / 255.0, 1.0];
+        let want = [
+            30.0 / 255.0,
+            51.0 / 255.0,
+            20.0 / 255.0,
+            0.0,
+            10.0 / 255.0,
+            1.0,
+        ];
         for (a, b) in out.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{out:?}");
         }
-        let norm = Normalize { color: Color::Bgr, mean: [0.5, 0.0, 0.0], std: [0.5, 1.0, 1.0] };
+        let norm = Normalize {
+            color: Color::Bgr,
+            mean: [0.5, 0.0, 0.0],
+            std: [0.5, 1.0, 1.0],
+        };
         pack_chw(&bgr, 2, 1, 6, &norm, &mut out);
         assert!((out[0] - (10.0 / 255.0 - 0.5) / 0.5).abs() < 1e-6);
         assert!((out[1] - (255.0 / 255.0 - 0.5) / 0.5).abs() < 1e-6);
@@ -338,7 +432,11 @@ mod tests {
     fn pack_chw_honours_row_stride() {
         // 1x2 image whose rows are padded to 4 bytes.
         let bgr = [1u8, 2, 3, 99, 4, 5, 6, 99];
-        let norm = Normalize { color: Color::Bgr, mean: [0.0; 3], std: [1.0 / 255.0; 3] };
+        let norm = Normalize {
+            color: Color::Bgr,
+            mean: [0.0; 3],
+            std: [1.0 / 255.0; 3],
+        };
         let mut out = [0f32; 6];
         pack_chw(&bgr, 1, 2, 4, &norm, &mut out);
         assert_eq!(out, [1.0, 4.0, 2.0, 5.0, 3.0, 6.0]);
@@ -347,11 +445,30 @@ mod tests {
     #[test]
     fn pack_into_a_canvas_leaves_the_padding_alone() {
         let bgr = [0u8, 0, 255]; // one red pixel
-        let norm = Normalize { color: Color::Rgb, mean: [0.0; 3], std: [1.0; 3] };
+        let norm = Normalize {
+            color: Color::Rgb,
+            mean: [0.0; 3],
+            std: [1.0; 3],
+        };
         let mut out = vec![-1f32; 3 * 4];
         pack_chw_into(&bgr, 1, 1, 3, &norm, &mut out, 2, 2, 1, 1);
-        assert_eq!(out, [-1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0, 0.0, -1.0, -1.0, -1.0, 0.0]);
-        assert_eq!(normalised_level(51, &Normalize { color: Color::Rgb, mean: [0.1; 3], std: [0.5; 3] }), [0.2; 3]);
+        assert_eq!(
+            out,
+            [
+                -1.0, -1.0, -1.0, 1.0, -1.0, -1.0, -1.0, 0.0, -1.0, -1.0, -1.0, 0.0
+            ]
+        );
+        assert_eq!(
+            normalised_level(
+                51,
+                &Normalize {
+                    color: Color::Rgb,
+                    mean: [0.1; 3],
+                    std: [0.5; 3]
+                }
+            ),
+            [0.2; 3]
+        );
     }
 
     #[test]

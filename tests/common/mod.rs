@@ -17,7 +17,9 @@ pub fn root() -> PathBuf {
 
 /// The set-up script's Python (for the independent oracle).
 pub fn python() -> PathBuf {
-    std::env::var_os("TPP_PYTHON").map(PathBuf::from).unwrap_or_else(|| root().join(".cache/venv/bin/python"))
+    std::env::var_os("TPP_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| root().join(".cache/venv/bin/python"))
 }
 
 pub fn demo(name: &str) -> PathBuf {
@@ -113,14 +115,21 @@ impl Fixture {
 }
 
 pub fn tpp<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_tpp")).args(args).output().expect("run tpp")
+    Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args(args)
+        .output()
+        .expect("run tpp")
 }
 
 /// Panics with the command's stderr unless it exited with `code`.
 pub fn expect_code(out: &Output, code: i32) -> serde_json::Value {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(code), "stderr:\n{stderr}");
-    if code == 0 { serde_json::from_slice(&out.stdout).expect("stdout is the JSON summary") } else { serde_json::Value::Null }
+    if code == 0 {
+        serde_json::from_slice(&out.stdout).expect("stdout is the JSON summary")
+    } else {
+        serde_json::Value::Null
+    }
 }
 
 pub fn canvas(w: i32, h: i32, c: Bgr) -> Mat {
@@ -146,7 +155,10 @@ pub fn person(m: &mut Mat, x1: i32, y1: i32, x2: i32, y2: i32) {
 
 pub fn read_shards(out: &Path) -> Vec<dataset::PoseRecord> {
     let m = dataset::read_manifest(out).expect("manifest");
-    m.shards.iter().flat_map(|s| dataset::read_shard(&out.join(&s.path)).expect("shard")).collect()
+    m.shards
+        .iter()
+        .flat_map(|s| dataset::read_shard(&out.join(&s.path)).expect("shard"))
+        .collect()
 }
 
 pub fn read_rejected(out: &Path) -> Vec<dataset::RejectRecord> {
