@@ -426,18 +426,6 @@ fn a_model_that_disagrees_with_its_manifest_is_refused_before_any_image_is_read(
 }
 
 #[test]
-fn an_existing_output_is_kept_unless_overwrite_is_given() {
-    let f = Fixture::new();
-    ok_person(&f, "ok.png");
-    f.csv("image,caption", &[vec![b"ok.png", b"a person"]]);
-    expect_code(&f.build(&[]), 0);
-    let out = f.build(&[]);
-    expect_code(&out, 1);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--overwrite"));
-    expect_code(&f.build(&["--overwrite"]), 0);
-}
-
-#[test]
 fn shards_are_cut_in_csv_order_and_identical_whatever_the_batching() {
     let f = Fixture::new();
     let mut rows_owned = Vec::new();

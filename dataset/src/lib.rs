@@ -4,13 +4,17 @@
 //! `dataset` knows nothing of ONNX, images or models: it stores plain records and whatever JSON
 //! the caller hands it as provenance.
 
+mod dataset_manifest;
 mod manifest;
 mod reader;
 mod schema;
 mod writer;
 
+pub use dataset_manifest::{
+    DATASET_FORMAT_VERSION, Dataset, DatasetManifest, PartEntry, read_dataset_manifest, resolve, write_dataset_manifest,
+};
 pub use manifest::{
-    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, ToolInfo, read_manifest,
+    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, Part, ToolInfo, part_of, read_manifest,
     write_manifest,
 };
 pub use reader::{read_rejected, read_shard};

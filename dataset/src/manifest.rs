@@ -36,6 +36,44 @@ pub struct Counts {
     pub rejected: u64,
     /// Rejected rows by reason code.
     pub rejected_by_reason: BTreeMap<String, u64>,
+    /// CSV records that belong to other parts of a partitioned build (not processed here).
+    #[serde(default)]
+    pub rows_in_other_parts: u64,
+}
+
+/// One part of a build split across nodes: rows whose key hashes to `index` (of `count`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Part {
+    /// 0-based part index.
+    pub index: u32,
+    /// Number of parts.
+    pub count: u32,
+}
+
+impl Part {
+    /// The whole build, not split.
+    pub const WHOLE: Part = Part { index: 0, count: 1 };
+
+    /// Whether `key` belongs to this part: the first 8 bytes of sha256(key), read as a
+    /// big-endian integer, modulo `count`.
+    pub fn contains(&self, key: &str) -> bool {
+        self.count <= 1 || part_of(key, self.count) == self.index
+    }
+}
+
+/// The part (of `count`) that `key` belongs to; see [`Part::contains`].
+pub fn part_of(key: &str, count: u32) -> u32 {
+    use sha2::{Digest, Sha256};
+    let d = Sha256::digest(key.as_bytes());
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&d[..8]);
+    (u64::from_be_bytes(b) % count.max(1) as u64) as u32
+}
+
+impl std::fmt::Display for Part {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
 }
 
 /// The tool that wrote the output.
@@ -56,6 +94,11 @@ pub struct BuildManifest {
     pub schema_version: u32,
     /// The tool.
     pub tool: ToolInfo,
+    /// Everything that determines the output (inputs' hashes, models' hashes, settings, part):
+    /// a re-run with a different fingerprint on the same folder is refused.
+    pub fingerprint: serde_json::Value,
+    /// Which part of a partitioned build this is (`index` of `count`); 0 of 1 when not split.
+    pub part: Part,
     /// Where the rows came from.
     pub inputs: serde_json::Value,
     /// The models (paths, hashes, manifests).
@@ -92,4 +135,32 @@ pub fn read_manifest(out: &Path) -> Result<BuildManifest, Error> {
         source,
     })?;
     serde_json::from_slice(&text).map_err(|source| Error::Json { path, source })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The documented hash, against values computed with Python's hashlib:
+    /// `int.from_bytes(sha256(key)[:8], "big") % n`.
+    #[test]
+    fn part_hash_is_the_documented_one() {
+        let cases: [(&str, [u32; 4]); 4] = [
+            ("person-00.png", [0, 1, 2, 102]),
+            ("a", [0, 1, 4, 250]),
+            ("ünï", [1, 2, 3, 567]),
+            ("", [0, 1, 1, 652]),
+        ];
+        for (key, want) in cases {
+            let got: Vec<u32> = [2, 3, 7, 1000].iter().map(|&n| part_of(key, n)).collect();
+            assert_eq!(got, want, "{key:?}");
+        }
+        let n = 5;
+        let counts = (0..5000).fold([0u32; 5], |mut c, i| {
+            c[part_of(&format!("key-{i}"), n) as usize] += 1;
+            c
+        });
+        assert!(counts.iter().all(|&c| (900..1100).contains(&c)), "{counts:?}");
+        assert!(Part::WHOLE.contains("anything"));
+    }
 }

@@ -179,6 +179,16 @@ impl ShardWriter {
         cfg: ShardConfig,
         metadata: Vec<(String, String)>,
     ) -> Result<Self, Error> {
+        Self::resume(out, cfg, metadata, Vec::new())
+    }
+
+    /// A writer that continues after the shards in `written` (from a checkpoint).
+    pub fn resume(
+        out: &Path,
+        cfg: ShardConfig,
+        metadata: Vec<(String, String)>,
+        written: Vec<FileInfo>,
+    ) -> Result<Self, Error> {
         let dir = out.join("shards");
         fs::create_dir_all(&dir).map_err(io("create directory", &dir))?;
         Ok(Self {
@@ -187,8 +197,8 @@ impl ShardWriter {
             cfg,
             metadata,
             buf: Vec::new(),
-            next: 0,
-            written: Vec::new(),
+            next: written.len(),
+            written,
         })
     }
 
@@ -205,6 +215,11 @@ impl ShardWriter {
         } else {
             Ok(None)
         }
+    }
+
+    /// The shards written so far.
+    pub fn written(&self) -> &[FileInfo] {
+        &self.written
     }
 
     /// Rows waiting for the next shard.
@@ -254,6 +269,7 @@ pub(crate) fn hex(bytes: &[u8]) -> String {
 /// Streams rejected rows into `out/rejected.parquet` (through a temporary name).
 pub struct RejectWriter {
     path: PathBuf,
+    rel: String,
     tmp: PathBuf,
     writer: ArrowWriter<File>,
     buf: Vec<RejectRecord>,
@@ -272,7 +288,12 @@ impl std::fmt::Debug for RejectWriter {
 impl RejectWriter {
     /// Starts `out/rejected.parquet`.
     pub fn new(out: &Path, level: i32, metadata: &[(String, String)]) -> Result<Self, Error> {
-        let path = out.join("rejected.parquet");
+        Self::create(&out.join("rejected.parquet"), "rejected.parquet", level, metadata)
+    }
+
+    /// Starts a rejected-rows file at `path`; `rel` is the path its [`FileInfo`] will carry.
+    pub fn create(path: &Path, rel: &str, level: i32, metadata: &[(String, String)]) -> Result<Self, Error> {
+        let path = path.to_path_buf();
         let tmp = tmp_name(&path);
         let file = File::create(&tmp).map_err(io("create", &tmp))?;
         let pq = |op| {
@@ -284,6 +305,7 @@ impl RejectWriter {
             .map_err(pq("start"))?;
         Ok(Self {
             path,
+            rel: rel.to_string(),
             tmp,
             writer,
             buf: Vec::new(),
@@ -348,7 +370,7 @@ impl RejectWriter {
         fs::rename(&self.tmp, &self.path).map_err(io("rename into place", &self.path))?;
         sync_dir(self.path.parent().unwrap_or(Path::new(".")))?;
         Ok(FileInfo {
-            path: "rejected.parquet".into(),
+            path: self.rel.clone(),
             rows: self.rows,
             bytes,
             sha256,

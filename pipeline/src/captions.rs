@@ -72,12 +72,11 @@ impl std::fmt::Debug for Captions {
     }
 }
 
-/// Opens a CSV reader that skips a UTF-8 BOM and allows ragged records.
-pub fn csv_reader<R: Read + Send + 'static>(r: R) -> csv::Reader<Box<dyn Read + Send>> {
-    csv::ReaderBuilder::new()
-        .flexible(true)
-        .has_headers(true)
-        .from_reader(Box::new(r) as Box<dyn Read + Send>)
+/// The CSV dialect of captions files: a header row, ragged records allowed (and reported).
+pub fn csv_builder() -> csv::ReaderBuilder {
+    let mut b = csv::ReaderBuilder::new();
+    b.flexible(true).has_headers(true);
+    b
 }
 
 impl Captions {
@@ -90,7 +89,7 @@ impl Captions {
 
     /// Reads from any reader (for tests).
     pub fn from_reader<R: Read + Send + 'static>(r: R, cols: &Columns) -> Result<Self, String> {
-        let mut reader = csv_reader(r);
+        let mut reader = csv_builder().from_reader(Box::new(r) as Box<dyn Read + Send>);
         let header = reader
             .byte_headers()
             .map_err(|e| format!("cannot read the header row: {e}"))?

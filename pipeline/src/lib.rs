@@ -8,9 +8,12 @@
 pub mod build;
 pub mod captions;
 pub mod decode;
+pub mod merge;
 pub mod models;
 pub mod ortlib;
+pub mod partition;
 pub mod paths;
+pub mod state;
 
 pub use build::{BuildConfig, Summary, run_build};
 

@@ -34,6 +34,45 @@ struct Cli {
 enum Command {
     /// Images + captions CSV → single-person filter → SMPL poses → Parquet shards.
     Build(BuildArgs),
+    /// Check the parts of a partitioned build and list all their shards in one dataset.
+    Merge(MergeArgs),
+}
+
+#[derive(Args, Debug)]
+struct MergeArgs {
+    /// The parts' output folders (every part, 0 to N-1, once).
+    #[arg(required = true)]
+    parts: Vec<PathBuf>,
+    /// The dataset folder (gets dataset.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Move the shards and rejected files into --out instead of referencing them in place.
+    #[arg(long = "move")]
+    move_files: bool,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Nothing on stderr but errors.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+fn merge(args: &MergeArgs) -> anyhow::Result<()> {
+    let s = pipeline::merge::run_merge(&args.parts, &args.out, args.move_files)?;
+    if !args.quiet {
+        eprintln!(
+            "tpp: merged {} parts: {} shards, {} accepted, {} rejected rows, in {}",
+            s.parts,
+            s.shards,
+            s.accepted,
+            s.rejected,
+            args.out.join("dataset.json").display()
+        );
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -95,6 +134,13 @@ struct BuildArgs {
     /// zstd level of the shards.
     #[arg(long, default_value_t = ShardConfig::ZSTD_LEVEL)]
     zstd_level: i32,
+    /// Build only part I of N (0-based): the rows whose key hashes to I (see the README); or
+    /// `auto`, from Slurm array or Kubernetes indexed-job variables.
+    #[arg(long, value_name = "I/N|auto")]
+    part: Option<String>,
+    /// Number of parts, for `--part auto` under a Kubernetes indexed job.
+    #[arg(long, value_name = "N")]
+    parts: Option<u32>,
     /// The ONNX Runtime library (else TPP_ORT_LIB, ORT_DYLIB_PATH, or the set-up script's venv).
     #[arg(long)]
     ort_lib: Option<PathBuf>,
@@ -110,8 +156,13 @@ struct BuildArgs {
 }
 
 impl BuildArgs {
-    fn config(&self) -> BuildConfig {
-        BuildConfig {
+    fn config(&self) -> anyhow::Result<BuildConfig> {
+        let part = match &self.part {
+            None => dataset::Part::WHOLE,
+            Some(spec) => pipeline::partition::parse(spec, self.parts, &|v| std::env::var(v).ok()).map_err(UserError)?,
+        };
+        Ok(BuildConfig {
+            part,
             images: self.images.clone(),
             captions: self.captions.clone(),
             out: self.out.clone(),
@@ -146,7 +197,7 @@ impl BuildArgs {
             ort_lib: self.ort_lib.clone(),
             overwrite: self.overwrite,
             progress: !self.quiet,
-        }
+        })
     }
 }
 
@@ -154,8 +205,13 @@ fn build(args: &BuildArgs) -> anyhow::Result<()> {
     if args.batch_size == 0 {
         return Err(UserError("--batch-size must be at least 1".into()).into());
     }
-    let summary = run_build(&args.config())?;
-    if !args.quiet {
+    let summary = run_build(&args.config()?)?;
+    if !args.quiet && summary.already_complete {
+        eprintln!("tpp: {} already holds this build, complete; nothing to do", summary.out.display());
+    } else if !args.quiet {
+        if summary.resumed_at_record > 1 {
+            eprintln!("tpp: resumed at CSV record {}", summary.resumed_at_record);
+        }
         eprintln!(
             "tpp: {} rows read, {} accepted, {} rejected, {} shard(s) in {} ({:.1} s, {:.1} rows/s)",
             summary.rows_read,
@@ -180,6 +236,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Build(args) => build(args),
+        Command::Merge(args) => merge(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

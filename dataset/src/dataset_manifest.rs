@@ -1,0 +1,113 @@
+//! `dataset.json`: a dataset merged from the parts of a partitioned build. It references (or, after
+//! `--move`, holds) every part's shards; and [`resolve`] turns any dataset path — one shard, a
+//! build output folder or a merged dataset — into the list of its shard files.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::Error;
+use crate::manifest::{BuildManifest, Counts, FileInfo, Part, ToolInfo, read_manifest};
+use crate::writer::write_atomically;
+
+/// Version of the `dataset.json` layout.
+pub const DATASET_FORMAT_VERSION: u32 = 1;
+
+/// One part of a merged dataset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PartEntry {
+    /// Which part.
+    pub part: Part,
+    /// The part's output folder, relative to the dataset folder.
+    pub path: String,
+    /// The part's counts.
+    pub counts: Counts,
+}
+
+/// The merged dataset's manifest.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetManifest {
+    /// [`DATASET_FORMAT_VERSION`].
+    pub format_version: u32,
+    /// Shard schema version.
+    pub schema_version: u32,
+    /// The tool.
+    pub tool: ToolInfo,
+    /// The parts' common fingerprint (without the part index).
+    pub fingerprint: serde_json::Value,
+    /// The models and settings (from part 0; all parts agree, as their fingerprints do).
+    pub models: serde_json::Value,
+    /// The settings.
+    pub config: serde_json::Value,
+    /// The parts, in index order.
+    pub parts: Vec<PartEntry>,
+    /// Summed counts.
+    pub counts: Counts,
+    /// Every shard, part by part; paths relative to the dataset folder.
+    pub shards: Vec<FileInfo>,
+    /// Every part's rejected rows; paths relative to the dataset folder.
+    pub rejected: Vec<FileInfo>,
+}
+
+/// Writes `dataset.json` into `out` atomically.
+pub fn write_dataset_manifest(out: &Path, m: &DatasetManifest) -> Result<(), Error> {
+    let path = out.join("dataset.json");
+    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json { path: path.clone(), source })?;
+    text.push(b'\n');
+    write_atomically(&path, &text)
+}
+
+/// Reads `dataset.json` from `out`.
+pub fn read_dataset_manifest(out: &Path) -> Result<DatasetManifest, Error> {
+    let path = out.join("dataset.json");
+    let text = std::fs::read(&path).map_err(|source| Error::Io { op: "read", path: path.clone(), source })?;
+    serde_json::from_slice(&text).map_err(|source| Error::Json { path, source })
+}
+
+/// What a dataset path turned out to be.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Dataset {
+    /// A single shard file, without a manifest.
+    Shard(PathBuf),
+    /// A `tpp build` output folder.
+    Build(PathBuf, Box<BuildManifest>),
+    /// A merged dataset folder.
+    Merged(PathBuf, Box<DatasetManifest>),
+}
+
+impl Dataset {
+    /// The shard files with what the manifest says of them (`None` for a bare shard).
+    pub fn shards(&self) -> Vec<(PathBuf, Option<FileInfo>)> {
+        match self {
+            Dataset::Shard(p) => vec![(p.clone(), None)],
+            Dataset::Build(dir, m) => m.shards.iter().map(|s| (dir.join(&s.path), Some(s.clone()))).collect(),
+            Dataset::Merged(dir, m) => m.shards.iter().map(|s| (dir.join(&s.path), Some(s.clone()))).collect(),
+        }
+    }
+
+    /// The rejected-rows files with their manifest entries.
+    pub fn rejected(&self) -> Vec<(PathBuf, FileInfo)> {
+        match self {
+            Dataset::Shard(_) => vec![],
+            Dataset::Build(dir, m) => vec![(dir.join(&m.rejected.path), m.rejected.clone())],
+            Dataset::Merged(dir, m) => m.rejected.iter().map(|r| (dir.join(&r.path), r.clone())).collect(),
+        }
+    }
+}
+
+/// Opens a shard, a build folder (`manifest.json`) or a merged dataset (`dataset.json`).
+pub fn resolve(path: &Path) -> Result<Dataset, Error> {
+    if path.is_file() {
+        return Ok(Dataset::Shard(path.to_path_buf()));
+    }
+    if path.join("dataset.json").is_file() {
+        return Ok(Dataset::Merged(path.to_path_buf(), Box::new(read_dataset_manifest(path)?)));
+    }
+    if path.join("manifest.json").is_file() {
+        return Ok(Dataset::Build(path.to_path_buf(), Box::new(read_manifest(path)?)));
+    }
+    Err(Error::Invalid {
+        path: path.to_path_buf(),
+        detail: "not a shard, a build output (manifest.json) or a merged dataset (dataset.json)".into(),
+    })
+}

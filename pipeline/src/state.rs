@@ -1,0 +1,152 @@
+//! What makes a build restartable: the lock on the output folder, the checkpoint written after
+//! every shard, and the fingerprint that says whether an existing output came from the same
+//! inputs, models and settings.
+//!
+//! Layout inside `OUT/.tpp/`: `lock` (held with an OS file lock while a build runs; the OS
+//! releases it when the process dies, SIGKILL included), `state.json` (the checkpoint), and
+//! `rejected-NNNNN.parquet` (rejected rows of each checkpointed segment, merged into
+//! `OUT/rejected.parquet` at the end).
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use dataset::{Counts, FileInfo};
+use serde::{Deserialize, Serialize};
+
+use crate::UserError;
+
+/// The folder of build state inside the output folder.
+pub const STATE_DIR: &str = ".tpp";
+/// Version of `state.json`.
+pub const STATE_VERSION: u32 = 1;
+
+/// The checkpoint: everything before `next_record` is in `shards` and `rejected_parts`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct State {
+    /// [`STATE_VERSION`].
+    pub version: u32,
+    /// The fingerprint of the build that wrote it.
+    pub fingerprint: serde_json::Value,
+    /// The first CSV record not yet covered.
+    pub next_record: u64,
+    /// Finished shards.
+    pub shards: Vec<FileInfo>,
+    /// Finished rejected-row segments (paths relative to the output folder).
+    pub rejected_parts: Vec<FileInfo>,
+    /// Counts up to `next_record`.
+    pub counts: Counts,
+    /// Every record is covered; only the final merge and manifest remain.
+    pub done: bool,
+}
+
+/// The held lock; released on drop or when the process ends.
+#[derive(Debug)]
+pub struct Lock {
+    _file: File,
+}
+
+/// Takes the output folder's lock, or explains who has it.
+pub fn lock(out: &Path) -> Result<Lock> {
+    let dir = out.join(STATE_DIR);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let path = dir.join("lock");
+    let file = File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("opening the lock file {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => Ok(Lock { _file: file }),
+        Err(std::fs::TryLockError::WouldBlock) => Err(UserError(format!(
+            "another tpp build is writing to {} (it holds {}); wait for it to finish or stop it",
+            out.display(),
+            path.display()
+        ))
+        .into()),
+        Err(std::fs::TryLockError::Error(e)) => Err(anyhow::Error::new(e).context(format!("locking {}", path.display()))),
+    }
+}
+
+/// The checkpoint file.
+pub fn state_path(out: &Path) -> PathBuf {
+    out.join(STATE_DIR).join("state.json")
+}
+
+/// Reads the checkpoint, if there is one.
+pub fn read_state(out: &Path) -> Result<Option<State>> {
+    let path = state_path(out);
+    match std::fs::read(&path) {
+        Ok(bytes) => {
+            let s: State = serde_json::from_slice(&bytes)
+                .map_err(|e| UserError(format!("{} is not a tpp checkpoint ({e}); pass --overwrite to start over", path.display())))?;
+            Ok(Some(s))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(anyhow::Error::new(e).context(format!("reading {}", path.display()))),
+    }
+}
+
+/// Writes the checkpoint atomically.
+pub fn write_state(out: &Path, s: &State) -> Result<()> {
+    let bytes = serde_json::to_vec_pretty(s).context("serialising the checkpoint")?;
+    dataset::write_atomically(&state_path(out), &bytes)?;
+    Ok(())
+}
+
+/// The differences between two fingerprints, one line per leaf: `path: old → new`.
+pub fn diff(old: &serde_json::Value, new: &serde_json::Value) -> Vec<String> {
+    let mut out = Vec::new();
+    walk("", old, new, &mut out);
+    out
+}
+
+fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            for k in keys {
+                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                walk(&p, x.get(k).unwrap_or(&Value::Null), y.get(k).unwrap_or(&Value::Null), out);
+            }
+        }
+        _ if a != b => out.push(format!("{path}: {} → {}", short(a), short(b))),
+        _ => {}
+    }
+}
+
+fn short(v: &serde_json::Value) -> String {
+    let s = v.to_string();
+    if s.chars().count() > 80 { format!("{}…", s.chars().take(80).collect::<String>()) } else { s }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn diff_names_each_changed_leaf() {
+        let a = json!({"settings": {"filter": {"person_score": 0.5, "nms_iou": 0.6}}, "captions_sha256": "aa"});
+        let b = json!({"settings": {"filter": {"person_score": 0.6, "nms_iou": 0.6}}, "captions_sha256": "bb", "x": 1});
+        assert_eq!(
+            diff(&a, &b),
+            vec!["captions_sha256: \"aa\" → \"bb\"", "settings.filter.person_score: 0.5 → 0.6", "x: null → 1"]
+        );
+        assert!(diff(&a, &a).is_empty());
+    }
+
+    #[test]
+    fn a_second_lock_is_refused_while_the_first_is_held() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let first = lock(dir.path()).expect("first");
+        let err = lock(dir.path()).expect_err("second must fail");
+        assert!(err.to_string().contains("another tpp build"), "{err}");
+        drop(first);
+        lock(dir.path()).expect("free again");
+    }
+}

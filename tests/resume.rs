@@ -1,0 +1,305 @@
+//! Crash safety, resume, the output lock, settings mismatches, partitions and merging: the
+//! guarantees of a build that runs for days on many nodes.
+
+mod common;
+
+use std::time::{Duration, Instant};
+
+use common::*;
+
+/// A varied corpus: accepted rows, rejections of several kinds, a duplicate, in `n` rows.
+fn corpus(f: &Fixture, n: usize) {
+    let mut rows_owned: Vec<(String, String)> = Vec::new();
+    for i in 0..n {
+        let name = format!("img-{i:03}.png");
+        match i % 6 {
+            0 => f.image(&name, &canvas(320, 240, GREY)),
+            1 => {
+                let mut m = canvas(640, 480, GREY);
+                person(&mut m, 40, 100, 160, 400);
+                person(&mut m, 420, 90, 560, 420);
+                f.image(&name, &m);
+            }
+            2 => {} // missing
+            _ => {
+                let mut m = canvas(640, 480, GREY);
+                let x = 60 + (i as i32 * 13) % 300;
+                person(&mut m, x, 60 + (i as i32 % 7) * 10, x + 120 + (i as i32 % 5) * 10, 420);
+                f.image(&name, &m);
+            }
+        }
+        rows_owned.push((name, format!("caption {i}, \"quoted\"")));
+        if i % 17 == 5 {
+            rows_owned.push((format!("img-{i:03}.png"), "a duplicate".into()));
+        }
+    }
+    let rows: Vec<Vec<&[u8]>> = rows_owned.iter().map(|(a, b)| vec![a.as_bytes(), b.as_bytes()]).collect();
+    f.csv("image,caption", &rows);
+}
+
+/// What must be identical between two builds: shard list with hashes, rejected file, counts.
+fn outcome(out: &std::path::Path) -> (Vec<dataset::FileInfo>, dataset::FileInfo, dataset::Counts, serde_json::Value) {
+    let m = dataset::read_manifest(out).expect("manifest");
+    (m.shards, m.rejected, m.counts, m.fingerprint)
+}
+
+fn spawn_build(f: &Fixture, out: &std::path::Path, extra: &[&str]) -> std::process::Child {
+    let mut args: Vec<String> = vec![
+        "build".into(),
+        "--images".into(),
+        f.images.display().to_string(),
+        "--captions".into(),
+        f.path("captions.csv").display().to_string(),
+        "--out".into(),
+        out.display().to_string(),
+        "-q".into(),
+    ];
+    args.extend(extra.iter().map(|s| s.to_string()));
+    std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args(&args)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("spawn tpp")
+}
+
+fn run_to_end(f: &Fixture, out: &std::path::Path, extra: &[&str]) {
+    let status = spawn_build(f, out, extra).wait().expect("wait");
+    assert!(status.success(), "build into {} failed", out.display());
+}
+
+/// Starts a build and SIGKILLs it after `delay` (if it is still running). Returns whether it was killed.
+fn kill_after(f: &Fixture, out: &std::path::Path, extra: &[&str], delay: Duration) -> bool {
+    let mut child = spawn_build(f, out, extra);
+    let t = Instant::now();
+    while t.elapsed() < delay {
+        if child.try_wait().expect("poll").is_some() {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    child.kill().expect("SIGKILL");
+    child.wait().expect("reap");
+    true
+}
+
+#[test]
+fn sigkill_at_many_points_then_resume_gives_the_uninterrupted_bytes() {
+    let f = Fixture::new();
+    corpus(&f, 72);
+    let opts = ["--shard-rows", "3", "--batch-size", "2", "--threads", "2"];
+    let reference = f.path("reference");
+    let t = Instant::now();
+    run_to_end(&f, &reference, &opts);
+    let whole = t.elapsed();
+    let want = outcome(&reference);
+    assert!(want.0.len() >= 8, "the corpus must give many shards, got {}", want.0.len());
+
+    let points = 12;
+    let mut killed = 0;
+    // Kills that left a checkpoint behind, so that the next run really resumed.
+    let mut mid_run = 0;
+    for i in 0..points {
+        let out = f.path(&format!("run-{i}"));
+        // Spread over the whole run, start-up and the final merge included.
+        // A later run can be faster than the reference: shorten the delay until it does get killed.
+        let mut first = whole.mul_f64((i as f64 + 0.5) / points as f64);
+        for _ in 0..8 {
+            if kill_after(&f, &out, &opts, first) {
+                killed += 1;
+                break;
+            }
+            std::fs::remove_dir_all(&out).expect("start over");
+            first = first.mul_f64(0.85);
+        }
+        if out.join(".tpp/state.json").exists() {
+            mid_run += 1;
+        }
+        // Kill the resumed run too, early in its own life, then let it finish.
+        kill_after(&f, &out, &opts, whole.mul_f64(0.3));
+        run_to_end(&f, &out, &opts);
+        let got = outcome(&out);
+        assert_eq!(got, want, "after a kill at {first:?} the output differs from the uninterrupted run");
+        for (a, b) in want.0.iter().zip(&got.0) {
+            let x = std::fs::read(reference.join(&a.path)).expect("ref shard");
+            let y = std::fs::read(out.join(&b.path)).expect("shard");
+            assert!(x == y, "{} differs byte for byte", b.path);
+        }
+        assert_eq!(
+            std::fs::read(reference.join("rejected.parquet")).expect("ref"),
+            std::fs::read(out.join("rejected.parquet")).expect("rejected")
+        );
+        assert!(!out.join(".tpp/state.json").exists(), "a finished build keeps no checkpoint");
+    }
+    assert_eq!(killed, points, "every run must have been killed while running");
+    assert!(mid_run >= points / 2, "only {mid_run} kills fell after a checkpoint");
+}
+
+#[test]
+fn a_finished_build_is_not_redone_and_a_changed_one_is_refused() {
+    let f = Fixture::new();
+    corpus(&f, 12);
+    let first = f.build(&[]);
+    expect_code(&first, 0);
+    let shard = f.out().join("shards/shard-00000.parquet");
+    let mtime = std::fs::metadata(&shard).expect("shard").modified().expect("mtime");
+    let again = expect_code(&f.build(&[]), 0);
+    assert_eq!(again["already_complete"], true);
+    assert_eq!(std::fs::metadata(&shard).expect("shard").modified().expect("mtime"), mtime);
+
+    let out = f.build(&["--person-score", "0.6"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("settings.filter.person_score: 0.5 → 0.6") && err.contains("--overwrite"), "{err}");
+
+    let lifter = demo("lifter-axis-angle.toml");
+    let out = f.build(&["--lifter", lifter.to_str().expect("utf8")]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("lifter.sha256"));
+
+    // Another captions file (one more row) is another build.
+    let mut csv = std::fs::read(f.path("captions.csv")).expect("csv");
+    csv.extend_from_slice(b"img-000.png,one more\n");
+    std::fs::write(f.path("captions.csv"), csv).expect("csv");
+    let out = f.build(&[]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("captions_sha256"));
+    let s = expect_code(&f.build(&["--overwrite"]), 0);
+    assert_eq!(s["already_complete"], false);
+}
+
+#[test]
+fn a_second_build_on_the_same_output_is_refused_while_the_first_runs() {
+    let f = Fixture::new();
+    corpus(&f, 6);
+    std::fs::create_dir_all(f.out().join(".tpp")).expect("mkdir");
+    let lock = std::fs::File::create(f.out().join(".tpp/lock")).expect("lock file");
+    lock.try_lock().expect("the test takes the lock");
+    let out = f.build(&[]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("another tpp build is writing to"), "{err}");
+    drop(lock);
+    expect_code(&f.build(&[]), 0);
+}
+
+#[test]
+fn three_parts_merged_are_the_unsplit_build() {
+    let f = Fixture::new();
+    corpus(&f, 40);
+    let whole = f.path("whole");
+    run_to_end(&f, &whole, &["--shard-rows", "4"]);
+    let mut parts = Vec::new();
+    for i in 0..3 {
+        let out = f.path(&format!("part-{i}"));
+        run_to_end(&f, &out, &["--shard-rows", "4", "--part", &format!("{i}/3")]);
+        parts.push(out);
+    }
+    // Each part is self-contained and only holds its keys.
+    let mut part_rows = 0;
+    for (i, p) in parts.iter().enumerate() {
+        let m = dataset::read_manifest(p).expect("part manifest");
+        assert_eq!(m.part, dataset::Part { index: i as u32, count: 3 });
+        for r in read_shards(p) {
+            assert_eq!(dataset::part_of(&r.key, 3), i as u32);
+        }
+        part_rows += m.counts.rows_read;
+        assert_eq!(m.counts.rows_read + m.counts.rows_in_other_parts, dataset::read_manifest(&whole).expect("m").counts.rows_read);
+    }
+    assert_eq!(part_rows, dataset::read_manifest(&whole).expect("whole").counts.rows_read);
+
+    let merged = f.path("merged");
+    let mut args: Vec<String> = vec!["merge".into()];
+    args.extend(parts.iter().map(|p| p.display().to_string()));
+    args.extend(["--out".into(), merged.display().to_string(), "--json".into()]);
+    let out = tpp(&args);
+    let summary = expect_code(&out, 0);
+    assert_eq!(summary["parts"], 3);
+
+    // Same rows (as a set: the order is by part), each once; same rejected rows.
+    let key = |r: &dataset::PoseRecord| r.key.clone();
+    let mut a: Vec<dataset::PoseRecord> = read_shards(&whole);
+    let mut b: Vec<dataset::PoseRecord> = pipeline::merge::read_dataset_shards(&merged).expect("merged rows");
+    a.sort_by_key(key);
+    b.sort_by_key(key);
+    assert_eq!(a, b);
+    let mut ra: Vec<(String, dataset::Reason)> = read_rejected(&whole).into_iter().map(|r| (r.key, r.reason)).collect();
+    let mut rb: Vec<(String, dataset::Reason)> = parts.iter().flat_map(|p| read_rejected(p)).map(|r| (r.key, r.reason)).collect();
+    ra.sort();
+    rb.sort();
+    assert_eq!(ra, rb);
+}
+
+#[test]
+fn merge_names_missing_and_damaged_parts() {
+    let f = Fixture::new();
+    corpus(&f, 18);
+    let mut parts = Vec::new();
+    for i in 0..3 {
+        let out = f.path(&format!("part-{i}"));
+        run_to_end(&f, &out, &["--part", &format!("{i}/3")]);
+        parts.push(out.display().to_string());
+    }
+    let merged = f.path("merged").display().to_string();
+    let out = tpp(&["merge", &parts[0], &parts[2], "--out", &merged]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("part 1/3 is missing"), "{err}");
+
+    let out = tpp(&["merge", &parts[0], &parts[1], &parts[1], &parts[2], "--out", &merged]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("given twice"));
+
+    // A shard altered after the build.
+    let m = dataset::read_manifest(std::path::Path::new(&parts[1])).expect("m");
+    let shard = std::path::Path::new(&parts[1]).join(&m.shards[0].path);
+    let mut bytes = std::fs::read(&shard).expect("shard");
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&shard, bytes).expect("write");
+    let out = tpp(&["merge", &parts[0], &parts[1], &parts[2], "--out", &merged]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("sha256") && err.contains(&m.shards[0].path), "{err}");
+
+    // An unfinished part (no manifest).
+    std::fs::remove_file(std::path::Path::new(&parts[2]).join("manifest.json")).expect("rm");
+    let out = tpp(&["merge", &parts[0], &parts[2], "--out", &merged]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a finished build"));
+}
+
+#[test]
+fn part_auto_reads_the_scheduler_environment() {
+    let f = Fixture::new();
+    corpus(&f, 6);
+    let run = |vars: &[(&str, &str)], extra: &[&str]| {
+        let mut args: Vec<String> = vec![
+            "build".into(),
+            "--images".into(),
+            f.images.display().to_string(),
+            "--captions".into(),
+            f.path("captions.csv").display().to_string(),
+            "--out".into(),
+            f.path(&format!("out-{}", vars.first().map_or("none", |v| v.0))).display().to_string(),
+            "-q".into(),
+            "--json".into(),
+            "--part".into(),
+            "auto".into(),
+        ];
+        args.extend(extra.iter().map(|s| s.to_string()));
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));
+        cmd.args(&args).env_remove("SLURM_ARRAY_TASK_ID").env_remove("JOB_COMPLETION_INDEX");
+        for (k, v) in vars {
+            cmd.env(k, v);
+        }
+        cmd.output().expect("run")
+    };
+    let s = expect_code(&run(&[("SLURM_ARRAY_TASK_ID", "2"), ("SLURM_ARRAY_TASK_COUNT", "4"), ("SLURM_ARRAY_TASK_MIN", "1")], &[]), 0);
+    assert_eq!(s["part"], serde_json::json!({"index": 1, "count": 4}));
+    let s = expect_code(&run(&[("JOB_COMPLETION_INDEX", "0")], &["--parts", "2"]), 0);
+    assert_eq!(s["part"], serde_json::json!({"index": 0, "count": 2}));
+    let out = run(&[], &[]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX"));
+}
