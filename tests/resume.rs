@@ -24,7 +24,13 @@ fn corpus(f: &Fixture, n: usize) {
             _ => {
                 let mut m = canvas(640, 480, GREY);
                 let x = 60 + (i as i32 * 13) % 300;
-                person(&mut m, x, 60 + (i as i32 % 7) * 10, x + 120 + (i as i32 % 5) * 10, 420);
+                person(
+                    &mut m,
+                    x,
+                    60 + (i as i32 % 7) * 10,
+                    x + 120 + (i as i32 % 5) * 10,
+                    420,
+                );
                 f.image(&name, &m);
             }
         }
@@ -33,12 +39,22 @@ fn corpus(f: &Fixture, n: usize) {
             rows_owned.push((format!("img-{i:03}.png"), "a duplicate".into()));
         }
     }
-    let rows: Vec<Vec<&[u8]>> = rows_owned.iter().map(|(a, b)| vec![a.as_bytes(), b.as_bytes()]).collect();
+    let rows: Vec<Vec<&[u8]>> = rows_owned
+        .iter()
+        .map(|(a, b)| vec![a.as_bytes(), b.as_bytes()])
+        .collect();
     f.csv("image,caption", &rows);
 }
 
 /// What must be identical between two builds: shard list with hashes, rejected file, counts.
-fn outcome(out: &std::path::Path) -> (Vec<dataset::FileInfo>, dataset::FileInfo, dataset::Counts, serde_json::Value) {
+fn outcome(
+    out: &std::path::Path,
+) -> (
+    Vec<dataset::FileInfo>,
+    dataset::FileInfo,
+    dataset::Counts,
+    serde_json::Value,
+) {
     let m = dataset::read_manifest(out).expect("manifest");
     (m.shards, m.rejected, m.counts, m.fingerprint)
 }
@@ -93,7 +109,11 @@ fn sigkill_at_many_points_then_resume_gives_the_uninterrupted_bytes() {
     run_to_end(&f, &reference, &opts);
     let whole = t.elapsed();
     let want = outcome(&reference);
-    assert!(want.0.len() >= 8, "the corpus must give many shards, got {}", want.0.len());
+    assert!(
+        want.0.len() >= 8,
+        "the corpus must give many shards, got {}",
+        want.0.len()
+    );
 
     let points = 12;
     let mut killed = 0;
@@ -119,7 +139,10 @@ fn sigkill_at_many_points_then_resume_gives_the_uninterrupted_bytes() {
         kill_after(&f, &out, &opts, whole.mul_f64(0.3));
         run_to_end(&f, &out, &opts);
         let got = outcome(&out);
-        assert_eq!(got, want, "after a kill at {first:?} the output differs from the uninterrupted run");
+        assert_eq!(
+            got, want,
+            "after a kill at {first:?} the output differs from the uninterrupted run"
+        );
         for (a, b) in want.0.iter().zip(&got.0) {
             let x = std::fs::read(reference.join(&a.path)).expect("ref shard");
             let y = std::fs::read(out.join(&b.path)).expect("shard");
@@ -129,10 +152,19 @@ fn sigkill_at_many_points_then_resume_gives_the_uninterrupted_bytes() {
             std::fs::read(reference.join("rejected.parquet")).expect("ref"),
             std::fs::read(out.join("rejected.parquet")).expect("rejected")
         );
-        assert!(!out.join(".tpp/state.json").exists(), "a finished build keeps no checkpoint");
+        assert!(
+            !out.join(".tpp/state.json").exists(),
+            "a finished build keeps no checkpoint"
+        );
     }
-    assert_eq!(killed, points, "every run must have been killed while running");
-    assert!(mid_run >= points / 2, "only {mid_run} kills fell after a checkpoint");
+    assert_eq!(
+        killed, points,
+        "every run must have been killed while running"
+    );
+    assert!(
+        mid_run >= points / 2,
+        "only {mid_run} kills fell after a checkpoint"
+    );
 }
 
 #[test]
@@ -142,15 +174,27 @@ fn a_finished_build_is_not_redone_and_a_changed_one_is_refused() {
     let first = f.build(&[]);
     expect_code(&first, 0);
     let shard = f.out().join("shards/shard-00000.parquet");
-    let mtime = std::fs::metadata(&shard).expect("shard").modified().expect("mtime");
+    let mtime = std::fs::metadata(&shard)
+        .expect("shard")
+        .modified()
+        .expect("mtime");
     let again = expect_code(&f.build(&[]), 0);
     assert_eq!(again["already_complete"], true);
-    assert_eq!(std::fs::metadata(&shard).expect("shard").modified().expect("mtime"), mtime);
+    assert_eq!(
+        std::fs::metadata(&shard)
+            .expect("shard")
+            .modified()
+            .expect("mtime"),
+        mtime
+    );
 
     let out = f.build(&["--person-score", "0.6"]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("settings.filter.person_score: 0.5 → 0.6") && err.contains("--overwrite"), "{err}");
+    assert!(
+        err.contains("settings.filter.person_score: 0.5 → 0.6") && err.contains("--overwrite"),
+        "{err}"
+    );
 
     let lifter = demo("lifter-axis-angle.toml");
     let out = f.build(&["--lifter", lifter.to_str().expect("utf8")]);
@@ -192,26 +236,49 @@ fn three_parts_merged_are_the_unsplit_build() {
     let mut parts = Vec::new();
     for i in 0..3 {
         let out = f.path(&format!("part-{i}"));
-        run_to_end(&f, &out, &["--shard-rows", "4", "--part", &format!("{i}/3")]);
+        run_to_end(
+            &f,
+            &out,
+            &["--shard-rows", "4", "--part", &format!("{i}/3")],
+        );
         parts.push(out);
     }
     // Each part is self-contained and only holds its keys.
     let mut part_rows = 0;
     for (i, p) in parts.iter().enumerate() {
         let m = dataset::read_manifest(p).expect("part manifest");
-        assert_eq!(m.part, dataset::Part { index: i as u32, count: 3 });
+        assert_eq!(
+            m.part,
+            dataset::Part {
+                index: i as u32,
+                count: 3
+            }
+        );
         for r in read_shards(p) {
             assert_eq!(dataset::part_of(&r.key, 3), i as u32);
         }
         part_rows += m.counts.rows_read;
-        assert_eq!(m.counts.rows_read + m.counts.rows_in_other_parts, dataset::read_manifest(&whole).expect("m").counts.rows_read);
+        assert_eq!(
+            m.counts.rows_read + m.counts.rows_in_other_parts,
+            dataset::read_manifest(&whole).expect("m").counts.rows_read
+        );
     }
-    assert_eq!(part_rows, dataset::read_manifest(&whole).expect("whole").counts.rows_read);
+    assert_eq!(
+        part_rows,
+        dataset::read_manifest(&whole)
+            .expect("whole")
+            .counts
+            .rows_read
+    );
 
     let merged = f.path("merged");
     let mut args: Vec<String> = vec!["merge".into()];
     args.extend(parts.iter().map(|p| p.display().to_string()));
-    args.extend(["--out".into(), merged.display().to_string(), "--json".into()]);
+    args.extend([
+        "--out".into(),
+        merged.display().to_string(),
+        "--json".into(),
+    ]);
     let out = tpp(&args);
     let summary = expect_code(&out, 0);
     assert_eq!(summary["parts"], 3);
@@ -219,12 +286,20 @@ fn three_parts_merged_are_the_unsplit_build() {
     // Same rows (as a set: the order is by part), each once; same rejected rows.
     let key = |r: &dataset::PoseRecord| r.key.clone();
     let mut a: Vec<dataset::PoseRecord> = read_shards(&whole);
-    let mut b: Vec<dataset::PoseRecord> = pipeline::merge::read_dataset_shards(&merged).expect("merged rows");
+    let mut b: Vec<dataset::PoseRecord> =
+        pipeline::merge::read_dataset_shards(&merged).expect("merged rows");
     a.sort_by_key(key);
     b.sort_by_key(key);
     assert_eq!(a, b);
-    let mut ra: Vec<(String, dataset::Reason)> = read_rejected(&whole).into_iter().map(|r| (r.key, r.reason)).collect();
-    let mut rb: Vec<(String, dataset::Reason)> = parts.iter().flat_map(|p| read_rejected(p)).map(|r| (r.key, r.reason)).collect();
+    let mut ra: Vec<(String, dataset::Reason)> = read_rejected(&whole)
+        .into_iter()
+        .map(|r| (r.key, r.reason))
+        .collect();
+    let mut rb: Vec<(String, dataset::Reason)> = parts
+        .iter()
+        .flat_map(|p| read_rejected(p))
+        .map(|r| (r.key, r.reason))
+        .collect();
     ra.sort();
     rb.sort();
     assert_eq!(ra, rb);
@@ -246,7 +321,9 @@ fn merge_names_missing_and_damaged_parts() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("part 1/3 is missing"), "{err}");
 
-    let out = tpp(&["merge", &parts[0], &parts[1], &parts[1], &parts[2], "--out", &merged]);
+    let out = tpp(&[
+        "merge", &parts[0], &parts[1], &parts[1], &parts[2], "--out", &merged,
+    ]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("given twice"));
 
@@ -260,7 +337,10 @@ fn merge_names_missing_and_damaged_parts() {
     let out = tpp(&["merge", &parts[0], &parts[1], &parts[2], "--out", &merged]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("sha256") && err.contains(&m.shards[0].path), "{err}");
+    assert!(
+        err.contains("sha256") && err.contains(&m.shards[0].path),
+        "{err}"
+    );
 
     // An unfinished part (no manifest).
     std::fs::remove_file(std::path::Path::new(&parts[2]).join("manifest.json")).expect("rm");
@@ -281,7 +361,9 @@ fn part_auto_reads_the_scheduler_environment() {
             "--captions".into(),
             f.path("captions.csv").display().to_string(),
             "--out".into(),
-            f.path(&format!("out-{}", vars.first().map_or("none", |v| v.0))).display().to_string(),
+            f.path(&format!("out-{}", vars.first().map_or("none", |v| v.0)))
+                .display()
+                .to_string(),
             "-q".into(),
             "--json".into(),
             "--part".into(),
@@ -289,17 +371,32 @@ fn part_auto_reads_the_scheduler_environment() {
         ];
         args.extend(extra.iter().map(|s| s.to_string()));
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));
-        cmd.args(&args).env_remove("SLURM_ARRAY_TASK_ID").env_remove("JOB_COMPLETION_INDEX");
+        cmd.args(&args)
+            .env_remove("SLURM_ARRAY_TASK_ID")
+            .env_remove("JOB_COMPLETION_INDEX");
         for (k, v) in vars {
             cmd.env(k, v);
         }
         cmd.output().expect("run")
     };
-    let s = expect_code(&run(&[("SLURM_ARRAY_TASK_ID", "2"), ("SLURM_ARRAY_TASK_COUNT", "4"), ("SLURM_ARRAY_TASK_MIN", "1")], &[]), 0);
+    let s = expect_code(
+        &run(
+            &[
+                ("SLURM_ARRAY_TASK_ID", "2"),
+                ("SLURM_ARRAY_TASK_COUNT", "4"),
+                ("SLURM_ARRAY_TASK_MIN", "1"),
+            ],
+            &[],
+        ),
+        0,
+    );
     assert_eq!(s["part"], serde_json::json!({"index": 1, "count": 4}));
     let s = expect_code(&run(&[("JOB_COMPLETION_INDEX", "0")], &["--parts", "2"]), 0);
     assert_eq!(s["part"], serde_json::json!({"index": 0, "count": 2}));
     let out = run(&[], &[]);
     expect_code(&out, 1);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX"));
+    assert!(
+        String::from_utf8_lossy(&out.stderr)
+            .contains("neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX")
+    );
 }

@@ -52,7 +52,10 @@ pub struct DatasetManifest {
 /// Writes `dataset.json` into `out` atomically.
 pub fn write_dataset_manifest(out: &Path, m: &DatasetManifest) -> Result<(), Error> {
     let path = out.join("dataset.json");
-    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json { path: path.clone(), source })?;
+    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json {
+        path: path.clone(),
+        source,
+    })?;
     text.push(b'\n');
     write_atomically(&path, &text)
 }
@@ -60,7 +63,11 @@ pub fn write_dataset_manifest(out: &Path, m: &DatasetManifest) -> Result<(), Err
 /// Reads `dataset.json` from `out`.
 pub fn read_dataset_manifest(out: &Path) -> Result<DatasetManifest, Error> {
     let path = out.join("dataset.json");
-    let text = std::fs::read(&path).map_err(|source| Error::Io { op: "read", path: path.clone(), source })?;
+    let text = std::fs::read(&path).map_err(|source| Error::Io {
+        op: "read",
+        path: path.clone(),
+        source,
+    })?;
     serde_json::from_slice(&text).map_err(|source| Error::Json { path, source })
 }
 
@@ -80,8 +87,16 @@ impl Dataset {
     pub fn shards(&self) -> Vec<(PathBuf, Option<FileInfo>)> {
         match self {
             Dataset::Shard(p) => vec![(p.clone(), None)],
-            Dataset::Build(dir, m) => m.shards.iter().map(|s| (dir.join(&s.path), Some(s.clone()))).collect(),
-            Dataset::Merged(dir, m) => m.shards.iter().map(|s| (dir.join(&s.path), Some(s.clone()))).collect(),
+            Dataset::Build(dir, m) => m
+                .shards
+                .iter()
+                .map(|s| (dir.join(&s.path), Some(s.clone())))
+                .collect(),
+            Dataset::Merged(dir, m) => m
+                .shards
+                .iter()
+                .map(|s| (dir.join(&s.path), Some(s.clone())))
+                .collect(),
         }
     }
 
@@ -90,7 +105,11 @@ impl Dataset {
         match self {
             Dataset::Shard(_) => vec![],
             Dataset::Build(dir, m) => vec![(dir.join(&m.rejected.path), m.rejected.clone())],
-            Dataset::Merged(dir, m) => m.rejected.iter().map(|r| (dir.join(&r.path), r.clone())).collect(),
+            Dataset::Merged(dir, m) => m
+                .rejected
+                .iter()
+                .map(|r| (dir.join(&r.path), r.clone()))
+                .collect(),
         }
     }
 }
@@ -101,13 +120,20 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
         return Ok(Dataset::Shard(path.to_path_buf()));
     }
     if path.join("dataset.json").is_file() {
-        return Ok(Dataset::Merged(path.to_path_buf(), Box::new(read_dataset_manifest(path)?)));
+        return Ok(Dataset::Merged(
+            path.to_path_buf(),
+            Box::new(read_dataset_manifest(path)?),
+        ));
     }
     if path.join("manifest.json").is_file() {
-        return Ok(Dataset::Build(path.to_path_buf(), Box::new(read_manifest(path)?)));
+        return Ok(Dataset::Build(
+            path.to_path_buf(),
+            Box::new(read_manifest(path)?),
+        ));
     }
     Err(Error::Invalid {
         path: path.to_path_buf(),
-        detail: "not a shard, a build output (manifest.json) or a merged dataset (dataset.json)".into(),
+        detail: "not a shard, a build output (manifest.json) or a merged dataset (dataset.json)"
+            .into(),
     })
 }

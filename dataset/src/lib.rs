@@ -11,11 +11,12 @@ mod schema;
 mod writer;
 
 pub use dataset_manifest::{
-    DATASET_FORMAT_VERSION, Dataset, DatasetManifest, PartEntry, read_dataset_manifest, resolve, write_dataset_manifest,
+    DATASET_FORMAT_VERSION, Dataset, DatasetManifest, PartEntry, read_dataset_manifest, resolve,
+    write_dataset_manifest,
 };
 pub use manifest::{
-    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, Part, ToolInfo, part_of, read_manifest,
-    write_manifest,
+    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, Part, ToolInfo, part_of,
+    read_manifest, write_manifest,
 };
 pub use reader::{read_rejected, read_shard};
 pub use schema::{

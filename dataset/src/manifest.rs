@@ -160,7 +160,10 @@ mod tests {
             c[part_of(&format!("key-{i}"), n) as usize] += 1;
             c
         });
-        assert!(counts.iter().all(|&c| (900..1100).contains(&c)), "{counts:?}");
+        assert!(
+            counts.iter().all(|&c| (900..1100).contains(&c)),
+            "{counts:?}"
+        );
         assert!(Part::WHOLE.contains("anything"));
     }
 }

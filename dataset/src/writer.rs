@@ -288,11 +288,21 @@ impl std::fmt::Debug for RejectWriter {
 impl RejectWriter {
     /// Starts `out/rejected.parquet`.
     pub fn new(out: &Path, level: i32, metadata: &[(String, String)]) -> Result<Self, Error> {
-        Self::create(&out.join("rejected.parquet"), "rejected.parquet", level, metadata)
+        Self::create(
+            &out.join("rejected.parquet"),
+            "rejected.parquet",
+            level,
+            metadata,
+        )
     }
 
     /// Starts a rejected-rows file at `path`; `rel` is the path its [`FileInfo`] will carry.
-    pub fn create(path: &Path, rel: &str, level: i32, metadata: &[(String, String)]) -> Result<Self, Error> {
+    pub fn create(
+        path: &Path,
+        rel: &str,
+        level: i32,
+        metadata: &[(String, String)],
+    ) -> Result<Self, Error> {
         let path = path.to_path_buf();
         let tmp = tmp_name(&path);
         let file = File::create(&tmp).map_err(io("create", &tmp))?;

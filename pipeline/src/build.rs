@@ -17,10 +17,12 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, Result};
 use dataset::{
-    BuildManifest, Counts, FileInfo, Part, PoseRecord, Reason, RejectRecord, RejectWriter, ShardConfig, ShardWriter,
-    ToolInfo,
+    BuildManifest, Counts, FileInfo, Part, PoseRecord, Reason, RejectRecord, RejectWriter,
+    ShardConfig, ShardWriter, ToolInfo,
 };
-use detect::{Detection, Detector, DetectorManifest, FilterConfig, Prepared, Rejection, Verdict, judge};
+use detect::{
+    Detection, Detector, DetectorManifest, FilterConfig, Prepared, Rejection, Verdict, judge,
+};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use opencv::core::Mat;
 use pose_lift::{Lifter, LifterManifest};
@@ -125,7 +127,11 @@ pub struct Summary {
 /// A row after reading, checking and decoding.
 enum Item {
     Rejected(RejectRecord),
-    Decoded { row: Row, image: Mat, prepared: Prepared },
+    Decoded {
+        row: Row,
+        image: Mat,
+        prepared: Prepared,
+    },
     /// A record of another part: counted, not processed.
     Skipped(u64),
 }
@@ -149,10 +155,18 @@ fn key_hash(key: &str) -> u128 {
 /// Checks the cheap things about a row; on success returns the resolved image path.
 fn check_row(row: &Row, root: &Path, seen: &mut HashSet<u128>) -> Result<PathBuf, RejectRecord> {
     if !seen.insert(key_hash(&row.key)) {
-        return Err(reject(row, Reason::DuplicateKey, format!("key `{}` appeared on an earlier row", row.key)));
+        return Err(reject(
+            row,
+            Reason::DuplicateKey,
+            format!("key `{}` appeared on an earlier row", row.key),
+        ));
     }
     if row.caption.trim().is_empty() {
-        return Err(reject(row, Reason::EmptyCaption, "caption is empty or whitespace"));
+        return Err(reject(
+            row,
+            Reason::EmptyCaption,
+            "caption is empty or whitespace",
+        ));
     }
     resolve(root, &row.image).map_err(|p| match p {
         PathProblem::Invalid(d) => reject(row, Reason::InvalidPath, d),
@@ -163,7 +177,11 @@ fn check_row(row: &Row, root: &Path, seen: &mut HashSet<u128>) -> Result<PathBuf
 fn decode_row(row: Row, path: &Path, max_pixels: u64, det: &DetectorManifest) -> Item {
     match decode(path, max_pixels) {
         Ok(image) => match Detector::prepare(det, &image) {
-            Ok(prepared) => Item::Decoded { row, image, prepared },
+            Ok(prepared) => Item::Decoded {
+                row,
+                image,
+                prepared,
+            },
             Err(e) => Item::Rejected(reject(&row, Reason::DecodeError, e.to_string())),
         },
         Err(DecodeProblem::TooLarge(d)) => Item::Rejected(reject(&row, Reason::ImageTooLarge, d)),
@@ -194,7 +212,9 @@ fn produce(
         let mut todo: Vec<Result<(Row, PathBuf), Item>> = Vec::with_capacity(chunk);
         let mut decodes = 0;
         while decodes < chunk {
-            let Some(next) = captions.next_row().map_err(UserError)? else { break };
+            let Some(next) = captions.next_row().map_err(UserError)? else {
+                break;
+            };
             let (record, key) = match &next {
                 Ok(row) => (row.record, row.key.as_str()),
                 Err(bad) => (bad.record, bad.key.as_str()),
@@ -266,7 +286,10 @@ fn survey(path: &Path) -> Result<(u64, String)> {
         }
     }
     let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut tee = Tee { inner: std::io::BufReader::with_capacity(1 << 20, f), hash: Sha256::new() };
+    let mut tee = Tee {
+        inner: std::io::BufReader::with_capacity(1 << 20, f),
+        hash: Sha256::new(),
+    };
     let mut n = 0u64;
     {
         let mut r = crate::captions::csv_builder().from_reader(&mut tee);
@@ -276,18 +299,32 @@ fn survey(path: &Path) -> Result<(u64, String)> {
                 Ok(true) => n += 1,
                 Ok(false) => break,
                 Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => {
-                    return Err(anyhow::Error::new(e).context(format!("reading {}", path.display())));
+                    return Err(
+                        anyhow::Error::new(e).context(format!("reading {}", path.display()))
+                    );
                 }
                 Err(_) => n += 1,
             }
         }
     }
-    std::io::copy(&mut tee, &mut std::io::sink()).with_context(|| format!("reading {}", path.display()))?;
-    Ok((n, tee.hash.finalize().iter().map(|b| format!("{b:02x}")).collect()))
+    std::io::copy(&mut tee, &mut std::io::sink())
+        .with_context(|| format!("reading {}", path.display()))?;
+    Ok((
+        n,
+        tee.hash
+            .finalize()
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect(),
+    ))
 }
 
 fn progress_bar(enabled: bool, total: u64) -> ProgressBar {
-    let target = if enabled { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() };
+    let target = if enabled {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    };
     let pb = ProgressBar::with_draw_target(Some(total), target);
     pb.set_style(
         ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} rows · {per_sec} · ETA {eta} · {msg}")
@@ -300,9 +337,15 @@ fn progress_bar(enabled: bool, total: u64) -> ProgressBar {
 const OUTPUTS: [&str; 3] = ["manifest.json", "shards", "rejected.parquet"];
 
 fn remove(p: &Path) -> Result<()> {
-    let r = if p.is_dir() { std::fs::remove_dir_all(p) } else { std::fs::remove_file(p) };
+    let r = if p.is_dir() {
+        std::fs::remove_dir_all(p)
+    } else {
+        std::fs::remove_file(p)
+    };
     match r {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e).with_context(|| format!("removing {}", p.display())),
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(e).with_context(|| format!("removing {}", p.display()))
+        }
         _ => Ok(()),
     }
 }
@@ -329,9 +372,16 @@ fn clear_state(out: &Path) -> Result<()> {
 
 /// Deletes files a killed run left behind that the checkpoint does not list (they are rewritten).
 fn clear_unlisted(out: &Path, st: &State) -> Result<()> {
-    let keep: HashSet<PathBuf> = st.shards.iter().chain(&st.rejected_parts).map(|f| out.join(&f.path)).collect();
+    let keep: HashSet<PathBuf> = st
+        .shards
+        .iter()
+        .chain(&st.rejected_parts)
+        .map(|f| out.join(&f.path))
+        .collect();
     for dir in [out.join("shards"), out.join(STATE_DIR)] {
-        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            continue;
+        };
         for e in entries.flatten() {
             let p = e.path();
             let name = e.file_name().to_string_lossy().into_owned();
@@ -386,7 +436,11 @@ impl Sink<'_> {
     fn reject(&mut self, r: RejectRecord) -> Result<()> {
         self.counts.rows_read += 1;
         self.counts.rejected += 1;
-        *self.counts.rejected_by_reason.entry(r.reason.as_str().to_string()).or_default() += 1;
+        *self
+            .counts
+            .rejected_by_reason
+            .entry(r.reason.as_str().to_string())
+            .or_default() += 1;
         self.next_record = r.row as u64 + 1;
         self.rejected.push(r);
         if self.rejected.len() >= BuildConfig::REJECT_PART_ROWS {
@@ -426,7 +480,10 @@ impl Sink<'_> {
 
     /// Writes the last shard and segment and a final checkpoint.
     fn finish(mut self) -> Result<State> {
-        let shards = std::mem::replace(&mut self.shards, ShardWriter::resume(self.out, ShardConfig::default(), vec![], vec![])?);
+        let shards = std::mem::replace(
+            &mut self.shards,
+            ShardWriter::resume(self.out, ShardConfig::default(), vec![], vec![])?,
+        );
         let written = shards.finish()?;
         self.shards = ShardWriter::resume(self.out, ShardConfig::default(), vec![], written)?;
         self.checkpoint(true)?;
@@ -436,7 +493,12 @@ impl Sink<'_> {
 
 /// Merges the rejected segments into `rejected.parquet`, re-batched so that the bytes do not
 /// depend on where checkpoints fell.
-fn merge_rejected(out: &Path, parts: &[FileInfo], level: i32, kv: &[(String, String)]) -> Result<FileInfo> {
+fn merge_rejected(
+    out: &Path,
+    parts: &[FileInfo],
+    level: i32,
+    kv: &[(String, String)],
+) -> Result<FileInfo> {
     let mut w = RejectWriter::new(out, level, kv)?;
     for p in parts {
         for r in dataset::read_rejected(&out.join(&p.path))? {
@@ -462,27 +524,51 @@ pub fn peak_rss_mib() -> f64 {
 /// Runs a whole build (or resumes one).
 pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
     let started = Instant::now();
-    let started_unix = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    cfg.filter.validate().map_err(|e| UserError(format!("invalid filter thresholds: {e}")))?;
+    let started_unix = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    cfg.filter
+        .validate()
+        .map_err(|e| UserError(format!("invalid filter thresholds: {e}")))?;
     if cfg.shard.rows_per_shard == 0 {
         return Err(UserError("--shard-rows must be at least 1".into()).into());
     }
-    let root = cfg.images.canonicalize().map_err(|e| UserError(format!("images folder {}: {e}", cfg.images.display())))?;
+    let root = cfg
+        .images
+        .canonicalize()
+        .map_err(|e| UserError(format!("images folder {}: {e}", cfg.images.display())))?;
     if !root.is_dir() {
-        return Err(UserError(format!("images folder {} is not a folder", cfg.images.display())).into());
+        return Err(UserError(format!(
+            "images folder {} is not a folder",
+            cfg.images.display()
+        ))
+        .into());
     }
     let captions = Captions::open(&cfg.captions, &cfg.columns).map_err(UserError)?;
 
-    let threads = if cfg.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { cfg.threads };
+    let threads = if cfg.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        cfg.threads
+    };
     let lib = crate::ortlib::find(cfg.ort_lib.as_deref()).map_err(UserError)?;
     let env = runtime::init(&lib.path).map_err(|e| {
-        UserError(format!("{} (found through {})\nhint: pass --ort-lib or run scripts/setup.sh", models_chain(&e), lib.source))
+        UserError(format!(
+            "{} (found through {})\nhint: pass --ort-lib or run scripts/setup.sh",
+            models_chain(&e),
+            lib.source
+        ))
     })?;
-    let opts = SessionOptions { intra_threads: threads, spin: false };
+    let opts = SessionOptions {
+        intra_threads: threads,
+        spin: false,
+    };
     let (mut detector, det_info) = load_detector(&env, &cfg.detector, opts)?;
     let (mut lifter, lift_info) = load_lifter(&env, &cfg.lifter, opts)?;
 
-    std::fs::create_dir_all(&cfg.out).with_context(|| format!("creating output folder {}", cfg.out.display()))?;
+    std::fs::create_dir_all(&cfg.out)
+        .with_context(|| format!("creating output folder {}", cfg.out.display()))?;
     let _lock = state::lock(&cfg.out)?;
     let (total_records, captions_sha256) = survey(&cfg.captions)?;
     let fingerprint = serde_json::json!({
@@ -535,7 +621,9 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
         .into());
     }
     let resumed = match state::read_state(&cfg.out)? {
-        Some(st) if st.fingerprint != fingerprint => return Err(refuse("an unfinished build", &st.fingerprint)),
+        Some(st) if st.fingerprint != fingerprint => {
+            return Err(refuse("an unfinished build", &st.fingerprint));
+        }
         Some(st) => {
             clear_unlisted(&cfg.out, &st)?;
             Some(st)
@@ -584,12 +672,23 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
         let det_manifest = detector.manifest().clone();
         let lift_manifest = lifter.manifest().clone();
         let (tx, rx) = sync_channel::<Vec<Item>>(BuildConfig::QUEUE_CHUNKS);
-        let plan = ReadPlan { root: root.clone(), cfg, det: &det_manifest, start_record };
+        let plan = ReadPlan {
+            root: root.clone(),
+            cfg,
+            det: &det_manifest,
+            start_record,
+        };
         std::thread::scope(|s| -> Result<()> {
             let reader = s.spawn(|| produce(captions, plan, &pool, tx));
-            let models = Models { detector: &mut detector, lifter: &mut lifter, lift_manifest: &lift_manifest };
+            let models = Models {
+                detector: &mut detector,
+                lifter: &mut lifter,
+                lift_manifest: &lift_manifest,
+            };
             let consumed = consume(rx, models, cfg, &pool, &mut sink, &pb);
-            let produced = reader.join().map_err(|_| anyhow::anyhow!("the reader thread panicked"))?;
+            let produced = reader
+                .join()
+                .map_err(|_| anyhow::anyhow!("the reader thread panicked"))?;
             consumed?;
             produced
         })?;
@@ -597,14 +696,22 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
         sink.finish()?
     };
 
-    let rejected_info = merge_rejected(&cfg.out, &final_state.rejected_parts, cfg.shard.zstd_level, &kv)?;
+    let rejected_info = merge_rejected(
+        &cfg.out,
+        &final_state.rejected_parts,
+        cfg.shard.zstd_level,
+        &kv,
+    )?;
     let elapsed = started.elapsed().as_secs_f64();
     let counts = final_state.counts;
     let peak = peak_rss_mib();
     let manifest = BuildManifest {
         format_version: dataset::MANIFEST_FORMAT_VERSION,
         schema_version: dataset::SCHEMA_VERSION,
-        tool: ToolInfo { name: "tpp".into(), version: env!("CARGO_PKG_VERSION").into() },
+        tool: ToolInfo {
+            name: "tpp".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        },
         fingerprint: fingerprint.clone(),
         part: cfg.part,
         inputs: serde_json::json!({
@@ -643,7 +750,11 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
         resumed_at_record: start_record,
         already_complete: false,
         elapsed_s: elapsed,
-        rows_per_s: if elapsed > 0.0 { (total_records + 1 - start_record) as f64 / elapsed } else { 0.0 },
+        rows_per_s: if elapsed > 0.0 {
+            (total_records + 1 - start_record) as f64 / elapsed
+        } else {
+            0.0
+        },
         peak_rss_mib: peak,
     })
 }
@@ -660,7 +771,9 @@ fn models_chain(e: &dyn std::error::Error) -> String {
 }
 
 fn host() -> String {
-    std::fs::read_to_string("/etc/hostname").map(|s| s.trim().to_string()).unwrap_or_default()
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
 }
 
 fn rejection_reason(r: Rejection) -> Reason {
@@ -694,13 +807,21 @@ fn consume(
         let decoded: Vec<(&Row, &Mat, &Prepared)> = items
             .iter()
             .filter_map(|it| match it {
-                Item::Decoded { row, image, prepared } => Some((row, image, prepared)),
+                Item::Decoded {
+                    row,
+                    image,
+                    prepared,
+                } => Some((row, image, prepared)),
                 _ => None,
             })
             .collect();
         let prepared: Vec<&Prepared> = decoded.iter().map(|d| d.2).collect();
-        let dets =
-            if prepared.is_empty() { Vec::new() } else { m.detector.detect(&prepared, cfg.filter.candidate_score(), cfg.filter.nms_iou)? };
+        let dets = if prepared.is_empty() {
+            Vec::new()
+        } else {
+            m.detector
+                .detect(&prepared, cfg.filter.candidate_score(), cfg.filter.nms_iou)?
+        };
         // One verdict per decoded item, in order.
         let verdicts: Vec<Verdict> = dets.iter().map(|d| judge(d, &cfg.filter)).collect();
         let accepted: Vec<(usize, Detection)> = verdicts
@@ -714,11 +835,22 @@ fn consume(
         let crops: Vec<Result<Vec<f32>, String>> = pool.install(|| {
             accepted
                 .par_iter()
-                .map(|(i, d)| Lifter::prepare(m.lift_manifest, decoded[*i].1, d.bbox).map_err(|e| models_chain(&e)))
+                .map(|(i, d)| {
+                    Lifter::prepare(m.lift_manifest, decoded[*i].1, d.bbox)
+                        .map_err(|e| models_chain(&e))
+                })
                 .collect()
         });
-        let ok_crops: Vec<&[f32]> = crops.iter().filter_map(|c| c.as_ref().ok().map(Vec::as_slice)).collect();
-        let mut lifted = if ok_crops.is_empty() { Vec::new() } else { m.lifter.lift(&ok_crops)? }.into_iter();
+        let ok_crops: Vec<&[f32]> = crops
+            .iter()
+            .filter_map(|c| c.as_ref().ok().map(Vec::as_slice))
+            .collect();
+        let mut lifted = if ok_crops.is_empty() {
+            Vec::new()
+        } else {
+            m.lifter.lift(&ok_crops)?
+        }
+        .into_iter();
         // Per decoded item: its lift result, if it was accepted.
         let mut lift_of: Vec<Option<Lifted>> = vec![None; decoded.len()];
         for ((i, _), crop) in accepted.iter().zip(&crops) {
@@ -742,16 +874,27 @@ fn consume(
                     di += 1;
                     let record_no = row.record;
                     match (&verdicts[i], lift_of[i].take()) {
-                        (Verdict::Reject(why, detail), _) => sink.reject(reject(&row, rejection_reason(*why), detail.clone()))?,
-                        (Verdict::Accept(d), Some(Ok(p))) => sink.accept(record(row, d, p, &image), record_no)?,
-                        (Verdict::Accept(_), Some(Err((reason, detail)))) => sink.reject(reject(&row, reason, detail))?,
-                        (Verdict::Accept(_), None) => anyhow::bail!("internal: accepted row {record_no} has no lift result"),
+                        (Verdict::Reject(why, detail), _) => {
+                            sink.reject(reject(&row, rejection_reason(*why), detail.clone()))?
+                        }
+                        (Verdict::Accept(d), Some(Ok(p))) => {
+                            sink.accept(record(row, d, p, &image), record_no)?
+                        }
+                        (Verdict::Accept(_), Some(Err((reason, detail)))) => {
+                            sink.reject(reject(&row, reason, detail))?
+                        }
+                        (Verdict::Accept(_), None) => {
+                            anyhow::bail!("internal: accepted row {record_no} has no lift result")
+                        }
                     }
                 }
             }
         }
         pb.set_position(sink.next_record - 1);
-        pb.set_message(format!("accepted {} · rejected {}", sink.counts.accepted, sink.counts.rejected));
+        pb.set_message(format!(
+            "accepted {} · rejected {}",
+            sink.counts.accepted, sink.counts.rejected
+        ));
     }
     Ok(())
 }

@@ -8,6 +8,8 @@
 pub mod build;
 pub mod captions;
 pub mod decode;
+pub mod draw;
+pub mod inspect;
 pub mod merge;
 pub mod models;
 pub mod ortlib;

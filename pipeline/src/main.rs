@@ -1,7 +1,8 @@
 //! The `tpp` command line: parse arguments, build a settings struct, run, report.
 //!
 //! Exit codes: 0 success; 1 a problem the user can fix (arguments, inputs, manifests, an
-//! existing output); 2 a failure while running (I/O, ONNX Runtime). stdout carries only data
+//! output made with other settings, a held lock); 2 a failure while running (I/O, ONNX
+//! Runtime); 3 `tpp inspect --verify` found problems in the data. stdout carries only data
 //! (`--json`); progress and messages go to stderr.
 
 use std::path::PathBuf;
@@ -36,6 +37,207 @@ enum Command {
     Build(BuildArgs),
     /// Check the parts of a partitioned build and list all their shards in one dataset.
     Merge(MergeArgs),
+    /// Summarise, verify, sample, render or plot a shard, a build output or a merged dataset.
+    Inspect(InspectArgs),
+}
+
+#[derive(Args, Debug)]
+struct InspectArgs {
+    /// A shard (.parquet), a `tpp build` output folder, or a `tpp merge` dataset folder.
+    path: PathBuf,
+    /// Check checksums, row counts, schema, metadata, finite values, rotations and unique keys;
+    /// exit code 3 if anything is wrong.
+    #[arg(long)]
+    verify: bool,
+    /// Print the first N rows.
+    #[arg(long, value_name = "N")]
+    rows: Option<usize>,
+    /// Print the row with this key.
+    #[arg(long, value_name = "KEY")]
+    key: Option<String>,
+    /// Draw the row with this key (image, box, keypoints, 3D stick figure) into --out.
+    #[arg(long, value_name = "KEY", requires = "out")]
+    render: Option<String>,
+    /// The PNG file for --render.
+    #[arg(long, value_name = "FILE.png")]
+    out: Option<PathBuf>,
+    /// Draw histograms of scores, box sizes and joint angles into this PNG file.
+    #[arg(long, value_name = "FILE.png")]
+    plot: Option<PathBuf>,
+    /// The images folder for --render (default: the one the build recorded).
+    #[arg(long)]
+    images: Option<PathBuf>,
+    /// JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Exit code when `--verify` finds problems.
+const EXIT_VERIFY_FAILED: u8 = 3;
+
+fn write_png(path: &std::path::Path, img: &opencv::core::Mat) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let bytes = pipeline::draw::png(img).context("encoding the PNG")?;
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+fn inspect(args: &InspectArgs) -> anyhow::Result<u8> {
+    use anyhow::Context;
+    use pipeline::inspect;
+    let d = inspect::open(&args.path)?;
+    if let Some(key) = &args.render {
+        let out = args
+            .out
+            .as_ref()
+            .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
+        let row = inspect::select(&d, None, Some(key))?.remove(0);
+        let dir = inspect::images_dir(&d, args.images.as_deref())?;
+        let path = dir.join(&row.image);
+        let image = pipeline::decode::decode(&path, u64::MAX).map_err(|e| {
+            UserError(format!(
+                "{}: cannot decode the image of `{key}`: {e:?}",
+                path.display()
+            ))
+        })?;
+        let (img, _) = pipeline::draw::render(&row, &image, FilterConfig::KEYPOINT_SCORE)
+            .context("drawing")?;
+        write_png(out, &img)?;
+        eprintln!("tpp: drew `{key}` into {}", out.display());
+        return Ok(0);
+    }
+    if let Some(out) = &args.plot {
+        let mut scores = Vec::new();
+        let mut shorts = Vec::new();
+        let mut dist = inspect::Distributions::default();
+        inspect::for_each_row(&d, |r| {
+            scores.push(r.det_score);
+            shorts.push((r.bbox[2] - r.bbox[0]).min(r.bbox[3] - r.bbox[1]));
+            dist.add(r);
+        })?;
+        let data = pipeline::draw::PlotData::new(&scores, &shorts, dist.joint_angle);
+        let img = pipeline::draw::plot(&data, scores.len() as u64).context("drawing")?;
+        write_png(out, &img)?;
+        eprintln!("tpp: plotted {} rows into {}", scores.len(), out.display());
+        return Ok(0);
+    }
+    if args.rows.is_some() || args.key.is_some() {
+        for r in inspect::select(&d, args.rows, args.key.as_deref())? {
+            if args.json {
+                println!("{}", inspect::row_json(&r));
+            } else {
+                println!(
+                    "{}\t{}\tscore {:.3}\tbox {:?}\t{}x{}",
+                    r.key, r.image, r.det_score, r.bbox, r.width, r.height
+                );
+                println!("  caption: {:?}", r.caption);
+                println!("  root 6D: {:?}", &r.pose[..6]);
+            }
+        }
+        return Ok(0);
+    }
+    if args.verify {
+        let (rows, problems) = inspect::verify(&d)?;
+        if args.json {
+            println!(
+                "{}",
+                serde_json::json!({"rows": rows, "ok": problems.is_empty(), "problems": problems})
+            );
+        }
+        for p in problems.iter().take(50) {
+            eprintln!("tpp: {p}");
+        }
+        if problems.len() > 50 {
+            eprintln!("tpp: ... and {} more problems", problems.len() - 50);
+        }
+        if problems.is_empty() {
+            eprintln!(
+                "tpp: {} verified: {rows} rows, no problems",
+                args.path.display()
+            );
+            return Ok(0);
+        }
+        eprintln!(
+            "tpp: {} FAILED verification: {} problem(s)",
+            args.path.display(),
+            problems.len()
+        );
+        return Ok(EXIT_VERIFY_FAILED);
+    }
+    let s = inspect::summary(&d)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        print_summary(&args.path, &s);
+    }
+    Ok(0)
+}
+
+fn print_summary(path: &std::path::Path, s: &serde_json::Value) {
+    println!("{} ({})", path.display(), s["kind"].as_str().unwrap_or("?"));
+    println!(
+        "  rows {}  shards {}  bytes {}",
+        s["rows"], s["shards"], s["bytes"]
+    );
+    if s["counts"].is_object() {
+        let c = &s["counts"];
+        println!(
+            "  CSV rows {}  accepted {}  rejected {}  acceptance {:.1} %",
+            c["rows_read"],
+            c["accepted"],
+            c["rejected"],
+            100.0 * s["acceptance_rate"].as_f64().unwrap_or(0.0)
+        );
+        if let Some(by) = c["rejected_by_reason"].as_object() {
+            for (k, v) in by {
+                println!("    {k:<18} {v}");
+            }
+        }
+    }
+    for (name, label) in [
+        ("det_score", "det score"),
+        ("box_short_side", "box short side"),
+        ("box_long_side", "box long side"),
+    ] {
+        let d = &s[name];
+        if d["n"].as_u64().unwrap_or(0) > 0 {
+            println!(
+                "  {label:<15} min {:.3}  p05 {:.3}  p50 {:.3}  p95 {:.3}  max {:.3}",
+                d["min"].as_f64().unwrap_or(0.0),
+                d["p05"].as_f64().unwrap_or(0.0),
+                d["p50"].as_f64().unwrap_or(0.0),
+                d["p95"].as_f64().unwrap_or(0.0),
+                d["max"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    println!(
+        "  schema: {}",
+        s["schema"]
+            .as_array()
+            .map(|a| a
+                .iter()
+                .map(|f| format!(
+                    "{} {}",
+                    f["name"].as_str().unwrap_or(""),
+                    f["type"].as_str().unwrap_or("")
+                ))
+                .collect::<Vec<_>>()
+                .join(", "))
+            .unwrap_or_default()
+    );
+    for m in ["detector", "lifter"] {
+        let v = &s["models"][m];
+        if v.is_object() {
+            println!(
+                "  {m}: {} (sha256 {})",
+                v["model_path"].as_str().unwrap_or("?"),
+                v["sha256"].as_str().unwrap_or("?")
+            );
+        }
+    }
+    if s["config"].is_object() {
+        println!("  filter: {}", s["config"]["filter"]);
+    }
 }
 
 #[derive(Args, Debug)]
@@ -159,7 +361,8 @@ impl BuildArgs {
     fn config(&self) -> anyhow::Result<BuildConfig> {
         let part = match &self.part {
             None => dataset::Part::WHOLE,
-            Some(spec) => pipeline::partition::parse(spec, self.parts, &|v| std::env::var(v).ok()).map_err(UserError)?,
+            Some(spec) => pipeline::partition::parse(spec, self.parts, &|v| std::env::var(v).ok())
+                .map_err(UserError)?,
         };
         Ok(BuildConfig {
             part,
@@ -207,7 +410,10 @@ fn build(args: &BuildArgs) -> anyhow::Result<()> {
     }
     let summary = run_build(&args.config()?)?;
     if !args.quiet && summary.already_complete {
-        eprintln!("tpp: {} already holds this build, complete; nothing to do", summary.out.display());
+        eprintln!(
+            "tpp: {} already holds this build, complete; nothing to do",
+            summary.out.display()
+        );
     } else if !args.quiet {
         if summary.resumed_at_record > 1 {
             eprintln!("tpp: resumed at CSV record {}", summary.resumed_at_record);
@@ -237,6 +443,11 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Build(args) => build(args),
         Command::Merge(args) => merge(args),
+        Command::Inspect(args) => match inspect(args) {
+            Ok(0) => Ok(()),
+            Ok(code) => return ExitCode::from(code),
+            Err(e) => Err(e),
+        },
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

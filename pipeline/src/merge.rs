@@ -48,7 +48,8 @@ fn relative(from: &Path, to: &Path) -> PathBuf {
 
 /// Checks a file against its manifest entry: size, sha256.
 fn check_file(path: &Path, info: &FileInfo) -> Result<()> {
-    let (bytes, sha) = dataset::hash_file(path).map_err(|e| UserError(format!("{}: {e}", path.display())))?;
+    let (bytes, sha) =
+        dataset::hash_file(path).map_err(|e| UserError(format!("{}: {e}", path.display())))?;
     if bytes != info.bytes || sha != info.sha256 {
         return Err(UserError(format!(
             "{}: {} bytes, sha256 {sha}; its manifest says {} bytes, sha256 {} (altered or truncated)",
@@ -65,14 +66,16 @@ fn check_file(path: &Path, info: &FileInfo) -> Result<()> {
 /// Rows of a Parquet file from its footer.
 fn parquet_rows(path: &Path) -> Result<u64> {
     let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).with_context(|| format!("reading the footer of {}", path.display()))?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(f)
+        .with_context(|| format!("reading the footer of {}", path.display()))?;
     Ok(b.metadata().file_metadata().num_rows() as u64)
 }
 
 /// Streams the `key` column of a shard.
 fn keys(path: &Path, mut each: impl FnMut(&str) -> Result<()>) -> Result<()> {
     let f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f).with_context(|| format!("reading {}", path.display()))?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(f)
+        .with_context(|| format!("reading {}", path.display()))?;
     let mask = ProjectionMask::roots(b.parquet_schema(), [0]);
     for batch in b.with_projection(mask).build()? {
         let batch = batch.with_context(|| format!("reading keys of {}", path.display()))?;
@@ -99,11 +102,22 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
     let mut parts: Vec<(PathBuf, BuildManifest)> = Vec::new();
     for p in inputs {
         if !p.join("manifest.json").is_file() {
-            let hint = if p.join(".tpp/state.json").exists() { " (it has a checkpoint: run its tpp build again to finish it)" } else { "" };
-            return Err(UserError(format!("{}: not a finished build, no manifest.json{hint}", p.display())).into());
+            let hint = if p.join(".tpp/state.json").exists() {
+                " (it has a checkpoint: run its tpp build again to finish it)"
+            } else {
+                ""
+            };
+            return Err(UserError(format!(
+                "{}: not a finished build, no manifest.json{hint}",
+                p.display()
+            ))
+            .into());
         }
-        let m = dataset::read_manifest(p).map_err(|e| UserError(format!("{}: {e}", p.display())))?;
-        let dir = p.canonicalize().with_context(|| format!("resolving {}", p.display()))?;
+        let m =
+            dataset::read_manifest(p).map_err(|e| UserError(format!("{}: {e}", p.display())))?;
+        let dir = p
+            .canonicalize()
+            .with_context(|| format!("resolving {}", p.display()))?;
         parts.push((dir, m));
     }
     let count = parts[0].1.part.count;
@@ -111,10 +125,22 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
     let mut by_index: HashMap<u32, &Path> = HashMap::new();
     for (dir, m) in &parts {
         if m.part.count != count {
-            return Err(UserError(format!("{} is part {} but {} is of {count} parts", dir.display(), m.part, parts[0].0.display())).into());
+            return Err(UserError(format!(
+                "{} is part {} but {} is of {count} parts",
+                dir.display(),
+                m.part,
+                parts[0].0.display()
+            ))
+            .into());
         }
         if let Some(prev) = by_index.insert(m.part.index, dir) {
-            return Err(UserError(format!("part {} given twice: {} and {}", m.part, prev.display(), dir.display())).into());
+            return Err(UserError(format!(
+                "part {} given twice: {} and {}",
+                m.part,
+                prev.display(),
+                dir.display()
+            ))
+            .into());
         }
         let diffs = crate::state::diff(&common, &without_part(&m.fingerprint));
         if !diffs.is_empty() {
@@ -127,7 +153,10 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
             .into());
         }
     }
-    let missing: Vec<String> = (0..count).filter(|i| !by_index.contains_key(i)).map(|i| format!("part {i}/{count} is missing")).collect();
+    let missing: Vec<String> = (0..count)
+        .filter(|i| !by_index.contains_key(i))
+        .map(|i| format!("part {i}/{count} is missing"))
+        .collect();
     if !missing.is_empty() {
         return Err(UserError(missing.join("; ")).into());
     }
@@ -142,26 +171,43 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
             check_file(&path, s)?;
             let n = parquet_rows(&path)?;
             if n != s.rows {
-                return Err(UserError(format!("{}: {n} rows, its manifest says {}", path.display(), s.rows)).into());
+                return Err(UserError(format!(
+                    "{}: {n} rows, its manifest says {}",
+                    path.display(),
+                    s.rows
+                ))
+                .into());
             }
             rows += n;
             keys(&path, |k| {
                 let d = Sha256::digest(k.as_bytes());
                 let h = u128::from_le_bytes(d[..16].try_into().unwrap_or([0; 16]));
                 if let Some(prev) = seen.insert(h, path.clone()) {
-                    return Err(UserError(format!("key `{k}` appears in {} and in {}", prev.display(), path.display())).into());
+                    return Err(UserError(format!(
+                        "key `{k}` appears in {} and in {}",
+                        prev.display(),
+                        path.display()
+                    ))
+                    .into());
                 }
                 Ok(())
             })?;
         }
         if rows != m.counts.accepted {
-            return Err(UserError(format!("{}: its shards hold {rows} rows, its counts say {} accepted", dir.display(), m.counts.accepted)).into());
+            return Err(UserError(format!(
+                "{}: its shards hold {rows} rows, its counts say {} accepted",
+                dir.display(),
+                m.counts.accepted
+            ))
+            .into());
         }
         check_file(&dir.join(&m.rejected.path), &m.rejected)?;
     }
 
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let out_abs = out.canonicalize().with_context(|| format!("resolving {}", out.display()))?;
+    let out_abs = out
+        .canonicalize()
+        .with_context(|| format!("resolving {}", out.display()))?;
     let mut shards = Vec::new();
     let mut rejected = Vec::new();
     let mut entries = Vec::new();
@@ -172,23 +218,35 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
             let rel = if move_files {
                 let dst = out_abs.join(&moved_name);
                 if let Some(parent) = dst.parent() {
-                    std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+                    std::fs::create_dir_all(parent)
+                        .with_context(|| format!("creating {}", parent.display()))?;
                 }
-                std::fs::rename(&src, &dst).with_context(|| format!("moving {} to {}", src.display(), dst.display()))?;
+                std::fs::rename(&src, &dst)
+                    .with_context(|| format!("moving {} to {}", src.display(), dst.display()))?;
                 PathBuf::from(moved_name)
             } else {
                 relative(&out_abs, &src)
             };
-            Ok(FileInfo { path: rel.to_string_lossy().into_owned(), ..info.clone() })
+            Ok(FileInfo {
+                path: rel.to_string_lossy().into_owned(),
+                ..info.clone()
+            })
         };
         let tag = format!("part-{:05}", m.part.index);
         for s in &m.shards {
-            let file = Path::new(&s.path).file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let file = Path::new(&s.path)
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             let name = format!("shards/{tag}-{file}");
             shards.push(place(s, name)?);
         }
         rejected.push(place(&m.rejected, format!("rejected/{tag}.parquet"))?);
-        entries.push(PartEntry { part: m.part, path: relative(&out_abs, dir).to_string_lossy().into_owned(), counts: m.counts.clone() });
+        entries.push(PartEntry {
+            part: m.part,
+            path: relative(&out_abs, dir).to_string_lossy().into_owned(),
+            counts: m.counts.clone(),
+        });
         counts.rows_read += m.counts.rows_read;
         counts.accepted += m.counts.accepted;
         counts.rejected += m.counts.rejected;
@@ -200,7 +258,10 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
     let manifest = DatasetManifest {
         format_version: dataset::DATASET_FORMAT_VERSION,
         schema_version: dataset::SCHEMA_VERSION,
-        tool: ToolInfo { name: "tpp".into(), version: env!("CARGO_PKG_VERSION").into() },
+        tool: ToolInfo {
+            name: "tpp".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        },
         fingerprint: common,
         models: first.models.clone(),
         config: first.config.clone(),
@@ -210,7 +271,14 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
         rejected,
     };
     dataset::write_dataset_manifest(out, &manifest)?;
-    Ok(MergeSummary { out: out.to_path_buf(), parts: count, shards: shards.len(), accepted: counts.accepted, rejected: counts.rejected, moved: move_files })
+    Ok(MergeSummary {
+        out: out.to_path_buf(),
+        parts: count,
+        shards: shards.len(),
+        accepted: counts.accepted,
+        rejected: counts.rejected,
+        moved: move_files,
+    })
 }
 
 /// Every row of a dataset path (shard, build folder or merged dataset), in shard order.
@@ -229,8 +297,20 @@ mod tests {
 
     #[test]
     fn relative_paths_between_folders() {
-        assert_eq!(relative(Path::new("/a/b/merged"), Path::new("/a/b/part-0/shards/s.parquet")), PathBuf::from("../part-0/shards/s.parquet"));
-        assert_eq!(relative(Path::new("/a"), Path::new("/a/x")), PathBuf::from("x"));
-        assert_eq!(relative(Path::new("/a/b/c"), Path::new("/d")), PathBuf::from("../../../d"));
+        assert_eq!(
+            relative(
+                Path::new("/a/b/merged"),
+                Path::new("/a/b/part-0/shards/s.parquet")
+            ),
+            PathBuf::from("../part-0/shards/s.parquet")
+        );
+        assert_eq!(
+            relative(Path::new("/a"), Path::new("/a/x")),
+            PathBuf::from("x")
+        );
+        assert_eq!(
+            relative(Path::new("/a/b/c"), Path::new("/d")),
+            PathBuf::from("../../../d")
+        );
     }
 }

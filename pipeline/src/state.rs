@@ -65,7 +65,9 @@ pub fn lock(out: &Path) -> Result<Lock> {
             path.display()
         ))
         .into()),
-        Err(std::fs::TryLockError::Error(e)) => Err(anyhow::Error::new(e).context(format!("locking {}", path.display()))),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(anyhow::Error::new(e).context(format!("locking {}", path.display())))
+        }
     }
 }
 
@@ -79,8 +81,12 @@ pub fn read_state(out: &Path) -> Result<Option<State>> {
     let path = state_path(out);
     match std::fs::read(&path) {
         Ok(bytes) => {
-            let s: State = serde_json::from_slice(&bytes)
-                .map_err(|e| UserError(format!("{} is not a tpp checkpoint ({e}); pass --overwrite to start over", path.display())))?;
+            let s: State = serde_json::from_slice(&bytes).map_err(|e| {
+                UserError(format!(
+                    "{} is not a tpp checkpoint ({e}); pass --overwrite to start over",
+                    path.display()
+                ))
+            })?;
             Ok(Some(s))
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
@@ -110,8 +116,17 @@ fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<
             keys.sort();
             keys.dedup();
             for k in keys {
-                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
-                walk(&p, x.get(k).unwrap_or(&Value::Null), y.get(k).unwrap_or(&Value::Null), out);
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                walk(
+                    &p,
+                    x.get(k).unwrap_or(&Value::Null),
+                    y.get(k).unwrap_or(&Value::Null),
+                    out,
+                );
             }
         }
         _ if a != b => out.push(format!("{path}: {} → {}", short(a), short(b))),
@@ -121,7 +136,11 @@ fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<
 
 fn short(v: &serde_json::Value) -> String {
     let s = v.to_string();
-    if s.chars().count() > 80 { format!("{}…", s.chars().take(80).collect::<String>()) } else { s }
+    if s.chars().count() > 80 {
+        format!("{}…", s.chars().take(80).collect::<String>())
+    } else {
+        s
+    }
 }
 
 #[cfg(test)]
@@ -135,7 +154,11 @@ mod tests {
         let b = json!({"settings": {"filter": {"person_score": 0.6, "nms_iou": 0.6}}, "captions_sha256": "bb", "x": 1});
         assert_eq!(
             diff(&a, &b),
-            vec!["captions_sha256: \"aa\" → \"bb\"", "settings.filter.person_score: 0.5 → 0.6", "x: null → 1"]
+            vec![
+                "captions_sha256: \"aa\" → \"bb\"",
+                "settings.filter.person_score: 0.5 → 0.6",
+                "x: null → 1"
+            ]
         );
         assert!(diff(&a, &a).is_empty());
     }

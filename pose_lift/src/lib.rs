@@ -9,6 +9,7 @@ mod crop;
 mod lifter;
 mod manifest;
 pub mod rotation;
+pub mod skeleton;
 
 pub use crop::{CropBox, crop_box, warp_crop};
 pub use lifter::{Error, Lifter, SmplParams};
