@@ -281,8 +281,8 @@ pub fn render(
                 let (a, b) = lay.view_point(rel[j], side);
                 Point::new(a, b)
             };
-            for j in 1..JOINTS {
-                if let Some(par) = PARENTS[j] {
+            for (j, parent) in PARENTS.iter().enumerate() {
+                if let Some(par) = *parent {
                     imgproc::line(
                         &mut canvas,
                         q(par),

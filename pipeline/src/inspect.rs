@@ -476,18 +476,18 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
         Dataset::Merged(dir, m) => Some((dir.join("dataset.json"), &m.counts)),
         Dataset::Shard(_) => None,
     };
-    if let Some((file, c)) = counts {
-        if c.accepted != manifest_rows {
-            problems.push(Problem {
-                file,
-                row: None,
-                key: None,
-                message: format!(
-                    "counts.accepted is {}, the shards listed hold {manifest_rows}",
-                    c.accepted
-                ),
-            });
-        }
+    if let Some((file, c)) = counts
+        && c.accepted != manifest_rows
+    {
+        problems.push(Problem {
+            file,
+            row: None,
+            key: None,
+            message: format!(
+                "counts.accepted is {}, the shards listed hold {manifest_rows}",
+                c.accepted
+            ),
+        });
     }
     Ok((rows, problems))
 }
