@@ -400,3 +400,28 @@ fn part_auto_reads_the_scheduler_environment() {
             .contains("neither SLURM_ARRAY_TASK_ID nor JOB_COMPLETION_INDEX")
     );
 }
+
+#[test]
+fn the_slurm_array_script_builds_its_task_s_part() {
+    let f = Fixture::new();
+    corpus(&f, 8);
+    let root = f.path("parts");
+    let out = std::process::Command::new("bash")
+        .arg(common::root().join("deploy/slurm-array.sh"))
+        .arg(&f.images)
+        .arg(f.path("captions.csv"))
+        .arg(&root)
+        .env("TPP", env!("CARGO_BIN_EXE_tpp"))
+        .env("TPP_DETECTOR", demo("detector.toml"))
+        .env("TPP_LIFTER", demo("lifter.toml"))
+        .env("SLURM_ARRAY_TASK_ID", "3")
+        .env("SLURM_ARRAY_TASK_MIN", "2")
+        .env("SLURM_ARRAY_TASK_COUNT", "2")
+        .env("SLURM_CPUS_PER_TASK", "1")
+        .output()
+        .expect("run the script");
+    let s = expect_code(&out, 0);
+    assert_eq!(s["part"], serde_json::json!({"index": 1, "count": 2}));
+    let m = dataset::read_manifest(&root.join("part-00001")).expect("the task's part");
+    assert_eq!(m.part, dataset::Part { index: 1, count: 2 });
+}
