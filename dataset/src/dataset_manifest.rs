@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
-use crate::manifest::{BuildManifest, Counts, FileInfo, Part, ToolInfo, read_manifest};
-use crate::writer::write_atomically;
+use crate::manifest::{
+    BuildManifest, Counts, FileInfo, Part, ToolInfo, read_json, read_manifest, write_json,
+};
 
 /// Version of the `dataset.json` layout.
 pub const DATASET_FORMAT_VERSION: u32 = 1;
@@ -51,24 +52,12 @@ pub struct DatasetManifest {
 
 /// Writes `dataset.json` into `out` atomically.
 pub fn write_dataset_manifest(out: &Path, m: &DatasetManifest) -> Result<(), Error> {
-    let path = out.join("dataset.json");
-    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json {
-        path: path.clone(),
-        source,
-    })?;
-    text.push(b'\n');
-    write_atomically(&path, &text)
+    write_json(&out.join("dataset.json"), m)
 }
 
 /// Reads `dataset.json` from `out`.
 pub fn read_dataset_manifest(out: &Path) -> Result<DatasetManifest, Error> {
-    let path = out.join("dataset.json");
-    let text = std::fs::read(&path).map_err(|source| Error::Io {
-        op: "read",
-        path: path.clone(),
-        source,
-    })?;
-    serde_json::from_slice(&text).map_err(|source| Error::Json { path, source })
+    read_json(&out.join("dataset.json"))
 }
 
 /// What a dataset path turned out to be.

@@ -15,8 +15,8 @@ pub use dataset_manifest::{
     write_dataset_manifest,
 };
 pub use manifest::{
-    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, Part, ToolInfo, part_of,
-    read_manifest, write_manifest,
+    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, Part, ToolInfo, key_hash, part_of,
+    read_json, read_manifest, write_json, write_manifest,
 };
 pub use reader::{read_rejected, read_shard};
 pub use schema::{
@@ -24,7 +24,7 @@ pub use schema::{
     shard_schema,
 };
 pub use writer::{
-    RejectWriter, ShardConfig, ShardWriter, encode_shard, hash_file, write_atomically,
+    RejectWriter, ShardConfig, ShardWriter, check_file, encode_shard, hash_file, write_atomically,
 };
 
 use std::path::PathBuf;

@@ -115,26 +115,46 @@ pub struct BuildManifest {
     pub run: serde_json::Value,
 }
 
-/// Writes `manifest.json` into `out` atomically.
-pub fn write_manifest(out: &Path, m: &BuildManifest) -> Result<(), Error> {
-    let path = out.join("manifest.json");
-    let mut text = serde_json::to_vec_pretty(m).map_err(|source| Error::Json {
-        path: path.clone(),
+/// Writes `value` as pretty JSON to `path` atomically.
+pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), Error> {
+    let mut text = serde_json::to_vec_pretty(value).map_err(|source| Error::Json {
+        path: path.to_path_buf(),
         source,
     })?;
     text.push(b'\n');
-    write_atomically(&path, &text)
+    write_atomically(path, &text)
+}
+
+/// Reads JSON from `path`.
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Error> {
+    let text = std::fs::read(path).map_err(|source| Error::Io {
+        op: "read",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    serde_json::from_slice(&text).map_err(|source| Error::Json {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Writes `manifest.json` into `out` atomically.
+pub fn write_manifest(out: &Path, m: &BuildManifest) -> Result<(), Error> {
+    write_json(&out.join("manifest.json"), m)
 }
 
 /// Reads `manifest.json` from `out`.
 pub fn read_manifest(out: &Path) -> Result<BuildManifest, Error> {
-    let path = out.join("manifest.json");
-    let text = std::fs::read(&path).map_err(|source| Error::Io {
-        op: "read",
-        path: path.clone(),
-        source,
-    })?;
-    serde_json::from_slice(&text).map_err(|source| Error::Json { path, source })
+    read_json(&out.join("manifest.json"))
+}
+
+/// A 128-bit digest of a key (the first half of its sha256), for sets of seen keys.
+pub fn key_hash(key: &str) -> u128 {
+    use sha2::{Digest, Sha256};
+    let d = Sha256::digest(key.as_bytes());
+    let mut b = [0u8; 16];
+    b.copy_from_slice(&d[..16]);
+    u128::from_le_bytes(b)
 }
 
 #[cfg(test)]

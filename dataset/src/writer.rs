@@ -261,6 +261,21 @@ pub fn hash_file(path: &Path) -> Result<(u64, String), Error> {
     Ok((n, hex(&h.finalize())))
 }
 
+/// Checks a file against what its manifest says of it: size and sha256.
+pub fn check_file(path: &Path, info: &FileInfo) -> Result<(), Error> {
+    let (bytes, sha) = hash_file(path)?;
+    if bytes != info.bytes || sha != info.sha256 {
+        return Err(Error::Invalid {
+            path: path.to_path_buf(),
+            detail: format!(
+                "{bytes} bytes, sha256 {sha}; the manifest says {} bytes, sha256 {} (truncated or altered)",
+                info.bytes, info.sha256
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Lower-case hex.
 pub(crate) fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()

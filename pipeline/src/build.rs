@@ -147,14 +147,9 @@ fn reject(row: &Row, reason: Reason, detail: impl Into<String>) -> RejectRecord 
     }
 }
 
-fn key_hash(key: &str) -> u128 {
-    let d = Sha256::digest(key.as_bytes());
-    u128::from_le_bytes(d[..16].try_into().unwrap_or([0; 16]))
-}
-
 /// Checks the cheap things about a row; on success returns the resolved image path.
 fn check_row(row: &Row, root: &Path, seen: &mut HashSet<u128>) -> Result<PathBuf, RejectRecord> {
-    if !seen.insert(key_hash(&row.key)) {
+    if !seen.insert(dataset::key_hash(&row.key)) {
         return Err(reject(
             row,
             Reason::DuplicateKey,
@@ -228,7 +223,7 @@ fn produce(
             if record < plan.start_record {
                 // Already written: rebuild the duplicate-key index only.
                 if let Ok(row) = &next {
-                    seen.insert(key_hash(&row.key));
+                    seen.insert(dataset::key_hash(&row.key));
                 }
                 continue;
             }
@@ -556,7 +551,7 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
     let env = runtime::init(&lib.path).map_err(|e| {
         UserError(format!(
             "{} (found through {})\nhint: pass --ort-lib or run scripts/setup.sh",
-            models_chain(&e),
+            crate::models::error_chain(&e),
             lib.source
         ))
     })?;
@@ -759,17 +754,6 @@ pub fn run_build(cfg: &BuildConfig) -> Result<Summary> {
     })
 }
 
-fn models_chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut src = e.source();
-    while let Some(c) = src {
-        s.push_str(": ");
-        s.push_str(&c.to_string());
-        src = c.source();
-    }
-    s
-}
-
 fn host() -> String {
     std::fs::read_to_string("/etc/hostname")
         .map(|s| s.trim().to_string())
@@ -837,7 +821,7 @@ fn consume(
                 .par_iter()
                 .map(|(i, d)| {
                     Lifter::prepare(m.lift_manifest, decoded[*i].1, d.bbox)
-                        .map_err(|e| models_chain(&e))
+                        .map_err(|e| crate::models::error_chain(&e))
                 })
                 .collect()
         });

@@ -10,7 +10,6 @@ use dataset::{Dataset, FileInfo, PoseRecord};
 use pose_lift::rotation::{rotation_error, sixd_to_matrix};
 use pose_lift::skeleton::JOINTS;
 use serde::Serialize;
-use sha2::{Digest, Sha256};
 
 use crate::UserError;
 
@@ -333,41 +332,20 @@ fn check_row(file: &Path, i: usize, r: &PoseRecord, out: &mut Vec<Problem>) {
 }
 
 fn check_file(path: &Path, info: &FileInfo, out: &mut Vec<Problem>) -> bool {
-    let problem = |m: String| Problem {
-        file: path.to_path_buf(),
-        row: None,
-        key: None,
-        message: m,
-    };
-    match std::fs::File::open(path) {
+    match dataset::check_file(path, info) {
+        Ok(()) => true,
         Err(e) => {
-            out.push(problem(format!("cannot open: {e}")));
+            let message = match e {
+                dataset::Error::Invalid { detail, .. } => detail,
+                other => crate::models::error_chain(&other),
+            };
+            out.push(Problem {
+                file: path.to_path_buf(),
+                row: None,
+                key: None,
+                message,
+            });
             false
-        }
-        Ok(mut f) => {
-            let mut h = Sha256::new();
-            match std::io::copy(&mut f, &mut h) {
-                Err(e) => {
-                    out.push(problem(format!("cannot read: {e}")));
-                    false
-                }
-                Ok(n) => {
-                    let sha: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
-                    if n != info.bytes {
-                        out.push(problem(format!(
-                            "{n} bytes, the manifest says {} (truncated or altered)",
-                            info.bytes
-                        )));
-                    }
-                    if sha != info.sha256 {
-                        out.push(problem(format!(
-                            "sha256 {sha} differs from the manifest's {}",
-                            info.sha256
-                        )));
-                    }
-                    n == info.bytes && sha == info.sha256
-                }
-            }
         }
     }
 }
@@ -441,8 +419,7 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
         for (i, r) in recs.iter().enumerate() {
             rows += 1;
             check_row(&path, i, r, &mut problems);
-            let dg = Sha256::digest(r.key.as_bytes());
-            if !seen.insert(u128::from_le_bytes(dg[..16].try_into().unwrap_or([0; 16]))) {
+            if !seen.insert(dataset::key_hash(&r.key)) {
                 problems.push(Problem {
                     file: path.clone(),
                     row: Some(i),

@@ -10,7 +10,6 @@ use arrow::array::AsArray;
 use dataset::{BuildManifest, Counts, DatasetManifest, FileInfo, PartEntry, PoseRecord, ToolInfo};
 use parquet::arrow::ProjectionMask;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use sha2::{Digest, Sha256};
 
 use crate::UserError;
 
@@ -46,21 +45,9 @@ fn relative(from: &Path, to: &Path) -> PathBuf {
     out
 }
 
-/// Checks a file against its manifest entry: size, sha256.
+/// Checks a file against its manifest entry, as the user's problem when it differs.
 fn check_file(path: &Path, info: &FileInfo) -> Result<()> {
-    let (bytes, sha) =
-        dataset::hash_file(path).map_err(|e| UserError(format!("{}: {e}", path.display())))?;
-    if bytes != info.bytes || sha != info.sha256 {
-        return Err(UserError(format!(
-            "{}: {} bytes, sha256 {sha}; its manifest says {} bytes, sha256 {} (altered or truncated)",
-            path.display(),
-            bytes,
-            info.bytes,
-            info.sha256
-        ))
-        .into());
-    }
-    Ok(())
+    dataset::check_file(path, info).map_err(|e| UserError(e.to_string()).into())
 }
 
 /// Rows of a Parquet file from its footer.
@@ -180,9 +167,7 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
             }
             rows += n;
             keys(&path, |k| {
-                let d = Sha256::digest(k.as_bytes());
-                let h = u128::from_le_bytes(d[..16].try_into().unwrap_or([0; 16]));
-                if let Some(prev) = seen.insert(h, path.clone()) {
+                if let Some(prev) = seen.insert(dataset::key_hash(k), path.clone()) {
                     return Err(UserError(format!(
                         "key `{k}` appears in {} and in {}",
                         prev.display(),

@@ -62,7 +62,8 @@ fn classify<E: std::error::Error + Send + Sync + 'static>(e: E, is_user: bool) -
     }
 }
 
-fn error_chain(e: &dyn std::error::Error) -> String {
+/// An error and its causes on one line, `a: b: c`.
+pub fn error_chain(e: &dyn std::error::Error) -> String {
     let mut s = e.to_string();
     let mut src = e.source();
     while let Some(c) = src {

@@ -96,9 +96,7 @@ pub fn read_state(out: &Path) -> Result<Option<State>> {
 
 /// Writes the checkpoint atomically.
 pub fn write_state(out: &Path, s: &State) -> Result<()> {
-    let bytes = serde_json::to_vec_pretty(s).context("serialising the checkpoint")?;
-    dataset::write_atomically(&state_path(out), &bytes)?;
-    Ok(())
+    Ok(dataset::write_json(&state_path(out), s)?)
 }
 
 /// The differences between two fingerprints, one line per leaf: `path: old → new`.

@@ -193,12 +193,7 @@ impl Model {
 
     /// Checks that the model has a float input `name` of the declared shape.
     pub fn check_input(&mut self, name: &str, declared: &Declared) -> Result<(), Error> {
-        let found: Vec<(String, Option<Vec<i64>>)> = self
-            .session
-            .inputs()
-            .iter()
-            .map(|o| (o.name().to_string(), float_shape(o.dtype())))
-            .collect();
+        let found = outlets(self.session.inputs());
         let shape = self.check(&found, "input", name, declared)?;
         if let Some(&b) = shape.first()
             && b > 0
@@ -210,12 +205,7 @@ impl Model {
 
     /// Checks that the model has a float output `name` of the declared shape.
     pub fn check_output(&self, name: &str, declared: &Declared) -> Result<(), Error> {
-        let found: Vec<(String, Option<Vec<i64>>)> = self
-            .session
-            .outputs()
-            .iter()
-            .map(|o| (o.name().to_string(), float_shape(o.dtype())))
-            .collect();
+        let found = outlets(self.session.outputs());
         self.check(&found, "output", name, declared).map(|_| ())
     }
 
@@ -256,6 +246,13 @@ impl Model {
         }
         Ok(shape.clone())
     }
+}
+
+/// Names and float shapes (`None` for other types) of a session's inputs or outputs.
+fn outlets(list: &[ort::value::Outlet]) -> Vec<(String, Option<Vec<i64>>)> {
+    list.iter()
+        .map(|o| (o.name().to_string(), float_shape(o.dtype())))
+        .collect()
 }
 
 fn float_shape(dtype: &ValueType) -> Option<Vec<i64>> {
