@@ -425,3 +425,68 @@ fn the_slurm_array_script_builds_its_task_s_part() {
     let m = dataset::read_manifest(&root.join("part-00001")).expect("the task's part");
     assert_eq!(m.part, dataset::Part { index: 1, count: 2 });
 }
+
+#[test]
+fn a_merged_dataset_verifies_whether_its_shards_are_referenced_or_moved() {
+    let f = Fixture::new();
+    corpus(&f, 16);
+    let mut parts = Vec::new();
+    for i in 0..2 {
+        let out = f.path(&format!("part-{i}"));
+        run_to_end(
+            &f,
+            &out,
+            &["--shard-rows", "2", "--part", &format!("{i}/2")],
+        );
+        parts.push(out.display().to_string());
+    }
+    let whole = f.path("whole");
+    run_to_end(&f, &whole, &["--shard-rows", "2"]);
+    let referenced = f.path("referenced");
+    let o = tpp(&[
+        "merge",
+        &parts[0],
+        &parts[1],
+        "--out",
+        referenced.to_str().expect("utf8"),
+        "--json",
+    ]);
+    expect_code(&o, 0);
+    let o = tpp(&["inspect", referenced.to_str().expect("utf8"), "--verify"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let moved = f.path("moved");
+    let o = tpp(&[
+        "merge",
+        &parts[0],
+        &parts[1],
+        "--out",
+        moved.to_str().expect("utf8"),
+        "--move",
+        "--json",
+    ]);
+    let s = expect_code(&o, 0);
+    assert_eq!(s["moved"], true);
+    let m = dataset::read_dataset_manifest(&moved).expect("dataset.json");
+    assert!(
+        m.shards.iter().all(|s| s.path.starts_with("shards/part-")),
+        "{:?}",
+        m.shards
+    );
+    assert!(
+        !std::path::Path::new(&parts[0])
+            .join("shards/shard-00000.parquet")
+            .exists()
+    );
+    let o = tpp(&["inspect", moved.to_str().expect("utf8"), "--verify"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mut a: Vec<String> = pipeline::merge::read_dataset_shards(&moved)
+        .expect("rows")
+        .into_iter()
+        .map(|r| r.key)
+        .collect();
+    let mut b: Vec<String> = read_shards(&whole).into_iter().map(|r| r.key).collect();
+    a.sort();
+    b.sort();
+    assert_eq!(a, b);
+}
