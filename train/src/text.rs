@@ -136,10 +136,13 @@ impl std::fmt::Debug for BertEncoder {
     }
 }
 
+/// A tensor read from a weights file: shape and values.
+type Named = (Vec<usize>, Vec<f32>);
+
 /// The tensors of a weights file, taken one by one with their expected shapes.
 struct Weights {
     path: PathBuf,
-    map: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    map: HashMap<String, Named>,
     prefix: &'static str,
     device: Device,
 }
@@ -205,7 +208,7 @@ impl Weights {
 }
 
 /// Reads the float32 tensors of a safetensors file.
-fn read_safetensors(path: &Path) -> Result<HashMap<String, (Vec<usize>, Vec<f32>)>, TextError> {
+fn read_safetensors(path: &Path) -> Result<HashMap<String, Named>, TextError> {
     let bytes = std::fs::read(path).map_err(|source| TextError::Read {
         path: path.to_path_buf(),
         source,
@@ -254,7 +257,10 @@ impl BertEncoder {
                 ),
             });
         }
-        if config.hidden_size % config.num_attention_heads != 0 {
+        if !config
+            .hidden_size
+            .is_multiple_of(config.num_attention_heads)
+        {
             return Err(TextError::Config {
                 path: cfg_path,
                 detail: "hidden_size is not a multiple of num_attention_heads".into(),
