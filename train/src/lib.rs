@@ -7,6 +7,7 @@
 //! device, so the same code runs on burn's CPU `flex` backend and on GPU backends.
 
 pub mod diffusion;
+pub mod params;
 pub mod text;
 pub mod unet;
 

@@ -1,0 +1,278 @@
+//! Parameters by name: saving a module's float parameters to safetensors, loading them back,
+//! and the exponential moving average of the weights. Names are the module paths
+//! (`down.0.res.conv1.weight`), so files are readable by any safetensors tool.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use burn::module::{ModuleMapper, ModuleVisitor, Param};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+
+/// Errors of parameter files; each names the file or the parameter.
+#[derive(Debug, thiserror::Error)]
+pub enum ParamsError {
+    /// Reading or writing the file failed.
+    #[error("failed to {op} {path}")]
+    Io {
+        /// What was being done.
+        op: &'static str,
+        /// The file.
+        path: std::path::PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not safetensors, or lacks or mis-shapes a parameter.
+    #[error("{path}: {detail}")]
+    Invalid {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+}
+
+#[derive(Default)]
+struct Collect {
+    path: Vec<String>,
+    out: Vec<(String, Vec<usize>, Vec<f32>)>,
+}
+
+impl ModuleVisitor for Collect {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val();
+        let shape = t.dims().to_vec();
+        let data = t
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap_or_default();
+        self.out.push((self.path.join("."), shape, data));
+    }
+}
+
+/// Every float parameter of `m`: (name, shape, values).
+pub fn collect<M: Module>(m: &M) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+    let mut c = Collect::default();
+    m.visit(&mut c);
+    c.out
+}
+
+/// Writes the float parameters of `m` to a safetensors file (atomically).
+pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
+    let params = collect(m);
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = params
+        .into_iter()
+        .map(|(n, s, d)| (n, s, d.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
+        .iter()
+        .map(|(n, s, b)| {
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| ParamsError::Invalid {
+                    path: path.to_path_buf(),
+                    detail: format!("{n}: {e}"),
+                })
+        })
+        .collect::<Result<_, _>>()?;
+    let data = safetensors::serialize(views, None).map_err(|e| ParamsError::Invalid {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let tmp = path.with_extension("safetensors.tmp");
+    std::fs::write(&tmp, data).map_err(|source| ParamsError::Io {
+        op: "write",
+        path: tmp.clone(),
+        source,
+    })?;
+    std::fs::rename(&tmp, path).map_err(|source| ParamsError::Io {
+        op: "rename",
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+struct Load {
+    path: Vec<String>,
+    values: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    device: Device,
+    errors: Vec<String>,
+}
+
+impl ModuleMapper for Load {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let name = self.path.join(".");
+        let want = param.val().dims().to_vec();
+        match self.values.remove(&name) {
+            Some((shape, data)) if shape == want => {
+                let device = self.device.clone();
+                let grad = param.val().is_require_grad();
+                param.map(|_| {
+                    let t = Tensor::<D>::from_data(TensorData::new(data, shape), &device);
+                    if grad { t.require_grad() } else { t }
+                })
+            }
+            Some((shape, _)) => {
+                self.errors
+                    .push(format!("`{name}` has shape {shape:?}, the model {want:?}"));
+                param
+            }
+            None => {
+                self.errors.push(format!("`{name}` is missing"));
+                param
+            }
+        }
+    }
+}
+
+/// Loads parameters saved by [`save`] into `m` (same architecture).
+pub fn load<M: Module>(m: M, path: &Path, device: &Device) -> Result<M, ParamsError> {
+    let bytes = std::fs::read(path).map_err(|source| ParamsError::Io {
+        op: "read",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| ParamsError::Invalid {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let values = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| {
+            let d: Vec<f32> = v
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            (n, (v.shape().to_vec(), d))
+        })
+        .collect();
+    let mut l = Load {
+        path: Vec::new(),
+        values,
+        device: device.clone(),
+        errors: Vec::new(),
+    };
+    let m = m.map(&mut l);
+    if !l.errors.is_empty() {
+        return Err(ParamsError::Invalid {
+            path: path.to_path_buf(),
+            detail: l.errors.join("; "),
+        });
+    }
+    Ok(m)
+}
+
+struct Ema {
+    path: Vec<String>,
+    current: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    decay: f32,
+    device: Device,
+}
+
+impl ModuleMapper for Ema {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let Some((shape, cur)) = self.current.remove(&self.path.join(".")) else {
+            return param;
+        };
+        let (decay, device) = (self.decay, self.device.clone());
+        param.map(|ema| {
+            let cur = Tensor::<D>::from_data(TensorData::new(cur, shape), &device);
+            (ema * decay + cur * (1.0 - decay)).detach()
+        })
+    }
+}
+
+/// One EMA update: every parameter of `ema` becomes `decay · ema + (1 − decay) · model`.
+pub fn ema_update<M: Module>(ema: M, model: &M, decay: f32, device: &Device) -> M {
+    let current = collect(model)
+        .into_iter()
+        .map(|(n, s, d)| (n, (s, d)))
+        .collect();
+    ema.map(&mut Ema {
+        path: Vec::new(),
+        current,
+        decay,
+        device: device.clone(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::unet::PoseUNetConfig;
+
+    fn cfg() -> PoseUNetConfig {
+        PoseUNetConfig::new(vec![32])
+            .with_blocks_per_level(1)
+            .with_heads(4)
+            .with_text_dim(16)
+            .with_groups(8)
+    }
+
+    #[test]
+    fn save_then_load_restores_every_parameter() {
+        let device = Device::flex();
+        let a = cfg().init(&device).expect("valid");
+        let b = cfg().init(&device).expect("valid");
+        let dir = std::env::temp_dir().join(format!("tpp-params-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        let file = dir.join("w.safetensors");
+        save(&a, &file).expect("save");
+        let pa = collect(&a);
+        assert_ne!(pa, collect(&b), "two inits differ");
+        let b = load(b, &file, &device).expect("load");
+        assert_eq!(pa, collect(&b));
+        assert!(
+            pa.iter().any(|(n, _, _)| n.ends_with("conv1.weight")),
+            "{:?}",
+            pa.iter().map(|p| &p.0).collect::<Vec<_>>()
+        );
+        // Another architecture is refused, naming the parameter.
+        let other = PoseUNetConfig::new(vec![64])
+            .with_blocks_per_level(1)
+            .with_heads(4)
+            .with_text_dim(16)
+            .with_groups(8);
+        let err = load(other.init(&device).expect("valid"), &file, &device).expect_err("must fail");
+        assert!(err.to_string().contains("has shape"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn ema_moves_toward_the_model_by_one_minus_decay() {
+        let device = Device::flex();
+        let model = cfg().init(&device).expect("valid");
+        let ema = cfg().init(&device).expect("valid");
+        let before = collect(&ema);
+        let ema = ema_update(ema, &model, 0.9, &device);
+        let after = collect(&ema);
+        let cur = collect(&model);
+        for ((b, m), a) in before.iter().zip(&cur).zip(&after) {
+            for ((x, y), z) in b.2.iter().zip(&m.2).zip(&a.2) {
+                assert!((z - (0.9 * x + 0.1 * y)).abs() < 1e-6, "{}", a.0);
+            }
+        }
+    }
+}
