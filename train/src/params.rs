@@ -37,6 +37,7 @@ pub enum ParamsError {
 struct Collect {
     path: Vec<String>,
     out: Vec<(String, Vec<usize>, Vec<f32>)>,
+    ids: Vec<(String, u64)>,
 }
 
 impl ModuleVisitor for Collect {
@@ -54,6 +55,7 @@ impl ModuleVisitor for Collect {
             .convert::<f32>()
             .try_into_vec::<f32>()
             .unwrap_or_default();
+        self.ids.push((self.path.join("."), param.id.val()));
         self.out.push((self.path.join("."), shape, data));
     }
 }
@@ -65,9 +67,17 @@ pub fn collect<M: Module>(m: &M) -> Vec<(String, Vec<usize>, Vec<f32>)> {
     c.out
 }
 
-/// Writes the float parameters of `m` to a safetensors file (atomically).
+/// Writes the float parameters of `m` to a safetensors file (atomically). The parameters' ids
+/// go into the metadata, so that a loaded model keeps them and optimiser state still matches.
 pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
-    let params = collect(m);
+    let mut c = Collect::default();
+    m.visit(&mut c);
+    let ids: HashMap<String, String> = c
+        .ids
+        .into_iter()
+        .map(|(n, id)| (n, id.to_string()))
+        .collect();
+    let params = c.out;
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = params
         .into_iter()
         .map(|(n, s, d)| (n, s, d.iter().flat_map(|v| v.to_le_bytes()).collect()))
@@ -83,7 +93,7 @@ pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
                 })
         })
         .collect::<Result<_, _>>()?;
-    let data = safetensors::serialize(views, None).map_err(|e| ParamsError::Invalid {
+    let data = safetensors::serialize(views, Some(ids)).map_err(|e| ParamsError::Invalid {
         path: path.to_path_buf(),
         detail: e.to_string(),
     })?;
@@ -103,6 +113,7 @@ pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
 struct Load {
     path: Vec<String>,
     values: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    ids: HashMap<String, u64>,
     device: Device,
     errors: Vec<String>,
 }
@@ -121,10 +132,12 @@ impl ModuleMapper for Load {
             Some((shape, data)) if shape == want => {
                 let device = self.device.clone();
                 let grad = param.val().is_require_grad();
-                param.map(|_| {
-                    let t = Tensor::<D>::from_data(TensorData::new(data, shape), &device);
-                    if grad { t.require_grad() } else { t }
-                })
+                let t = Tensor::<D>::from_data(TensorData::new(data, shape), &device);
+                let t = if grad { t.require_grad() } else { t };
+                match self.ids.get(&name) {
+                    Some(&id) => Param::initialized(burn::module::ParamId::from(id), t),
+                    None => param.map(|_| t),
+                }
             }
             Some((shape, _)) => {
                 self.errors
@@ -162,9 +175,11 @@ pub fn load<M: Module>(m: M, path: &Path, device: &Device) -> Result<M, ParamsEr
             (n, (v.shape().to_vec(), d))
         })
         .collect();
+    let ids = st_ids(&bytes);
     let mut l = Load {
         path: Vec::new(),
         values,
+        ids,
         device: device.clone(),
         errors: Vec::new(),
     };
@@ -176,6 +191,19 @@ pub fn load<M: Module>(m: M, path: &Path, device: &Device) -> Result<M, ParamsEr
         });
     }
     Ok(m)
+}
+
+/// The parameter ids stored in a file's metadata (empty when there are none).
+fn st_ids(bytes: &[u8]) -> HashMap<String, u64> {
+    safetensors::SafeTensors::read_metadata(bytes)
+        .ok()
+        .and_then(|(_, m)| m.metadata().clone())
+        .map(|m| {
+            m.into_iter()
+                .filter_map(|(k, v)| v.parse().ok().map(|id| (k, id)))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 struct Ema {
@@ -244,6 +272,13 @@ mod tests {
         assert_ne!(pa, collect(&b), "two inits differ");
         let b = load(b, &file, &device).expect("load");
         assert_eq!(pa, collect(&b));
+        // The ids come back too (optimiser state is keyed by them).
+        let ids = |m: &crate::unet::PoseUNet| {
+            let mut c = Collect::default();
+            m.visit(&mut c);
+            c.ids
+        };
+        assert_eq!(ids(&a), ids(&b));
         assert!(
             pa.iter().any(|(n, _, _)| n.ends_with("conv1.weight")),
             "{:?}",
