@@ -8,7 +8,9 @@
 
 pub mod diffusion;
 pub mod params;
+pub mod sampler;
 pub mod text;
+pub mod trainer;
 pub mod unet;
 
 /// Floats in one pose frame (the shard's `pose` column).

@@ -31,8 +31,9 @@ pub struct PoseUNetConfig {
     /// Width of the text encoder's token embeddings.
     #[config(default = 384)]
     pub text_dim: usize,
-    /// GroupNorm groups (must divide every width).
-    #[config(default = 32)]
+    /// GroupNorm groups (must divide every width). Few and large: on a 1×1 "image" a group norm
+    /// divides out each group's mean and scale per sample, so small groups lose the signal.
+    #[config(default = 8)]
     pub groups: usize,
     /// Dropout inside residual blocks.
     #[config(default = 0.0)]
@@ -134,7 +135,6 @@ impl PoseUNetConfig {
             mid_attn,
             mid_res2,
             up,
-            out_norm: GroupNormConfig::new(self.groups, ch).init(device),
             out: Conv2dConfig::new([ch, self.out_dim()], [1, 1])
                 .with_initializer(Initializer::Zeros)
                 .init(device),
@@ -262,8 +262,6 @@ pub struct PoseUNet {
     mid_res2: ResBlock,
     /// The up path; each level also reads the matching down level's output.
     up: Vec<Level>,
-    /// Final norm.
-    out_norm: GroupNorm,
     /// Final projection (zero-initialised, so the untrained model predicts 0).
     out: Conv2d,
     /// Width of the sinusoidal features.
@@ -325,7 +323,9 @@ impl PoseUNet {
                 mask.clone(),
             );
         }
-        let out = self.out.forward(silu(self.out_norm.forward(h)));
+        // No norm before the head: with a 1×1 "image", a norm would divide out each sample's
+        // feature scale, which the v target depends on.
+        let out = self.out.forward(silu(h));
         let [_, c, _, _] = out.dims();
         out.reshape([b, c])
     }

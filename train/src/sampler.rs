@@ -1,0 +1,195 @@
+//! Sampling poses from a trained run: the EMA weights, classifier-free guidance
+//! (v_u + w (v_c − v_u)), and either ancestral DDPM steps with the learned variances (on a
+//! respaced schedule when fewer steps than T are asked for) or deterministic DDIM steps.
+
+use std::path::Path;
+
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use serde::{Deserialize, Serialize};
+
+use crate::POSE_DIM;
+use crate::diffusion::{Schedule, guide};
+use crate::params;
+use crate::text::BertEncoder;
+use crate::trainer::{Normalization, Rng, TrainConfig, TrainError};
+use crate::unet::{PoseUNet, PoseUNetConfig};
+
+/// The two samplers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampler {
+    /// Ancestral sampling with the learned variances.
+    Ddpm,
+    /// Deterministic DDIM (η = 0).
+    Ddim,
+}
+
+/// How to sample.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SampleConfig {
+    /// Guidance scale w (1 = no guidance).
+    pub guidance: f64,
+    /// Denoising steps (≤ T; evenly spaced).
+    pub steps: usize,
+    /// Seed of the noise.
+    pub seed: u64,
+    /// Poses per prompt.
+    pub num: usize,
+    /// Which sampler.
+    pub sampler: Sampler,
+}
+
+impl Default for SampleConfig {
+    fn default() -> Self {
+        Self {
+            guidance: 3.0,
+            steps: 50,
+            seed: 1,
+            num: 4,
+            sampler: Sampler::Ddim,
+        }
+    }
+}
+
+/// A trained run, loaded for sampling.
+pub struct Run {
+    model: PoseUNet,
+    norm: Normalization,
+    schedule: Schedule,
+    encoder: BertEncoder,
+}
+
+impl Run {
+    /// Loads `config.json`, `train.json`, `normalization.json` and `ema.safetensors` from `run`.
+    pub fn load(run: &Path, text_dir: &Path, device: &Device) -> Result<Self, TrainError> {
+        let read = |name: &str| -> Result<Vec<u8>, TrainError> {
+            let p = run.join(name);
+            std::fs::read(&p).map_err(|source| TrainError::Io {
+                op: "read",
+                path: p,
+                source,
+            })
+        };
+        let parse = |name: &str, bytes: Vec<u8>| -> Result<serde_json::Value, TrainError> {
+            serde_json::from_slice(&bytes)
+                .map_err(|e| TrainError::Config(format!("{}: {e}", run.join(name).display())))
+        };
+        let cfg: PoseUNetConfig =
+            serde_json::from_value(parse("config.json", read("config.json")?)?)
+                .map_err(|e| TrainError::Config(format!("config.json: {e}")))?;
+        let train: TrainConfig = serde_json::from_value(parse("train.json", read("train.json")?)?)
+            .map_err(|e| TrainError::Config(format!("train.json: {e}")))?;
+        let norm: Normalization =
+            serde_json::from_value(parse("normalization.json", read("normalization.json")?)?)
+                .map_err(|e| TrainError::Config(format!("normalization.json: {e}")))?;
+        let model = params::load(
+            cfg.init(device).map_err(TrainError::Config)?,
+            &run.join("ema.safetensors"),
+            device,
+        )?;
+        let encoder = BertEncoder::load(text_dir, device)?;
+        Ok(Self {
+            model,
+            norm,
+            schedule: Schedule::cosine(train.diffusion_steps),
+            encoder,
+        })
+    }
+
+    /// `cfg.num` poses for each prompt, in shard layout (de-normalised): `[prompts × num][135]`.
+    pub fn sample(
+        &self,
+        prompts: &[&str],
+        cfg: &SampleConfig,
+        device: &Device,
+    ) -> Result<Vec<[f32; POSE_DIM]>, TrainError> {
+        let t_total = self.schedule.steps;
+        let steps = cfg.steps.clamp(1, t_total);
+        // Evenly spaced timesteps, from T−1 down to 0.
+        let seq: Vec<usize> = (0..steps)
+            .map(|i| {
+                ((steps - 1 - i) as f64 * (t_total - 1) as f64 / (steps - 1).max(1) as f64).round()
+                    as usize
+            })
+            .collect();
+        // The respaced schedule for DDPM: β'_i = 1 − ᾱ_{s_i} / ᾱ_{s_{i−1}}.
+        let asc: Vec<usize> = seq.iter().rev().copied().collect();
+        let respaced = Schedule::from_betas(
+            asc.iter()
+                .enumerate()
+                .map(|(i, &s)| {
+                    let prev = if i == 0 {
+                        1.0
+                    } else {
+                        self.schedule.alphas_cumprod[asc[i - 1]]
+                    };
+                    1.0 - self.schedule.alphas_cumprod[s] / prev
+                })
+                .collect(),
+        );
+        let n = prompts.len() * cfg.num;
+        let texts: Vec<&str> = prompts
+            .iter()
+            .flat_map(|p| std::iter::repeat_n(*p, cfg.num))
+            .collect();
+        let cond = self.encoder.encode(&texts, true, device)?;
+        let null = self.encoder.encode(&vec![""; n], false, device)?;
+        let mut rng = Rng(cfg.seed);
+        let mut normal = |k: usize| -> Tensor<2> {
+            let v: Vec<f32> = (0..k).map(|_| rng.normal()).collect();
+            Tensor::from_data(TensorData::new(v, [k / POSE_DIM, POSE_DIM]), device)
+        };
+        let mut x = normal(n * POSE_DIM);
+        for (i, &s) in seq.iter().enumerate() {
+            let t = vec![s; n];
+            let out_c = self.model.forward(
+                x.clone(),
+                &t,
+                cond.tokens.clone(),
+                cond.mask.clone(),
+                cond.pooled.clone(),
+            );
+            let out_u = self.model.forward(
+                x.clone(),
+                &t,
+                null.tokens.clone(),
+                null.mask.clone(),
+                null.pooled.clone(),
+            );
+            let v = guide(
+                out_u.clone().slice([0..n, 0..POSE_DIM]),
+                out_c.clone().slice([0..n, 0..POSE_DIM]),
+                cfg.guidance,
+            );
+            x = match cfg.sampler {
+                Sampler::Ddim => {
+                    let prev = seq.get(i + 1).copied();
+                    self.schedule.ddim_step(x, v, &t, prev)
+                }
+                Sampler::Ddpm => {
+                    // The variance output interpolates β'/β̃' of the respaced schedule.
+                    let raw = out_c.slice([0..n, POSE_DIM..2 * POSE_DIM]);
+                    let k = vec![steps - 1 - i; n];
+                    let noise = normal(n * POSE_DIM);
+                    let x0 = self.schedule.x0_from_v(x.clone(), v, &t);
+                    // The respaced step works on ε-free quantities: posterior from x̂₀ and x_t.
+                    let (mean, _) = respaced.posterior(x0, x, &k);
+                    let log_var = respaced.model_log_variance(raw, &k);
+                    let nonzero = if i + 1 < seq.len() { 1.0 } else { 0.0 };
+                    mean + (log_var * 0.5).exp() * noise * nonzero
+                }
+            };
+        }
+        let data = x
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .unwrap_or_default();
+        let poses = self.norm.invert(&data);
+        Ok(poses
+            .chunks_exact(POSE_DIM)
+            .map(|c| std::array::from_fn(|k| c[k]))
+            .collect())
+    }
+}

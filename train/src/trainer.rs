@@ -1,0 +1,653 @@
+//! The stage-1 training loop: shards → normalised pose batches with their captions' text
+//! embeddings (a caption dropped to the null text for classifier-free guidance at a set rate) →
+//! v-prediction hybrid loss → AdamW with warm-up, cosine decay and gradient clipping, an EMA of
+//! the weights, checkpoints that a restarted run resumes from, and a metrics log.
+//!
+//! Run folder: `config.json` (the U-Net), `train.json` (this config), `normalization.json`,
+//! `model.safetensors`, `ema.safetensors`, `optimizer.bin`, `checkpoint.json` (written last: the
+//! step the files belong to) and `metrics.jsonl`.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::optim::grad_clipping::GradientClippingConfig;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use serde::{Deserialize, Serialize};
+
+use crate::POSE_DIM;
+use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
+use crate::params;
+use crate::text::{BertEncoder, TextBatch};
+use crate::unet::PoseUNetConfig;
+
+/// Errors of training; each names what it was doing and the file.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The dataset has no shards or a shard is unreadable or of another schema.
+    #[error("dataset {path}: {detail}")]
+    Data {
+        /// The dataset or shard.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+    /// The settings do not fit together or with the data.
+    #[error("invalid training config: {0}")]
+    Config(String),
+    /// The text encoder failed.
+    #[error(transparent)]
+    Text(#[from] crate::text::TextError),
+    /// A parameter file failed.
+    #[error(transparent)]
+    Params(#[from] params::ParamsError),
+    /// A run file could not be read or written.
+    #[error("failed to {op} {path}")]
+    Io {
+        /// What was being done.
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+fn io<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> TrainError + 'a {
+    move |source| TrainError::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Training settings, with named defaults; saved as `train.json` in the run folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimiser steps in all.
+    pub steps: usize,
+    /// Poses per step.
+    pub batch_size: usize,
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warm-up steps.
+    pub warmup: usize,
+    /// AdamW weight decay.
+    pub weight_decay: f32,
+    /// Gradient norm clipping.
+    pub grad_clip: f32,
+    /// EMA decay per step.
+    pub ema_decay: f32,
+    /// Fraction of captions replaced by the null text (classifier-free guidance).
+    pub cond_drop: f64,
+    /// Diffusion steps T.
+    pub diffusion_steps: usize,
+    /// Weight of the variational-bound term (default: T/1000, Improved DDPM's RESCALED_MSE).
+    pub vb_weight: Option<f64>,
+    /// Seed of every random choice (shard order, batches, noise, timesteps, dropping).
+    pub seed: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: usize,
+    /// Steps between metrics lines.
+    pub log_every: usize,
+    /// Rows held for shuffling.
+    pub shuffle_buffer: usize,
+    /// Captions whose text embeddings are kept (0 = no cache).
+    pub text_cache: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 10_000,
+            batch_size: 256,
+            lr: 1e-4,
+            warmup: 500,
+            weight_decay: 0.0,
+            grad_clip: 1.0,
+            ema_decay: 0.999,
+            cond_drop: 0.1,
+            diffusion_steps: Schedule::STEPS,
+            vb_weight: None,
+            seed: 1,
+            checkpoint_every: 1000,
+            log_every: 10,
+            shuffle_buffer: 10_000,
+            text_cache: 100_000,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The learning rate at `step`: linear warm-up, then cosine decay to 0.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let span = (self.steps - self.warmup).max(1) as f64;
+        let p = ((step - self.warmup) as f64 / span).min(1.0);
+        self.lr * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+    }
+}
+
+/// A small, seedable generator (SplitMix64): the same seed gives the same run on any backend.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Rng(pub u64);
+
+impl Rng {
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Uniform in 0..n.
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.uniform() * n as f64) as usize % n.max(1)
+    }
+    /// Standard normal (Box-Muller).
+    pub fn normal(&mut self) -> f32 {
+        let u1 = self.uniform().max(1e-300);
+        let u2 = self.uniform();
+        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
+    }
+}
+
+/// Per-channel mean and standard deviation of the training poses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalization {
+    /// Mean per channel.
+    pub mean: Vec<f32>,
+    /// Standard deviation per channel (1 where a channel is constant, e.g. translation).
+    pub std: Vec<f32>,
+}
+
+impl Normalization {
+    /// Computed in one streaming pass (f64 sums) over the shards.
+    pub fn compute(shards: &[PathBuf]) -> Result<Self, TrainError> {
+        let mut sum = vec![0f64; POSE_DIM];
+        let mut sq = vec![0f64; POSE_DIM];
+        let mut n = 0f64;
+        for s in shards {
+            for r in read(s)? {
+                for (k, v) in r.1.iter().enumerate() {
+                    sum[k] += *v as f64;
+                    sq[k] += (*v as f64) * (*v as f64);
+                }
+                n += 1.0;
+            }
+        }
+        if n == 0.0 {
+            return Err(TrainError::Data {
+                path: shards.first().cloned().unwrap_or_default(),
+                detail: "no rows".into(),
+            });
+        }
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let std = sum
+            .iter()
+            .zip(&sq)
+            .map(|(s, q)| {
+                let var = (q / n - (s / n) * (s / n)).max(0.0);
+                if var.sqrt() < 1e-6 {
+                    1.0
+                } else {
+                    var.sqrt() as f32
+                }
+            })
+            .collect();
+        Ok(Self { mean, std })
+    }
+
+    /// Normalises one frame.
+    pub fn apply(&self, pose: &[f32; POSE_DIM]) -> [f32; POSE_DIM] {
+        std::array::from_fn(|k| (pose[k] - self.mean[k]) / self.std[k])
+    }
+
+    /// Undoes [`Normalization::apply`].
+    pub fn invert(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .enumerate()
+            .map(|(k, v)| v * self.std[k % POSE_DIM] + self.mean[k % POSE_DIM])
+            .collect()
+    }
+}
+
+fn read(path: &Path) -> Result<Vec<(String, [f32; POSE_DIM])>, TrainError> {
+    let rows = dataset::read_shard(path).map_err(|e| TrainError::Data {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    Ok(rows.into_iter().map(|r| (r.caption, r.pose)).collect())
+}
+
+/// Rows from the shards, in a seeded shuffled order: shards in a shuffled order per epoch, rows
+/// drawn at random from a buffer of `capacity` rows.
+pub struct ShardStream {
+    shards: Vec<PathBuf>,
+    order: Vec<usize>,
+    next: usize,
+    buffer: Vec<(String, [f32; POSE_DIM])>,
+    capacity: usize,
+    rng: Rng,
+}
+
+impl ShardStream {
+    /// A stream over `shards`.
+    pub fn new(shards: Vec<PathBuf>, capacity: usize, rng: Rng) -> Self {
+        Self {
+            order: Vec::new(),
+            next: 0,
+            shards,
+            buffer: Vec::new(),
+            capacity: capacity.max(1),
+            rng,
+        }
+    }
+
+    fn refill(&mut self) -> Result<(), TrainError> {
+        while self.buffer.len() < self.capacity {
+            if self.next >= self.order.len() {
+                if !self.buffer.is_empty() {
+                    return Ok(()); // drain before the next epoch begins
+                }
+                self.order = (0..self.shards.len()).collect();
+                for i in (1..self.order.len()).rev() {
+                    let j = self.rng.below(i + 1);
+                    self.order.swap(i, j);
+                }
+                self.next = 0;
+            }
+            let rows = read(&self.shards[self.order[self.next]])?;
+            self.next += 1;
+            self.buffer.extend(rows);
+        }
+        Ok(())
+    }
+
+    /// The next row.
+    pub fn next_row(&mut self) -> Result<(String, [f32; POSE_DIM]), TrainError> {
+        self.refill()?;
+        if self.buffer.is_empty() {
+            return Err(TrainError::Data {
+                path: self.shards.first().cloned().unwrap_or_default(),
+                detail: "the shards hold no rows".into(),
+            });
+        }
+        let i = self.rng.below(self.buffer.len());
+        Ok(self.buffer.swap_remove(i))
+    }
+}
+
+/// Text embeddings per caption, kept on the host.
+struct TextCache {
+    map: HashMap<String, (usize, Vec<f32>, Vec<f32>)>,
+    limit: usize,
+}
+
+impl TextCache {
+    /// The batch's text: token embeddings padded to the longest caption, mask, pooled.
+    fn batch(
+        &mut self,
+        enc: &BertEncoder,
+        captions: &[String],
+        device: &Device,
+    ) -> Result<TextBatch, TrainError> {
+        let d = enc.config().hidden_size;
+        let missing: Vec<&str> = {
+            let mut m: Vec<&str> = captions
+                .iter()
+                .map(String::as_str)
+                .filter(|c| !self.map.contains_key(*c))
+                .collect();
+            m.sort_unstable();
+            m.dedup();
+            m
+        };
+        let mut fresh: HashMap<String, (usize, Vec<f32>, Vec<f32>)> = HashMap::new();
+        if !missing.is_empty() {
+            let ids = enc.tokenize(&missing)?;
+            let tb = enc.forward_ids(&ids, device);
+            let [_, l, _] = tb.tokens.dims();
+            let tokens = tb
+                .tokens
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap_or_default();
+            let pooled = tb
+                .pooled
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap_or_default();
+            for (i, c) in missing.iter().enumerate() {
+                let n = ids[i].len();
+                let tok = tokens[i * l * d..(i * l + n) * d].to_vec();
+                fresh.insert(c.to_string(), (n, tok, pooled[i * d..(i + 1) * d].to_vec()));
+            }
+        }
+        let get = |c: &str| fresh.get(c).or_else(|| self.map.get(c));
+        let l = captions
+            .iter()
+            .filter_map(|c| get(c).map(|e| e.0))
+            .max()
+            .unwrap_or(1);
+        let b = captions.len();
+        let mut tokens = vec![0f32; b * l * d];
+        let mut pad = vec![true; b * l];
+        let mut pooled = vec![0f32; b * d];
+        for (i, c) in captions.iter().enumerate() {
+            if let Some((n, tok, pool)) = get(c) {
+                tokens[i * l * d..i * l * d + n * d].copy_from_slice(tok);
+                pad[i * l..i * l + n].iter_mut().for_each(|p| *p = false);
+                pooled[i * d..(i + 1) * d].copy_from_slice(pool);
+            }
+        }
+        for (k, v) in fresh {
+            if self.map.len() < self.limit {
+                self.map.insert(k, v);
+            }
+        }
+        Ok(TextBatch {
+            tokens: Tensor::from_data(TensorData::new(tokens, [b, l, d]), device),
+            mask: Tensor::from_data(TensorData::new(pad, [b, l]), device),
+            pooled: Tensor::from_data(TensorData::new(pooled, [b, d]), device),
+        })
+    }
+}
+
+/// Where a run stands; `checkpoint.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// Steps done.
+    pub step: usize,
+    /// The generator after that step.
+    pub rng: Rng,
+    /// Steps skipped for a non-finite loss.
+    pub skipped: usize,
+}
+
+/// One metrics line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepLog {
+    /// Step (1-based, after the update).
+    pub step: usize,
+    /// Hybrid loss.
+    pub loss: f64,
+    /// v MSE.
+    pub mse: f64,
+    /// Bound term.
+    pub vb: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Training samples per second since the last line.
+    pub samples_per_s: f64,
+    /// Steps skipped so far for a non-finite loss.
+    pub skipped: usize,
+}
+
+/// What a training run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    /// Steps done in all.
+    pub steps: usize,
+    /// Step this invocation started from.
+    pub resumed_at: usize,
+    /// Steps skipped for a non-finite loss.
+    pub skipped: usize,
+    /// Mean loss of the first logged window.
+    pub first_loss: Option<f64>,
+    /// Mean loss of the last logged window.
+    pub last_loss: Option<f64>,
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainError> {
+    let text = serde_json::to_vec_pretty(v).map_err(|e| TrainError::Config(e.to_string()))?;
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, text).map_err(io("write", &tmp))?;
+    std::fs::rename(&tmp, path).map_err(io("rename", path))
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
+    let text = std::fs::read(path).map_err(io("read", path))?;
+    serde_json::from_slice(&text)
+        .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))
+}
+
+/// Trains (or resumes) a run in `run` on the shards of `data` with the text encoder in `text_dir`.
+/// `on_log` sees every metrics line (for a progress bar).
+pub fn train(
+    shards: Vec<PathBuf>,
+    run: &Path,
+    model_cfg: &PoseUNetConfig,
+    cfg: &TrainConfig,
+    text_dir: &Path,
+    device: &Device,
+    on_log: &mut dyn FnMut(&StepLog),
+) -> Result<TrainSummary, TrainError> {
+    if shards.is_empty() {
+        return Err(TrainError::Data {
+            path: run.to_path_buf(),
+            detail: "no shards to train on".into(),
+        });
+    }
+    if cfg.batch_size == 0 || cfg.steps == 0 || cfg.diffusion_steps < 2 {
+        return Err(TrainError::Config(
+            "batch_size, steps and diffusion_steps must be positive (T ≥ 2)".into(),
+        ));
+    }
+    if !(0.0..=1.0).contains(&cfg.cond_drop) {
+        return Err(TrainError::Config(format!(
+            "cond_drop = {} is outside [0, 1]",
+            cfg.cond_drop
+        )));
+    }
+    let encoder = BertEncoder::load(text_dir, device)?;
+    if encoder.config().hidden_size != model_cfg.text_dim {
+        return Err(TrainError::Config(format!(
+            "the model's text_dim is {}, the text encoder in {} gives {}",
+            model_cfg.text_dim,
+            text_dir.display(),
+            encoder.config().hidden_size
+        )));
+    }
+    std::fs::create_dir_all(run).map_err(io("create", run))?;
+    let ckpt_path = run.join("checkpoint.json");
+    let resumed: Option<Checkpoint> = if ckpt_path.exists() {
+        Some(read_json(&ckpt_path)?)
+    } else {
+        None
+    };
+    let norm_path = run.join("normalization.json");
+    let (norm, mut model, mut ema, mut rng, start, mut skipped) = match &resumed {
+        Some(ck) => {
+            let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
+            if &saved != model_cfg {
+                return Err(TrainError::Config(format!(
+                    "{} was started with another model config; use another --out",
+                    run.display()
+                )));
+            }
+            let net = model_cfg.init(device).map_err(TrainError::Config)?;
+            let model = params::load(net.clone(), &run.join("model.safetensors"), device)?;
+            let ema = params::load(net, &run.join("ema.safetensors"), device)?;
+            (
+                read_json::<Normalization>(&norm_path)?,
+                model,
+                ema,
+                ck.rng,
+                ck.step,
+                ck.skipped,
+            )
+        }
+        None => {
+            let norm = Normalization::compute(&shards)?;
+            write_json(&norm_path, &norm)?;
+            write_json(&run.join("config.json"), model_cfg)?;
+            write_json(&run.join("train.json"), cfg)?;
+            let model = model_cfg.init(device).map_err(TrainError::Config)?;
+            let ema = model.clone();
+            (norm, model, ema, Rng(cfg.seed), 0, 0)
+        }
+    };
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(cfg.weight_decay)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
+        .init();
+    let opt_path = run.join("optimizer.bin");
+    if resumed.is_some() && opt_path.exists() {
+        optim = optim
+            .load(&opt_path)
+            .map_err(|e| TrainError::Config(format!("{}: {e:?}", opt_path.display())))?;
+    }
+    let schedule = Schedule::cosine(cfg.diffusion_steps);
+    let vb_weight = cfg
+        .vb_weight
+        .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
+    // The data order replays from the seed, so a resumed run draws the batches it would have.
+    let mut stream = ShardStream::new(shards, cfg.shuffle_buffer, Rng(cfg.seed ^ 0x5EED));
+    let mut cache = TextCache {
+        map: HashMap::new(),
+        limit: cfg.text_cache,
+    };
+    for _ in 0..start * cfg.batch_size {
+        stream.next_row()?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run.join("metrics.jsonl"))
+        .map_err(io("open", &run.join("metrics.jsonl")))?;
+    let (mut window, mut first_loss, mut last_loss) = (Vec::new(), None, None);
+    let mut clock = Instant::now();
+    let b = cfg.batch_size;
+    for step in start..cfg.steps {
+        let mut poses = Vec::with_capacity(b * POSE_DIM);
+        let mut captions = Vec::with_capacity(b);
+        for _ in 0..b {
+            let (caption, pose) = stream.next_row()?;
+            poses.extend_from_slice(&norm.apply(&pose));
+            captions.push(if rng.uniform() < cfg.cond_drop {
+                String::new()
+            } else {
+                caption
+            });
+        }
+        let t: Vec<usize> = (0..b).map(|_| rng.below(cfg.diffusion_steps)).collect();
+        let noise: Vec<f32> = (0..b * POSE_DIM).map(|_| rng.normal()).collect();
+        let x0 = Tensor::<2>::from_data(TensorData::new(poses, [b, POSE_DIM]), device);
+        let noise = Tensor::<2>::from_data(TensorData::new(noise, [b, POSE_DIM]), device);
+        let text = cache.batch(&encoder, &captions, device)?;
+        let xt = schedule.q_sample(x0.clone(), &t, noise.clone());
+        let out = model.forward(xt.clone(), &t, text.tokens, text.mask, text.pooled);
+        let terms = hybrid_loss(&schedule, out, x0, xt, noise, &t, vb_weight);
+        let loss_v = terms.loss.clone().into_scalar::<f32>() as f64;
+        let lr = cfg.lr_at(step);
+        if !loss_v.is_finite() {
+            // A poisoned step changes nothing: no update, counted.
+            skipped += 1;
+        } else {
+            let grads = GradientsParams::from_grads(terms.loss.backward(), &model);
+            model = optim.step(lr, model, grads);
+            ema = params::ema_update(ema, &model, cfg.ema_decay, device);
+            window.push((
+                loss_v,
+                terms.mse.into_scalar::<f32>() as f64,
+                terms.vb.into_scalar::<f32>() as f64,
+            ));
+        }
+        let done = step + 1;
+        if done % cfg.log_every.max(1) == 0 || done == cfg.steps {
+            let n = window.len().max(1) as f64;
+            let mean = |k: usize| window.iter().map(|w| [w.0, w.1, w.2][k]).sum::<f64>() / n;
+            let log = StepLog {
+                step: done,
+                loss: mean(0),
+                mse: mean(1),
+                vb: mean(2),
+                lr,
+                samples_per_s: (window.len().max(1) * b) as f64
+                    / clock.elapsed().as_secs_f64().max(1e-9),
+                skipped,
+            };
+            if !window.is_empty() {
+                first_loss.get_or_insert(log.loss);
+                last_loss = Some(log.loss);
+            }
+            let line =
+                serde_json::to_string(&log).map_err(|e| TrainError::Config(e.to_string()))?;
+            writeln!(metrics, "{line}").map_err(io("append to", &run.join("metrics.jsonl")))?;
+            on_log(&log);
+            window.clear();
+            clock = Instant::now();
+        }
+        if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
+            params::save(&model, &run.join("model.safetensors"))?;
+            params::save(&ema, &run.join("ema.safetensors"))?;
+            optim
+                .save(&opt_path)
+                .map_err(|e| TrainError::Config(format!("{}: {e:?}", opt_path.display())))?;
+            write_json(
+                &ckpt_path,
+                &Checkpoint {
+                    step: done,
+                    rng,
+                    skipped,
+                },
+            )?;
+        }
+    }
+    Ok(TrainSummary {
+        steps: cfg.steps,
+        resumed_at: start,
+        skipped,
+        first_loss,
+        last_loss,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn learning_rate_warms_up_then_decays_to_zero() {
+        let c = TrainConfig {
+            steps: 100,
+            warmup: 10,
+            lr: 1.0,
+            ..TrainConfig::default()
+        };
+        assert!((c.lr_at(0) - 0.1).abs() < 1e-12);
+        assert!((c.lr_at(9) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(10) - 1.0).abs() < 1e-12);
+        assert!((c.lr_at(55) - 0.5).abs() < 1e-12);
+        assert!(c.lr_at(100) < 1e-12);
+    }
+
+    #[test]
+    fn the_generator_is_seeded_and_roughly_normal() {
+        let (mut a, mut b) = (Rng(7), Rng(7));
+        assert_eq!(a.next_u64(), b.next_u64());
+        let xs: Vec<f32> = (0..20_000).map(|_| a.normal()).collect();
+        let mean = xs.iter().sum::<f32>() / xs.len() as f32;
+        let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / xs.len() as f32;
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "{mean} {var}"
+        );
+        assert!((0..1000).all(|_| a.below(7) < 7));
+    }
+}
