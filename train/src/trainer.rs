@@ -316,10 +316,12 @@ impl TextCache {
             m
         };
         let mut fresh: HashMap<String, (usize, Vec<f32>, Vec<f32>)> = HashMap::new();
-        if !missing.is_empty() {
-            let ids = enc.tokenize(&missing)?;
+        // One caption at a time: an embedding must not depend on the batch it was computed in
+        // (padding changes the float sums), or a resumed run would drift from an unbroken one.
+        for c in &missing {
+            let ids = enc.tokenize(&[c])?;
+            let n = ids[0].len();
             let tb = enc.forward_ids(&ids, device);
-            let [_, l, _] = tb.tokens.dims();
             let tokens = tb
                 .tokens
                 .into_data()
@@ -332,11 +334,7 @@ impl TextCache {
                 .convert::<f32>()
                 .try_into_vec::<f32>()
                 .unwrap_or_default();
-            for (i, c) in missing.iter().enumerate() {
-                let n = ids[i].len();
-                let tok = tokens[i * l * d..(i * l + n) * d].to_vec();
-                fresh.insert(c.to_string(), (n, tok, pooled[i * d..(i + 1) * d].to_vec()));
-            }
+            fresh.insert(c.to_string(), (n, tokens[..n * d].to_vec(), pooled));
         }
         let get = |c: &str| fresh.get(c).or_else(|| self.map.get(c));
         let l = captions
@@ -427,7 +425,8 @@ fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError>
 }
 
 /// Trains (or resumes) a run in `run` on the shards of `data` with the text encoder in `text_dir`.
-/// `on_log` sees every metrics line (for a progress bar).
+/// `on_log` sees every metrics line (for a progress bar); returning `Break` stops the run after
+/// a checkpoint (e.g. on Ctrl-C), and the next call resumes it.
 pub fn train(
     shards: Vec<PathBuf>,
     run: &Path,
@@ -435,7 +434,7 @@ pub fn train(
     cfg: &TrainConfig,
     text_dir: &Path,
     device: &Device,
-    on_log: &mut dyn FnMut(&StepLog),
+    on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
     if shards.is_empty() {
         return Err(TrainError::Data {
@@ -497,6 +496,8 @@ pub fn train(
             write_json(&norm_path, &norm)?;
             write_json(&run.join("config.json"), model_cfg)?;
             write_json(&run.join("train.json"), cfg)?;
+            // The initial weights come from the seed too.
+            device.seed(cfg.seed);
             let model = model_cfg.init(device).map_err(TrainError::Config)?;
             let ema = model.clone();
             (norm, model, ema, Rng(cfg.seed), 0, 0)
@@ -532,6 +533,7 @@ pub fn train(
         .map_err(io("open", &run.join("metrics.jsonl")))?;
     let (mut window, mut first_loss, mut last_loss) = (Vec::new(), None, None);
     let mut clock = Instant::now();
+    let mut stop = false;
     let b = cfg.batch_size;
     for step in start..cfg.steps {
         let mut poses = Vec::with_capacity(b * POSE_DIM);
@@ -589,11 +591,11 @@ pub fn train(
             let line =
                 serde_json::to_string(&log).map_err(|e| TrainError::Config(e.to_string()))?;
             writeln!(metrics, "{line}").map_err(io("append to", &run.join("metrics.jsonl")))?;
-            on_log(&log);
+            stop = on_log(&log).is_break();
             window.clear();
             clock = Instant::now();
         }
-        if done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
+        if stop || done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
             params::save(&model, &run.join("model.safetensors"))?;
             params::save(&ema, &run.join("ema.safetensors"))?;
             optim
@@ -607,6 +609,15 @@ pub fn train(
                     skipped,
                 },
             )?;
+        }
+        if stop {
+            return Ok(TrainSummary {
+                steps: done,
+                resumed_at: start,
+                skipped,
+                first_loss,
+                last_loss,
+            });
         }
     }
     Ok(TrainSummary {

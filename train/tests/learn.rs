@@ -2,14 +2,18 @@
 //! learns it — the loss falls well below its start, and guided samples for each prompt are
 //! closer to that prompt's pose than to the others'. Fixed seeds throughout.
 
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
 use pose_lift::rotation::{axis_angle_to_matrix, matrix_to_6d};
 use pose_lift::skeleton::rest_pose;
 use train::sampler::{Run, SampleConfig, Sampler};
-use train::trainer::{TrainConfig, train};
+use train::trainer::{StepLog, TrainConfig, train};
 use train::unet::PoseUNetConfig;
+
+/// The backend's random generator is process-wide: tests that seed it take turns.
+static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn minilm() -> PathBuf {
     let lib = Path::new(env!("CARGO_MANIFEST_DIR")).join("../.cache/venv/lib");
@@ -40,6 +44,7 @@ fn dist(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn captions_that_decide_poses_are_learned() {
+    let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
     let prompts = ["left arm up", "right arm up", "squat"];
     let targets = [
         posed(&[(16, [0.0, 0.0, 1.4])]),
@@ -107,7 +112,8 @@ fn captions_that_decide_poses_are_learned() {
     let run = dir.path().join("run");
     let mut logs = Vec::new();
     let summary = train(shards, &run, &model, &cfg, &minilm(), &device, &mut |l| {
-        logs.push(l.clone())
+        logs.push(l.clone());
+        ControlFlow::Continue(())
     })
     .expect("trains");
     let (first, last) = (
@@ -137,6 +143,123 @@ fn captions_that_decide_poses_are_learned() {
                 nearest, own,
                 "{sampler:?} sample {i} for {:?}: distances {d:?}",
                 prompts[own]
+            );
+        }
+    }
+}
+
+#[test]
+fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
+    let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().expect("tmp");
+    let mut w = dataset::ShardWriter::new(
+        dir.path(),
+        dataset::ShardConfig {
+            rows_per_shard: 10,
+            zstd_level: 1,
+        },
+        vec![],
+    )
+    .expect("writer");
+    let captions = ["left arm up", "squat"];
+    for i in 0..30 {
+        let pose = if i % 2 == 0 {
+            posed(&[(16, [0.0, 0.0, 1.4])])
+        } else {
+            posed(&[(4, [1.6, 0.0, 0.0])])
+        };
+        w.push(dataset::PoseRecord {
+            key: format!("k{i}"),
+            caption: captions[i % 2].to_string(),
+            image: String::new(),
+            pose,
+            betas: [0.0; 10],
+            camera: [1.0, 0.0, 0.0],
+            bbox: [0.0, 0.0, 100.0, 200.0],
+            keypoints: [0.0; 51],
+            det_score: 1.0,
+            width: 100,
+            height: 200,
+        })
+        .expect("push");
+    }
+    let shards: Vec<PathBuf> = w
+        .finish()
+        .expect("finish")
+        .iter()
+        .map(|s| dir.path().join(&s.path))
+        .collect();
+    let device = Device::flex().autodiff();
+    let model = PoseUNetConfig::new(vec![32])
+        .with_blocks_per_level(1)
+        .with_heads(4)
+        .with_groups(2)
+        .with_text_dim(384);
+    let cfg = TrainConfig {
+        steps: 8,
+        batch_size: 4,
+        warmup: 2,
+        log_every: 2,
+        checkpoint_every: 100,
+        shuffle_buffer: 15,
+        ..TrainConfig::default()
+    };
+    let whole = dir.path().join("whole");
+    train(
+        shards.clone(),
+        &whole,
+        &model,
+        &cfg,
+        &minilm(),
+        &device,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("unbroken");
+    // The same run stopped at step 4 (checkpointing on its way out), then started again.
+    let split = dir.path().join("split");
+    let mut stop_at_4 = |l: &StepLog| {
+        if l.step == 4 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let first = train(
+        shards.clone(),
+        &split,
+        &model,
+        &cfg,
+        &minilm(),
+        &device,
+        &mut stop_at_4,
+    )
+    .expect("first half");
+    assert_eq!(first.steps, 4);
+    let s = train(
+        shards,
+        &split,
+        &model,
+        &cfg,
+        &minilm(),
+        &device,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("resumed");
+    assert_eq!(s.resumed_at, 4);
+    for f in ["model.safetensors", "ema.safetensors"] {
+        let a = std::fs::read(whole.join(f)).expect("whole");
+        let b = std::fs::read(split.join(f)).expect("split");
+        let (ta, tb) = (
+            safetensors::SafeTensors::deserialize(&a).expect("st"),
+            safetensors::SafeTensors::deserialize(&b).expect("st"),
+        );
+        let mut names: Vec<String> = ta.names().into_iter().map(str::to_string).collect();
+        names.sort();
+        for n in names {
+            assert_eq!(
+                ta.tensor(&n).expect("a").data(),
+                tb.tensor(&n).expect("b").data(),
+                "{f}: {n} differs after resume"
             );
         }
     }
