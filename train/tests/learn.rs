@@ -42,6 +42,40 @@ fn dist(a: &[f32], b: &[f32]) -> f32 {
         .sqrt()
 }
 
+/// Writes `rows` of (caption, pose) as shards of `per_shard` rows into `dir`; returns their paths.
+fn shards_of(
+    dir: &Path,
+    rows: impl Iterator<Item = (String, [f32; 135])>,
+    per_shard: usize,
+) -> Vec<PathBuf> {
+    let cfg = dataset::ShardConfig {
+        rows_per_shard: per_shard,
+        zstd_level: 1,
+    };
+    let mut w = dataset::ShardWriter::new(dir, cfg, vec![]).expect("writer");
+    for (i, (caption, pose)) in rows.enumerate() {
+        w.push(dataset::PoseRecord {
+            key: format!("k{i}"),
+            caption,
+            image: String::new(),
+            pose,
+            betas: [0.0; 10],
+            camera: [1.0, 0.0, 0.0],
+            bbox: [0.0, 0.0, 100.0, 200.0],
+            keypoints: [0.0; 51],
+            det_score: 1.0,
+            width: 100,
+            height: 200,
+        })
+        .expect("push");
+    }
+    w.finish()
+        .expect("finish")
+        .iter()
+        .map(|s| dir.join(&s.path))
+        .collect()
+}
+
 #[test]
 fn captions_that_decide_poses_are_learned() {
     let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
@@ -57,41 +91,13 @@ fn captions_that_decide_poses_are_learned() {
         ]),
     ];
     let dir = tempfile::tempdir().expect("tmp");
-    let mut w = dataset::ShardWriter::new(
-        dir.path(),
-        dataset::ShardConfig {
-            rows_per_shard: 100,
-            zstd_level: 1,
-        },
-        vec![],
-    )
-    .expect("writer");
     // Each caption has exactly one pose: every channel's variation is explained by the caption
     // (a channel of pure jitter would be unpredictable noise after per-channel normalisation).
-    for i in 0..300 {
-        let k = i % 3;
-        let pose = targets[k];
-        w.push(dataset::PoseRecord {
-            key: format!("k{i}"),
-            caption: prompts[k].to_string(),
-            image: String::new(),
-            pose,
-            betas: [0.0; 10],
-            camera: [1.0, 0.0, 0.0],
-            bbox: [0.0, 0.0, 100.0, 200.0],
-            keypoints: [0.0; 51],
-            det_score: 1.0,
-            width: 100,
-            height: 200,
-        })
-        .expect("push");
-    }
-    let shards: Vec<PathBuf> = w
-        .finish()
-        .expect("finish")
-        .iter()
-        .map(|s| dir.path().join(&s.path))
-        .collect();
+    let shards = shards_of(
+        dir.path(),
+        (0..300).map(|i| (prompts[i % 3].to_string(), targets[i % 3])),
+        100,
+    );
     let device = Device::flex().autodiff();
     let model = PoseUNetConfig::new(vec![64, 128])
         .with_blocks_per_level(1)
@@ -152,43 +158,16 @@ fn captions_that_decide_poses_are_learned() {
 fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
     let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempfile::tempdir().expect("tmp");
-    let mut w = dataset::ShardWriter::new(
-        dir.path(),
-        dataset::ShardConfig {
-            rows_per_shard: 10,
-            zstd_level: 1,
-        },
-        vec![],
-    )
-    .expect("writer");
     let captions = ["left arm up", "squat"];
-    for i in 0..30 {
-        let pose = if i % 2 == 0 {
-            posed(&[(16, [0.0, 0.0, 1.4])])
-        } else {
-            posed(&[(4, [1.6, 0.0, 0.0])])
-        };
-        w.push(dataset::PoseRecord {
-            key: format!("k{i}"),
-            caption: captions[i % 2].to_string(),
-            image: String::new(),
-            pose,
-            betas: [0.0; 10],
-            camera: [1.0, 0.0, 0.0],
-            bbox: [0.0, 0.0, 100.0, 200.0],
-            keypoints: [0.0; 51],
-            det_score: 1.0,
-            width: 100,
-            height: 200,
-        })
-        .expect("push");
-    }
-    let shards: Vec<PathBuf> = w
-        .finish()
-        .expect("finish")
-        .iter()
-        .map(|s| dir.path().join(&s.path))
-        .collect();
+    let poses = [
+        posed(&[(16, [0.0, 0.0, 1.4])]),
+        posed(&[(4, [1.6, 0.0, 0.0])]),
+    ];
+    let shards = shards_of(
+        dir.path(),
+        (0..30).map(|i| (captions[i % 2].to_string(), poses[i % 2])),
+        10,
+    );
     let device = Device::flex().autodiff();
     let model = PoseUNetConfig::new(vec![32])
         .with_blocks_per_level(1)
