@@ -60,19 +60,7 @@ fn outcome(
 }
 
 fn spawn_build(f: &Fixture, out: &std::path::Path, extra: &[&str]) -> std::process::Child {
-    let mut args: Vec<String> = vec![
-        "build".into(),
-        "--images".into(),
-        f.images.display().to_string(),
-        "--captions".into(),
-        f.path("captions.csv").display().to_string(),
-        "--out".into(),
-        out.display().to_string(),
-        "-q".into(),
-    ];
-    args.extend(extra.iter().map(|s| s.to_string()));
-    std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
-        .args(&args)
+    f.command(out, extra)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -354,24 +342,9 @@ fn part_auto_reads_the_scheduler_environment() {
     let f = Fixture::new();
     corpus(&f, 6);
     let run = |vars: &[(&str, &str)], extra: &[&str]| {
-        let mut args: Vec<String> = vec![
-            "build".into(),
-            "--images".into(),
-            f.images.display().to_string(),
-            "--captions".into(),
-            f.path("captions.csv").display().to_string(),
-            "--out".into(),
-            f.path(&format!("out-{}", vars.first().map_or("none", |v| v.0)))
-                .display()
-                .to_string(),
-            "-q".into(),
-            "--json".into(),
-            "--part".into(),
-            "auto".into(),
-        ];
-        args.extend(extra.iter().map(|s| s.to_string()));
-        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));
-        cmd.args(&args)
+        let out = f.path(&format!("out-{}", vars.first().map_or("none", |v| v.0)));
+        let mut cmd = f.command(&out, &["--json", "--part", "auto"]);
+        cmd.args(extra)
             .env_remove("SLURM_ARRAY_TASK_ID")
             .env_remove("JOB_COMPLETION_INDEX");
         for (k, v) in vars {
@@ -379,6 +352,7 @@ fn part_auto_reads_the_scheduler_environment() {
         }
         cmd.output().expect("run")
     };
+
     let s = expect_code(
         &run(
             &[

@@ -96,21 +96,27 @@ impl Fixture {
         path
     }
 
-    /// Runs `tpp build` on this fixture with extra arguments.
+    /// `tpp build -q` on this fixture's images and captions into `out`, with extra arguments.
+    pub fn command(&self, out: &Path, extra: &[&str]) -> Command {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_tpp"));
+        cmd.arg("build")
+            .arg("--images")
+            .arg(&self.images)
+            .arg("--captions")
+            .arg(self.path("captions.csv"))
+            .arg("--out")
+            .arg(out)
+            .arg("-q")
+            .args(extra);
+        cmd
+    }
+
+    /// Runs `tpp build --json` on this fixture into `out()` with extra arguments.
     pub fn build(&self, extra: &[&str]) -> Output {
-        let mut args: Vec<String> = vec![
-            "build".into(),
-            "--images".into(),
-            self.images.display().to_string(),
-            "--captions".into(),
-            self.path("captions.csv").display().to_string(),
-            "--out".into(),
-            self.out().display().to_string(),
-            "-q".into(),
-            "--json".into(),
-        ];
-        args.extend(extra.iter().map(|s| s.to_string()));
-        tpp(&args)
+        self.command(&self.out(), extra)
+            .arg("--json")
+            .output()
+            .expect("run tpp")
     }
 }
 
