@@ -16,6 +16,7 @@ pub mod ortlib;
 pub mod partition;
 pub mod paths;
 pub mod state;
+pub mod train_cli;
 
 pub use build::{BuildConfig, Summary, run_build};
 

@@ -39,6 +39,76 @@ enum Command {
     Merge(MergeArgs),
     /// Summarise, verify, sample, render or plot a shard, a build output or a merged dataset.
     Inspect(InspectArgs),
+    /// Train models on the shards.
+    #[command(subcommand)]
+    Train(TrainCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum TrainCommand {
+    /// Stage 1: the text-to-pose diffusion U-Net (resumes when --out holds a checkpoint).
+    Pose(TrainPoseArgs),
+}
+
+#[derive(Args, Debug)]
+struct TrainPoseArgs {
+    /// A `tpp build` output, a `tpp merge` dataset, or one shard.
+    #[arg(long)]
+    data: PathBuf,
+    /// The run folder (config, weights, EMA, checkpoint, metrics).
+    #[arg(long)]
+    out: PathBuf,
+    /// Training settings (TOML; keys as in `train.json`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// U-Net size.
+    #[arg(long, value_enum, default_value = "tiny")]
+    preset: pipeline::train_cli::Preset,
+    /// Optimiser steps (overrides the config).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Poses per step (overrides the config).
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Text encoder folder (config.json, model.safetensors, tokenizer.json) [default: the
+    /// all-MiniLM-L6-v2 that scripts/setup.sh installs].
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+fn train_pose(a: &TrainPoseArgs) -> anyhow::Result<()> {
+    let req = pipeline::train_cli::TrainRequest {
+        data: a.data.clone(),
+        out: a.out.clone(),
+        config: a.config.clone(),
+        preset: a.preset,
+        steps: a.steps,
+        batch_size: a.batch_size,
+        text_encoder: a.text_encoder.clone(),
+        progress: !a.quiet,
+    };
+    let s = pipeline::train_cli::run(&req)?;
+    if !a.quiet {
+        eprintln!(
+            "tpp: trained to step {} (started at {}), {} step(s) skipped; loss {:?} → {:?}; run in {}",
+            s.steps,
+            s.resumed_at,
+            s.skipped,
+            s.first_loss,
+            s.last_loss,
+            a.out.display()
+        );
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -443,6 +513,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Build(args) => build(args),
         Command::Merge(args) => merge(args),
+        Command::Train(TrainCommand::Pose(args)) => train_pose(args),
         Command::Inspect(args) => match inspect(args) {
             Ok(0) => Ok(()),
             Ok(code) => return ExitCode::from(code),
