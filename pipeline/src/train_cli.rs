@@ -73,9 +73,10 @@ pub struct TrainRequest {
 
 fn user(e: TrainError) -> anyhow::Error {
     match e {
-        TrainError::Data { .. } | TrainError::Config(_) | TrainError::Text(_) => {
-            UserError(crate::models::error_chain(&e)).into()
-        }
+        TrainError::Data { .. }
+        | TrainError::Config(_)
+        | TrainError::Text(_)
+        | TrainError::RunFile(_) => UserError(crate::models::error_chain(&e)).into(),
         other => anyhow::Error::new(other),
     }
 }

@@ -12,7 +12,7 @@ use crate::POSE_DIM;
 use crate::diffusion::{Schedule, guide};
 use crate::params;
 use crate::text::BertEncoder;
-use crate::trainer::{Normalization, Rng, TrainConfig, TrainError};
+use crate::trainer::{Normalization, Rng, TrainConfig, TrainError, read_json};
 use crate::unet::{PoseUNet, PoseUNetConfig};
 
 /// The two samplers.
@@ -63,26 +63,9 @@ pub struct Run {
 impl Run {
     /// Loads `config.json`, `train.json`, `normalization.json` and `ema.safetensors` from `run`.
     pub fn load(run: &Path, text_dir: &Path, device: &Device) -> Result<Self, TrainError> {
-        let read = |name: &str| -> Result<Vec<u8>, TrainError> {
-            let p = run.join(name);
-            std::fs::read(&p).map_err(|source| TrainError::Io {
-                op: "read",
-                path: p,
-                source,
-            })
-        };
-        let parse = |name: &str, bytes: Vec<u8>| -> Result<serde_json::Value, TrainError> {
-            serde_json::from_slice(&bytes)
-                .map_err(|e| TrainError::Config(format!("{}: {e}", run.join(name).display())))
-        };
-        let cfg: PoseUNetConfig =
-            serde_json::from_value(parse("config.json", read("config.json")?)?)
-                .map_err(|e| TrainError::Config(format!("config.json: {e}")))?;
-        let train: TrainConfig = serde_json::from_value(parse("train.json", read("train.json")?)?)
-            .map_err(|e| TrainError::Config(format!("train.json: {e}")))?;
-        let norm: Normalization =
-            serde_json::from_value(parse("normalization.json", read("normalization.json")?)?)
-                .map_err(|e| TrainError::Config(format!("normalization.json: {e}")))?;
+        let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
+        let train: TrainConfig = read_json(&run.join("train.json"))?;
+        let norm: Normalization = read_json(&run.join("normalization.json"))?;
         let model = params::load(
             cfg.init(device).map_err(TrainError::Config)?,
             &run.join("ema.safetensors"),

@@ -44,6 +44,9 @@ pub enum TrainError {
     /// A parameter file failed.
     #[error(transparent)]
     Params(#[from] params::ParamsError),
+    /// A JSON file of the run could not be read, parsed or written.
+    #[error(transparent)]
+    RunFile(#[from] dataset::Error),
     /// A run file could not be read or written.
     #[error("failed to {op} {path}")]
     Io {
@@ -411,17 +414,14 @@ pub struct TrainSummary {
     pub last_loss: Option<f64>,
 }
 
+/// A run file, written atomically (`dataset`'s JSON writer).
 fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainError> {
-    let text = serde_json::to_vec_pretty(v).map_err(|e| TrainError::Config(e.to_string()))?;
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, text).map_err(io("write", &tmp))?;
-    std::fs::rename(&tmp, path).map_err(io("rename", path))
+    Ok(dataset::write_json(path, v)?)
 }
 
-fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
-    let text = std::fs::read(path).map_err(io("read", path))?;
-    serde_json::from_slice(&text)
-        .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))
+/// A run file, read (`dataset`'s JSON reader; the error names the file).
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
+    Ok(dataset::read_json(path)?)
 }
 
 /// Trains (or resumes) a run in `run` on the shards of `data` with the text encoder in `text_dir`.
