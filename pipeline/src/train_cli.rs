@@ -4,7 +4,7 @@
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use train::trainer::{StepLog, TrainConfig, TrainError, TrainSummary};
 use train::unet::PoseUNetConfig;
@@ -106,17 +106,8 @@ pub fn run(req: &TrainRequest) -> Result<TrainSummary> {
             UserError("no text encoder found: run scripts/setup.sh, or pass --text-encoder DIR (config.json, model.safetensors, tokenizer.json)".into())
         })?,
     };
-    let text_cfg: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(text.join("config.json"))
-            .map_err(|e| UserError(format!("{}: {e}", text.join("config.json").display())))?,
-    )
-    .context("parsing the text encoder's config.json")?;
-    let text_dim = text_cfg["hidden_size"].as_u64().ok_or_else(|| {
-        UserError(format!(
-            "{}: no hidden_size",
-            text.join("config.json").display()
-        ))
-    })? as usize;
+    let text_dim = train::text::TextEncoder::width_of(&text)
+        .map_err(|e| UserError(crate::models::error_chain(&e)))?;
     let model = req.preset.config(text_dim);
     let pb = ProgressBar::with_draw_target(
         Some(cfg.steps as u64),

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use crate::POSE_DIM;
 use crate::diffusion::{Schedule, guide};
 use crate::params;
-use crate::text::BertEncoder;
+use crate::text::TextEncoder;
 use crate::trainer::{Normalization, Rng, TrainConfig, TrainError, read_json};
 use crate::unet::{PoseUNet, PoseUNetConfig};
 
@@ -57,7 +57,7 @@ pub struct Run {
     model: PoseUNet,
     norm: Normalization,
     schedule: Schedule,
-    encoder: BertEncoder,
+    encoder: TextEncoder,
 }
 
 impl Run {
@@ -71,7 +71,7 @@ impl Run {
             &run.join("ema.safetensors"),
             device,
         )?;
-        let encoder = BertEncoder::load(text_dir, device)?;
+        let encoder = TextEncoder::load(text_dir, device)?;
         Ok(Self {
             model,
             norm,

@@ -5,9 +5,10 @@
 //!
 //! Run folder: `config.json` (the U-Net), `train.json` (this config), `normalization.json`,
 //! `model.safetensors`, `ema.safetensors`, `optimizer.bin`, `checkpoint.json` (written last: the
-//! step the files belong to) and `metrics.jsonl`.
+//! step the files belong to), `metrics.jsonl`, and `skipped_rows.jsonl` (shard rows left out,
+//! each with its reason: a caption that tokenises to nothing, a non-finite pose).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::POSE_DIM;
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::params;
-use crate::text::{BertEncoder, TextBatch};
+use crate::text::{TextBatch, TextEncoder};
 use crate::unet::PoseUNetConfig;
 
 /// Errors of training; each names what it was doing and the file.
@@ -178,12 +179,13 @@ pub struct Normalization {
 
 impl Normalization {
     /// Computed in one streaming pass (f64 sums) over the shards.
-    pub fn compute(shards: &[PathBuf]) -> Result<Self, TrainError> {
+    /// Rows [`read`] leaves out are left out here too.
+    pub fn compute(shards: &[PathBuf], enc: &TextEncoder) -> Result<Self, TrainError> {
         let mut sum = vec![0f64; POSE_DIM];
         let mut sq = vec![0f64; POSE_DIM];
         let mut n = 0f64;
         for s in shards {
-            for r in read(s)? {
+            for r in read(s, enc)?.0 {
                 for (k, v) in r.1.iter().enumerate() {
                     sum[k] += *v as f64;
                     sq[k] += (*v as f64) * (*v as f64);
@@ -227,12 +229,47 @@ impl Normalization {
     }
 }
 
-fn read(path: &Path) -> Result<Vec<(String, [f32; POSE_DIM])>, TrainError> {
+/// A shard row the trainer leaves out, and why; a line of `skipped_rows.jsonl`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct SkippedRow {
+    /// The shard.
+    pub shard: PathBuf,
+    /// Row in the shard (0-based).
+    pub row: usize,
+    /// The row's key.
+    pub key: String,
+    /// `caption_without_tokens` or `non_finite_pose`.
+    pub reason: String,
+}
+
+/// A shard's trainable rows (caption, pose) and the rows it leaves out.
+type ShardRows = (Vec<(String, [f32; POSE_DIM])>, Vec<SkippedRow>);
+
+fn read(path: &Path, enc: &TextEncoder) -> Result<ShardRows, TrainError> {
     let rows = dataset::read_shard(path).map_err(|e| TrainError::Data {
         path: path.to_path_buf(),
         detail: e.to_string(),
     })?;
-    Ok(rows.into_iter().map(|r| (r.caption, r.pose)).collect())
+    let captions: Vec<&str> = rows.iter().map(|r| r.caption.as_str()).collect();
+    let content = enc.content_tokens(&captions)?;
+    let (mut keep, mut skipped) = (Vec::with_capacity(rows.len()), Vec::new());
+    for (i, (r, n)) in rows.into_iter().zip(content).enumerate() {
+        let reason = if n == 0 {
+            "caption_without_tokens"
+        } else if r.pose.iter().any(|v| !v.is_finite()) {
+            "non_finite_pose"
+        } else {
+            keep.push((r.caption, r.pose));
+            continue;
+        };
+        skipped.push(SkippedRow {
+            shard: path.to_path_buf(),
+            row: i,
+            key: r.key,
+            reason: reason.into(),
+        });
+    }
+    Ok((keep, skipped))
 }
 
 /// Rows from the shards, in a seeded shuffled order: shards in a shuffled order per epoch, rows
@@ -244,6 +281,8 @@ pub struct ShardStream {
     buffer: Vec<(String, [f32; POSE_DIM])>,
     capacity: usize,
     rng: Rng,
+    /// Rows left out of the shards read so far (again each epoch), for the caller to record.
+    pub skipped: Vec<SkippedRow>,
 }
 
 impl ShardStream {
@@ -256,10 +295,11 @@ impl ShardStream {
             buffer: Vec::new(),
             capacity: capacity.max(1),
             rng,
+            skipped: Vec::new(),
         }
     }
 
-    fn refill(&mut self) -> Result<(), TrainError> {
+    fn refill(&mut self, enc: &TextEncoder) -> Result<(), TrainError> {
         while self.buffer.len() < self.capacity {
             if self.next >= self.order.len() {
                 if !self.buffer.is_empty() {
@@ -272,16 +312,26 @@ impl ShardStream {
                 }
                 self.next = 0;
             }
-            let rows = read(&self.shards[self.order[self.next]])?;
+            let (rows, skipped) = read(&self.shards[self.order[self.next]], enc)?;
             self.next += 1;
             self.buffer.extend(rows);
+            self.skipped.extend(skipped);
+            if self.next == self.order.len() && self.buffer.is_empty() {
+                return Err(TrainError::Data {
+                    path: self.shards.first().cloned().unwrap_or_default(),
+                    detail: "the shards hold no trainable rows (see skipped_rows.jsonl)".into(),
+                });
+            }
         }
         Ok(())
     }
 
-    /// The next row.
-    pub fn next_row(&mut self) -> Result<(String, [f32; POSE_DIM]), TrainError> {
-        self.refill()?;
+    /// The next row; `enc` decides which captions can be trained on.
+    pub fn next_row(
+        &mut self,
+        enc: &TextEncoder,
+    ) -> Result<(String, [f32; POSE_DIM]), TrainError> {
+        self.refill(enc)?;
         if self.buffer.is_empty() {
             return Err(TrainError::Data {
                 path: self.shards.first().cloned().unwrap_or_default(),
@@ -303,11 +353,11 @@ impl TextCache {
     /// The batch's text: token embeddings padded to the longest caption, mask, pooled.
     fn batch(
         &mut self,
-        enc: &BertEncoder,
+        enc: &TextEncoder,
         captions: &[String],
         device: &Device,
     ) -> Result<TextBatch, TrainError> {
-        let d = enc.config().hidden_size;
+        let d = enc.width();
         let missing: Vec<&str> = {
             let mut m: Vec<&str> = captions
                 .iter()
@@ -408,10 +458,55 @@ pub struct TrainSummary {
     pub resumed_at: usize,
     /// Steps skipped for a non-finite loss.
     pub skipped: usize,
+    /// Distinct shard rows left out so far (listed in `skipped_rows.jsonl`).
+    pub rows_skipped: usize,
     /// Mean loss of the first logged window.
     pub first_loss: Option<f64>,
     /// Mean loss of the last logged window.
     pub last_loss: Option<f64>,
+}
+
+/// `skipped_rows.jsonl`: each left-out row once, across epochs and resumed runs.
+struct SkippedLog {
+    path: PathBuf,
+    seen: HashSet<(PathBuf, usize)>,
+    file: std::fs::File,
+}
+
+impl SkippedLog {
+    fn open(path: &Path) -> Result<Self, TrainError> {
+        let mut seen = HashSet::new();
+        if let Ok(text) = std::fs::read_to_string(path) {
+            // A line cut short by a kill is dropped; the row is recorded again when next read.
+            for r in text
+                .lines()
+                .filter_map(|l| serde_json::from_str::<SkippedRow>(l).ok())
+            {
+                seen.insert((r.shard, r.row));
+            }
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io("open", path))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            seen,
+            file,
+        })
+    }
+
+    fn record(&mut self, rows: Vec<SkippedRow>) -> Result<(), TrainError> {
+        for r in rows {
+            if self.seen.insert((r.shard.clone(), r.row)) {
+                let line =
+                    serde_json::to_string(&r).map_err(|e| TrainError::Config(e.to_string()))?;
+                writeln!(self.file, "{line}").map_err(io("append to", &self.path))?;
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A run file, written atomically (`dataset`'s JSON writer).
@@ -453,13 +548,13 @@ pub fn train(
             cfg.cond_drop
         )));
     }
-    let encoder = BertEncoder::load(text_dir, device)?;
-    if encoder.config().hidden_size != model_cfg.text_dim {
+    let encoder = TextEncoder::load(text_dir, device)?;
+    if encoder.width() != model_cfg.text_dim {
         return Err(TrainError::Config(format!(
             "the model's text_dim is {}, the text encoder in {} gives {}",
             model_cfg.text_dim,
             text_dir.display(),
-            encoder.config().hidden_size
+            encoder.width()
         )));
     }
     std::fs::create_dir_all(run).map_err(io("create", run))?;
@@ -492,7 +587,7 @@ pub fn train(
             )
         }
         None => {
-            let norm = Normalization::compute(&shards)?;
+            let norm = Normalization::compute(&shards, &encoder)?;
             write_json(&norm_path, &norm)?;
             write_json(&run.join("config.json"), model_cfg)?;
             write_json(&run.join("train.json"), cfg)?;
@@ -524,8 +619,10 @@ pub fn train(
         limit: cfg.text_cache,
     };
     for _ in 0..start * cfg.batch_size {
-        stream.next_row()?;
+        stream.next_row(&encoder)?;
     }
+    let skipped_path = run.join("skipped_rows.jsonl");
+    let mut skipped_rows = SkippedLog::open(&skipped_path)?;
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -539,7 +636,7 @@ pub fn train(
         let mut poses = Vec::with_capacity(b * POSE_DIM);
         let mut captions = Vec::with_capacity(b);
         for _ in 0..b {
-            let (caption, pose) = stream.next_row()?;
+            let (caption, pose) = stream.next_row(&encoder)?;
             poses.extend_from_slice(&norm.apply(&pose));
             captions.push(if rng.uniform() < cfg.cond_drop {
                 String::new()
@@ -547,6 +644,7 @@ pub fn train(
                 caption
             });
         }
+        skipped_rows.record(std::mem::take(&mut stream.skipped))?;
         let t: Vec<usize> = (0..b).map(|_| rng.below(cfg.diffusion_steps)).collect();
         let noise: Vec<f32> = (0..b * POSE_DIM).map(|_| rng.normal()).collect();
         let x0 = Tensor::<2>::from_data(TensorData::new(poses, [b, POSE_DIM]), device);
@@ -615,6 +713,7 @@ pub fn train(
                 steps: done,
                 resumed_at: start,
                 skipped,
+                rows_skipped: skipped_rows.seen.len(),
                 first_loss,
                 last_loss,
             });
@@ -624,6 +723,7 @@ pub fn train(
         steps: cfg.steps,
         resumed_at: start,
         skipped,
+        rows_skipped: skipped_rows.seen.len(),
         first_loss,
         last_loss,
     })

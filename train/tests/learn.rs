@@ -163,9 +163,18 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         posed(&[(16, [0.0, 0.0, 1.4])]),
         posed(&[(4, [1.6, 0.0, 0.0])]),
     ];
+    // Two rows the trainer must leave out and record: a caption of spaces (no tokens) and a
+    // pose holding a NaN.
     let shards = shards_of(
         dir.path(),
-        (0..30).map(|i| (captions[i % 2].to_string(), poses[i % 2])),
+        (0..30).map(|i| {
+            let mut pose = poses[i % 2];
+            if i == 13 {
+                pose[40] = f32::NAN;
+            }
+            let caption = if i == 7 { "   " } else { captions[i % 2] };
+            (caption.to_string(), pose)
+        }),
         10,
     );
     let device = Device::flex().autodiff();
@@ -225,6 +234,31 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
     )
     .expect("resumed");
     assert_eq!(s.resumed_at, 4);
+    // Each left-out row once, though 32 draws from 28 rows read the shards twice, and the
+    // resumed run read them again.
+    assert_eq!(s.rows_skipped, 2);
+    for run in [&whole, &split] {
+        let text = std::fs::read_to_string(run.join("skipped_rows.jsonl")).expect("recorded");
+        let mut got: Vec<(String, u64, String)> = text
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).expect("json line");
+                (
+                    v["key"].as_str().expect("key").to_string(),
+                    v["row"].as_u64().expect("row"),
+                    v["reason"].as_str().expect("reason").to_string(),
+                )
+            })
+            .collect();
+        got.sort();
+        assert_eq!(
+            got,
+            [
+                ("k13".to_string(), 3, "non_finite_pose".to_string()),
+                ("k7".to_string(), 7, "caption_without_tokens".to_string()),
+            ]
+        );
+    }
     for f in ["model.safetensors", "ema.safetensors"] {
         let a = std::fs::read(whole.join(f)).expect("whole");
         let b = std::fs::read(split.join(f)).expect("split");
