@@ -1,9 +1,15 @@
-//! `tpp train pose` through the binary: it trains on what `tpp build` wrote, resumes a run that
-//! holds a checkpoint, and names bad input.
+//! `tpp train pose` and `tpp sample pose` through the binary: training on what `tpp build`
+//! wrote, resuming from a checkpoint, the loss curve, samples read back by numpy and checked
+//! against scipy's rotations, stick figures where the layout puts them, a T5 text encoder, and
+//! bad input named.
 
 mod common;
 
+use std::path::{Path, PathBuf};
+
 use common::*;
+use opencv::prelude::*;
+use pipeline::draw::{CurveLayout, SheetLayout, colors, root_relative_joints};
 
 fn built() -> Fixture {
     let f = Fixture::new();
@@ -24,47 +30,132 @@ fn built() -> Fixture {
     f
 }
 
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8 path")
+}
+
+/// `tpp train pose --data DATA --out RUN --batch-size 4 --json -q` and `extra`.
+fn train(data: &Path, run: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train",
+        "pose",
+        "--data",
+        s(data),
+        "--out",
+        s(run),
+        "--batch-size",
+        "4",
+        "--json",
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    tpp(&args)
+}
+
+/// `tpp sample pose --run RUN --out OUT --steps 4 --json -q` and `extra`.
+fn sample(run: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "sample",
+        "pose",
+        "--run",
+        s(run),
+        "--out",
+        s(out),
+        "--steps",
+        "4",
+        "--json",
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    tpp(&args)
+}
+
+/// The `.npz` read by numpy; axis-angle recomputed from `pose6d` with numpy Gram-Schmidt and
+/// scipy's `Rotation.as_rotvec`.
+const NPZ_CHECK: &str = r#"
+import json, sys
+import numpy as np
+from scipy.spatial.transform import Rotation as R
+z = np.load(sys.argv[1])
+p = z["pose6d"]
+def gs(d):
+    a1, a2 = d[:3].astype(np.float64), d[3:].astype(np.float64)
+    b1 = a1 / np.linalg.norm(a1)
+    u = a2 - b1.dot(a2) * b1
+    b2 = u / np.linalg.norm(u)
+    return np.stack([b1, b2, np.cross(b1, b2)], axis=1)
+aa = np.array([[R.from_matrix(gs(r[6 * j:6 * j + 6])).as_rotvec() for j in range(22)] for r in p])
+err = max(np.abs(aa[:, 0] - z["global_orient"]).max(),
+          np.abs(aa[:, 1:].reshape(len(p), 63) - z["body_pose"]).max())
+print(json.dumps({
+    "shapes": {k: list(z[k].shape) for k in z.files},
+    "dtypes": {k: str(z[k].dtype) for k in z.files},
+    "err": float(err),
+    "transl_equal": bool((z["transl"] == p[:, 132:]).all()),
+    "prompt": z["prompt"].tolist(),
+    "prompt_index": z["prompt_index"].tolist(),
+    "settings": json.loads(str(z["settings"])),
+    "pose6d": p.tolist(),
+}))
+"#;
+
+fn read_npz(path: &Path) -> serde_json::Value {
+    let out = std::process::Command::new(python())
+        .arg("-c")
+        .arg(NPZ_CHECK)
+        .arg(path)
+        .output()
+        .expect("run numpy");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("json")
+}
+
+fn imread(path: &Path) -> opencv::core::Mat {
+    let m = opencv::imgcodecs::imread(s(path), opencv::imgcodecs::IMREAD_COLOR).expect("imread");
+    assert!(m.rows() > 0, "{} decodes", path.display());
+    m
+}
+
+fn pixel(m: &opencv::core::Mat, x: i32, y: i32) -> (u8, u8, u8) {
+    let p = m.at_2d::<opencv::core::Vec3b>(y, x).expect("inside");
+    (p[0], p[1], p[2])
+}
+
+fn near(a: (u8, u8, u8), b: (u8, u8, u8)) -> bool {
+    let d = |x: u8, y: u8| (x as i32 - y as i32).abs();
+    d(a.0, b.0) <= 12 && d(a.1, b.1) <= 12 && d(a.2, b.2) <= 12
+}
+
 #[test]
-fn trains_on_a_build_and_resumes_from_its_checkpoint() {
+fn trains_on_a_build_resumes_plots_and_samples() {
     let f = built();
     let run = f.path("run");
-    let args = |steps: &str| -> Vec<String> {
-        [
-            "train",
-            "pose",
-            "--data",
-            f.out().to_str().expect("utf8"),
-            "--out",
-            run.to_str().expect("utf8"),
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .chain(
-            ["--steps", steps, "--batch-size", "4", "--json", "-q"]
-                .iter()
-                .map(|s| s.to_string()),
-        )
-        .collect()
-    };
-    let s = expect_code(&tpp(&args("3")), 0);
+    let out = train(&f.out(), &run, &["--steps", "3"]);
+    let summary = expect_code(&out, 0);
     assert_eq!(
-        (s["steps"].as_u64(), s["resumed_at"].as_u64()),
+        (summary["steps"].as_u64(), summary["resumed_at"].as_u64()),
         (Some(3), Some(0))
     );
     for file in [
         "config.json",
         "train.json",
         "normalization.json",
+        "text_encoder.json",
         "model.safetensors",
         "ema.safetensors",
         "checkpoint.json",
         "metrics.jsonl",
+        "loss.png",
     ] {
         assert!(run.join(file).is_file(), "{file} missing");
     }
-    let s = expect_code(&tpp(&args("5")), 0);
+    let summary = expect_code(&train(&f.out(), &run, &["--steps", "5"]), 0);
     assert_eq!(
-        (s["steps"].as_u64(), s["resumed_at"].as_u64()),
+        (summary["steps"].as_u64(), summary["resumed_at"].as_u64()),
         (Some(5), Some(3))
     );
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).expect("metrics");
@@ -73,39 +164,199 @@ fn trains_on_a_build_and_resumes_from_its_checkpoint() {
             .lines()
             .all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok())
     );
+    let curve = imread(&run.join("loss.png"));
+    assert_eq!((curve.cols(), curve.rows()), CurveLayout::SIZE);
+
+    // Two prompts, two samples each.
+    let npz = f.path("samples.npz");
+    let png = f.path("samples.png");
+    let prompts = ["a person stands", "someone jumps high"];
+    let out = sample(
+        &run,
+        &npz,
+        &[
+            "--prompt",
+            prompts[0],
+            "--prompt",
+            prompts[1],
+            "--num",
+            "2",
+            "--seed",
+            "9",
+            "--png",
+            s(&png),
+        ],
+    );
+    let summary = expect_code(&out, 0);
+    assert_eq!(summary["poses"].as_u64(), Some(4));
+    let z = read_npz(&npz);
+    assert_eq!(z["shapes"]["pose6d"], serde_json::json!([4, 135]));
+    assert_eq!(z["shapes"]["global_orient"], serde_json::json!([4, 3]));
+    assert_eq!(z["shapes"]["body_pose"], serde_json::json!([4, 63]));
+    assert_eq!(z["shapes"]["transl"], serde_json::json!([4, 3]));
+    assert_eq!(z["dtypes"]["body_pose"], "float32");
+    assert!(
+        z["err"].as_f64().expect("err") < 1e-4,
+        "axis-angle vs scipy: {}",
+        z["err"]
+    );
+    assert_eq!(z["transl_equal"], true);
+    assert_eq!(
+        z["prompt"],
+        serde_json::json!([prompts[0], prompts[0], prompts[1], prompts[1]])
+    );
+    assert_eq!(z["prompt_index"], serde_json::json!([0, 0, 1, 1]));
+    assert_eq!(z["settings"]["sample"]["seed"], 9);
+    assert_eq!(z["settings"]["sample"]["sampler"], "ddpm");
+
+    // Every joint of every sample is drawn where the sheet's layout puts it.
+    let sheet = imread(&png);
+    let lay = SheetLayout {
+        rows: 2,
+        columns: 2,
+    };
+    assert_eq!((sheet.cols(), sheet.rows()), lay.size());
+    for i in 0..4 {
+        let pose: [f32; 135] =
+            std::array::from_fn(|k| z["pose6d"][i][k].as_f64().expect("number") as f32);
+        let rel = root_relative_joints(&pose).expect("decodes");
+        for side in [false, true] {
+            let v = lay.view(i / 2, i % 2, side);
+            for (j, p) in rel.iter().enumerate() {
+                let (x, y) = v.point(*p);
+                assert!(
+                    near(pixel(&sheet, x, y), colors::CENTER),
+                    "sample {i} joint {j} (side {side}) at ({x}, {y}): {:?}",
+                    pixel(&sheet, x, y)
+                );
+            }
+        }
+    }
+
+    // Same seed, same samples; DDIM is deterministic and differs from DDPM.
+    let again = f.path("again.npz");
+    let args = [
+        "--prompt", prompts[0], "--prompt", prompts[1], "--num", "2", "--seed", "9",
+    ];
+    expect_code(&sample(&run, &again, &args), 0);
+    assert_eq!(read_npz(&again)["pose6d"], z["pose6d"]);
+    let ddim = f.path("ddim.npz");
+    let mut ddim_args = args.to_vec();
+    ddim_args.extend_from_slice(&["--sampler", "ddim"]);
+    expect_code(&sample(&run, &ddim, &ddim_args), 0);
+    assert_ne!(read_npz(&ddim)["pose6d"], z["pose6d"]);
+}
+
+/// The small random-weight T5 of `scripts/t5_reference.py`, written into `dir`.
+fn t5(dir: &Path) -> PathBuf {
+    std::fs::create_dir_all(dir).expect("mkdir");
+    let out = std::process::Command::new(python())
+        .arg(root().join("scripts/t5_reference.py"))
+        .arg(dir)
+        .arg("--")
+        .output()
+        .expect("run the T5 script");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    dir.to_path_buf()
+}
+
+#[test]
+fn a_t5_text_encoder_trains_and_samples_and_another_encoder_is_refused() {
+    let f = built();
+    let enc = t5(&f.path("t5"));
+    let run = f.path("run");
+    let summary = expect_code(
+        &train(&f.out(), &run, &["--steps", "2", "--text-encoder", s(&enc)]),
+        0,
+    );
+    assert_eq!(summary["steps"].as_u64(), Some(2));
+    let record: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("text_encoder.json")).expect("record"),
+    )
+    .expect("json");
+    assert_eq!(
+        (record["family"].as_str(), record["width"].as_u64()),
+        (Some("t5"), Some(32))
+    );
+    // Sampling finds the encoder through the run's record.
+    let npz = f.path("t5.npz");
+    expect_code(
+        &sample(&run, &npz, &["--prompt", "a person waves", "--num", "1"]),
+        0,
+    );
+    assert_eq!(
+        read_npz(&npz)["shapes"]["pose6d"],
+        serde_json::json!([1, 135])
+    );
+    // Another encoder, for sampling or for resuming, is refused by name.
+    let minilm = pipeline::train_cli::default_text_encoder().expect("set-up installs MiniLM");
+    let out = sample(
+        &run,
+        &npz,
+        &["--prompt", "a person waves", "--text-encoder", s(&minilm)],
+    );
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("trained with the t5 text encoder"), "{err}");
+    let out = train(&f.out(), &run, &["--steps", "4"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("trained with the t5 text encoder"), "{err}");
 }
 
 #[test]
 fn bad_input_is_named() {
     let f = built();
     let run = f.path("run");
-    let out = tpp(&[
-        "train",
-        "pose",
-        "--data",
-        f.path("nothing").to_str().expect("utf8"),
-        "--out",
-        run.to_str().expect("utf8"),
-        "-q",
-    ]);
+    let out = train(&f.path("nothing"), &run, &[]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a shard, a build output"));
+
     std::fs::write(f.path("train.toml"), "steps = 3\nlearning_rate = 0.1\n").expect("write");
-    let out = tpp(&[
-        "train",
-        "pose",
-        "--data",
-        f.out().to_str().expect("utf8"),
-        "--out",
-        run.to_str().expect("utf8"),
-        "--config",
-        f.path("train.toml").to_str().expect("utf8"),
-        "-q",
-    ]);
+    let out = train(&f.out(), &run, &["--config", s(&f.path("train.toml"))]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains("train.toml") && err.contains("learning_rate"),
         "{err}"
     );
+
+    // A Parquet file of another schema.
+    let bad = f.path("other.parquet");
+    let py = std::process::Command::new(python())
+        .arg("-c")
+        .arg("import sys, pyarrow as pa, pyarrow.parquet as pq; pq.write_table(pa.table({'key': ['a'], 'caption': ['x']}), sys.argv[1])")
+        .arg(&bad)
+        .status()
+        .expect("pyarrow");
+    assert!(py.success());
+    let out = train(&bad, &run, &["--steps", "1"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("other.parquet"), "{err}");
+
+    // Sampling: a folder that is not a run, then a prompt with no tokens.
+    let out = sample(&f.path("nothing"), &f.path("x.npz"), &["--prompt", "hi"]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("text_encoder.json"));
+    expect_code(&train(&f.out(), &run, &["--steps", "1"]), 0);
+    let out = sample(
+        &run,
+        &f.path("x.npz"),
+        &["--prompt", "fine", "--prompt", "  "],
+    );
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("caption 1") && err.contains("tokenises to nothing"),
+        "{err}"
+    );
+    assert!(!f.path("x.npz").exists(), "nothing written on failure");
+    let out = sample(&run, &f.path("no/such/dir/x.npz"), &["--prompt", "fine"]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
 }

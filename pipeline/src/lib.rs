@@ -12,9 +12,11 @@ pub mod draw;
 pub mod inspect;
 pub mod merge;
 pub mod models;
+pub mod npz;
 pub mod ortlib;
 pub mod partition;
 pub mod paths;
+pub mod sample_cli;
 pub mod state;
 pub mod train_cli;
 

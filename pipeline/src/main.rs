@@ -42,6 +42,100 @@ enum Command {
     /// Train models on the shards.
     #[command(subcommand)]
     Train(TrainCommand),
+    /// Sample from trained models.
+    #[command(subcommand)]
+    Sample(SampleCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum SampleCommand {
+    /// Stage 1: poses for text prompts, as .npz (and stick figures with --png).
+    Pose(SamplePoseArgs),
+}
+
+#[derive(Args, Debug)]
+struct SamplePoseArgs {
+    /// A `tpp train pose` run folder.
+    #[arg(long)]
+    run: PathBuf,
+    /// A text prompt (repeat for several).
+    #[arg(long = "prompt", required = true)]
+    prompts: Vec<String>,
+    /// The .npz to write: pose6d [N,135], global_orient [N,3], body_pose [N,63] (axis-angle,
+    /// SMPL joints 1-21), transl [N,3], prompt [N], prompt_index [N], settings (JSON).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also draw every sample as a stick figure (front and side) into this PNG.
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// Classifier-free guidance scale w (1 = conditional only).
+    #[arg(long, default_value_t = 3.0)]
+    guidance: f64,
+    /// Denoising steps (evenly spaced over the run's T).
+    #[arg(long, default_value_t = 50)]
+    steps: usize,
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Samples per prompt.
+    #[arg(long, default_value_t = 4)]
+    num: usize,
+    /// ddpm: ancestral with the learned variances; ddim: deterministic.
+    #[arg(long, value_enum, default_value = "ddpm")]
+    sampler: SamplerArg,
+    /// Text encoder folder [default: the one recorded in RUN/text_encoder.json].
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No messages.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum SamplerArg {
+    Ddpm,
+    Ddim,
+}
+
+fn sample_pose(a: &SamplePoseArgs) -> anyhow::Result<()> {
+    let req = pipeline::sample_cli::SampleRequest {
+        run: a.run.clone(),
+        prompts: a.prompts.clone(),
+        out: a.out.clone(),
+        png: a.png.clone(),
+        text_encoder: a.text_encoder.clone(),
+        cfg: train::sampler::SampleConfig {
+            guidance: a.guidance,
+            steps: a.steps,
+            seed: a.seed,
+            num: a.num,
+            sampler: match a.sampler {
+                SamplerArg::Ddpm => train::sampler::Sampler::Ddpm,
+                SamplerArg::Ddim => train::sampler::Sampler::Ddim,
+            },
+        },
+    };
+    let s = pipeline::sample_cli::run(&req)?;
+    if !a.quiet {
+        eprintln!(
+            "tpp: {} poses in {:.2} s ({:.1} ms per pose) → {}{}",
+            s.poses,
+            s.seconds,
+            1000.0 * s.seconds_per_pose,
+            s.out.display(),
+            s.png
+                .as_ref()
+                .map(|p| format!(", {}", p.display()))
+                .unwrap_or_default()
+        );
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    Ok(())
 }
 
 #[derive(Subcommand, Debug)]
@@ -514,6 +608,7 @@ fn main() -> ExitCode {
         Command::Build(args) => build(args),
         Command::Merge(args) => merge(args),
         Command::Train(TrainCommand::Pose(args)) => train_pose(args),
+        Command::Sample(SampleCommand::Pose(args)) => sample_pose(args),
         Command::Inspect(args) => match inspect(args) {
             Ok(0) => Ok(()),
             Ok(code) => return ExitCode::from(code),

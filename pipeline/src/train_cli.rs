@@ -4,7 +4,7 @@
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use train::trainer::{StepLog, TrainConfig, TrainError, TrainSummary};
 use train::unet::PoseUNetConfig;
@@ -135,5 +135,38 @@ pub fn run(req: &TrainRequest) -> Result<TrainSummary> {
     let s = train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, &mut on_log)
         .map_err(user)?;
     pb.finish_and_clear();
+    plot_losses(&req.out)?;
     Ok(s)
+}
+
+/// Draws `RUN/loss.png` from `RUN/metrics.jsonl` (hybrid loss, v MSE and bound term against
+/// the step, log scale). Lines a kill cut short are left out. Returns the picture's path, or
+/// `None` when there is nothing to plot yet.
+pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
+    let metrics = run.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&metrics)
+        .with_context(|| format!("reading {}", metrics.display()))?;
+    let logs: Vec<StepLog> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let series = |f: fn(&StepLog) -> f64| -> Vec<(f64, f64)> {
+        logs.iter().map(|l| (l.step as f64, f(l))).collect()
+    };
+    let curves = [
+        ("loss", (140, 60, 0), series(|l| l.loss)),
+        ("v mse", (0, 140, 255), series(|l| l.mse)),
+        ("vb term", (0, 160, 0), series(|l| l.vb)),
+    ];
+    let title = format!("{} ({} log lines)", run.display(), logs.len());
+    let Some((img, _)) =
+        crate::draw::loss_curve(&title, &curves).context("drawing the loss curve")?
+    else {
+        return Ok(None);
+    };
+    let out = run.join("loss.png");
+    let bytes = crate::draw::png(&img).context("encoding the loss curve")?;
+    dataset::write_atomically(&out, &bytes)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(Some(out))
 }

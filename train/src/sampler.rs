@@ -12,7 +12,7 @@ use crate::POSE_DIM;
 use crate::diffusion::{Schedule, guide};
 use crate::params;
 use crate::text::TextEncoder;
-use crate::trainer::{Normalization, Rng, TrainConfig, TrainError, read_json};
+use crate::trainer::{Normalization, Rng, TextEncoderRecord, TrainConfig, TrainError, read_json};
 use crate::unet::{PoseUNet, PoseUNetConfig};
 
 /// The two samplers.
@@ -61,8 +61,19 @@ pub struct Run {
 }
 
 impl Run {
-    /// Loads `config.json`, `train.json`, `normalization.json` and `ema.safetensors` from `run`.
-    pub fn load(run: &Path, text_dir: &Path, device: &Device) -> Result<Self, TrainError> {
+    /// Loads `config.json`, `train.json`, `normalization.json` and `ema.safetensors` from `run`,
+    /// and the text encoder it was trained with: from `text_dir` when given (refused if it is
+    /// another encoder), else from the folder `text_encoder.json` names.
+    pub fn load(run: &Path, text_dir: Option<&Path>, device: &Device) -> Result<Self, TrainError> {
+        let record: TextEncoderRecord = read_json(&run.join("text_encoder.json"))?;
+        let text_dir = text_dir.unwrap_or(&record.dir);
+        if !text_dir.join("config.json").is_file() {
+            return Err(TrainError::Config(format!(
+                "the text encoder of {} is not in {} (moved? pass its folder)",
+                run.display(),
+                text_dir.display()
+            )));
+        }
         let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
         let train: TrainConfig = read_json(&run.join("train.json"))?;
         let norm: Normalization = read_json(&run.join("normalization.json"))?;
@@ -72,6 +83,7 @@ impl Run {
             device,
         )?;
         let encoder = TextEncoder::load(text_dir, device)?;
+        record.check(&TextEncoderRecord::of(text_dir, &encoder)?, run)?;
         Ok(Self {
             model,
             norm,
@@ -116,7 +128,9 @@ impl Run {
             .iter()
             .flat_map(|p| std::iter::repeat_n(*p, cfg.num))
             .collect();
-        let cond = self.encoder.encode(&texts, true, device)?;
+        // Checked per prompt, so that an error names the prompt, not its n-th copy.
+        self.encoder.tokenize_content(prompts)?;
+        let cond = self.encoder.encode(&texts, false, device)?;
         let null = self.encoder.encode(&vec![""; n], false, device)?;
         let mut rng = Rng(cfg.seed);
         let mut normal = |k: usize| -> Tensor<2> {

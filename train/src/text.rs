@@ -250,17 +250,21 @@ impl Tokenizer {
     }
 
     fn encode(&self, texts: &[&str]) -> Result<Vec<Tokens>, TextError> {
-        let enc = self
-            .inner
-            .encode_batch(texts.to_vec(), true)
-            .map_err(|e| TextError::Tokenizer {
-                path: self.path.clone(),
-                detail: e.to_string(),
-            })?;
+        let enc =
+            self.inner
+                .encode_batch(texts.to_vec(), true)
+                .map_err(|e| TextError::Tokenizer {
+                    path: self.path.clone(),
+                    detail: e.to_string(),
+                })?;
         Ok(enc
             .into_iter()
             .map(|e| Tokens {
-                content: e.get_special_tokens_mask().iter().filter(|&&s| s == 0).count(),
+                content: e
+                    .get_special_tokens_mask()
+                    .iter()
+                    .filter(|&&s| s == 0)
+                    .count(),
                 ids: e.get_ids().to_vec(),
             })
             .collect())
@@ -373,7 +377,12 @@ impl Weights {
     }
 
     /// A PyTorch Linear weight (`[out, in]`) as burn's `[in, out]`.
-    fn linear_weight(&mut self, name: &str, din: usize, dout: usize) -> Result<Tensor<2>, TextError> {
+    fn linear_weight(
+        &mut self,
+        name: &str,
+        din: usize,
+        dout: usize,
+    ) -> Result<Tensor<2>, TextError> {
         Ok(self
             .matrix(&format!("{name}.weight"), dout, din)?
             .transpose())
@@ -517,8 +526,7 @@ mod tests {
         let enc = TextEncoder::load(&testing::minilm(), &device).expect("loads");
         assert_eq!((enc.family(), enc.width()), ("bert", 384));
         let dir = tempfile::tempdir().expect("tmp");
-        std::fs::write(dir.path().join("config.json"), r#"{"model_type": "gpt2"}"#)
-            .expect("write");
+        std::fs::write(dir.path().join("config.json"), r#"{"model_type": "gpt2"}"#).expect("write");
         let err = TextEncoder::load(dir.path(), &device).expect_err("must fail");
         assert!(
             err.to_string().contains("config.json") && err.to_string().contains("gpt2"),

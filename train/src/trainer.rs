@@ -4,6 +4,7 @@
 //! the weights, checkpoints that a restarted run resumes from, and a metrics log.
 //!
 //! Run folder: `config.json` (the U-Net), `train.json` (this config), `normalization.json`,
+//! `text_encoder.json` (which encoder, with checksums of its config and tokenizer),
 //! `model.safetensors`, `ema.safetensors`, `optimizer.bin`, `checkpoint.json` (written last: the
 //! step the files belong to), `metrics.jsonl`, and `skipped_rows.jsonl` (shard rows left out,
 //! each with its reason: a caption that tokenises to nothing, a non-finite pose).
@@ -327,10 +328,7 @@ impl ShardStream {
     }
 
     /// The next row; `enc` decides which captions can be trained on.
-    pub fn next_row(
-        &mut self,
-        enc: &TextEncoder,
-    ) -> Result<(String, [f32; POSE_DIM]), TrainError> {
+    pub fn next_row(&mut self, enc: &TextEncoder) -> Result<(String, [f32; POSE_DIM]), TrainError> {
         self.refill(enc)?;
         if self.buffer.is_empty() {
             return Err(TrainError::Data {
@@ -466,6 +464,67 @@ pub struct TrainSummary {
     pub last_loss: Option<f64>,
 }
 
+/// Which text encoder a run was trained with; `text_encoder.json`. Sampling finds the encoder
+/// by it, and a resumed run or a sampler given another encoder folder is refused.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TextEncoderRecord {
+    /// The folder (as given to training; may differ on another node).
+    pub dir: PathBuf,
+    /// `bert` or `t5`.
+    pub family: String,
+    /// Token embedding width.
+    pub width: usize,
+    /// sha256 of `config.json`.
+    pub config_sha256: String,
+    /// sha256 of `tokenizer.json`.
+    pub tokenizer_sha256: String,
+}
+
+impl TextEncoderRecord {
+    /// The record of the encoder `enc` loaded from `dir`.
+    pub fn of(dir: &Path, enc: &TextEncoder) -> Result<Self, TrainError> {
+        let hash =
+            |f: &str| -> Result<String, TrainError> { Ok(dataset::hash_file(&dir.join(f))?.1) };
+        Ok(Self {
+            dir: std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf()),
+            family: enc.family().into(),
+            width: enc.width(),
+            config_sha256: hash("config.json")?,
+            tokenizer_sha256: hash("tokenizer.json")?,
+        })
+    }
+
+    /// Refuses an encoder other than the recorded one (the folder may have moved).
+    pub fn check(&self, other: &TextEncoderRecord, run: &Path) -> Result<(), TrainError> {
+        let same = (
+            &self.family,
+            self.width,
+            &self.config_sha256,
+            &self.tokenizer_sha256,
+        ) == (
+            &other.family,
+            other.width,
+            &other.config_sha256,
+            &other.tokenizer_sha256,
+        );
+        if same {
+            return Ok(());
+        }
+        Err(TrainError::Config(format!(
+            "{} was trained with the {} text encoder in {} (width {}, config.json sha256 {}); {} holds another ({} width {}, config.json sha256 {})",
+            run.display(),
+            self.family,
+            self.dir.display(),
+            self.width,
+            &self.config_sha256[..12.min(self.config_sha256.len())],
+            other.dir.display(),
+            other.family,
+            other.width,
+            &other.config_sha256[..12.min(other.config_sha256.len())],
+        )))
+    }
+}
+
 /// `skipped_rows.jsonl`: each left-out row once, across epochs and resumed runs.
 struct SkippedLog {
     path: PathBuf,
@@ -558,6 +617,13 @@ pub fn train(
         )));
     }
     std::fs::create_dir_all(run).map_err(io("create", run))?;
+    let text_record = TextEncoderRecord::of(text_dir, &encoder)?;
+    let text_path = run.join("text_encoder.json");
+    if text_path.exists() {
+        read_json::<TextEncoderRecord>(&text_path)?.check(&text_record, run)?;
+    } else {
+        write_json(&text_path, &text_record)?;
+    }
     let ckpt_path = run.join("checkpoint.json");
     let resumed: Option<Checkpoint> = if ckpt_path.exists() {
         Some(read_json(&ckpt_path)?)

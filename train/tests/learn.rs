@@ -130,7 +130,7 @@ fn captions_that_decide_poses_are_learned() {
     assert_eq!(summary.skipped, 0);
     assert!(run.join("metrics.jsonl").exists() && run.join("ema.safetensors").exists());
 
-    let r = Run::load(&run, &minilm(), &device).expect("loads the run");
+    let r = Run::load(&run, None, &device).expect("loads the run");
     for sampler in [Sampler::Ddim, Sampler::Ddpm] {
         let sc = SampleConfig {
             guidance: 3.0,

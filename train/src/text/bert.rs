@@ -8,8 +8,8 @@ use burn::prelude::*;
 use burn::tensor::activation::{gelu, softmax};
 
 use super::{
-    MAX_TOKENS, TextBatch, TextError, Tokenizer, Weights, linear3, mean_pool, pad_ids,
-    read_config, read_weights,
+    MAX_TOKENS, TextBatch, TextError, Tokenizer, Weights, linear3, mean_pool, pad_ids, read_config,
+    read_weights,
 };
 
 /// The fields of a BERT `config.json` this encoder uses.
@@ -293,8 +293,11 @@ mod tests {
         let dir = dir.path();
         let err = BertEncoder::load(dir, &device).expect_err("must fail");
         assert!(err.to_string().contains("config.json"), "{err}");
-        std::fs::copy(testing::minilm().join("config.json"), dir.join("config.json"))
-            .expect("copy");
+        std::fs::copy(
+            testing::minilm().join("config.json"),
+            dir.join("config.json"),
+        )
+        .expect("copy");
         // A weights file with one tensor only.
         let data = vec![0u8; 4 * 384];
         let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![384], &data)

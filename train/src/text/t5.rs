@@ -11,8 +11,8 @@ use burn::tensor::TensorData;
 use burn::tensor::activation::{gelu, relu, softmax};
 
 use super::{
-    MAX_TOKENS, TextBatch, TextError, Tokenizer, Weights, linear3, mean_pool, pad_ids,
-    read_config, read_weights,
+    MAX_TOKENS, TextBatch, TextError, Tokenizer, Weights, linear3, mean_pool, pad_ids, read_config,
+    read_weights,
 };
 
 /// The fields of a T5 `config.json` the encoder uses.
@@ -153,11 +153,7 @@ impl T5Encoder {
             prefix: "",
             device: device.clone(),
         };
-        let (d, inner, ff) = (
-            config.d_model,
-            config.num_heads * config.d_kv,
-            config.d_ff,
-        );
+        let (d, inner, ff) = (config.d_model, config.num_heads * config.d_kv, config.d_ff);
         // Tied embeddings are saved once, under either name.
         let embed_name = if w.has("shared.weight") {
             "shared.weight"
@@ -180,7 +176,10 @@ impl T5Encoder {
                     Some(w.linear_weight(&format!("{f}.DenseReluDense.wi_1"), d, ff)?),
                 )
             } else {
-                (w.linear_weight(&format!("{f}.DenseReluDense.wi"), d, ff)?, None)
+                (
+                    w.linear_weight(&format!("{f}.DenseReluDense.wi"), d, ff)?,
+                    None,
+                )
             };
             layers.push(LayerW {
                 attn_norm: w.vector(&format!("{a}.layer_norm.weight"), d)?,
@@ -330,7 +329,10 @@ mod tests {
                 .collect();
             assert_eq!(row, &w, "token ids of caption {i}");
         }
-        assert!(ids[1].len() > 12, "the long caption reaches the log buckets");
+        assert!(
+            ids[1].len() > 12,
+            "the long caption reaches the log buckets"
+        );
         let batch = enc.forward_ids(&ids, &device);
         let [b, l, h] = batch.tokens.dims();
         let tokens = batch.tokens.into_data().try_to_vec::<f32>().expect("f32");
@@ -364,7 +366,15 @@ mod tests {
 
     #[test]
     fn original_t5_relu_from_sharded_bf16_weights_matches_numpy() {
-        matches_numpy(&["--ff", "relu", "--dtype", "bf16", "--shards", "2", "--decoder"]);
+        matches_numpy(&[
+            "--ff",
+            "relu",
+            "--dtype",
+            "bf16",
+            "--shards",
+            "2",
+            "--decoder",
+        ]);
     }
 
     /// Values from Hugging Face's `T5Attention._relative_position_bucket` (bidirectional,
