@@ -325,6 +325,27 @@ fn bad_input_is_named() {
         "{err}"
     );
 
+    // A backend this binary was not built with.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args([
+            "train",
+            "pose",
+            "--data",
+            s(&f.out()),
+            "--out",
+            s(&run),
+            "-q",
+        ])
+        .env("BURN_DEVICE", "cuda")
+        .output()
+        .expect("run tpp");
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("BURN_DEVICE=cuda") && err.contains("flex"),
+        "{err}"
+    );
+
     // A Parquet file of another schema.
     let bad = f.path("other.parquet");
     let py = std::process::Command::new(python())
@@ -344,6 +365,11 @@ fn bad_input_is_named() {
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("text_encoder.json"));
     expect_code(&train(&f.out(), &run, &["--steps", "1"]), 0);
+    // A run started with one model size does not resume with another.
+    let out = train(&f.out(), &run, &["--steps", "2", "--preset", "base"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("another model config"), "{err}");
     let out = sample(
         &run,
         &f.path("x.npz"),

@@ -74,32 +74,56 @@ pub fn error_chain(e: &dyn std::error::Error) -> String {
     s
 }
 
+/// What the two loaders share: read the manifest, read and hash the model it names, build and
+/// check the model, and record where it came from. `is_user` tells a mismatch the user can fix
+/// from a failure of ours.
+fn load<M, T, E>(
+    manifest_path: &Path,
+    model_of: fn(&M) -> &str,
+    build: impl FnOnce(&str, &[u8], M) -> Result<T, E>,
+    is_user: fn(&E) -> bool,
+) -> Result<(T, ModelInfo)>
+where
+    M: serde::de::DeserializeOwned + serde::Serialize,
+    E: std::error::Error + Send + Sync + 'static,
+{
+    let (m, dir): (M, _) = read_manifest(manifest_path)?;
+    let (model_path, bytes, sha256) = read_model(&dir, model_of(&m), manifest_path)?;
+    let manifest = serde_json::to_value(&m)
+        .with_context(|| format!("serialising {}", manifest_path.display()))?;
+    let model = build(&model_path.display().to_string(), &bytes, m).map_err(|e| {
+        let user = is_user(&e);
+        classify(e, user)
+    })?;
+    Ok((
+        model,
+        ModelInfo {
+            manifest_path: manifest_path.to_path_buf(),
+            model_path,
+            sha256,
+            manifest,
+        },
+    ))
+}
+
 /// Loads and checks the detector.
 pub fn load_detector(
     env: &Environment,
     manifest_path: &Path,
     opts: SessionOptions,
 ) -> Result<(Detector, ModelInfo)> {
-    let (m, dir): (DetectorManifest, _) = read_manifest(manifest_path)?;
-    let (model_path, bytes, sha256) = read_model(&dir, &m.model, manifest_path)?;
-    let json = serde_json::to_value(&m).context("serialising the detector manifest")?;
-    let name = model_path.display().to_string();
-    let det = Detector::new(env, &name, &bytes, m, opts).map_err(|e| {
-        let user = matches!(
-            e,
-            detect::Error::Manifest(_) | detect::Error::Runtime(runtime::Error::Mismatch { .. })
-        );
-        classify(e, user)
-    })?;
-    Ok((
-        det,
-        ModelInfo {
-            manifest_path: manifest_path.to_path_buf(),
-            model_path,
-            sha256,
-            manifest: json,
+    load(
+        manifest_path,
+        |m: &DetectorManifest| &m.model,
+        |name, bytes, m| Detector::new(env, name, bytes, m, opts),
+        |e| {
+            matches!(
+                e,
+                detect::Error::Manifest(_)
+                    | detect::Error::Runtime(runtime::Error::Mismatch { .. })
+            )
         },
-    ))
+    )
 }
 
 /// Loads and checks the lifter.
@@ -108,25 +132,16 @@ pub fn load_lifter(
     manifest_path: &Path,
     opts: SessionOptions,
 ) -> Result<(Lifter, ModelInfo)> {
-    let (m, dir): (LifterManifest, _) = read_manifest(manifest_path)?;
-    let (model_path, bytes, sha256) = read_model(&dir, &m.model, manifest_path)?;
-    let json = serde_json::to_value(&m).context("serialising the lifter manifest")?;
-    let name = model_path.display().to_string();
-    let lifter = Lifter::new(env, &name, &bytes, m, opts).map_err(|e| {
-        let user = matches!(
-            e,
-            pose_lift::Error::Manifest(_)
-                | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. })
-        );
-        classify(e, user)
-    })?;
-    Ok((
-        lifter,
-        ModelInfo {
-            manifest_path: manifest_path.to_path_buf(),
-            model_path,
-            sha256,
-            manifest: json,
+    load(
+        manifest_path,
+        |m: &LifterManifest| &m.model,
+        |name, bytes, m| Lifter::new(env, name, bytes, m, opts),
+        |e| {
+            matches!(
+                e,
+                pose_lift::Error::Manifest(_)
+                    | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. })
+            )
         },
-    ))
+    )
 }

@@ -90,7 +90,7 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
     if let Some(p) = &req.png {
         check_writable(p, "--png")?;
     }
-    let device = burn::prelude::Device::default();
+    let device = crate::train_cli::device()?;
     let run = Run::load(&req.run, req.text_encoder.as_deref(), &device)
         .map_err(|e| UserError(crate::models::error_chain(&e)))?;
     let prompts: Vec<&str> = req.prompts.iter().map(String::as_str).collect();

@@ -39,6 +39,33 @@ impl Preset {
     }
 }
 
+/// The burn backends this binary was built with, in the order burn prefers them.
+pub const BACKENDS: &[&str] = &[
+    #[cfg(feature = "wgpu")]
+    "wgpu",
+    "flex",
+];
+
+/// The device to train or sample on: burn's default (a GPU backend when one is compiled in,
+/// else the CPU `flex` backend), or the one `BURN_DEVICE` names, which must be compiled in.
+pub fn device() -> Result<burn::prelude::Device> {
+    if let Ok(name) = std::env::var("BURN_DEVICE")
+        && !BACKENDS.contains(&name.as_str())
+    {
+        return Err(UserError(format!(
+            "BURN_DEVICE={name}: this tpp was built with {} only{}",
+            BACKENDS.join(", "),
+            if cfg!(feature = "wgpu") {
+                ""
+            } else {
+                " (GPUs: rebuild with `--features wgpu`)"
+            }
+        ))
+        .into());
+    }
+    Ok(burn::prelude::Device::default())
+}
+
 /// The all-MiniLM-L6-v2 folder that `scripts/setup.sh` installs.
 pub fn default_text_encoder() -> Option<PathBuf> {
     let lib = Path::new(CHECKOUT).join(".cache/venv/lib");
@@ -123,7 +150,7 @@ pub fn run(req: &TrainRequest) -> Result<TrainSummary> {
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let device = burn::prelude::Device::default().autodiff();
+    let device = device()?.autodiff();
     let mut on_log = |l: &StepLog| {
         pb.set_position(l.step as u64);
         pb.set_message(format!(

@@ -132,6 +132,13 @@ impl Run {
         self.encoder.tokenize_content(prompts)?;
         let cond = self.encoder.encode(&texts, false, device)?;
         let null = self.encoder.encode(&vec![""; n], false, device)?;
+        // The text's keys and values do not change between steps: projected once.
+        let cond_kv = self
+            .model
+            .text_context(cond.tokens.clone(), cond.mask.clone());
+        let null_kv = self
+            .model
+            .text_context(null.tokens.clone(), null.mask.clone());
         let mut rng = Rng(cfg.seed);
         let mut normal = |k: usize| -> Tensor<2> {
             let v: Vec<f32> = (0..k).map(|_| rng.normal()).collect();
@@ -140,20 +147,12 @@ impl Run {
         let mut x = normal(n * POSE_DIM);
         for (i, &s) in seq.iter().enumerate() {
             let t = vec![s; n];
-            let out_c = self.model.forward(
-                x.clone(),
-                &t,
-                cond.tokens.clone(),
-                cond.mask.clone(),
-                cond.pooled.clone(),
-            );
-            let out_u = self.model.forward(
-                x.clone(),
-                &t,
-                null.tokens.clone(),
-                null.mask.clone(),
-                null.pooled.clone(),
-            );
+            let out_c = self
+                .model
+                .forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone());
+            let out_u = self
+                .model
+                .forward_with(x.clone(), &t, &null_kv, null.pooled.clone());
             let v = guide(
                 out_u.clone().slice([0..n, 0..POSE_DIM]),
                 out_c.clone().slice([0..n, 0..POSE_DIM]),

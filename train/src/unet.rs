@@ -5,14 +5,13 @@
 //! tokens (padding masked). The output has 2 × 135 channels: v, then the raw variance
 //! interpolation of [`crate::diffusion::Schedule::model_log_variance`].
 
-use burn::nn::attention::{CrossAttention, CrossAttentionConfig};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{
     Dropout, DropoutConfig, GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig,
 };
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use burn::tensor::activation::silu;
+use burn::tensor::activation::{silu, softmax};
 
 /// Sizes of the U-Net; saved as `config.json` beside the weights.
 #[derive(Config, Debug, PartialEq)]
@@ -72,6 +71,39 @@ impl PoseUNetConfig {
         } else {
             self.pose_dim
         }
+    }
+
+    /// Multiply-accumulates of one forward pass for one pose given `tokens` text tokens: every
+    /// 1×1 convolution and linear layer (weights × the vectors they apply to: one per sample, or
+    /// one per token for the attention keys and values), plus the attention scores and the
+    /// weighted sum over tokens. Norms, activations and biases are left out, as is usual for
+    /// model FLOPs; one MAC is 2 FLOPs, and a training step costs about 3× the forward pass.
+    pub fn forward_macs(&self, tokens: usize) -> u64 {
+        let (temb, w0) = (self.time_dim() as u64, self.widths[0] as u64);
+        let (l, td) = (tokens as u64, self.text_dim as u64);
+        let res = |cin: u64, cout: u64| {
+            cin * cout + temb * 2 * cout + cout * cout + if cin != cout { cin * cout } else { 0 }
+        };
+        // q and out projections on the one query; k and v on every token; scores and sum.
+        let attn = |ch: u64| 2 * ch * ch + 2 * l * td * ch + 2 * l * ch;
+        let mut macs = w0 * temb + temb * temb + td * temb + self.pose_dim as u64 * w0;
+        let (mut ch, mut skips) = (w0, Vec::new());
+        for &w in &self.widths {
+            for _ in 0..self.blocks_per_level {
+                macs += res(ch, w as u64) + attn(w as u64);
+                ch = w as u64;
+                skips.push(ch);
+            }
+        }
+        macs += 2 * res(ch, ch) + attn(ch);
+        for &w in self.widths.iter().rev() {
+            for _ in 0..self.blocks_per_level {
+                let skip = skips.pop().unwrap_or(ch);
+                macs += res(ch + skip, w as u64) + attn(w as u64);
+                ch = w as u64;
+            }
+        }
+        macs + ch * self.out_dim() as u64
     }
 
     /// Checks the sizes fit together.
@@ -143,6 +175,94 @@ impl PoseUNetConfig {
     }
 }
 
+/// A 1×1 convolution of a `[B, C, 1, 1]` map, computed as the matrix product it is: burn's
+/// general convolution path (and its backward) is several times slower for this shape.
+fn conv1x1(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [b, cin, _, _] = x.dims();
+    let [cout, _, _, _] = conv.weight.dims();
+    let w = conv.weight.val().reshape([cout, cin]).transpose();
+    let y = x.reshape([b, cin]).matmul(w);
+    let y = match &conv.bias {
+        Some(bias) => y + bias.val().reshape([1, cout]),
+        None => y,
+    };
+    y.reshape([b, cout, 1, 1])
+}
+
+/// Multi-head cross-attention from one query vector per sample to the text tokens, as burn's
+/// `CrossAttention` (same projections, initialisation and masking) but with the key and value
+/// projections applied to the tokens as one `[B·L, d]` matrix: burn's 3-D linear layers
+/// back-propagate through a per-sample batched product, which cost most of a training step.
+#[derive(Module, Debug)]
+pub struct TextAttention {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    output: Linear,
+    heads: usize,
+}
+
+impl TextAttention {
+    fn new(ch: usize, text_dim: usize, heads: usize, device: &Device) -> Self {
+        let d_head = ch / heads;
+        let lin = |din, dout| {
+            LinearConfig::new(din, dout)
+                .with_initializer(Initializer::KaimingUniform {
+                    gain: 1.0 / (d_head as f64).sqrt(),
+                    fan_out_only: false,
+                })
+                .init(device)
+        };
+        Self {
+            query: lin(ch, ch),
+            key: lin(text_dim, ch),
+            value: lin(text_dim, ch),
+            output: lin(ch, ch),
+            heads,
+        }
+    }
+
+    /// The keys and values of the text tokens `[B, L, d]`, each `[B, H, L, dh]`.
+    fn keys_values(&self, tokens: Tensor<3>) -> (Tensor<4>, Tensor<4>) {
+        let [b, l, d] = tokens.dims();
+        let ch = self.query.weight.dims()[1];
+        let (h, dh) = (self.heads, ch / self.heads);
+        let flat = tokens.reshape([b * l, d]);
+        let heads = |t: Tensor<2>| t.reshape([b, l, h, dh]).swap_dims(1, 2);
+        (
+            heads(self.key.forward(flat.clone())),
+            heads(self.value.forward(flat)),
+        )
+    }
+
+    /// `q` `[B, C]` attending to precomputed keys and values; `mask` `[B, L]` (true =
+    /// padding) → `[B, C]`.
+    fn attend(
+        &self,
+        q: Tensor<2>,
+        (k, v): &(Tensor<4>, Tensor<4>),
+        mask: Tensor<2, Bool>,
+    ) -> Tensor<2> {
+        let [b, c] = q.dims();
+        let l = k.dims()[2];
+        let (h, dh) = (self.heads, c / self.heads);
+        let q = self.query.forward(q).reshape([b, h, 1, dh]);
+        let scores = q.matmul(k.clone().transpose()) / (dh as f64).sqrt(); // [B, H, 1, L]
+        let scores = scores.mask_fill(mask.reshape([b, 1, 1, l]).expand([b, h, 1, l]), -1.0e4);
+        let ctx = softmax(scores, 3).matmul(v.clone()).reshape([b, c]);
+        self.output.forward(ctx)
+    }
+}
+
+/// The text as every attention block sees it: its keys and values (in the order the blocks
+/// run) and the padding mask. Computed once per caption batch, so that sampling does not
+/// project the same tokens again at every denoising step.
+#[derive(Debug, Clone)]
+pub struct TextContext {
+    kv: Vec<(Tensor<4>, Tensor<4>)>,
+    mask: Tensor<2, Bool>,
+}
+
 /// A residual block: GN → SiLU → 1×1 conv, scale-shift by the conditioning, GN → SiLU → dropout →
 /// 1×1 conv (zero-initialised), plus the (projected) input.
 #[derive(Module, Debug)]
@@ -174,15 +294,15 @@ impl ResBlock {
     }
 
     fn forward(&self, x: Tensor<4>, emb: Tensor<2>) -> Tensor<4> {
-        let h = self.conv1.forward(silu(self.norm1.forward(x.clone())));
+        let h = conv1x1(&self.conv1, silu(self.norm1.forward(x.clone())));
         let [b, c, _, _] = h.dims();
         let e = self.emb.forward(silu(emb)).reshape([b, 2 * c, 1, 1]);
         let scale = e.clone().slice([0..b, 0..c]);
         let shift = e.slice([0..b, c..2 * c]);
         let h = self.norm2.forward(h) * (scale + 1.0) + shift;
-        let h = self.conv2.forward(self.dropout.forward(silu(h)));
+        let h = conv1x1(&self.conv2, self.dropout.forward(silu(h)));
         let x = match &self.skip {
-            Some(p) => p.forward(x),
+            Some(p) => conv1x1(p, x),
             None => x,
         };
         x + h
@@ -193,24 +313,28 @@ impl ResBlock {
 #[derive(Module, Debug)]
 pub struct AttnBlock {
     norm: GroupNorm,
-    attn: CrossAttention,
+    attn: TextAttention,
+    dropout: Dropout,
 }
 
 impl AttnBlock {
     fn new(cfg: &PoseUNetConfig, ch: usize, device: &Device) -> Self {
         Self {
             norm: GroupNormConfig::new(cfg.groups, ch).init(device),
-            attn: CrossAttentionConfig::new(ch, cfg.text_dim, cfg.heads, cfg.heads, ch / cfg.heads)
-                .with_dropout(cfg.dropout)
-                .init(device),
+            attn: TextAttention::new(ch, cfg.text_dim, cfg.heads, device),
+            dropout: DropoutConfig::new(cfg.dropout).init(),
         }
     }
 
-    /// `mask` is true where a token is padding.
-    fn forward(&self, x: Tensor<4>, tokens: Tensor<3>, mask: Tensor<2, Bool>) -> Tensor<4> {
+    fn forward(
+        &self,
+        x: Tensor<4>,
+        kv: &(Tensor<4>, Tensor<4>),
+        mask: Tensor<2, Bool>,
+    ) -> Tensor<4> {
         let [b, c, _, _] = x.dims();
-        let q = self.norm.forward(x.clone()).reshape([b, 1, c]);
-        let a = self.attn.forward(q, tokens, Some(mask));
+        let q = self.norm.forward(x.clone()).reshape([b, c]);
+        let a = self.dropout.forward(self.attn.attend(q, kv, mask));
         x + a.reshape([b, c, 1, 1])
     }
 }
@@ -234,10 +358,10 @@ impl Level {
         &self,
         x: Tensor<4>,
         emb: Tensor<2>,
-        tokens: Tensor<3>,
+        kv: &(Tensor<4>, Tensor<4>),
         mask: Tensor<2, Bool>,
     ) -> Tensor<4> {
-        self.attn.forward(self.res.forward(x, emb), tokens, mask)
+        self.attn.forward(self.res.forward(x, emb), kv, mask)
     }
 }
 
@@ -295,6 +419,33 @@ impl PoseUNet {
         mask: Tensor<2, Bool>,
         pooled: Tensor<2>,
     ) -> Tensor<2> {
+        let ctx = self.text_context(tokens, mask);
+        self.forward_with(x, t, &ctx, pooled)
+    }
+
+    /// The text's keys and values for every attention block (see [`TextContext`]).
+    pub fn text_context(&self, tokens: Tensor<3>, mask: Tensor<2, Bool>) -> TextContext {
+        let blocks = self
+            .down
+            .iter()
+            .map(|l| &l.attn)
+            .chain(std::iter::once(&self.mid_attn))
+            .chain(self.up.iter().map(|l| &l.attn));
+        TextContext {
+            kv: blocks.map(|a| a.attn.keys_values(tokens.clone())).collect(),
+            mask,
+        }
+    }
+
+    /// [`PoseUNet::forward`] with the text already projected. Panics if `text` was made by a
+    /// network with another number of attention blocks.
+    pub fn forward_with(
+        &self,
+        x: Tensor<2>,
+        t: &[usize],
+        text: &TextContext,
+        pooled: Tensor<2>,
+    ) -> Tensor<2> {
         let [b, d] = x.dims();
         let device = x.device();
         let emb = self
@@ -305,27 +456,25 @@ impl PoseUNet {
                 &device,
             ))))
             + self.text_pool.forward(pooled);
-        let mut h = self.input.forward(x.reshape([b, d, 1, 1]));
+        let mask = || text.mask.clone();
+        let mut kv = text.kv.iter();
+        let mut next = || kv.next().expect("one key/value pair per attention block");
+        let mut h = conv1x1(&self.input, x.reshape([b, d, 1, 1]));
         let mut skips = Vec::with_capacity(self.down.len());
         for level in &self.down {
-            h = level.forward(h, emb.clone(), tokens.clone(), mask.clone());
+            h = level.forward(h, emb.clone(), next(), mask());
             skips.push(h.clone());
         }
         h = self.mid_res1.forward(h, emb.clone());
-        h = self.mid_attn.forward(h, tokens.clone(), mask.clone());
+        h = self.mid_attn.forward(h, next(), mask());
         h = self.mid_res2.forward(h, emb.clone());
         for level in &self.up {
             let skip = skips.pop().unwrap_or_else(|| h.clone());
-            h = level.forward(
-                Tensor::cat(vec![h, skip], 1),
-                emb.clone(),
-                tokens.clone(),
-                mask.clone(),
-            );
+            h = level.forward(Tensor::cat(vec![h, skip], 1), emb.clone(), next(), mask());
         }
         // No norm before the head: with a 1×1 "image", a norm would divide out each sample's
         // feature scale, which the v target depends on.
-        let out = self.out.forward(silu(h));
+        let out = conv1x1(&self.out, silu(h));
         let [_, c, _, _] = out.dims();
         out.reshape([b, c])
     }
@@ -390,6 +539,59 @@ mod tests {
             PoseUNetConfig::base(384).validate().is_ok()
                 && PoseUNetConfig::tiny(384).validate().is_ok()
         );
+    }
+
+    /// The MAC count against the network's actual weights: every weight matrix counted once
+    /// per sample, the key/value projections (input width = text_dim, output a level width)
+    /// once per token, plus 2·L·ch for each attention's scores and sum.
+    #[test]
+    fn forward_macs_match_the_weights_of_the_built_network() {
+        struct Count {
+            text_dim: usize,
+            temb: usize,
+            tokens: u64,
+            macs: u64,
+        }
+        impl ModuleVisitor for Count {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let dims = param.val().dims();
+                let n: u64 = dims.iter().map(|&d| d as u64).product();
+                let per_token = D == 2 && dims[0] == self.text_dim && dims[1] != self.temb;
+                if D >= 2 {
+                    self.macs += n * if per_token { self.tokens } else { 1 };
+                }
+            }
+        }
+        let device = Device::flex();
+        // text_dim differs from every width and from the timestep width, so the per-token
+        // weights are told apart by shape.
+        for cfg in [
+            small().with_text_dim(24),
+            small()
+                .with_text_dim(40)
+                .with_blocks_per_level(2)
+                .with_learn_sigma(false),
+            PoseUNetConfig::new(vec![16, 32, 48])
+                .with_heads(4)
+                .with_groups(4)
+                .with_text_dim(24),
+        ] {
+            let net = cfg.init(&device).expect("valid");
+            let mut c = Count {
+                text_dim: cfg.text_dim,
+                temb: cfg.time_dim(),
+                tokens: 7,
+                macs: 0,
+            };
+            net.visit(&mut c);
+            let attn_ch: u64 = cfg
+                .widths
+                .iter()
+                .map(|&w| 2 * (w * cfg.blocks_per_level) as u64)
+                .sum::<u64>()
+                + *cfg.widths.last().expect("a level") as u64;
+            assert_eq!(cfg.forward_macs(7), c.macs + 2 * 7 * attn_ch, "{cfg:?}");
+        }
     }
 
     #[test]

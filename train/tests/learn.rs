@@ -277,3 +277,57 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         }
     }
 }
+
+/// A step whose loss is not finite makes no update. A huge learning rate blows the weights up
+/// after one step, so the following losses overflow; without the skip, their NaN gradients
+/// would poison every weight.
+#[test]
+fn steps_with_a_non_finite_loss_are_skipped_and_change_nothing() {
+    let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempfile::tempdir().expect("tmp");
+    let shards = shards_of(
+        dir.path(),
+        (0..16).map(|i| {
+            (
+                "squat".to_string(),
+                posed(&[(4, [0.1 * i as f32, 0.0, 0.0])]),
+            )
+        }),
+        16,
+    );
+    let device = Device::flex().autodiff();
+    let model = PoseUNetConfig::new(vec![32])
+        .with_blocks_per_level(1)
+        .with_heads(4)
+        .with_groups(2)
+        .with_text_dim(384);
+    let cfg = TrainConfig {
+        steps: 6,
+        batch_size: 8,
+        lr: 1e30,
+        warmup: 1,
+        log_every: 1,
+        ..TrainConfig::default()
+    };
+    let run = dir.path().join("run");
+    let mut logs = Vec::new();
+    let s = train(shards, &run, &model, &cfg, &minilm(), &device, &mut |l| {
+        logs.push(l.clone());
+        ControlFlow::Continue(())
+    })
+    .expect("a diverging run still finishes");
+    assert!(s.skipped >= 1, "no step skipped: {logs:?}");
+    assert_eq!(logs.last().expect("logged").skipped, s.skipped);
+    for f in ["model.safetensors", "ema.safetensors"] {
+        let bytes = std::fs::read(run.join(f)).expect("saved");
+        let st = safetensors::SafeTensors::deserialize(&bytes).expect("st");
+        for (name, t) in st.tensors() {
+            assert!(
+                t.data()
+                    .chunks_exact(4)
+                    .all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite()),
+                "{f}: {name} holds a non-finite value"
+            );
+        }
+    }
+}
