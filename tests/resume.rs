@@ -87,6 +87,28 @@ fn kill_after(f: &Fixture, out: &std::path::Path, extra: &[&str], delay: Duratio
     true
 }
 
+/// Starts a build and SIGKILLs it as soon as its checkpoint lists `shards` finished shards, a
+/// point that does not depend on how loaded the machine is. Returns whether it was killed.
+fn kill_at_checkpoint(f: &Fixture, out: &std::path::Path, extra: &[&str], shards: usize) -> bool {
+    let mut child = spawn_build(f, out, extra);
+    loop {
+        if child.try_wait().expect("poll").is_some() {
+            return false;
+        }
+        let listed = std::fs::read(out.join(".tpp/state.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
+            .and_then(|v| v["shards"].as_array().map(Vec::len))
+            .unwrap_or(0);
+        if listed >= shards {
+            child.kill().expect("SIGKILL");
+            child.wait().expect("reap");
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
 #[test]
 fn sigkill_at_many_points_then_resume_gives_the_uninterrupted_bytes() {
     let f = Fixture::new();
@@ -111,14 +133,22 @@ fn sigkill_at_many_points_then_resume_gives_the_uninterrupted_bytes() {
         let out = f.path(&format!("run-{i}"));
         // Spread over the whole run, start-up and the final merge included.
         // A later run can be faster than the reference: shorten the delay until it does get killed.
+        // Odd points: right after the (i/2 + 1)-th checkpoint, whatever the machine's load.
         let mut first = whole.mul_f64((i as f64 + 0.5) / points as f64);
+        let mut at_shard = i / 2 + 1;
         for _ in 0..8 {
-            if kill_after(&f, &out, &opts, first) {
+            let k = if i % 2 == 1 {
+                kill_at_checkpoint(&f, &out, &opts, at_shard)
+            } else {
+                kill_after(&f, &out, &opts, first)
+            };
+            if k {
                 killed += 1;
                 break;
             }
             std::fs::remove_dir_all(&out).expect("start over");
             first = first.mul_f64(0.85);
+            at_shard = at_shard.saturating_sub(1).max(1);
         }
         if out.join(".tpp/state.json").exists() {
             mid_run += 1;
