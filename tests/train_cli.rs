@@ -240,6 +240,26 @@ fn trains_on_a_build_resumes_plots_and_samples() {
     ];
     expect_code(&sample(&run, &again, &args), 0);
     assert_eq!(read_npz(&again)["pose6d"], z["pose6d"]);
+    // A bare file name is written in the working folder.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .current_dir(f.path(""))
+        .args([
+            "sample",
+            "pose",
+            "--run",
+            s(&run),
+            "--prompt",
+            "hi",
+            "--num",
+            "1",
+        ])
+        .args([
+            "--steps", "2", "--out", "bare.npz", "--png", "bare.png", "--json", "-q",
+        ])
+        .output()
+        .expect("run tpp");
+    expect_code(&out, 0);
+    assert!(f.path("bare.npz").is_file() && f.path("bare.png").is_file());
     let ddim = f.path("ddim.npz");
     let mut ddim_args = args.to_vec();
     ddim_args.extend_from_slice(&["--sampler", "ddim"]);
@@ -385,4 +405,72 @@ fn bad_input_is_named() {
     let out = sample(&run, &f.path("no/such/dir/x.npz"), &["--prompt", "fine"]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
+}
+
+/// Steps and losses of a run's metrics log.
+fn losses(run: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a whole JSON line");
+            (
+                v["step"].as_u64().expect("step"),
+                v["loss"].as_f64().expect("loss"),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn sigkill_during_training_then_resume_ends_bit_identical() {
+    let f = built();
+    let toml = f.path("train.toml");
+    std::fs::write(&toml, "steps = 24\ncheckpoint_every = 2\nlog_every = 1\n").expect("write");
+    let reference = f.path("reference");
+    expect_code(&train(&f.out(), &reference, &["--config", s(&toml)]), 0);
+    let want = losses(&reference);
+    assert_eq!(want.len(), 24);
+    // Kill points by logged steps: right after a checkpoint and between two.
+    for (i, after) in [1usize, 4, 7, 12, 17, 22].into_iter().enumerate() {
+        let run = f.path(&format!("run-{i}"));
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+            .args(["train", "pose", "--data", s(&f.out()), "--out", s(&run)])
+            .args(["--batch-size", "4", "-q", "--config", s(&toml)])
+            .spawn()
+            .expect("spawn");
+        let killed = loop {
+            if child.try_wait().expect("poll").is_some() {
+                break false;
+            }
+            let logged = std::fs::read_to_string(run.join("metrics.jsonl"))
+                .map(|t| t.lines().count())
+                .unwrap_or(0);
+            if logged >= after {
+                child.kill().expect("SIGKILL");
+                child.wait().expect("reap");
+                break true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        };
+        assert!(killed, "run {i} finished before step {after}");
+        let summary = expect_code(&train(&f.out(), &run, &["--config", s(&toml)]), 0);
+        assert_eq!(summary["steps"].as_u64(), Some(24));
+        for file in ["model.safetensors", "ema.safetensors"] {
+            assert!(
+                std::fs::read(run.join(file)).expect("resumed")
+                    == std::fs::read(reference.join(file)).expect("reference"),
+                "kill after step {after}: {file} differs from the unbroken run"
+            );
+        }
+        assert_eq!(
+            losses(&run),
+            want,
+            "kill after step {after}: the logged losses differ"
+        );
+        let dirs: Vec<_> = std::fs::read_dir(run.join("checkpoints"))
+            .expect("checkpoints")
+            .collect();
+        assert_eq!(dirs.len(), 1, "only the latest checkpoint is kept");
+    }
 }

@@ -64,6 +64,14 @@ fn tmp_name(path: &Path) -> PathBuf {
 }
 
 /// Makes a rename in `dir` durable.
+/// The folder a file is in; `.` for a bare file name (whose `parent()` is the empty path).
+fn folder_of(path: &Path) -> &Path {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    }
+}
+
 fn sync_dir(dir: &Path) -> Result<(), Error> {
     File::open(dir)
         .and_then(|d| d.sync_all())
@@ -78,7 +86,7 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     f.sync_all().map_err(io("fsync", &tmp))?;
     drop(f);
     fs::rename(&tmp, path).map_err(io("rename into place", path))?;
-    sync_dir(path.parent().unwrap_or(Path::new(".")))
+    sync_dir(folder_of(path))
 }
 
 fn properties(
@@ -393,7 +401,7 @@ impl RejectWriter {
         drop(file);
         let (bytes, sha256) = hash_file(&self.tmp)?;
         fs::rename(&self.tmp, &self.path).map_err(io("rename into place", &self.path))?;
-        sync_dir(self.path.parent().unwrap_or(Path::new(".")))?;
+        sync_dir(folder_of(&self.path))?;
         Ok(FileInfo {
             path: self.rel.clone(),
             rows: self.rows,

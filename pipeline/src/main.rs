@@ -190,12 +190,14 @@ fn train_pose(a: &TrainPoseArgs) -> anyhow::Result<()> {
     let s = pipeline::train_cli::run(&req)?;
     if !a.quiet {
         eprintln!(
-            "tpp: trained to step {} (started at {}), {} step(s) skipped; loss {:?} → {:?}; run in {}",
-            s.steps,
-            s.resumed_at,
-            s.skipped,
-            s.first_loss,
-            s.last_loss,
+            "tpp: trained to step {} (started at {}) on {}, {} step(s) and {} row(s) skipped; loss {:?} → {:?}; run in {}",
+            s.summary.steps,
+            s.summary.resumed_at,
+            s.device,
+            s.summary.skipped,
+            s.summary.rows_skipped,
+            s.summary.first_loss,
+            s.summary.last_loss,
             a.out.display()
         );
     }

@@ -109,7 +109,7 @@ fn user(e: TrainError) -> anyhow::Error {
 }
 
 /// Runs (or resumes) a training run.
-pub fn run(req: &TrainRequest) -> Result<TrainSummary> {
+pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     let d = dataset::resolve(&req.data).map_err(|e| UserError(format!("{e}")))?;
     let shards: Vec<PathBuf> = d.shards().into_iter().map(|(p, _)| p).collect();
     let mut cfg = match &req.config {
@@ -162,8 +162,27 @@ pub fn run(req: &TrainRequest) -> Result<TrainSummary> {
     let s = train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, &mut on_log)
         .map_err(user)?;
     pb.finish_and_clear();
-    plot_losses(&req.out)?;
-    Ok(s)
+    let loss_png = plot_losses(&req.out)?;
+    Ok(TrainReport {
+        summary: s,
+        device: format!("{:?}", device),
+        text_encoder: text,
+        loss_png,
+    })
+}
+
+/// What `tpp train pose` reports (`--json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainReport {
+    /// The training loop's summary.
+    #[serde(flatten)]
+    pub summary: TrainSummary,
+    /// The burn device it ran on.
+    pub device: String,
+    /// The text encoder folder.
+    pub text_encoder: PathBuf,
+    /// The loss curve, when there was anything to plot.
+    pub loss_png: Option<PathBuf>,
 }
 
 /// Draws `RUN/loss.png` from `RUN/metrics.jsonl` (hybrid loss, v MSE and bound term against

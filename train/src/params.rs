@@ -67,16 +67,28 @@ pub fn collect<M: Module>(m: &M) -> Vec<(String, Vec<usize>, Vec<f32>)> {
     c.out
 }
 
+/// The metadata key holding the parameters' ids: one JSON object, name → id, sorted by name
+/// (a single key, because safetensors writes its metadata map in no fixed order).
+const IDS_KEY: &str = "tpp.param_ids";
+
 /// Writes the float parameters of `m` to a safetensors file (atomically). The parameters' ids
 /// go into the metadata, so that a loaded model keeps them and optimiser state still matches.
+/// The same parameters give the same bytes.
 pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
     let mut c = Collect::default();
     m.visit(&mut c);
-    let ids: HashMap<String, String> = c
+    let sorted: std::collections::BTreeMap<String, String> = c
         .ids
         .into_iter()
         .map(|(n, id)| (n, id.to_string()))
         .collect();
+    let ids: HashMap<String, String> = HashMap::from([(
+        IDS_KEY.to_string(),
+        serde_json::to_string(&sorted).map_err(|e| ParamsError::Invalid {
+            path: path.to_path_buf(),
+            detail: e.to_string(),
+        })?,
+    )]);
     let params = c.out;
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = params
         .into_iter()
@@ -198,6 +210,8 @@ fn st_ids(bytes: &[u8]) -> HashMap<String, u64> {
     safetensors::SafeTensors::read_metadata(bytes)
         .ok()
         .and_then(|(_, m)| m.metadata().clone())
+        .and_then(|m| m.get(IDS_KEY).cloned())
+        .and_then(|json| serde_json::from_str::<HashMap<String, String>>(&json).ok())
         .map(|m| {
             m.into_iter()
                 .filter_map(|(k, v)| v.parse().ok().map(|id| (k, id)))
@@ -206,11 +220,31 @@ fn st_ids(bytes: &[u8]) -> HashMap<String, u64> {
         .unwrap_or_default()
 }
 
+/// The model's parameters as flat device tensors, by name (no copy to the host).
+#[derive(Default)]
+struct CollectTensors {
+    path: Vec<String>,
+    out: HashMap<String, Tensor<1>>,
+}
+
+impl ModuleVisitor for CollectTensors {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let t = param.val().detach();
+        let n = t.dims().iter().product::<usize>();
+        self.out.insert(self.path.join("."), t.reshape([n]));
+    }
+}
+
 struct Ema {
     path: Vec<String>,
-    current: HashMap<String, (Vec<usize>, Vec<f32>)>,
+    current: HashMap<String, Tensor<1>>,
     decay: f32,
-    device: Device,
 }
 
 impl ModuleMapper for Ema {
@@ -221,29 +255,53 @@ impl ModuleMapper for Ema {
         self.path.pop();
     }
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let Some((shape, cur)) = self.current.remove(&self.path.join(".")) else {
+        let Some(cur) = self.current.remove(&self.path.join(".")) else {
             return param;
         };
-        let (decay, device) = (self.decay, self.device.clone());
+        let decay = self.decay;
         param.map(|ema| {
-            let cur = Tensor::<D>::from_data(TensorData::new(cur, shape), &device);
+            let cur = cur.reshape(ema.dims());
             (ema * decay + cur * (1.0 - decay)).detach()
         })
     }
 }
 
-/// One EMA update: every parameter of `ema` becomes `decay · ema + (1 − decay) · model`.
-pub fn ema_update<M: Module>(ema: M, model: &M, decay: f32, device: &Device) -> M {
-    let current = collect(model)
-        .into_iter()
-        .map(|(n, s, d)| (n, (s, d)))
-        .collect();
+/// One EMA update: every parameter of `ema` becomes `decay · ema + (1 − decay) · model`, on
+/// the device (nothing goes through the host).
+pub fn ema_update<M: Module>(ema: M, model: &M, decay: f32) -> M {
+    let mut c = CollectTensors::default();
+    model.visit(&mut c);
     ema.map(&mut Ema {
         path: Vec::new(),
-        current,
+        current: c.out,
         decay,
-        device: device.clone(),
     })
+}
+
+/// Gives every float parameter an id derived from its name (FNV-1a of the path), so that a
+/// run's files are the same bytes whatever the process (burn draws ids at random), and the
+/// optimiser state, keyed by id, follows the names.
+pub fn name_ids<M: Module>(m: M) -> M {
+    struct Rename {
+        path: Vec<String>,
+    }
+    impl ModuleMapper for Rename {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let name = self.path.join(".");
+            let id = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+            });
+            let t = param.val();
+            Param::initialized(burn::module::ParamId::from(id), t)
+        }
+    }
+    m.map(&mut Rename { path: Vec::new() })
 }
 
 #[cfg(test)]
@@ -301,7 +359,7 @@ mod tests {
         let model = cfg().init(&device).expect("valid");
         let ema = cfg().init(&device).expect("valid");
         let before = collect(&ema);
-        let ema = ema_update(ema, &model, 0.9, &device);
+        let ema = ema_update(ema, &model, 0.9);
         let after = collect(&ema);
         let cur = collect(&model);
         for ((b, m), a) in before.iter().zip(&cur).zip(&after) {

@@ -5,8 +5,10 @@
 //!
 //! Run folder: `config.json` (the U-Net), `train.json` (this config), `normalization.json`,
 //! `text_encoder.json` (which encoder, with checksums of its config and tokenizer),
-//! `model.safetensors`, `ema.safetensors`, `optimizer.bin`, `checkpoint.json` (written last: the
-//! step the files belong to), `metrics.jsonl`, and `skipped_rows.jsonl` (shard rows left out,
+//! `checkpoints/step-NNNNNNNN/{model,ema}.safetensors` + `optimizer.bin` (the latest
+//! checkpoint), `checkpoint.json` (written after them: the step and the folder a resumed run
+//! loads; older step folders are deleted only after it), `model.safetensors` and
+//! `ema.safetensors` (copies of the latest, for sampling), `metrics.jsonl`, and `skipped_rows.jsonl` (shard rows left out,
 //! each with its reason: a caption that tokenises to nothing, a non-finite pose).
 
 use std::collections::{HashMap, HashSet};
@@ -426,6 +428,58 @@ pub struct Checkpoint {
     pub rng: Rng,
     /// Steps skipped for a non-finite loss.
     pub skipped: usize,
+    /// The folder (relative to the run) holding this step's weights, EMA and optimiser state.
+    pub dir: PathBuf,
+}
+
+/// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
+/// pointing at it, then the older folders go and the run's top-level copies are refreshed. A
+/// kill at any point leaves a `checkpoint.json` whose folder is complete.
+fn write_checkpoint(
+    run: &Path,
+    ck: &Checkpoint,
+    model: &crate::unet::PoseUNet,
+    ema: &crate::unet::PoseUNet,
+    save_optimizer: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<(), TrainError> {
+    let dir = run.join(&ck.dir);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
+    params::save(model, &dir.join("model.safetensors"))?;
+    params::save(ema, &dir.join("ema.safetensors"))?;
+    save_optimizer(&dir.join("optimizer.bin"))?;
+    write_json(&run.join("checkpoint.json"), ck)?;
+    let all = run.join("checkpoints");
+    for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
+        if e.path() != dir {
+            std::fs::remove_dir_all(e.path()).map_err(io("remove", &e.path()))?;
+        }
+    }
+    for f in ["model.safetensors", "ema.safetensors"] {
+        let tmp = run.join(format!("{f}.tmp"));
+        std::fs::copy(dir.join(f), &tmp).map_err(io("write", &tmp))?;
+        std::fs::rename(&tmp, run.join(f)).map_err(io("rename", &tmp))?;
+    }
+    Ok(())
+}
+
+/// Keeps the metrics lines of steps up to `step` (a resumed run logs the later ones again).
+fn truncate_metrics(path: &Path, step: usize) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<StepLog>(l)
+                .map(|log| log.step <= step)
+                .unwrap_or(false)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    Ok(dataset::write_atomically(path, kept.as_bytes())?)
 }
 
 /// One metrics line.
@@ -641,8 +695,9 @@ pub fn train(
                 )));
             }
             let net = model_cfg.init(device).map_err(TrainError::Config)?;
-            let model = params::load(net.clone(), &run.join("model.safetensors"), device)?;
-            let ema = params::load(net, &run.join("ema.safetensors"), device)?;
+            let dir = run.join(&ck.dir);
+            let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
+            let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
             (
                 read_json::<Normalization>(&norm_path)?,
                 model,
@@ -659,7 +714,7 @@ pub fn train(
             write_json(&run.join("train.json"), cfg)?;
             // The initial weights come from the seed too.
             device.seed(cfg.seed);
-            let model = model_cfg.init(device).map_err(TrainError::Config)?;
+            let model = params::name_ids(model_cfg.init(device).map_err(TrainError::Config)?);
             let ema = model.clone();
             (norm, model, ema, Rng(cfg.seed), 0, 0)
         }
@@ -668,8 +723,8 @@ pub fn train(
         .with_weight_decay(cfg.weight_decay)
         .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
         .init();
-    let opt_path = run.join("optimizer.bin");
-    if resumed.is_some() && opt_path.exists() {
+    if let Some(ck) = &resumed {
+        let opt_path = run.join(&ck.dir).join("optimizer.bin");
         optim = optim
             .load(&opt_path)
             .map_err(|e| TrainError::Config(format!("{}: {e:?}", opt_path.display())))?;
@@ -689,6 +744,7 @@ pub fn train(
     }
     let skipped_path = run.join("skipped_rows.jsonl");
     let mut skipped_rows = SkippedLog::open(&skipped_path)?;
+    truncate_metrics(&run.join("metrics.jsonl"), start)?;
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -727,7 +783,7 @@ pub fn train(
         } else {
             let grads = GradientsParams::from_grads(terms.loss.backward(), &model);
             model = optim.step(lr, model, grads);
-            ema = params::ema_update(ema, &model, cfg.ema_decay, device);
+            ema = params::ema_update(ema, &model, cfg.ema_decay);
             window.push((
                 loss_v,
                 terms.mse.into_scalar::<f32>() as f64,
@@ -760,19 +816,17 @@ pub fn train(
             clock = Instant::now();
         }
         if stop || done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
-            params::save(&model, &run.join("model.safetensors"))?;
-            params::save(&ema, &run.join("ema.safetensors"))?;
-            optim
-                .save(&opt_path)
-                .map_err(|e| TrainError::Config(format!("{}: {e:?}", opt_path.display())))?;
-            write_json(
-                &ckpt_path,
-                &Checkpoint {
-                    step: done,
-                    rng,
-                    skipped,
-                },
-            )?;
+            let ck = Checkpoint {
+                step: done,
+                rng,
+                skipped,
+                dir: PathBuf::from(format!("checkpoints/step-{done:08}")),
+            };
+            write_checkpoint(run, &ck, &model, &ema, |p| {
+                optim
+                    .save(p)
+                    .map_err(|e| TrainError::Config(format!("{}: {e:?}", p.display())))
+            })?;
         }
         if stop {
             return Ok(TrainSummary {
