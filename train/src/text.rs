@@ -86,9 +86,9 @@ pub const MAX_TOKENS: usize = 64;
 #[derive(Debug)]
 pub enum TextEncoder {
     /// BERT-style sentence encoder (MiniLM, ...).
-    Bert(BertEncoder),
+    Bert(Box<BertEncoder>),
     /// T5 encoder stack (t5-v1_1, flan-t5, T5).
-    T5(T5Encoder),
+    T5(Box<T5Encoder>),
 }
 
 impl TextEncoder {
@@ -106,8 +106,8 @@ impl TextEncoder {
             })?;
         let kind = value.get("model_type").and_then(|v| v.as_str());
         match kind {
-            Some("bert") => Ok(Self::Bert(BertEncoder::load(dir, device)?)),
-            Some("t5") => Ok(Self::T5(T5Encoder::load(dir, device)?)),
+            Some("bert") => Ok(Self::Bert(Box::new(BertEncoder::load(dir, device)?))),
+            Some("t5") => Ok(Self::T5(Box::new(T5Encoder::load(dir, device)?))),
             Some(other) => Err(TextError::Config {
                 path: cfg_path,
                 detail: format!(
