@@ -190,14 +190,18 @@ fn train_pose(a: &TrainPoseArgs) -> anyhow::Result<()> {
     let s = pipeline::train_cli::run(&req)?;
     if !a.quiet {
         eprintln!(
-            "tpp: trained to step {} (started at {}) on {}, {} step(s) and {} row(s) skipped; loss {:?} → {:?}; run in {}",
+            "tpp: trained to step {} (started at {}) on {}, {} step(s) and {} row(s) skipped; loss {} → {}; run in {}",
             s.summary.steps,
             s.summary.resumed_at,
             s.device,
             s.summary.skipped,
             s.summary.rows_skipped,
-            s.summary.first_loss,
-            s.summary.last_loss,
+            s.summary
+                .first_loss
+                .map_or("-".into(), |l| format!("{l:.4}")),
+            s.summary
+                .last_loss
+                .map_or("-".into(), |l| format!("{l:.4}")),
             a.out.display()
         );
     }

@@ -150,7 +150,8 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
         )
         .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let device = device()?.autodiff();
+    let base = device()?;
+    let device = base.clone().autodiff();
     let mut on_log = |l: &StepLog| {
         pb.set_position(l.step as u64);
         pb.set_message(format!(
@@ -165,7 +166,7 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     let loss_png = plot_losses(&req.out)?;
     Ok(TrainReport {
         summary: s,
-        device: format!("{:?}", device),
+        device: format!("{base:?}"),
         text_encoder: text,
         loss_png,
     })
