@@ -474,3 +474,59 @@ fn sigkill_during_training_then_resume_ends_bit_identical() {
         assert_eq!(dirs.len(), 1, "only the latest checkpoint is kept");
     }
 }
+
+#[test]
+fn sigterm_stops_training_at_a_checkpoint_with_exit_code_130() {
+    let f = built();
+    let toml = f.path("long.toml");
+    std::fs::write(
+        &toml,
+        "steps = 100000\ncheckpoint_every = 100000\nlog_every = 1\n",
+    )
+    .expect("write");
+    let run = f.path("run");
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args(["train", "pose", "--data", s(&f.out()), "--out", s(&run)])
+        .args(["--batch-size", "4", "-q", "--json", "--config", s(&toml)])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    while std::fs::read_to_string(run.join("metrics.jsonl"))
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+        < 3
+    {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    // What Slurm sends at a time limit or preemption.
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(status.success());
+    let out = child.wait_with_output().expect("wait");
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("summary");
+    assert_eq!(summary["interrupted"], true);
+    let ck: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("checkpoint.json")).expect("a checkpoint"),
+    )
+    .expect("json");
+    let step = ck["step"].as_u64().expect("step");
+    assert!(
+        step >= 3 && Some(step) == summary["steps"].as_u64(),
+        "{ck} {summary}"
+    );
+    let until = (step + 2).to_string();
+    let resumed = expect_code(
+        &train(&f.out(), &run, &["--config", s(&toml), "--steps", &until]),
+        0,
+    );
+    assert_eq!(resumed["resumed_at"].as_u64(), Some(step));
+}

@@ -2,7 +2,8 @@
 //!
 //! Exit codes: 0 success; 1 a problem the user can fix (arguments, inputs, manifests, an
 //! output made with other settings, a held lock); 2 a failure while running (I/O, ONNX
-//! Runtime); 3 `tpp inspect --verify` found problems in the data. stdout carries only data
+//! Runtime); 3 `tpp inspect --verify` found problems in the data; 130 `tpp train` stopped by
+//! Ctrl-C / SIGINT / SIGTERM after writing its checkpoint. stdout carries only data
 //! (`--json`); progress and messages go to stderr.
 
 use std::path::PathBuf;
@@ -208,8 +209,16 @@ fn train_pose(a: &TrainPoseArgs) -> anyhow::Result<()> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
+    if s.interrupted {
+        return Err(Interrupted.into());
+    }
     Ok(())
 }
+
+/// A run stopped by Ctrl-C after writing its checkpoint: exit code 130.
+#[derive(Debug, thiserror::Error)]
+#[error("interrupted; the run resumes from its checkpoint")]
+struct Interrupted;
 
 #[derive(Args, Debug)]
 struct InspectArgs {
@@ -623,6 +632,10 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.is::<Interrupted>() => {
+            eprintln!("tpp: {e}");
+            ExitCode::from(130)
+        }
         Err(e) => {
             let user = e.chain().any(|c| c.is::<UserError>());
             eprintln!("tpp: error: {e}");

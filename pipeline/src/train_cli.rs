@@ -3,6 +3,7 @@
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -152,19 +153,25 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     );
     let base = device()?;
     let device = base.clone().autodiff();
+    let interrupted = interrupt_flag();
     let mut on_log = |l: &StepLog| {
         pb.set_position(l.step as u64);
         pb.set_message(format!(
             "loss {:.4} · {:.0} samples/s · skipped {}",
             l.loss, l.samples_per_s, l.skipped
         ));
-        ControlFlow::Continue(())
+        if interrupted.load(Ordering::SeqCst) {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
     };
     let s = train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, &mut on_log)
         .map_err(user)?;
     pb.finish_and_clear();
     let loss_png = plot_losses(&req.out)?;
     Ok(TrainReport {
+        interrupted: interrupted.load(Ordering::SeqCst),
         summary: s,
         device: format!("{base:?}"),
         text_encoder: text,
@@ -184,6 +191,27 @@ pub struct TrainReport {
     pub text_encoder: PathBuf,
     /// The loss curve, when there was anything to plot.
     pub loss_png: Option<PathBuf>,
+    /// Stopped by Ctrl-C / SIGINT / SIGTERM (after writing a checkpoint).
+    pub interrupted: bool,
+}
+
+/// Set by the first Ctrl-C, SIGINT or SIGTERM: the run stops at its next metrics line, after a
+/// checkpoint. A second one exits at once (exit code 130; the last checkpoint stays valid).
+fn interrupt_flag() -> &'static AtomicBool {
+    static FLAG: AtomicBool = AtomicBool::new(false);
+    static INSTALLED: std::sync::Once = std::sync::Once::new();
+    INSTALLED.call_once(|| {
+        let installed = ctrlc::set_handler(|| {
+            if FLAG.swap(true, Ordering::SeqCst) {
+                std::process::exit(130);
+            }
+            eprintln!("\ntpp: interrupted: stopping after the next checkpoint (again to quit now)");
+        });
+        if let Err(e) = installed {
+            eprintln!("tpp: warning: no Ctrl-C handler ({e}); an interrupt loses the steps since the last checkpoint");
+        }
+    });
+    &FLAG
 }
 
 /// Draws `RUN/loss.png` from `RUN/metrics.jsonl` (hybrid loss, v MSE and bound term against
