@@ -514,6 +514,62 @@ pub(crate) mod testing {
             .join("../scripts")
             .join(name)
     }
+
+    /// Runs a numpy reference script with `args` and parses what it prints:
+    /// `{ids, hidden, pooled}`, each caption computed alone.
+    pub fn reference(name: &str, args: &[&std::ffi::OsStr]) -> serde_json::Value {
+        let out = std::process::Command::new(python())
+            .arg(script(name))
+            .args(args)
+            .output()
+            .expect("run the numpy reference");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).expect("json")
+    }
+
+    /// Checks that `enc` tokenises `captions` as the reference did, runs them as one padded
+    /// batch, and returns the ids, the largest difference from the reference's token
+    /// embeddings (real tokens only) and pooled vectors, and the largest reference value.
+    pub fn compare(
+        enc: &super::TextEncoder,
+        captions: &[&str],
+        want: &serde_json::Value,
+    ) -> (Vec<Vec<u32>>, f64, f64) {
+        let device = burn::prelude::Device::flex();
+        let ids = enc.tokenize(captions).expect("tokenises");
+        for (i, row) in ids.iter().enumerate() {
+            let w: Vec<u32> = want["ids"][i]
+                .as_array()
+                .expect("ids")
+                .iter()
+                .map(|v| v.as_u64().expect("id") as u32)
+                .collect();
+            assert_eq!(row, &w, "token ids of caption {i}");
+        }
+        let batch = enc.forward_ids(&ids, &device);
+        let [b, l, h] = batch.tokens.dims();
+        let tokens = batch.tokens.into_data().try_to_vec::<f32>().expect("f32");
+        let pooled = batch.pooled.into_data().try_to_vec::<f32>().expect("f32");
+        let (mut worst, mut scale) = (0f64, 0f64);
+        let num = |v: &serde_json::Value| v.as_f64().expect("number");
+        for i in 0..b {
+            for j in 0..ids[i].len() {
+                for k in 0..h {
+                    let w = num(&want["hidden"][i][j][k]);
+                    scale = scale.max(w.abs());
+                    worst = worst.max((tokens[(i * l + j) * h + k] as f64 - w).abs());
+                }
+            }
+            for k in 0..h {
+                worst = worst.max((pooled[i * h + k] as f64 - num(&want["pooled"][i][k])).abs());
+            }
+        }
+        (ids, worst, scale)
+    }
 }
 
 #[cfg(test)]

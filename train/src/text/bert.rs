@@ -241,48 +241,11 @@ mod tests {
             "",
             "ünïcode café",
         ];
-        let out = std::process::Command::new(testing::python())
-            .arg(testing::script("text_reference.py"))
-            .arg(&dir)
-            .args(captions)
-            .output()
-            .expect("run the numpy reference");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let want: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
-        let device = Device::flex();
-        let enc = TextEncoder::load(&dir, &device).expect("loads");
-        let ids = enc.tokenize(&captions).expect("tokenises");
-        for (i, row) in ids.iter().enumerate() {
-            let w: Vec<u32> = want["ids"][i]
-                .as_array()
-                .expect("ids")
-                .iter()
-                .map(|v| v.as_u64().expect("id") as u32)
-                .collect();
-            assert_eq!(row, &w, "token ids of caption {i}");
-        }
-        let batch = enc.forward_ids(&ids, &device);
-        let [b, l, h] = batch.tokens.dims();
-        let tokens = batch.tokens.into_data().try_to_vec::<f32>().expect("f32");
-        let pooled = batch.pooled.into_data().try_to_vec::<f32>().expect("f32");
-        let mut worst = 0f64;
-        for i in 0..b {
-            let n = ids[i].len();
-            for j in 0..n {
-                for k in 0..h {
-                    let w = want["hidden"][i][j][k].as_f64().expect("number");
-                    worst = worst.max((tokens[(i * l + j) * h + k] as f64 - w).abs());
-                }
-            }
-            for k in 0..h {
-                let w = want["pooled"][i][k].as_f64().expect("number");
-                worst = worst.max((pooled[i * h + k] as f64 - w).abs());
-            }
-        }
+        let mut args: Vec<&std::ffi::OsStr> = vec![dir.as_os_str()];
+        args.extend(captions.iter().map(std::ffi::OsStr::new));
+        let want = testing::reference("text_reference.py", &args);
+        let enc = TextEncoder::load(&dir, &Device::flex()).expect("loads");
+        let (_, worst, _) = testing::compare(&enc, &captions, &want);
         assert!(worst < 1e-4, "largest difference {worst}");
     }
 

@@ -302,56 +302,19 @@ mod tests {
             "",
             "jump",
         ];
-        let out = std::process::Command::new(testing::python())
-            .arg(testing::script("t5_reference.py"))
-            .arg(dir.path())
-            .args(extra)
-            .arg("--")
-            .args(captions)
-            .output()
-            .expect("run the numpy reference");
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let want: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
+        let mut args: Vec<&std::ffi::OsStr> = vec![dir.path().as_os_str()];
+        args.extend(extra.iter().map(std::ffi::OsStr::new));
+        args.push(std::ffi::OsStr::new("--"));
+        args.extend(captions.iter().map(std::ffi::OsStr::new));
+        let want = testing::reference("t5_reference.py", &args);
         let device = Device::flex();
         let enc = TextEncoder::load(dir.path(), &device).expect("loads");
         assert_eq!(enc.family(), "t5");
-        let ids = enc.tokenize(&captions).expect("tokenises");
-        for (i, row) in ids.iter().enumerate() {
-            let w: Vec<u32> = want["ids"][i]
-                .as_array()
-                .expect("ids")
-                .iter()
-                .map(|v| v.as_u64().expect("id") as u32)
-                .collect();
-            assert_eq!(row, &w, "token ids of caption {i}");
-        }
+        let (ids, worst, scale) = testing::compare(&enc, &captions, &want);
         assert!(
             ids[1].len() > 12,
             "the long caption reaches the log buckets"
         );
-        let batch = enc.forward_ids(&ids, &device);
-        let [b, l, h] = batch.tokens.dims();
-        let tokens = batch.tokens.into_data().try_to_vec::<f32>().expect("f32");
-        let pooled = batch.pooled.into_data().try_to_vec::<f32>().expect("f32");
-        let mut worst = 0f64;
-        let mut scale = 0f64;
-        for i in 0..b {
-            for j in 0..ids[i].len() {
-                for k in 0..h {
-                    let w = want["hidden"][i][j][k].as_f64().expect("number");
-                    scale = scale.max(w.abs());
-                    worst = worst.max((tokens[(i * l + j) * h + k] as f64 - w).abs());
-                }
-            }
-            for k in 0..h {
-                let w = want["pooled"][i][k].as_f64().expect("number");
-                worst = worst.max((pooled[i * h + k] as f64 - w).abs());
-            }
-        }
         assert!(scale > 0.5, "outputs are not degenerate ({scale})");
         assert!(worst < 1e-4, "largest difference {worst}");
         // The empty caption is `</s>` alone: no content.
