@@ -76,6 +76,40 @@ fn shards_of(
         .collect()
 }
 
+/// Trains `model` on `shards` into `run` with MiniLM on the CPU; returns the summary and every
+/// metrics line.
+fn train_logged(
+    shards: Vec<PathBuf>,
+    run: &Path,
+    model: &PoseUNetConfig,
+    cfg: &TrainConfig,
+) -> (train::trainer::TrainSummary, Vec<StepLog>) {
+    let mut logs = Vec::new();
+    let s = train(
+        shards,
+        run,
+        model,
+        cfg,
+        &minilm(),
+        &Device::flex().autodiff(),
+        &mut |l| {
+            logs.push(l.clone());
+            ControlFlow::Continue(())
+        },
+    )
+    .expect("trains");
+    (s, logs)
+}
+
+/// A one-level U-Net of width `w`, small enough for a few seconds of CPU training.
+fn one_level(w: usize) -> PoseUNetConfig {
+    PoseUNetConfig::new(vec![w])
+        .with_blocks_per_level(1)
+        .with_heads(4)
+        .with_groups(2)
+        .with_text_dim(384)
+}
+
 #[test]
 fn captions_that_decide_poses_are_learned() {
     let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
@@ -116,12 +150,7 @@ fn captions_that_decide_poses_are_learned() {
         ..TrainConfig::default()
     };
     let run = dir.path().join("run");
-    let mut logs = Vec::new();
-    let summary = train(shards, &run, &model, &cfg, &minilm(), &device, &mut |l| {
-        logs.push(l.clone());
-        ControlFlow::Continue(())
-    })
-    .expect("trains");
+    let (summary, logs) = train_logged(shards, &run, &model, &cfg);
     let (first, last) = (
         summary.first_loss.expect("logged"),
         summary.last_loss.expect("logged"),
@@ -178,11 +207,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         10,
     );
     let device = Device::flex().autodiff();
-    let model = PoseUNetConfig::new(vec![32])
-        .with_blocks_per_level(1)
-        .with_heads(4)
-        .with_groups(2)
-        .with_text_dim(384);
+    let model = one_level(32);
     let cfg = TrainConfig {
         steps: 8,
         batch_size: 4,
@@ -295,12 +320,6 @@ fn steps_with_a_non_finite_loss_are_skipped_and_change_nothing() {
         }),
         16,
     );
-    let device = Device::flex().autodiff();
-    let model = PoseUNetConfig::new(vec![32])
-        .with_blocks_per_level(1)
-        .with_heads(4)
-        .with_groups(2)
-        .with_text_dim(384);
     let cfg = TrainConfig {
         steps: 6,
         batch_size: 8,
@@ -310,12 +329,7 @@ fn steps_with_a_non_finite_loss_are_skipped_and_change_nothing() {
         ..TrainConfig::default()
     };
     let run = dir.path().join("run");
-    let mut logs = Vec::new();
-    let s = train(shards, &run, &model, &cfg, &minilm(), &device, &mut |l| {
-        logs.push(l.clone());
-        ControlFlow::Continue(())
-    })
-    .expect("a diverging run still finishes");
+    let (s, logs) = train_logged(shards, &run, &one_level(32), &cfg);
     assert!(s.skipped >= 1, "no step skipped: {logs:?}");
     assert_eq!(logs.last().expect("logged").skipped, s.skipped);
     for f in ["model.safetensors", "ema.safetensors"] {
