@@ -24,7 +24,8 @@ pub use schema::{
     shard_schema,
 };
 pub use writer::{
-    RejectWriter, ShardConfig, ShardWriter, check_file, encode_shard, hash_file, write_atomically,
+    RejectWriter, ShardConfig, ShardWriter, check_file, encode_shard, folder_of, hash_file,
+    write_atomically,
 };
 
 use std::path::PathBuf;

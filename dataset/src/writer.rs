@@ -65,7 +65,7 @@ fn tmp_name(path: &Path) -> PathBuf {
 
 /// Makes a rename in `dir` durable.
 /// The folder a file is in; `.` for a bare file name (whose `parent()` is the empty path).
-fn folder_of(path: &Path) -> &Path {
+pub fn folder_of(path: &Path) -> &Path {
     match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),

@@ -63,10 +63,7 @@ pub fn smpl_axis_angle(pose: &[f32; POSE_DIM]) -> Option<([f32; 3], [f32; 63], [
 }
 
 fn check_writable(path: &Path, what: &str) -> Result<()> {
-    let parent = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
+    let parent = dataset::folder_of(path);
     if !parent.is_dir() {
         return Err(UserError(format!(
             "{what} {}: folder {} does not exist",

@@ -458,9 +458,8 @@ fn write_checkpoint(
         }
     }
     for f in ["model.safetensors", "ema.safetensors"] {
-        let tmp = run.join(format!("{f}.tmp"));
-        std::fs::copy(dir.join(f), &tmp).map_err(io("write", &tmp))?;
-        std::fs::rename(&tmp, run.join(f)).map_err(io("rename", &tmp))?;
+        let bytes = std::fs::read(dir.join(f)).map_err(io("read", &dir.join(f)))?;
+        dataset::write_atomically(&run.join(f), &bytes)?;
     }
     Ok(())
 }
