@@ -8,7 +8,7 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
-cargo build --release --locked -p pipeline --bin tpp
+cargo build --release --locked -p cli --bin tpp
 ./target/release/tpp build --images example/images --captions example/captions.csv --out example/out --overwrite "$@"
 echo "demo: shards in example/out/shards, rejected rows in example/out/rejected.parquet, manifest in example/out/manifest.json" >&2
 rm -rf example/run

@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Installs what is missing (scripts/setup.sh), then runs every test: unit tests of each crate and
+# Installs what is missing (scripts/setup.sh), checks the crate boundaries (scripts/check-boundaries.sh),
+# then runs every test: unit tests of each crate and
 # the end-to-end tests in tests/ (which run the `tpp` binary and the Python oracle).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
+bash scripts/check-boundaries.sh
 cargo test --workspace --locked "$@"

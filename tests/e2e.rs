@@ -515,7 +515,7 @@ fn shards_match_an_independent_python_reference() {
             .arg(&f.images)
             .arg(demo("detector.toml"))
             .arg(&lifter)
-            .output()
+            .output_bounded()
             .expect("run the Python oracle (scripts/setup.sh installs it)");
         assert!(
             oracle.status.success(),

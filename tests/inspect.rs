@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use opencv::core::{self as cv, Mat, Vector};
 use opencv::prelude::*;
-use pipeline::draw::{Panel, PlotLayout, RenderLayout, colors};
+use report::draw::{Panel, PlotLayout, RenderLayout, colors};
 
 fn built() -> Fixture {
     let f = Fixture::new();
@@ -222,7 +222,7 @@ fn render_draws_the_box_keypoints_and_the_stick_figure_where_the_layout_says() {
     let (nx, ny) = lay.image_point(row.keypoints[0], row.keypoints[1]);
     assert_eq!(px(&img, nx, ny), colors::KEYPOINT);
     // The stick figure: every joint of the forward kinematics drawn in both views.
-    let joints = pose_lift::skeleton::forward_kinematics(&row.pose).expect("valid pose");
+    let joints = pose::skeleton::forward_kinematics(&row.pose).expect("valid pose");
     let root = joints[0];
     for side in [false, true] {
         for j in [0, 15, 20, 21] {

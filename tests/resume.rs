@@ -68,7 +68,7 @@ fn spawn_build(f: &Fixture, out: &std::path::Path, extra: &[&str]) -> std::proce
 }
 
 fn run_to_end(f: &Fixture, out: &std::path::Path, extra: &[&str]) {
-    let status = spawn_build(f, out, extra).wait().expect("wait");
+    let status = wait_bounded(&mut spawn_build(f, out, extra), CHILD_LIMIT);
     assert!(status.success(), "build into {} failed", out.display());
 }
 
@@ -76,37 +76,21 @@ fn run_to_end(f: &Fixture, out: &std::path::Path, extra: &[&str]) {
 fn kill_after(f: &Fixture, out: &std::path::Path, extra: &[&str], delay: Duration) -> bool {
     let mut child = spawn_build(f, out, extra);
     let t = Instant::now();
-    while t.elapsed() < delay {
-        if child.try_wait().expect("poll").is_some() {
-            return false;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
-    child.kill().expect("SIGKILL");
-    child.wait().expect("reap");
-    true
+    kill_when(&mut child, || t.elapsed() >= delay)
 }
 
 /// Starts a build and SIGKILLs it as soon as its checkpoint lists `shards` finished shards, a
 /// point that does not depend on how loaded the machine is. Returns whether it was killed.
 fn kill_at_checkpoint(f: &Fixture, out: &std::path::Path, extra: &[&str], shards: usize) -> bool {
     let mut child = spawn_build(f, out, extra);
-    loop {
-        if child.try_wait().expect("poll").is_some() {
-            return false;
-        }
+    kill_when(&mut child, || {
         let listed = std::fs::read(out.join(".tpp/state.json"))
             .ok()
             .and_then(|b| serde_json::from_slice::<serde_json::Value>(&b).ok())
             .and_then(|v| v["shards"].as_array().map(Vec::len))
             .unwrap_or(0);
-        if listed >= shards {
-            child.kill().expect("SIGKILL");
-            child.wait().expect("reap");
-            return true;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
+        listed >= shards
+    })
 }
 
 #[test]
@@ -380,7 +364,7 @@ fn part_auto_reads_the_scheduler_environment() {
         for (k, v) in vars {
             cmd.env(k, v);
         }
-        cmd.output().expect("run")
+        cmd.output_bounded().expect("run")
     };
 
     let s = expect_code(
@@ -422,7 +406,7 @@ fn the_slurm_array_script_builds_its_task_s_part() {
         .env("SLURM_ARRAY_TASK_MIN", "2")
         .env("SLURM_ARRAY_TASK_COUNT", "2")
         .env("SLURM_CPUS_PER_TASK", "1")
-        .output()
+        .output_bounded()
         .expect("run the script");
     let s = expect_code(&out, 0);
     assert_eq!(s["part"], serde_json::json!({"index": 1, "count": 2}));
@@ -493,4 +477,102 @@ fn a_merged_dataset_verifies_whether_its_shards_are_referenced_or_moved() {
     a.sort();
     b.sort();
     assert_eq!(a, b);
+}
+
+/// Keys of every row of a dataset path, sorted.
+fn sorted_keys(path: &std::path::Path) -> Vec<String> {
+    let mut k: Vec<String> = pipeline::merge::read_dataset_shards(path)
+        .expect("rows")
+        .into_iter()
+        .map(|r| r.key)
+        .collect();
+    k.sort();
+    k
+}
+
+#[test]
+fn merge_move_killed_at_any_point_is_finished_by_running_it_again() {
+    let f = Fixture::new();
+    corpus(&f, 16);
+    let whole = f.path("whole");
+    run_to_end(&f, &whole, &["--shard-rows", "2"]);
+    let want = sorted_keys(&whole);
+    // The dataset goes to another filesystem (tmpfs), so files move by copy and delete.
+    let shm = tempfile::tempdir_in("/dev/shm").expect("a folder on /dev/shm");
+    use std::os::unix::fs::MetadataExt;
+    let dev = |p: &std::path::Path| std::fs::metadata(p).expect("stat").dev();
+    assert_ne!(
+        dev(shm.path()),
+        dev(f.dir.path()),
+        "/dev/shm is another filesystem"
+    );
+    // 2 parts × (shards + rejected file): abort before the first move, in the middle, and after
+    // the last move but before dataset.json.
+    for (k, abort_before) in [0usize, 1, 3, 6].into_iter().enumerate() {
+        let mut parts = Vec::new();
+        for i in 0..2 {
+            let out = f.path(&format!("try-{k}/part-{i}"));
+            run_to_end(
+                &f,
+                &out,
+                &["--shard-rows", "2", "--part", &format!("{i}/2")],
+            );
+            parts.push(out.display().to_string());
+        }
+        let moves: usize = parts
+            .iter()
+            .map(|p| {
+                dataset::read_manifest(std::path::Path::new(p))
+                    .expect("m")
+                    .shards
+                    .len()
+                    + 1
+            })
+            .sum();
+        assert!(abort_before <= moves, "{abort_before} of {moves}");
+        let out = shm.path().join(format!("merged-{k}"));
+        let args = |extra: &[&str]| {
+            let mut a = vec!["merge", &parts[0], &parts[1], "--out"];
+            a.push(out.to_str().expect("utf8"));
+            a.push("--move");
+            a.extend_from_slice(extra);
+            a.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+        };
+        let killed = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+            .args(args(&[]))
+            .env(pipeline::merge::FAULT_ENV, abort_before.to_string())
+            .output_bounded()
+            .expect("run tpp");
+        assert!(!killed.status.success(), "the merge was meant to abort");
+        assert!(
+            !out.join("dataset.json").exists(),
+            "no dataset.json before the last move"
+        );
+        assert!(out.join(pipeline::merge::JOURNAL).exists());
+        // Other parts are refused while the journal is there.
+        let other = tpp(&[
+            "merge",
+            &parts[0],
+            "--out",
+            out.to_str().expect("utf8"),
+            "--move",
+        ]);
+        expect_code(&other, 1);
+        assert!(
+            String::from_utf8_lossy(&other.stderr).contains("unfinished merge"),
+            "{}",
+            String::from_utf8_lossy(&other.stderr)
+        );
+        let again = tpp(&args(&["--json"]));
+        let s = expect_code(&again, 0);
+        assert_eq!(s["moved"], true);
+        assert!(!out.join(pipeline::merge::JOURNAL).exists());
+        let o = tpp(&["inspect", out.to_str().expect("utf8"), "--verify"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        assert_eq!(sorted_keys(&out), want, "abort before move {abort_before}");
+        // A finished dataset is never overwritten.
+        let over = tpp(&args(&[]));
+        expect_code(&over, 1);
+        assert!(String::from_utf8_lossy(&over.stderr).contains("already holds a dataset.json"));
+    }
 }

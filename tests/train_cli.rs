@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use common::*;
 use opencv::prelude::*;
-use pipeline::draw::{CurveLayout, SheetLayout, colors, root_relative_joints};
+use report::draw::{CurveLayout, SheetLayout, colors, root_relative_joints};
 
 fn built() -> Fixture {
     let f = Fixture::new();
@@ -104,7 +104,7 @@ fn read_npz(path: &Path) -> serde_json::Value {
         .arg("-c")
         .arg(NPZ_CHECK)
         .arg(path)
-        .output()
+        .output_bounded()
         .expect("run numpy");
     assert!(
         out.status.success(),
@@ -256,7 +256,7 @@ fn trains_on_a_build_resumes_plots_and_samples() {
         .args([
             "--steps", "2", "--out", "bare.npz", "--png", "bare.png", "--json", "-q",
         ])
-        .output()
+        .output_bounded()
         .expect("run tpp");
     expect_code(&out, 0);
     assert!(f.path("bare.npz").is_file() && f.path("bare.png").is_file());
@@ -274,7 +274,7 @@ fn t5(dir: &Path) -> PathBuf {
         .arg(root().join("scripts/t5_reference.py"))
         .arg(dir)
         .arg("--")
-        .output()
+        .output_bounded()
         .expect("run the T5 script");
     assert!(
         out.status.success(),
@@ -313,7 +313,7 @@ fn a_t5_text_encoder_trains_and_samples_and_another_encoder_is_refused() {
         serde_json::json!([1, 135])
     );
     // Another encoder, for sampling or for resuming, is refused by name.
-    let minilm = pipeline::train_cli::default_text_encoder().expect("set-up installs MiniLM");
+    let minilm = train::text::installed_minilm().expect("set-up installs MiniLM");
     let out = sample(
         &run,
         &npz,
@@ -357,7 +357,7 @@ fn bad_input_is_named() {
             "-q",
         ])
         .env("BURN_DEVICE", "cuda")
-        .output()
+        .output_bounded()
         .expect("run tpp");
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
@@ -422,6 +422,13 @@ fn losses(run: &Path) -> Vec<(u64, f64)> {
         .collect()
 }
 
+/// Metrics lines a run has logged so far.
+fn logged(run: &Path) -> usize {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+}
+
 #[test]
 fn sigkill_during_training_then_resume_ends_bit_identical() {
     let f = built();
@@ -439,20 +446,7 @@ fn sigkill_during_training_then_resume_ends_bit_identical() {
             .args(["--batch-size", "4", "-q", "--config", s(&toml)])
             .spawn()
             .expect("spawn");
-        let killed = loop {
-            if child.try_wait().expect("poll").is_some() {
-                break false;
-            }
-            let logged = std::fs::read_to_string(run.join("metrics.jsonl"))
-                .map(|t| t.lines().count())
-                .unwrap_or(0);
-            if logged >= after {
-                child.kill().expect("SIGKILL");
-                child.wait().expect("reap");
-                break true;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(1));
-        };
+        let killed = kill_when(&mut child, || logged(&run) >= after);
         assert!(killed, "run {i} finished before step {after}");
         let summary = expect_code(&train(&f.out(), &run, &["--config", s(&toml)]), 0);
         assert_eq!(summary["steps"].as_u64(), Some(24));
@@ -492,20 +486,14 @@ fn sigterm_stops_training_at_a_checkpoint_with_exit_code_130() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("spawn");
-    while std::fs::read_to_string(run.join("metrics.jsonl"))
-        .map(|t| t.lines().count())
-        .unwrap_or(0)
-        < 3
-    {
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
+    wait_until("three metrics lines", || logged(&run) >= 3);
     // What Slurm sends at a time limit or preemption.
     let status = std::process::Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()
         .expect("kill");
     assert!(status.success());
-    let out = child.wait_with_output().expect("wait");
+    let out = collect_bounded(child);
     assert_eq!(
         out.status.code(),
         Some(130),

@@ -52,12 +52,12 @@ pub struct DatasetManifest {
 
 /// Writes `dataset.json` into `out` atomically.
 pub fn write_dataset_manifest(out: &Path, m: &DatasetManifest) -> Result<(), Error> {
-    write_json(&out.join("dataset.json"), m)
+    write_json(&out.join("dataset.json"), m, "dataset manifest")
 }
 
 /// Reads `dataset.json` from `out`.
 pub fn read_dataset_manifest(out: &Path) -> Result<DatasetManifest, Error> {
-    read_json(&out.join("dataset.json"))
+    read_json(&out.join("dataset.json"), "dataset manifest")
 }
 
 /// What a dataset path turned out to be.

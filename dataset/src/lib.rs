@@ -1,11 +1,13 @@
-//! The on-disk dataset of tpp: the Parquet shard schema, a shard writer that never leaves a
-//! half-written file under a final name, the rejected-rows file, the build manifest, and readers.
+//! The on-disk formats of tpp: the Parquet shard schema, a shard writer that never leaves a
+//! half-written file under a final name, the rejected-rows file, the build and dataset
+//! manifests, readers, atomic JSON files, and `.npy`/`.npz` writing ([`npz`]).
 //!
 //! `dataset` knows nothing of ONNX, images or models: it stores plain records and whatever JSON
 //! the caller hands it as provenance.
 
 mod dataset_manifest;
 mod manifest;
+pub mod npz;
 mod reader;
 mod schema;
 mod writer;
@@ -29,6 +31,34 @@ pub use writer::{
 };
 
 use std::path::PathBuf;
+
+impl Error {
+    /// Whether the error is in a file the user gave (a schema, a manifest or a JSON file that is
+    /// not what tpp writes, or a file to read that does not exist), as opposed to a failure
+    /// while reading or writing (a full disk, a permission, a device error).
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            Error::Invalid { .. } | Error::Json { op: "parse", .. } => true,
+            Error::Io {
+                op: "read", source, ..
+            } => source.kind() == std::io::ErrorKind::NotFound,
+            _ => false,
+        }
+    }
+}
+
+/// An error and its causes on one line, `a: b: c` (for messages that must fit one line, such
+/// as a rejected row's detail or a `--verify` problem).
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut src = e.source();
+    while let Some(c) = src {
+        s.push_str(": ");
+        s.push_str(&c.to_string());
+        src = c.source();
+    }
+    s
+}
 
 /// Errors of this crate; each names the operation and the file.
 #[derive(Debug, thiserror::Error)]
@@ -72,9 +102,13 @@ pub enum Error {
         /// What is wrong, naming the column or row.
         detail: String,
     },
-    /// The manifest could not be (de)serialised.
-    #[error("failed to parse manifest {path}")]
+    /// A JSON file (manifest, checkpoint, run file) could not be (de)serialised.
+    #[error("failed to {op} {what} {path}")]
     Json {
+        /// "parse" or "serialise".
+        op: &'static str,
+        /// What the file is ("manifest", "checkpoint", "run file").
+        what: &'static str,
         /// The file.
         path: PathBuf,
         /// The JSON error.

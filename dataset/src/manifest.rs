@@ -115,9 +115,12 @@ pub struct BuildManifest {
     pub run: serde_json::Value,
 }
 
-/// Writes `value` as pretty JSON to `path` atomically.
-pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), Error> {
+/// Writes `value` as pretty JSON to `path` atomically; `what` names the file in errors
+/// ("manifest", "checkpoint", "run file").
+pub fn write_json<T: Serialize>(path: &Path, value: &T, what: &'static str) -> Result<(), Error> {
     let mut text = serde_json::to_vec_pretty(value).map_err(|source| Error::Json {
+        op: "serialise",
+        what,
         path: path.to_path_buf(),
         source,
     })?;
@@ -125,14 +128,19 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> Result<(), Error> {
     write_atomically(path, &text)
 }
 
-/// Reads JSON from `path`.
-pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Error> {
+/// Reads JSON from `path`; `what` names the file in errors.
+pub fn read_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    what: &'static str,
+) -> Result<T, Error> {
     let text = std::fs::read(path).map_err(|source| Error::Io {
         op: "read",
         path: path.to_path_buf(),
         source,
     })?;
     serde_json::from_slice(&text).map_err(|source| Error::Json {
+        op: "parse",
+        what,
         path: path.to_path_buf(),
         source,
     })
@@ -140,12 +148,12 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Error
 
 /// Writes `manifest.json` into `out` atomically.
 pub fn write_manifest(out: &Path, m: &BuildManifest) -> Result<(), Error> {
-    write_json(&out.join("manifest.json"), m)
+    write_json(&out.join("manifest.json"), m, "manifest")
 }
 
 /// Reads `manifest.json` from `out`.
 pub fn read_manifest(out: &Path) -> Result<BuildManifest, Error> {
-    read_json(&out.join("manifest.json"))
+    read_json(&out.join("manifest.json"), "manifest")
 }
 
 /// A 128-bit digest of a key (the first half of its sha256), for sets of seen keys.

@@ -8,7 +8,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 /// Version of the shard schema; bumped on any change of columns or meaning.
 pub const SCHEMA_VERSION: u32 = 1;
 /// Floats in one pose frame: 6D root + 21 × 6D body joints + 3 translation.
-pub const POSE_DIM: usize = 135;
+pub use pose::POSE_DIM;
 
 /// `(column, type, meaning)` of every shard column, in order.
 pub const SHARD_COLUMNS: &[(&str, &str, &str)] = &[

@@ -235,6 +235,15 @@ impl ShardWriter {
         self.buf.len()
     }
 
+    /// Writes the rows waiting as a (partial) shard, if there are any; the writer carries on
+    /// with the next shard index.
+    pub fn flush_pending(&mut self) -> Result<Option<FileInfo>, Error> {
+        if self.buf.is_empty() {
+            return Ok(None);
+        }
+        self.flush().map(Some)
+    }
+
     fn flush(&mut self) -> Result<FileInfo, Error> {
         let bytes = encode_shard(&self.buf, self.cfg.zstd_level, &self.metadata)?;
         let name = format!("shard-{:05}.parquet", self.next);
@@ -254,9 +263,7 @@ impl ShardWriter {
 
     /// Writes the last, partial shard and returns every shard written.
     pub fn finish(mut self) -> Result<Vec<FileInfo>, Error> {
-        if !self.buf.is_empty() {
-            self.flush()?;
-        }
+        self.flush_pending()?;
         Ok(self.written)
     }
 }

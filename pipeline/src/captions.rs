@@ -6,7 +6,7 @@ use std::io::Read;
 use std::path::Path;
 
 /// Names of the columns to read.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Columns {
     /// Image path column.
     pub image: String,
@@ -56,6 +56,8 @@ pub struct BadRow {
 
 /// A streaming reader over the captions file.
 pub struct Captions {
+    /// The file, for errors.
+    path: std::path::PathBuf,
     reader: csv::Reader<Box<dyn Read + Send>>,
     image: usize,
     caption: usize,
@@ -84,7 +86,10 @@ impl Captions {
     pub fn open(path: &Path, cols: &Columns) -> Result<Self, String> {
         let file = File::open(path)
             .map_err(|e| format!("cannot open captions file {}: {e}", path.display()))?;
-        Self::from_reader(file, cols).map_err(|e| format!("{}: {e}", path.display()))
+        let mut c =
+            Self::from_reader(file, cols).map_err(|e| format!("{}: {e}", path.display()))?;
+        c.path = path.to_path_buf();
+        Ok(c)
     }
 
     /// Reads from any reader (for tests).
@@ -116,6 +121,7 @@ impl Captions {
             None => find("key"),
         };
         Ok(Self {
+            path: "<reader>".into(),
             reader,
             image,
             caption,
@@ -127,7 +133,7 @@ impl Captions {
 
     /// The next record, `None` at the end. An I/O error is fatal (`Err`); a malformed record is a
     /// [`BadRow`], never silently skipped.
-    pub fn next_row(&mut self) -> Result<Option<Result<Row, BadRow>>, String> {
+    pub fn next_row(&mut self) -> crate::Result<Option<Result<Row, BadRow>>> {
         match self.reader.read_byte_record(&mut self.buf) {
             Ok(false) => Ok(None),
             Ok(true) => {
@@ -135,7 +141,11 @@ impl Captions {
                 Ok(Some(self.convert()))
             }
             Err(e) => match e.kind() {
-                csv::ErrorKind::Io(_) => Err(format!("reading record {}: {e}", self.record + 1)),
+                csv::ErrorKind::Io(_) => Err(crate::Error::Captions {
+                    path: self.path.clone(),
+                    record: self.record + 1,
+                    source: e,
+                }),
                 _ => {
                     self.record += 1;
                     Ok(Some(Err(BadRow {

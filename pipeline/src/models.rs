@@ -3,13 +3,12 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
 use detect::{Detector, DetectorManifest};
 use pose_lift::{Lifter, LifterManifest};
 use runtime::{Environment, SessionOptions};
 use sha2::{Digest, Sha256};
 
-use crate::UserError;
+use crate::{Error, Result, error_chain};
 
 /// Where a model came from, for the build manifest.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -26,13 +25,13 @@ pub struct ModelInfo {
 
 fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, PathBuf)> {
     let text = std::fs::read_to_string(path).map_err(|e| {
-        UserError(format!(
+        Error::User(format!(
             "cannot read model manifest {}: {e}",
             path.display()
         ))
     })?;
     let m: T = toml::from_str(&text)
-        .map_err(|e| UserError(format!("invalid model manifest {}: {e}", path.display())))?;
+        .map_err(|e| Error::User(format!("invalid model manifest {}: {e}", path.display())))?;
     let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
     Ok((m, dir))
 }
@@ -40,7 +39,7 @@ fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, Path
 fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8>, String)> {
     let path = dir.join(rel);
     let bytes = std::fs::read(&path).map_err(|e| {
-        UserError(format!(
+        Error::User(format!(
             "cannot read model {} (named by {}): {e}\nhint: scripts/setup.sh generates the demo models",
             path.display(),
             manifest.display()
@@ -53,35 +52,15 @@ fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8
     Ok((path, bytes, sha))
 }
 
-/// Classifies a model-loading error: a manifest/model mismatch is the user's; the rest is ours.
-fn classify<E: std::error::Error + Send + Sync + 'static>(e: E, is_user: bool) -> anyhow::Error {
-    if is_user {
-        anyhow::Error::new(UserError(error_chain(&e)))
-    } else {
-        anyhow::Error::new(e)
-    }
-}
-
-/// An error and its causes on one line, `a: b: c`.
-pub fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut s = e.to_string();
-    let mut src = e.source();
-    while let Some(c) = src {
-        s.push_str(": ");
-        s.push_str(&c.to_string());
-        src = c.source();
-    }
-    s
-}
-
 /// What the two loaders share: read the manifest, read and hash the model it names, build and
 /// check the model, and record where it came from. `is_user` tells a mismatch the user can fix
-/// from a failure of ours.
+/// from a failure of ours, which `wrap` turns into this crate's error.
 fn load<M, T, E>(
     manifest_path: &Path,
     model_of: fn(&M) -> &str,
     build: impl FnOnce(&str, &[u8], M) -> Result<T, E>,
     is_user: fn(&E) -> bool,
+    wrap: fn(E) -> Error,
 ) -> Result<(T, ModelInfo)>
 where
     M: serde::de::DeserializeOwned + serde::Serialize,
@@ -90,10 +69,13 @@ where
     let (m, dir): (M, _) = read_manifest(manifest_path)?;
     let (model_path, bytes, sha256) = read_model(&dir, model_of(&m), manifest_path)?;
     let manifest = serde_json::to_value(&m)
-        .with_context(|| format!("serialising {}", manifest_path.display()))?;
+        .map_err(|e| Error::Internal(format!("serialising {}: {e}", manifest_path.display())))?;
     let model = build(&model_path.display().to_string(), &bytes, m).map_err(|e| {
-        let user = is_user(&e);
-        classify(e, user)
+        if is_user(&e) {
+            Error::User(error_chain(&e))
+        } else {
+            wrap(e)
+        }
     })?;
     Ok((
         model,
@@ -123,6 +105,7 @@ pub fn load_detector(
                     | detect::Error::Runtime(runtime::Error::Mismatch { .. })
             )
         },
+        Error::Detect,
     )
 }
 
@@ -143,5 +126,6 @@ pub fn load_lifter(
                     | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. })
             )
         },
+        Error::Lift,
     )
 }

@@ -10,11 +10,10 @@
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
 use dataset::{Counts, FileInfo};
 use serde::{Deserialize, Serialize};
 
-use crate::UserError;
+use crate::{Error, Result};
 
 /// The folder of build state inside the output folder.
 pub const STATE_DIR: &str = ".tpp";
@@ -33,7 +32,8 @@ pub struct State {
     /// Finished shards.
     pub shards: Vec<FileInfo>,
     /// Finished rejected-row segments (paths relative to the output folder).
-    pub rejected_parts: Vec<FileInfo>,
+    #[serde(alias = "rejected_parts")]
+    pub rejected_segments: Vec<FileInfo>,
     /// Counts up to `next_record`.
     pub counts: Counts,
     /// Every record is covered; only the final merge and manifest remain.
@@ -49,25 +49,22 @@ pub struct Lock {
 /// Takes the output folder's lock, or explains who has it.
 pub fn lock(out: &Path) -> Result<Lock> {
     let dir = out.join(STATE_DIR);
-    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::create_dir_all(&dir).map_err(Error::io("create", &dir))?;
     let path = dir.join("lock");
     let file = File::options()
         .create(true)
         .truncate(false)
         .write(true)
         .open(&path)
-        .with_context(|| format!("opening the lock file {}", path.display()))?;
+        .map_err(Error::io("open the lock file", &path))?;
     match file.try_lock() {
         Ok(()) => Ok(Lock { _file: file }),
-        Err(std::fs::TryLockError::WouldBlock) => Err(UserError(format!(
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::User(format!(
             "another tpp build is writing to {} (it holds {}); wait for it to finish or stop it",
             out.display(),
             path.display()
-        ))
-        .into()),
-        Err(std::fs::TryLockError::Error(e)) => {
-            Err(anyhow::Error::new(e).context(format!("locking {}", path.display())))
-        }
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(Error::io("lock", &path)(e)),
     }
 }
 
@@ -82,7 +79,7 @@ pub fn read_state(out: &Path) -> Result<Option<State>> {
     match std::fs::read(&path) {
         Ok(bytes) => {
             let s: State = serde_json::from_slice(&bytes).map_err(|e| {
-                UserError(format!(
+                Error::User(format!(
                     "{} is not a tpp checkpoint ({e}); pass --overwrite to start over",
                     path.display()
                 ))
@@ -90,13 +87,13 @@ pub fn read_state(out: &Path) -> Result<Option<State>> {
             Ok(Some(s))
         }
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(anyhow::Error::new(e).context(format!("reading {}", path.display()))),
+        Err(e) => Err(Error::io("read the checkpoint", &path)(e)),
     }
 }
 
 /// Writes the checkpoint atomically.
 pub fn write_state(out: &Path, s: &State) -> Result<()> {
-    Ok(dataset::write_json(&state_path(out), s)?)
+    Ok(dataset::write_json(&state_path(out), s, "checkpoint")?)
 }
 
 /// The differences between two fingerprints, one line per leaf: `path: old → new`.

@@ -6,8 +6,8 @@ use runtime::{Declared, Dim, Environment, Model, SessionOptions};
 
 use crate::crop::{crop_box, warp_crop};
 use crate::manifest::{LifterManifest, PoseOutputs, RotationFormat};
-use crate::rotation::{Mat3, axis_angle_to_matrix, matrix_to_6d};
-use crate::{BODY_JOINTS, POSE_DIM};
+use pose::rotation::{Mat3, axis_angle_to_matrix, matrix_to_6d};
+use pose::{BODY_JOINTS, POSE_DIM};
 
 /// Errors of the lifter; each names the operation.
 #[derive(Debug, thiserror::Error)]

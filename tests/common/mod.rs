@@ -115,7 +115,7 @@ impl Fixture {
     pub fn build(&self, extra: &[&str]) -> Output {
         self.command(&self.out(), extra)
             .arg("--json")
-            .output()
+            .output_bounded()
             .expect("run tpp")
     }
 }
@@ -123,7 +123,7 @@ impl Fixture {
 pub fn tpp<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_tpp"))
         .args(args)
-        .output()
+        .output_bounded()
         .expect("run tpp")
 }
 
@@ -194,4 +194,112 @@ pub fn jpeg_with_orientation(mat: &Mat, orientation: u16) -> Vec<u8> {
     out.extend(app1);
     out.extend_from_slice(&jpg[2..]);
     out
+}
+
+/// The longest any child process of a test may run before it is killed and the test fails.
+pub const CHILD_LIMIT: std::time::Duration = std::time::Duration::from_secs(600);
+
+/// Waits for `child`, polling; after `limit` it is SIGKILLed and the test fails, so that no
+/// test can hang on a child.
+pub fn wait_bounded(
+    child: &mut std::process::Child,
+    limit: std::time::Duration,
+) -> std::process::ExitStatus {
+    let t = std::time::Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().expect("poll the child") {
+            return status;
+        }
+        if t.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("child {} still running after {limit:?}: killed", child.id());
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}
+
+/// Collects a spawned child's piped stdout and stderr and waits for it, bounded by
+/// [`CHILD_LIMIT`].
+pub fn collect_bounded(mut child: std::process::Child) -> Output {
+    use std::io::Read;
+    let drain = |pipe: Option<Box<dyn Read + Send>>| {
+        std::thread::spawn(move || {
+            let mut buf = Vec::new();
+            if let Some(mut p) = pipe {
+                let _ = p.read_to_end(&mut buf);
+            }
+            buf
+        })
+    };
+    let out = drain(
+        child
+            .stdout
+            .take()
+            .map(|p| Box::new(p) as Box<dyn Read + Send>),
+    );
+    let err = drain(
+        child
+            .stderr
+            .take()
+            .map(|p| Box::new(p) as Box<dyn Read + Send>),
+    );
+    let status = wait_bounded(&mut child, CHILD_LIMIT);
+    Output {
+        status,
+        stdout: out.join().expect("stdout reader"),
+        stderr: err.join().expect("stderr reader"),
+    }
+}
+
+/// `Command::output`, bounded by [`CHILD_LIMIT`].
+pub trait Bounded {
+    /// Runs to the end with stdout and stderr captured; kills the child after the limit.
+    fn output_bounded(&mut self) -> std::io::Result<Output>;
+}
+
+impl Bounded for Command {
+    fn output_bounded(&mut self) -> std::io::Result<Output> {
+        let child = self
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()?;
+        Ok(collect_bounded(child))
+    }
+}
+
+/// SIGKILLs `child` as soon as `ready()` holds and returns true; false if the child ended
+/// first. Fails the test after [`CHILD_LIMIT`].
+pub fn kill_when(child: &mut std::process::Child, ready: impl Fn() -> bool) -> bool {
+    let t = std::time::Instant::now();
+    loop {
+        if child.try_wait().expect("poll the child").is_some() {
+            return false;
+        }
+        if ready() {
+            child.kill().expect("SIGKILL");
+            wait_bounded(child, CHILD_LIMIT);
+            return true;
+        }
+        if t.elapsed() > CHILD_LIMIT {
+            let _ = child.kill();
+            panic!(
+                "child {} neither ended nor got ready in {CHILD_LIMIT:?}",
+                child.id()
+            );
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+}
+
+/// Waits until `ready()` holds, failing the test after [`CHILD_LIMIT`].
+pub fn wait_until(what: &str, ready: impl Fn() -> bool) {
+    let t = std::time::Instant::now();
+    while !ready() {
+        assert!(
+            t.elapsed() < CHILD_LIMIT,
+            "waited {CHILD_LIMIT:?} for {what}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
 }

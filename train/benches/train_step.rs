@@ -35,7 +35,7 @@ fn captions(enc: &TextEncoder) -> Vec<String> {
     let mut out = Vec::new();
     let mut k = 0usize;
     while out.len() < 64 {
-        let mut rng = train::trainer::Rng(k as u64);
+        let mut rng = train::rng::Rng(k as u64);
         let c: Vec<&str> = (0..14).map(|_| words[rng.below(words.len())]).collect();
         let c = c.join(" ");
         if enc.tokenize(&[&c]).expect("tokenises")[0].len() == TOKENS && !out.contains(&c) {
@@ -48,7 +48,7 @@ fn captions(enc: &TextEncoder) -> Vec<String> {
 
 /// 1024 rows over the captions, poses near the rest pose.
 fn shards(dir: &Path, captions: &[String]) -> Vec<PathBuf> {
-    let rest = pose_lift::skeleton::rest_pose();
+    let rest = pose::skeleton::rest_pose();
     let rows = (0..1024).map(|i| {
         let mut pose = rest;
         pose[(i * 7) % 132] += 0.01 * (i % 13) as f32;

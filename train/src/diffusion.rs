@@ -162,8 +162,22 @@ impl Schedule {
         t: &[usize],
         noise: Tensor<2>,
     ) -> Tensor<2> {
-        let d = xt.device();
         let x0 = self.x0_from_v(xt.clone(), v, t);
+        self.ddpm_step_from_x0(x0, xt, raw_var, t, noise)
+    }
+
+    /// The ancestral step from a predicted x̂₀ (the posterior mean of x̂₀ and x_t, the learned
+    /// variance, no noise at t = 0). A respaced sampler predicts x̂₀ on the full schedule and
+    /// steps on the respaced one.
+    pub fn ddpm_step_from_x0(
+        &self,
+        x0: Tensor<2>,
+        xt: Tensor<2>,
+        raw_var: Tensor<2>,
+        t: &[usize],
+        noise: Tensor<2>,
+    ) -> Tensor<2> {
+        let d = xt.device();
         let (mean, _) = self.posterior(x0, xt, t);
         let log_var = self.model_log_variance(raw_var, t);
         let nonzero = self.column(t, &d, |i| if i > 0 { 1.0 } else { 0.0 });

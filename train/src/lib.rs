@@ -1,17 +1,24 @@
-//! Stage 1 of tpp's models: a text-conditioned pose diffusion model, in burn.
+//! tpp's models, in burn: the stage-1 text-conditioned pose diffusion model and its training.
 //!
-//! So far this crate holds the diffusion maths ([`diffusion`]: cosine schedule, v-prediction,
-//! learned-range variances, the hybrid loss, classifier-free guidance) and the pose U-Net
-//! ([`unet`]: 1×1 convolutions, timestep and pooled-text conditioning, cross-attention to text
-//! tokens). It reads no files and knows nothing of ONNX or images; the backend comes from the
-//! device, so the same code runs on burn's CPU `flex` backend and on GPU backends.
+//! The diffusion maths ([`diffusion`]: cosine schedule, v-prediction, learned-range variances,
+//! the hybrid loss, classifier-free guidance, DDPM/DDIM steps), the pose U-Net ([`unet`]: 1×1
+//! convolutions, timestep and pooled-text conditioning, cross-attention to text tokens), the
+//! frozen text encoders ([`text`]), named parameter files and the EMA ([`params`]), the
+//! training loop ([`trainer`], over [`data`] and [`run_files`]) and sampling ([`sampler`]).
+//!
+//! `train` reads only shards (through `dataset`), the text encoder's folder and its run folder;
+//! it knows nothing of ONNX, images or pictures, and no library code names a backend: it comes
+//! from the device it is given, so the same code runs on burn's CPU `flex` backend and on GPUs.
 
+pub mod data;
 pub mod diffusion;
+pub mod error;
 pub mod params;
+pub mod rng;
+pub mod run_files;
 pub mod sampler;
 pub mod text;
 pub mod trainer;
 pub mod unet;
 
-/// Floats in one pose frame (the shard's `pose` column).
-pub const POSE_DIM: usize = 135;
+pub use error::TrainError;

@@ -33,6 +33,13 @@ pub enum ParamsError {
     },
 }
 
+impl ParamsError {
+    /// A file that is not what it should be is the user's to fix; an I/O failure is not.
+    pub fn is_user(&self) -> bool {
+        matches!(self, ParamsError::Invalid { .. })
+    }
+}
+
 #[derive(Default)]
 struct Collect {
     path: Vec<String>,

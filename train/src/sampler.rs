@@ -8,12 +8,16 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use serde::{Deserialize, Serialize};
 
-use crate::POSE_DIM;
+use crate::data::Normalization;
 use crate::diffusion::{Schedule, guide};
+use crate::error::TrainError;
 use crate::params;
+use crate::rng::Rng;
+use crate::run_files::{TextEncoderRecord, read_json};
 use crate::text::TextEncoder;
-use crate::trainer::{Normalization, Rng, TextEncoderRecord, TrainConfig, TrainError, read_json};
+use crate::trainer::TrainConfig;
 use crate::unet::{PoseUNet, PoseUNetConfig};
+use pose::POSE_DIM;
 
 /// The two samplers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -99,30 +103,9 @@ impl Run {
         cfg: &SampleConfig,
         device: &Device,
     ) -> Result<Vec<[f32; POSE_DIM]>, TrainError> {
-        let t_total = self.schedule.steps;
-        let steps = cfg.steps.clamp(1, t_total);
-        // Evenly spaced timesteps, from T−1 down to 0.
-        let seq: Vec<usize> = (0..steps)
-            .map(|i| {
-                ((steps - 1 - i) as f64 * (t_total - 1) as f64 / (steps - 1).max(1) as f64).round()
-                    as usize
-            })
-            .collect();
-        // The respaced schedule for DDPM: β'_i = 1 − ᾱ_{s_i} / ᾱ_{s_{i−1}}.
-        let asc: Vec<usize> = seq.iter().rev().copied().collect();
-        let respaced = Schedule::from_betas(
-            asc.iter()
-                .enumerate()
-                .map(|(i, &s)| {
-                    let prev = if i == 0 {
-                        1.0
-                    } else {
-                        self.schedule.alphas_cumprod[asc[i - 1]]
-                    };
-                    1.0 - self.schedule.alphas_cumprod[s] / prev
-                })
-                .collect(),
-        );
+        let seq = timesteps(cfg.steps, self.schedule.steps);
+        let steps = seq.len();
+        let respaced = respaced(&self.schedule, &seq);
         let n = prompts.len() * cfg.num;
         let texts: Vec<&str> = prompts
             .iter()
@@ -170,10 +153,7 @@ impl Run {
                     let noise = normal(n * POSE_DIM);
                     let x0 = self.schedule.x0_from_v(x.clone(), v, &t);
                     // The respaced step works on ε-free quantities: posterior from x̂₀ and x_t.
-                    let (mean, _) = respaced.posterior(x0, x, &k);
-                    let log_var = respaced.model_log_variance(raw, &k);
-                    let nonzero = if i + 1 < seq.len() { 1.0 } else { 0.0 };
-                    mean + (log_var * 0.5).exp() * noise * nonzero
+                    respaced.ddpm_step_from_x0(x0, x, raw, &k, noise)
                 }
             };
         }
@@ -188,4 +168,34 @@ impl Run {
             .map(|c| std::array::from_fn(|k| c[k]))
             .collect())
     }
+}
+
+/// `steps` evenly spaced timesteps of a `t_total`-step schedule, from T−1 down to 0.
+fn timesteps(steps: usize, t_total: usize) -> Vec<usize> {
+    let steps = steps.clamp(1, t_total);
+    (0..steps)
+        .map(|i| {
+            ((steps - 1 - i) as f64 * (t_total - 1) as f64 / (steps - 1).max(1) as f64).round()
+                as usize
+        })
+        .collect()
+}
+
+/// The schedule respaced to the timesteps `seq` (descending), for DDPM:
+/// β'_i = 1 − ᾱ_{s_i} / ᾱ_{s_{i−1}}.
+fn respaced(schedule: &Schedule, seq: &[usize]) -> Schedule {
+    let asc: Vec<usize> = seq.iter().rev().copied().collect();
+    Schedule::from_betas(
+        asc.iter()
+            .enumerate()
+            .map(|(i, &s)| {
+                let prev = if i == 0 {
+                    1.0
+                } else {
+                    schedule.alphas_cumprod[asc[i - 1]]
+                };
+                1.0 - schedule.alphas_cumprod[s] / prev
+            })
+            .collect(),
+    )
 }

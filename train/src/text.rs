@@ -68,6 +68,18 @@ pub enum TextError {
     },
 }
 
+impl TextError {
+    /// Whether the user can fix it: an encoder folder that is missing or not what these
+    /// encoders read, or a caption without content. (A read error other than a missing file
+    /// is a failure while running.)
+    pub fn is_user(&self) -> bool {
+        match self {
+            TextError::Read { source, .. } => source.kind() == std::io::ErrorKind::NotFound,
+            _ => true,
+        }
+    }
+}
+
 /// Token embeddings, their padding mask and the pooled sentence embedding of a batch.
 #[derive(Debug, Clone)]
 pub struct TextBatch {

@@ -1,4 +1,5 @@
-//! The stage-1 training loop: shards → normalised pose batches with their captions' text
+//! The stage-1 training loop, at its seams (open or resume a run → draw a batch → step → log →
+//! checkpoint): shards → normalised pose batches with their captions' text
 //! embeddings (a caption dropped to the null text for classifier-free guidance at a set rate) →
 //! v-prediction hybrid loss → AdamW with warm-up, cosine decay and gradient clipping, an EMA of
 //! the weights, checkpoints that a restarted run resumes from, and a metrics log.
@@ -10,67 +11,31 @@
 //! loads; older step folders are deleted only after it), `model.safetensors` and
 //! `ema.safetensors` (copies of the latest, for sampling), `metrics.jsonl`, and `skipped_rows.jsonl` (shard rows left out,
 //! each with its reason: a caption that tokenises to nothing, a non-finite pose).
+//! The data stream is [`crate::data`], the run folder's other files [`crate::run_files`].
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::optim::grad_clipping::GradientClippingConfig;
-use burn::optim::{AdamWConfig, GradientsParams};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::TensorData;
+use pose::POSE_DIM;
 use serde::{Deserialize, Serialize};
 
-use crate::POSE_DIM;
+use crate::data::{Normalization, ShardStream};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
+use crate::error::{TrainError, io};
 use crate::params;
+use crate::rng::Rng;
+use crate::run_files::{
+    Checkpoint, SkippedLog, TextEncoderRecord, read_json, truncate_metrics, write_checkpoint,
+    write_json,
+};
 use crate::text::{TextBatch, TextEncoder};
-use crate::unet::PoseUNetConfig;
-
-/// Errors of training; each names what it was doing and the file.
-#[derive(Debug, thiserror::Error)]
-pub enum TrainError {
-    /// The dataset has no shards or a shard is unreadable or of another schema.
-    #[error("dataset {path}: {detail}")]
-    Data {
-        /// The dataset or shard.
-        path: PathBuf,
-        /// What is wrong.
-        detail: String,
-    },
-    /// The settings do not fit together or with the data.
-    #[error("invalid training config: {0}")]
-    Config(String),
-    /// The text encoder failed.
-    #[error(transparent)]
-    Text(#[from] crate::text::TextError),
-    /// A parameter file failed.
-    #[error(transparent)]
-    Params(#[from] params::ParamsError),
-    /// A JSON file of the run could not be read, parsed or written.
-    #[error(transparent)]
-    RunFile(#[from] dataset::Error),
-    /// A run file could not be read or written.
-    #[error("failed to {op} {path}")]
-    Io {
-        /// What was being done.
-        op: &'static str,
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        #[source]
-        source: std::io::Error,
-    },
-}
-
-fn io<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> TrainError + 'a {
-    move |source| TrainError::Io {
-        op,
-        path: path.to_path_buf(),
-        source,
-    }
-}
+use crate::unet::{PoseUNet, PoseUNetConfig};
 
 /// Training settings, with named defaults; saved as `train.json` in the run folder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -131,6 +96,30 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// Checks every setting; the error names the setting and the value.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |name: &str, v: &dyn std::fmt::Display, want: &str| {
+            Err(TrainError::Config(format!("{name} = {v}: {want}")))
+        };
+        if self.batch_size == 0 {
+            return bad("batch_size", &self.batch_size, "must be at least 1");
+        }
+        if self.steps == 0 {
+            return bad("steps", &self.steps, "must be at least 1");
+        }
+        if self.diffusion_steps < 2 {
+            return bad(
+                "diffusion_steps",
+                &self.diffusion_steps,
+                "must be at least 2",
+            );
+        }
+        if !(0.0..=1.0).contains(&self.cond_drop) {
+            return bad("cond_drop", &self.cond_drop, "must be in [0, 1]");
+        }
+        Ok(())
+    }
+
     /// The learning rate at `step`: linear warm-up, then cosine decay to 0.
     pub fn lr_at(&self, step: usize) -> f64 {
         if step < self.warmup {
@@ -142,205 +131,40 @@ impl TrainConfig {
     }
 }
 
-/// A small, seedable generator (SplitMix64): the same seed gives the same run on any backend.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Rng(pub u64);
-
-impl Rng {
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    /// Uniform in 0..n.
-    pub fn below(&mut self, n: usize) -> usize {
-        (self.uniform() * n as f64) as usize % n.max(1)
-    }
-    /// Standard normal (Box-Muller).
-    pub fn normal(&mut self) -> f32 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        ((-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()) as f32
-    }
-}
-
-/// Per-channel mean and standard deviation of the training poses.
+/// One metrics line.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Normalization {
-    /// Mean per channel.
-    pub mean: Vec<f32>,
-    /// Standard deviation per channel (1 where a channel is constant, e.g. translation).
-    pub std: Vec<f32>,
+pub struct StepLog {
+    /// Step (1-based, after the update).
+    pub step: usize,
+    /// Hybrid loss.
+    pub loss: f64,
+    /// v MSE.
+    pub mse: f64,
+    /// Bound term.
+    pub vb: f64,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Training samples per second since the last line.
+    pub samples_per_s: f64,
+    /// Steps skipped so far for a non-finite loss.
+    pub skipped: usize,
 }
 
-impl Normalization {
-    /// Computed in one streaming pass (f64 sums) over the shards.
-    /// Rows [`read`] leaves out are left out here too.
-    pub fn compute(shards: &[PathBuf], enc: &TextEncoder) -> Result<Self, TrainError> {
-        let mut sum = vec![0f64; POSE_DIM];
-        let mut sq = vec![0f64; POSE_DIM];
-        let mut n = 0f64;
-        for s in shards {
-            for r in read(s, enc)?.0 {
-                for (k, v) in r.1.iter().enumerate() {
-                    sum[k] += *v as f64;
-                    sq[k] += (*v as f64) * (*v as f64);
-                }
-                n += 1.0;
-            }
-        }
-        if n == 0.0 {
-            return Err(TrainError::Data {
-                path: shards.first().cloned().unwrap_or_default(),
-                detail: "no rows".into(),
-            });
-        }
-        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
-        let std = sum
-            .iter()
-            .zip(&sq)
-            .map(|(s, q)| {
-                let var = (q / n - (s / n) * (s / n)).max(0.0);
-                if var.sqrt() < 1e-6 {
-                    1.0
-                } else {
-                    var.sqrt() as f32
-                }
-            })
-            .collect();
-        Ok(Self { mean, std })
-    }
-
-    /// Normalises one frame.
-    pub fn apply(&self, pose: &[f32; POSE_DIM]) -> [f32; POSE_DIM] {
-        std::array::from_fn(|k| (pose[k] - self.mean[k]) / self.std[k])
-    }
-
-    /// Undoes [`Normalization::apply`].
-    pub fn invert(&self, x: &[f32]) -> Vec<f32> {
-        x.iter()
-            .enumerate()
-            .map(|(k, v)| v * self.std[k % POSE_DIM] + self.mean[k % POSE_DIM])
-            .collect()
-    }
-}
-
-/// A shard row the trainer leaves out, and why; a line of `skipped_rows.jsonl`.
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub struct SkippedRow {
-    /// The shard.
-    pub shard: PathBuf,
-    /// Row in the shard (0-based).
-    pub row: usize,
-    /// The row's key.
-    pub key: String,
-    /// `caption_without_tokens` or `non_finite_pose`.
-    pub reason: String,
-}
-
-/// A shard's trainable rows (caption, pose) and the rows it leaves out.
-type ShardRows = (Vec<(String, [f32; POSE_DIM])>, Vec<SkippedRow>);
-
-fn read(path: &Path, enc: &TextEncoder) -> Result<ShardRows, TrainError> {
-    let rows = dataset::read_shard(path).map_err(|e| TrainError::Data {
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })?;
-    let captions: Vec<&str> = rows.iter().map(|r| r.caption.as_str()).collect();
-    let content = enc.content_tokens(&captions)?;
-    let (mut keep, mut skipped) = (Vec::with_capacity(rows.len()), Vec::new());
-    for (i, (r, n)) in rows.into_iter().zip(content).enumerate() {
-        let reason = if n == 0 {
-            "caption_without_tokens"
-        } else if r.pose.iter().any(|v| !v.is_finite()) {
-            "non_finite_pose"
-        } else {
-            keep.push((r.caption, r.pose));
-            continue;
-        };
-        skipped.push(SkippedRow {
-            shard: path.to_path_buf(),
-            row: i,
-            key: r.key,
-            reason: reason.into(),
-        });
-    }
-    Ok((keep, skipped))
-}
-
-/// Rows from the shards, in a seeded shuffled order: shards in a shuffled order per epoch, rows
-/// drawn at random from a buffer of `capacity` rows.
-pub struct ShardStream {
-    shards: Vec<PathBuf>,
-    order: Vec<usize>,
-    next: usize,
-    buffer: Vec<(String, [f32; POSE_DIM])>,
-    capacity: usize,
-    rng: Rng,
-    /// Rows left out of the shards read so far (again each epoch), for the caller to record.
-    pub skipped: Vec<SkippedRow>,
-}
-
-impl ShardStream {
-    /// A stream over `shards`.
-    pub fn new(shards: Vec<PathBuf>, capacity: usize, rng: Rng) -> Self {
-        Self {
-            order: Vec::new(),
-            next: 0,
-            shards,
-            buffer: Vec::new(),
-            capacity: capacity.max(1),
-            rng,
-            skipped: Vec::new(),
-        }
-    }
-
-    fn refill(&mut self, enc: &TextEncoder) -> Result<(), TrainError> {
-        while self.buffer.len() < self.capacity {
-            if self.next >= self.order.len() {
-                if !self.buffer.is_empty() {
-                    return Ok(()); // drain before the next epoch begins
-                }
-                self.order = (0..self.shards.len()).collect();
-                for i in (1..self.order.len()).rev() {
-                    let j = self.rng.below(i + 1);
-                    self.order.swap(i, j);
-                }
-                self.next = 0;
-            }
-            let (rows, skipped) = read(&self.shards[self.order[self.next]], enc)?;
-            self.next += 1;
-            self.buffer.extend(rows);
-            self.skipped.extend(skipped);
-            if self.next == self.order.len() && self.buffer.is_empty() {
-                return Err(TrainError::Data {
-                    path: self.shards.first().cloned().unwrap_or_default(),
-                    detail: "the shards hold no trainable rows (see skipped_rows.jsonl)".into(),
-                });
-            }
-        }
-        Ok(())
-    }
-
-    /// The next row; `enc` decides which captions can be trained on.
-    pub fn next_row(&mut self, enc: &TextEncoder) -> Result<(String, [f32; POSE_DIM]), TrainError> {
-        self.refill(enc)?;
-        if self.buffer.is_empty() {
-            return Err(TrainError::Data {
-                path: self.shards.first().cloned().unwrap_or_default(),
-                detail: "the shards hold no rows".into(),
-            });
-        }
-        let i = self.rng.below(self.buffer.len());
-        Ok(self.buffer.swap_remove(i))
-    }
+/// What a training run did.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    /// Steps done in all.
+    pub steps: usize,
+    /// Step this invocation started from.
+    pub resumed_at: usize,
+    /// Steps skipped for a non-finite loss.
+    pub skipped: usize,
+    /// Distinct shard rows left out so far (listed in `skipped_rows.jsonl`).
+    pub rows_skipped: usize,
+    /// Mean loss of the first logged window.
+    pub first_loss: Option<f64>,
+    /// Mean loss of the last logged window.
+    pub last_loss: Option<f64>,
 }
 
 /// Text embeddings per caption, kept on the host.
@@ -419,219 +243,264 @@ impl TextCache {
     }
 }
 
-/// Where a run stands; `checkpoint.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Checkpoint {
-    /// Steps done.
-    pub step: usize,
-    /// The generator after that step.
-    pub rng: Rng,
-    /// Steps skipped for a non-finite loss.
-    pub skipped: usize,
-    /// The folder (relative to the run) holding this step's weights, EMA and optimiser state.
-    pub dir: PathBuf,
+/// What a run carries from step to step (and what a checkpoint restores).
+struct RunState {
+    norm: Normalization,
+    model: PoseUNet,
+    ema: PoseUNet,
+    optim: ModuleOptimizer,
+    rng: Rng,
+    /// The step this invocation started from.
+    start: usize,
+    /// Steps skipped for a non-finite loss, so far.
+    skipped: usize,
 }
 
-/// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
-/// pointing at it, then the older folders go and the run's top-level copies are refreshed. A
-/// kill at any point leaves a `checkpoint.json` whose folder is complete.
-fn write_checkpoint(
+/// Checks the settings and the text encoder against the model.
+fn check_inputs(
+    shards: &[PathBuf],
+    model_cfg: &PoseUNetConfig,
+    cfg: &TrainConfig,
+    encoder: &TextEncoder,
+    text_dir: &Path,
     run: &Path,
-    ck: &Checkpoint,
-    model: &crate::unet::PoseUNet,
-    ema: &crate::unet::PoseUNet,
-    save_optimizer: impl FnOnce(&Path) -> Result<(), TrainError>,
 ) -> Result<(), TrainError> {
-    let dir = run.join(&ck.dir);
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
+    if shards.is_empty() {
+        return Err(TrainError::Data {
+            path: run.to_path_buf(),
+            detail: "no shards to train on".into(),
+        });
     }
-    std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
-    params::save(model, &dir.join("model.safetensors"))?;
-    params::save(ema, &dir.join("ema.safetensors"))?;
-    save_optimizer(&dir.join("optimizer.bin"))?;
-    write_json(&run.join("checkpoint.json"), ck)?;
-    let all = run.join("checkpoints");
-    for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
-        if e.path() != dir {
-            std::fs::remove_dir_all(e.path()).map_err(io("remove", &e.path()))?;
-        }
-    }
-    for f in ["model.safetensors", "ema.safetensors"] {
-        let bytes = std::fs::read(dir.join(f)).map_err(io("read", &dir.join(f)))?;
-        dataset::write_atomically(&run.join(f), &bytes)?;
+    cfg.validate()?;
+    if encoder.width() != model_cfg.text_dim {
+        return Err(TrainError::Config(format!(
+            "the model's text_dim is {}, the text encoder in {} gives {}",
+            model_cfg.text_dim,
+            text_dir.display(),
+            encoder.width()
+        )));
     }
     Ok(())
 }
 
-/// Keeps the metrics lines of steps up to `step` (a resumed run logs the later ones again).
-fn truncate_metrics(path: &Path, step: usize) -> Result<(), TrainError> {
-    let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
-    };
-    let kept: String = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<StepLog>(l)
-                .map(|log| log.step <= step)
-                .unwrap_or(false)
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    Ok(dataset::write_atomically(path, kept.as_bytes())?)
-}
-
-/// One metrics line.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct StepLog {
-    /// Step (1-based, after the update).
-    pub step: usize,
-    /// Hybrid loss.
-    pub loss: f64,
-    /// v MSE.
-    pub mse: f64,
-    /// Bound term.
-    pub vb: f64,
-    /// Learning rate used.
-    pub lr: f64,
-    /// Training samples per second since the last line.
-    pub samples_per_s: f64,
-    /// Steps skipped so far for a non-finite loss.
-    pub skipped: usize,
-}
-
-/// What a training run did.
-#[derive(Debug, Clone, Serialize)]
-pub struct TrainSummary {
-    /// Steps done in all.
-    pub steps: usize,
-    /// Step this invocation started from.
-    pub resumed_at: usize,
-    /// Steps skipped for a non-finite loss.
-    pub skipped: usize,
-    /// Distinct shard rows left out so far (listed in `skipped_rows.jsonl`).
-    pub rows_skipped: usize,
-    /// Mean loss of the first logged window.
-    pub first_loss: Option<f64>,
-    /// Mean loss of the last logged window.
-    pub last_loss: Option<f64>,
-}
-
-/// Which text encoder a run was trained with; `text_encoder.json`. Sampling finds the encoder
-/// by it, and a resumed run or a sampler given another encoder folder is refused.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct TextEncoderRecord {
-    /// The folder (as given to training; may differ on another node).
-    pub dir: PathBuf,
-    /// `bert` or `t5`.
-    pub family: String,
-    /// Token embedding width.
-    pub width: usize,
-    /// sha256 of `config.json`.
-    pub config_sha256: String,
-    /// sha256 of `tokenizer.json`.
-    pub tokenizer_sha256: String,
-}
-
-impl TextEncoderRecord {
-    /// The record of the encoder `enc` loaded from `dir`.
-    pub fn of(dir: &Path, enc: &TextEncoder) -> Result<Self, TrainError> {
-        let hash =
-            |f: &str| -> Result<String, TrainError> { Ok(dataset::hash_file(&dir.join(f))?.1) };
-        Ok(Self {
-            dir: std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf()),
-            family: enc.family().into(),
-            width: enc.width(),
-            config_sha256: hash("config.json")?,
-            tokenizer_sha256: hash("tokenizer.json")?,
-        })
+/// Opens the run folder: records (or checks) the text encoder, then resumes from the
+/// checkpoint or starts fresh (normalisation, config files, seeded initial weights).
+fn open_run(
+    run: &Path,
+    shards: &[PathBuf],
+    model_cfg: &PoseUNetConfig,
+    cfg: &TrainConfig,
+    encoder: &TextEncoder,
+    text_dir: &Path,
+    device: &Device,
+) -> Result<RunState, TrainError> {
+    std::fs::create_dir_all(run).map_err(io("create", run))?;
+    let text_record = TextEncoderRecord::of(text_dir, encoder)?;
+    let text_path = run.join("text_encoder.json");
+    if text_path.exists() {
+        read_json::<TextEncoderRecord>(&text_path)?.check(&text_record, run)?;
+    } else {
+        write_json(&text_path, &text_record)?;
     }
-
-    /// Refuses an encoder other than the recorded one (the folder may have moved).
-    pub fn check(&self, other: &TextEncoderRecord, run: &Path) -> Result<(), TrainError> {
-        let same = (
-            &self.family,
-            self.width,
-            &self.config_sha256,
-            &self.tokenizer_sha256,
-        ) == (
-            &other.family,
-            other.width,
-            &other.config_sha256,
-            &other.tokenizer_sha256,
-        );
-        if same {
-            return Ok(());
-        }
-        Err(TrainError::Config(format!(
-            "{} was trained with the {} text encoder in {} (width {}, config.json sha256 {}); {} holds another ({} width {}, config.json sha256 {})",
-            run.display(),
-            self.family,
-            self.dir.display(),
-            self.width,
-            &self.config_sha256[..12.min(self.config_sha256.len())],
-            other.dir.display(),
-            other.family,
-            other.width,
-            &other.config_sha256[..12.min(other.config_sha256.len())],
-        )))
+    let optim = AdamWConfig::new()
+        .with_weight_decay(cfg.weight_decay)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
+        .init();
+    let ckpt_path = run.join("checkpoint.json");
+    let norm_path = run.join("normalization.json");
+    if !ckpt_path.exists() {
+        let norm = Normalization::compute(shards, encoder)?;
+        write_json(&norm_path, &norm)?;
+        write_json(&run.join("config.json"), model_cfg)?;
+        write_json(&run.join("train.json"), cfg)?;
+        // The initial weights come from the seed too.
+        device.seed(cfg.seed);
+        let model = params::name_ids(model_cfg.init(device).map_err(TrainError::Config)?);
+        let ema = model.clone();
+        return Ok(RunState {
+            norm,
+            model,
+            ema,
+            optim,
+            rng: Rng(cfg.seed),
+            start: 0,
+            skipped: 0,
+        });
     }
+    let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
+    let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
+    if &saved != model_cfg {
+        return Err(TrainError::Config(format!(
+            "{} was started with another model config; use another --out",
+            run.display()
+        )));
+    }
+    let net = model_cfg.init(device).map_err(TrainError::Config)?;
+    let dir = run.join(&ck.dir);
+    let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
+    let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
+    let opt_path = dir.join("optimizer.bin");
+    let optim = optim.load(&opt_path).map_err(|e| TrainError::Optimizer {
+        op: "load",
+        path: opt_path.clone(),
+        detail: e.to_string(),
+    })?;
+    Ok(RunState {
+        norm: read_json::<Normalization>(&norm_path)?,
+        model,
+        ema,
+        optim,
+        rng: ck.rng,
+        start: ck.step,
+        skipped: ck.skipped,
+    })
 }
 
-/// `skipped_rows.jsonl`: each left-out row once, across epochs and resumed runs.
-struct SkippedLog {
+/// One batch: normalised poses `[b × 135]` and captions (dropped to the null text at
+/// `cond_drop`).
+fn draw_batch(
+    stream: &mut ShardStream,
+    encoder: &TextEncoder,
+    st: &mut RunState,
+    cfg: &TrainConfig,
+) -> Result<(Vec<f32>, Vec<String>), TrainError> {
+    let b = cfg.batch_size;
+    let mut poses = Vec::with_capacity(b * POSE_DIM);
+    let mut captions = Vec::with_capacity(b);
+    for _ in 0..b {
+        let (caption, pose) = stream.next_row(encoder)?;
+        poses.extend_from_slice(&st.norm.apply(&pose));
+        captions.push(if st.rng.uniform() < cfg.cond_drop {
+            String::new()
+        } else {
+            caption
+        });
+    }
+    Ok((poses, captions))
+}
+
+/// One optimiser step on a batch; `None` when the loss is not finite (no update: a poisoned
+/// step changes nothing), else the loss, v MSE and bound term.
+fn step(
+    mut st: RunState,
+    schedule: &Schedule,
+    cfg: &TrainConfig,
+    batch: (Vec<f32>, TextBatch),
+    lr: f64,
+    device: &Device,
+) -> (RunState, Option<(f64, f64, f64)>) {
+    let (poses, text) = batch;
+    let b = cfg.batch_size;
+    let t: Vec<usize> = (0..b).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
+    let noise: Vec<f32> = (0..b * POSE_DIM).map(|_| st.rng.normal()).collect();
+    let x0 = Tensor::<2>::from_data(TensorData::new(poses, [b, POSE_DIM]), device);
+    let noise = Tensor::<2>::from_data(TensorData::new(noise, [b, POSE_DIM]), device);
+    let xt = schedule.q_sample(x0.clone(), &t, noise.clone());
+    let out = st
+        .model
+        .forward(xt.clone(), &t, text.tokens, text.mask, text.pooled);
+    let vb_weight = cfg
+        .vb_weight
+        .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
+    let terms = hybrid_loss(schedule, out, x0, xt, noise, &t, vb_weight);
+    let loss = terms.loss.clone().into_scalar::<f32>() as f64;
+    if !loss.is_finite() {
+        return (st, None);
+    }
+    let grads = GradientsParams::from_grads(terms.loss.backward(), &st.model);
+    st.model = st.optim.step(lr, st.model, grads);
+    st.ema = params::ema_update(st.ema, &st.model, cfg.ema_decay);
+    let terms = (
+        loss,
+        terms.mse.into_scalar::<f32>() as f64,
+        terms.vb.into_scalar::<f32>() as f64,
+    );
+    (st, Some(terms))
+}
+
+/// The metrics log: means over the steps since the last line.
+struct Metrics {
     path: PathBuf,
-    seen: HashSet<(PathBuf, usize)>,
     file: std::fs::File,
+    window: Vec<(f64, f64, f64)>,
+    first_loss: Option<f64>,
+    last_loss: Option<f64>,
+    clock: Instant,
 }
 
-impl SkippedLog {
-    fn open(path: &Path) -> Result<Self, TrainError> {
-        let mut seen = HashSet::new();
-        if let Ok(text) = std::fs::read_to_string(path) {
-            // A line cut short by a kill is dropped; the row is recorded again when next read.
-            for r in text
-                .lines()
-                .filter_map(|l| serde_json::from_str::<SkippedRow>(l).ok())
-            {
-                seen.insert((r.shard, r.row));
-            }
-        }
+impl Metrics {
+    /// Opens `metrics.jsonl`, cut back to step `start`.
+    fn open(run: &Path, start: usize) -> Result<Self, TrainError> {
+        let path = run.join("metrics.jsonl");
+        truncate_metrics(&path, start)?;
         let file = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(path)
-            .map_err(io("open", path))?;
+            .open(&path)
+            .map_err(io("open", &path))?;
         Ok(Self {
-            path: path.to_path_buf(),
-            seen,
+            path,
             file,
+            window: Vec::new(),
+            first_loss: None,
+            last_loss: None,
+            clock: Instant::now(),
         })
     }
 
-    fn record(&mut self, rows: Vec<SkippedRow>) -> Result<(), TrainError> {
-        for r in rows {
-            if self.seen.insert((r.shard.clone(), r.row)) {
-                let line =
-                    serde_json::to_string(&r).map_err(|e| TrainError::Config(e.to_string()))?;
-                writeln!(self.file, "{line}").map_err(io("append to", &self.path))?;
-            }
+    /// Writes the line of step `done` and starts a new window.
+    fn line(
+        &mut self,
+        done: usize,
+        lr: f64,
+        batch: usize,
+        skipped: usize,
+    ) -> Result<StepLog, TrainError> {
+        let n = self.window.len().max(1) as f64;
+        let mean = |k: usize| self.window.iter().map(|w| [w.0, w.1, w.2][k]).sum::<f64>() / n;
+        let log = StepLog {
+            step: done,
+            loss: mean(0),
+            mse: mean(1),
+            vb: mean(2),
+            lr,
+            samples_per_s: (self.window.len().max(1) * batch) as f64
+                / self.clock.elapsed().as_secs_f64().max(1e-9),
+            skipped,
+        };
+        if !self.window.is_empty() {
+            self.first_loss.get_or_insert(log.loss);
+            self.last_loss = Some(log.loss);
         }
-        Ok(())
+        let text = serde_json::to_string(&log).map_err(|source| TrainError::Serialize {
+            path: self.path.clone(),
+            source,
+        })?;
+        writeln!(self.file, "{text}").map_err(io("append to", &self.path))?;
+        self.window.clear();
+        self.clock = Instant::now();
+        Ok(log)
     }
 }
 
-/// A run file, written atomically (`dataset`'s JSON writer).
-fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainError> {
-    Ok(dataset::write_json(path, v)?)
+/// Writes the checkpoint of step `done`.
+fn checkpoint(run: &Path, st: &RunState, done: usize) -> Result<(), TrainError> {
+    let ck = Checkpoint {
+        step: done,
+        rng: st.rng,
+        skipped: st.skipped,
+        dir: PathBuf::from(format!("checkpoints/step-{done:08}")),
+    };
+    write_checkpoint(run, &ck, &st.model, &st.ema, |p| {
+        st.optim.save(p).map_err(|e| TrainError::Optimizer {
+            op: "save",
+            path: p.to_path_buf(),
+            detail: e.to_string(),
+        })
+    })
 }
 
-/// A run file, read (`dataset`'s JSON reader; the error names the file).
-pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
-    Ok(dataset::read_json(path)?)
-}
-
-/// Trains (or resumes) a run in `run` on the shards of `data` with the text encoder in `text_dir`.
+/// Trains (or resumes) a run in `run` on `shards` with the text encoder in `text_dir`.
 /// `on_log` sees every metrics line (for a progress bar); returning `Break` stops the run after
 /// a checkpoint (e.g. on Ctrl-C), and the next call resumes it.
 pub fn train(
@@ -643,208 +512,53 @@ pub fn train(
     device: &Device,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
-    if shards.is_empty() {
-        return Err(TrainError::Data {
-            path: run.to_path_buf(),
-            detail: "no shards to train on".into(),
-        });
-    }
-    if cfg.batch_size == 0 || cfg.steps == 0 || cfg.diffusion_steps < 2 {
-        return Err(TrainError::Config(
-            "batch_size, steps and diffusion_steps must be positive (T ≥ 2)".into(),
-        ));
-    }
-    if !(0.0..=1.0).contains(&cfg.cond_drop) {
-        return Err(TrainError::Config(format!(
-            "cond_drop = {} is outside [0, 1]",
-            cfg.cond_drop
-        )));
-    }
     let encoder = TextEncoder::load(text_dir, device)?;
-    if encoder.width() != model_cfg.text_dim {
-        return Err(TrainError::Config(format!(
-            "the model's text_dim is {}, the text encoder in {} gives {}",
-            model_cfg.text_dim,
-            text_dir.display(),
-            encoder.width()
-        )));
-    }
-    std::fs::create_dir_all(run).map_err(io("create", run))?;
-    let text_record = TextEncoderRecord::of(text_dir, &encoder)?;
-    let text_path = run.join("text_encoder.json");
-    if text_path.exists() {
-        read_json::<TextEncoderRecord>(&text_path)?.check(&text_record, run)?;
-    } else {
-        write_json(&text_path, &text_record)?;
-    }
-    let ckpt_path = run.join("checkpoint.json");
-    let resumed: Option<Checkpoint> = if ckpt_path.exists() {
-        Some(read_json(&ckpt_path)?)
-    } else {
-        None
-    };
-    let norm_path = run.join("normalization.json");
-    let (norm, mut model, mut ema, mut rng, start, mut skipped) = match &resumed {
-        Some(ck) => {
-            let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
-            if &saved != model_cfg {
-                return Err(TrainError::Config(format!(
-                    "{} was started with another model config; use another --out",
-                    run.display()
-                )));
-            }
-            let net = model_cfg.init(device).map_err(TrainError::Config)?;
-            let dir = run.join(&ck.dir);
-            let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
-            let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
-            (
-                read_json::<Normalization>(&norm_path)?,
-                model,
-                ema,
-                ck.rng,
-                ck.step,
-                ck.skipped,
-            )
-        }
-        None => {
-            let norm = Normalization::compute(&shards, &encoder)?;
-            write_json(&norm_path, &norm)?;
-            write_json(&run.join("config.json"), model_cfg)?;
-            write_json(&run.join("train.json"), cfg)?;
-            // The initial weights come from the seed too.
-            device.seed(cfg.seed);
-            let model = params::name_ids(model_cfg.init(device).map_err(TrainError::Config)?);
-            let ema = model.clone();
-            (norm, model, ema, Rng(cfg.seed), 0, 0)
-        }
-    };
-    let mut optim = AdamWConfig::new()
-        .with_weight_decay(cfg.weight_decay)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
-        .init();
-    if let Some(ck) = &resumed {
-        let opt_path = run.join(&ck.dir).join("optimizer.bin");
-        optim = optim
-            .load(&opt_path)
-            .map_err(|e| TrainError::Config(format!("{}: {e:?}", opt_path.display())))?;
-    }
+    check_inputs(&shards, model_cfg, cfg, &encoder, text_dir, run)?;
+    let mut st = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
-    let vb_weight = cfg
-        .vb_weight
-        .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
     // The data order replays from the seed, so a resumed run draws the batches it would have.
     let mut stream = ShardStream::new(shards, cfg.shuffle_buffer, Rng(cfg.seed ^ 0x5EED));
     let mut cache = TextCache {
         map: HashMap::new(),
         limit: cfg.text_cache,
     };
-    for _ in 0..start * cfg.batch_size {
+    for _ in 0..st.start * cfg.batch_size {
         stream.next_row(&encoder)?;
     }
-    let skipped_path = run.join("skipped_rows.jsonl");
-    let mut skipped_rows = SkippedLog::open(&skipped_path)?;
-    truncate_metrics(&run.join("metrics.jsonl"), start)?;
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(run.join("metrics.jsonl"))
-        .map_err(io("open", &run.join("metrics.jsonl")))?;
-    let (mut window, mut first_loss, mut last_loss) = (Vec::new(), None, None);
-    let mut clock = Instant::now();
-    let mut stop = false;
-    let b = cfg.batch_size;
-    for step in start..cfg.steps {
-        let mut poses = Vec::with_capacity(b * POSE_DIM);
-        let mut captions = Vec::with_capacity(b);
-        for _ in 0..b {
-            let (caption, pose) = stream.next_row(&encoder)?;
-            poses.extend_from_slice(&norm.apply(&pose));
-            captions.push(if rng.uniform() < cfg.cond_drop {
-                String::new()
-            } else {
-                caption
-            });
-        }
+    let mut skipped_rows = SkippedLog::open(&run.join("skipped_rows.jsonl"))?;
+    let mut metrics = Metrics::open(run, st.start)?;
+    let mut done = st.start;
+    while done < cfg.steps {
+        let (poses, captions) = draw_batch(&mut stream, &encoder, &mut st, cfg)?;
         skipped_rows.record(std::mem::take(&mut stream.skipped))?;
-        let t: Vec<usize> = (0..b).map(|_| rng.below(cfg.diffusion_steps)).collect();
-        let noise: Vec<f32> = (0..b * POSE_DIM).map(|_| rng.normal()).collect();
-        let x0 = Tensor::<2>::from_data(TensorData::new(poses, [b, POSE_DIM]), device);
-        let noise = Tensor::<2>::from_data(TensorData::new(noise, [b, POSE_DIM]), device);
         let text = cache.batch(&encoder, &captions, device)?;
-        let xt = schedule.q_sample(x0.clone(), &t, noise.clone());
-        let out = model.forward(xt.clone(), &t, text.tokens, text.mask, text.pooled);
-        let terms = hybrid_loss(&schedule, out, x0, xt, noise, &t, vb_weight);
-        let loss_v = terms.loss.clone().into_scalar::<f32>() as f64;
-        let lr = cfg.lr_at(step);
-        if !loss_v.is_finite() {
-            // A poisoned step changes nothing: no update, counted.
-            skipped += 1;
-        } else {
-            let grads = GradientsParams::from_grads(terms.loss.backward(), &model);
-            model = optim.step(lr, model, grads);
-            ema = params::ema_update(ema, &model, cfg.ema_decay);
-            window.push((
-                loss_v,
-                terms.mse.into_scalar::<f32>() as f64,
-                terms.vb.into_scalar::<f32>() as f64,
-            ));
+        let lr = cfg.lr_at(done);
+        let (next, terms) = step(st, &schedule, cfg, (poses, text), lr, device);
+        st = next;
+        match terms {
+            Some(terms) => metrics.window.push(terms),
+            None => st.skipped += 1,
         }
-        let done = step + 1;
+        done += 1;
+        let mut stop = false;
         if done % cfg.log_every.max(1) == 0 || done == cfg.steps {
-            let n = window.len().max(1) as f64;
-            let mean = |k: usize| window.iter().map(|w| [w.0, w.1, w.2][k]).sum::<f64>() / n;
-            let log = StepLog {
-                step: done,
-                loss: mean(0),
-                mse: mean(1),
-                vb: mean(2),
-                lr,
-                samples_per_s: (window.len().max(1) * b) as f64
-                    / clock.elapsed().as_secs_f64().max(1e-9),
-                skipped,
-            };
-            if !window.is_empty() {
-                first_loss.get_or_insert(log.loss);
-                last_loss = Some(log.loss);
-            }
-            let line =
-                serde_json::to_string(&log).map_err(|e| TrainError::Config(e.to_string()))?;
-            writeln!(metrics, "{line}").map_err(io("append to", &run.join("metrics.jsonl")))?;
+            let log = metrics.line(done, lr, cfg.batch_size, st.skipped)?;
             stop = on_log(&log).is_break();
-            window.clear();
-            clock = Instant::now();
         }
         if stop || done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
-            let ck = Checkpoint {
-                step: done,
-                rng,
-                skipped,
-                dir: PathBuf::from(format!("checkpoints/step-{done:08}")),
-            };
-            write_checkpoint(run, &ck, &model, &ema, |p| {
-                optim
-                    .save(p)
-                    .map_err(|e| TrainError::Config(format!("{}: {e:?}", p.display())))
-            })?;
+            checkpoint(run, &st, done)?;
         }
         if stop {
-            return Ok(TrainSummary {
-                steps: done,
-                resumed_at: start,
-                skipped,
-                rows_skipped: skipped_rows.seen.len(),
-                first_loss,
-                last_loss,
-            });
+            break;
         }
     }
     Ok(TrainSummary {
-        steps: cfg.steps,
-        resumed_at: start,
-        skipped,
-        rows_skipped: skipped_rows.seen.len(),
-        first_loss,
-        last_loss,
+        steps: done,
+        resumed_at: st.start,
+        skipped: st.skipped,
+        rows_skipped: skipped_rows.len(),
+        first_loss: metrics.first_loss,
+        last_loss: metrics.last_loss,
     })
 }
 
@@ -865,19 +579,5 @@ mod tests {
         assert!((c.lr_at(10) - 1.0).abs() < 1e-12);
         assert!((c.lr_at(55) - 0.5).abs() < 1e-12);
         assert!(c.lr_at(100) < 1e-12);
-    }
-
-    #[test]
-    fn the_generator_is_seeded_and_roughly_normal() {
-        let (mut a, mut b) = (Rng(7), Rng(7));
-        assert_eq!(a.next_u64(), b.next_u64());
-        let xs: Vec<f32> = (0..20_000).map(|_| a.normal()).collect();
-        let mean = xs.iter().sum::<f32>() / xs.len() as f32;
-        let var = xs.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() / xs.len() as f32;
-        assert!(
-            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
-            "{mean} {var}"
-        );
-        assert!((0..1000).all(|_| a.below(7) < 7));
     }
 }

@@ -9,8 +9,8 @@ mod common;
 
 use burn::prelude::*;
 use common::shards_of;
-use pose_lift::rotation::{axis_angle_to_matrix, matrix_to_6d};
-use pose_lift::skeleton::rest_pose;
+use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
+use pose::skeleton::rest_pose;
 use train::sampler::{Run, SampleConfig, Sampler};
 use train::trainer::{StepLog, TrainConfig, train};
 use train::unet::PoseUNetConfig;

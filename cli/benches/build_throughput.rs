@@ -2,7 +2,7 @@
 //! models on the same inputs, so the pipeline's own overhead (reading, decoding, letterboxing,
 //! cropping, writing) is visible.
 //!
-//! `cargo bench -p pipeline --bench build_throughput` (env: `TPP_BENCH_IMAGES`, default 240;
+//! `cargo bench -p cli --bench build_throughput` (env: `TPP_BENCH_IMAGES`, default 240;
 //! `TPP_BENCH_BATCH`, default 16; `TPP_BENCH_THREADS`, default all cores). Not a test: it
 //! asserts nothing about speed, it prints figures.
 

@@ -161,7 +161,7 @@ pub fn write(path: &Path, arrays: &[(&str, Array)]) -> std::io::Result<()> {
             "an .npz over 4 GiB needs zip64, which this writer lacks",
         ));
     }
-    dataset::write_atomically(path, &bytes).map_err(std::io::Error::other)
+    crate::write_atomically(path, &bytes).map_err(std::io::Error::other)
 }
 
 #[cfg(test)]

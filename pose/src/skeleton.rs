@@ -7,10 +7,10 @@
 //! no shape (betas) is applied.
 
 use crate::rotation::{Mat3, sixd_to_matrix};
-use crate::{BODY_JOINTS, POSE_DIM};
+use crate::{Pose, joint_6d, translation};
 
 /// Joints in a pose frame: the root and body joints 1–21.
-pub const JOINTS: usize = 1 + BODY_JOINTS;
+pub use crate::JOINTS;
 
 /// SMPL joint names, in order.
 pub const NAMES: [&str; JOINTS] = [
@@ -100,17 +100,16 @@ fn apply(m: &Mat3, v: &[f32; 3]) -> [f32; 3] {
 
 /// The local rotation of each joint in a pose frame (Gram-Schmidt from 6D); `None` if any 6D
 /// pair is degenerate.
-pub fn local_rotations(pose: &[f32; POSE_DIM]) -> Option<[Mat3; JOINTS]> {
+pub fn local_rotations(pose: &Pose) -> Option<[Mat3; JOINTS]> {
     let mut out = [[[0f32; 3]; 3]; JOINTS];
     for (j, m) in out.iter_mut().enumerate() {
-        let d: [f32; 6] = pose[6 * j..6 * j + 6].try_into().ok()?;
-        *m = sixd_to_matrix(&d)?;
+        *m = sixd_to_matrix(&joint_6d(pose, j))?;
     }
     Some(out)
 }
 
 /// Forward kinematics: world positions of the 22 joints, the root at the frame's translation.
-pub fn forward_kinematics(pose: &[f32; POSE_DIM]) -> Option<[[f32; 3]; JOINTS]> {
+pub fn forward_kinematics(pose: &Pose) -> Option<[[f32; 3]; JOINTS]> {
     let local = local_rotations(pose)?;
     let mut global = [[[0f32; 3]; 3]; JOINTS];
     let mut pos = [[0f32; 3]; JOINTS];
@@ -118,7 +117,7 @@ pub fn forward_kinematics(pose: &[f32; POSE_DIM]) -> Option<[[f32; 3]; JOINTS]> 
         match PARENTS[j] {
             None => {
                 global[j] = local[j];
-                pos[j] = [pose[132], pose[133], pose[134]];
+                pos[j] = translation(pose);
             }
             Some(p) => {
                 global[j] = mul(&global[p], &local[j]);
@@ -131,8 +130,8 @@ pub fn forward_kinematics(pose: &[f32; POSE_DIM]) -> Option<[[f32; 3]; JOINTS]> 
 }
 
 /// A frame with every joint at rest (identity rotations, no translation).
-pub fn rest_pose() -> [f32; POSE_DIM] {
-    let mut p = [0f32; POSE_DIM];
+pub fn rest_pose() -> Pose {
+    let mut p = [0f32; crate::POSE_DIM];
     for j in 0..JOINTS {
         p[6 * j] = 1.0;
         p[6 * j + 4] = 1.0;
@@ -169,7 +168,7 @@ mod tests {
         // Left elbow bent 90° about y: the wrist offset (mostly +x) turns to −z.
         let mut pose = rest_pose();
         let r = axis_angle_to_matrix([0.0, std::f32::consts::FRAC_PI_2, 0.0]);
-        pose[6 * 18..6 * 19].copy_from_slice(&matrix_to_6d(&r));
+        pose[crate::joint(18)].copy_from_slice(&matrix_to_6d(&r));
         let rest = forward_kinematics(&rest_pose()).expect("valid");
         let bent = forward_kinematics(&pose).expect("valid");
         for j in 0..JOINTS {
@@ -186,7 +185,7 @@ mod tests {
     #[test]
     fn translation_moves_everything_and_degenerate_frames_are_refused() {
         let mut pose = rest_pose();
-        pose[132..].copy_from_slice(&[1.0, 2.0, 3.0]);
+        pose[crate::TRANSLATION].copy_from_slice(&[1.0, 2.0, 3.0]);
         let pos = forward_kinematics(&pose).expect("valid");
         let rest = forward_kinematics(&rest_pose()).expect("valid");
         assert!(close(
@@ -194,7 +193,7 @@ mod tests {
             [rest[15][0] + 1.0, rest[15][1] + 2.0, rest[15][2] + 3.0]
         ));
         let mut bad = rest_pose();
-        bad[6 * 5..6 * 6].copy_from_slice(&[0.0; 6]);
+        bad[crate::joint(5)].copy_from_slice(&[0.0; 6]);
         assert!(forward_kinematics(&bad).is_none());
     }
 }

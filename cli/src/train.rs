@@ -1,16 +1,97 @@
 //! `tpp train pose`: the command-line side of stage-1 training — presets, the TOML config, the
-//! default text encoder, a progress bar — around [`train::trainer::train`].
+//! default text encoder, the device, a progress bar, Ctrl-C, `loss.png` — around
+//! [`train::trainer::train`].
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use train::trainer::{StepLog, TrainConfig, TrainError, TrainSummary};
+use train::trainer::{StepLog, TrainConfig, TrainSummary};
 use train::unet::PoseUNetConfig;
 
-use crate::UserError;
+use clap::{Args, Subcommand};
+
+use crate::exit::{Interrupted, UserError};
+
+/// `tpp train` subcommands.
+#[derive(Subcommand, Debug)]
+pub enum TrainCommand {
+    /// Stage 1: the text-to-pose diffusion U-Net (resumes when --out holds a checkpoint).
+    Pose(TrainPoseArgs),
+}
+
+/// `tpp train pose` arguments.
+#[derive(Args, Debug)]
+pub struct TrainPoseArgs {
+    /// A `tpp build` output, a `tpp merge` dataset, or one shard.
+    #[arg(long)]
+    data: PathBuf,
+    /// The run folder (config, weights, EMA, checkpoint, metrics).
+    #[arg(long)]
+    out: PathBuf,
+    /// Training settings (TOML; keys as in `train.json`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// U-Net size.
+    #[arg(long, value_enum, default_value = "tiny")]
+    preset: Preset,
+    /// Optimiser steps (overrides the config).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Poses per step (overrides the config).
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Text encoder folder (config.json, model.safetensors, tokenizer.json) [default: the
+    /// all-MiniLM-L6-v2 that scripts/setup.sh installs].
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+/// Runs `tpp train pose`.
+pub fn train_pose(a: &TrainPoseArgs) -> Result<()> {
+    let req = TrainRequest {
+        data: a.data.clone(),
+        out: a.out.clone(),
+        config: a.config.clone(),
+        preset: a.preset,
+        steps: a.steps,
+        batch_size: a.batch_size,
+        text_encoder: a.text_encoder.clone(),
+        progress: !a.quiet,
+    };
+    let s = run(&req)?;
+    if !a.quiet {
+        eprintln!(
+            "tpp: trained to step {} (started at {}) on {}, {} step(s) and {} row(s) skipped; loss {} → {}; run in {}",
+            s.summary.steps,
+            s.summary.resumed_at,
+            s.device,
+            s.summary.skipped,
+            s.summary.rows_skipped,
+            s.summary
+                .first_loss
+                .map_or("-".into(), |l| format!("{l:.4}")),
+            s.summary
+                .last_loss
+                .map_or("-".into(), |l| format!("{l:.4}")),
+            a.out.display()
+        );
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    if s.interrupted {
+        return Err(Interrupted.into());
+    }
+    Ok(())
+}
 
 /// U-Net sizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -90,19 +171,9 @@ pub struct TrainRequest {
     pub progress: bool,
 }
 
-fn user(e: TrainError) -> anyhow::Error {
-    match e {
-        TrainError::Data { .. }
-        | TrainError::Config(_)
-        | TrainError::Text(_)
-        | TrainError::RunFile(_) => UserError(crate::models::error_chain(&e)).into(),
-        other => anyhow::Error::new(other),
-    }
-}
-
 /// Runs (or resumes) a training run.
 pub fn run(req: &TrainRequest) -> Result<TrainReport> {
-    let d = dataset::resolve(&req.data).map_err(|e| UserError(format!("{e}")))?;
+    let d = dataset::resolve(&req.data).map_err(|e| UserError(dataset::error_chain(&e)))?;
     let shards: Vec<PathBuf> = d.shards().into_iter().map(|(p, _)| p).collect();
     let mut cfg = match &req.config {
         Some(p) => {
@@ -126,21 +197,12 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
         })?,
     };
     let text_dim = train::text::TextEncoder::width_of(&text)
-        .map_err(|e| UserError(crate::models::error_chain(&e)))?;
+        .map_err(|e| UserError(dataset::error_chain(&e)))?;
     let model = req.preset.config(text_dim);
-    let pb = ProgressBar::with_draw_target(
-        Some(cfg.steps as u64),
-        if req.progress {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        },
-    );
-    pb.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {wide_bar} step {pos}/{len} · ETA {eta} · {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    let pb = crate::progress::bar(
+        req.progress,
+        cfg.steps as u64,
+        "{spinner} [{elapsed_precise}] {wide_bar} step {pos}/{len} · ETA {eta} · {msg}",
     );
     let base = device()?;
     let device = base.clone().autodiff();
@@ -157,8 +219,7 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
             ControlFlow::Continue(())
         }
     };
-    let s = train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, &mut on_log)
-        .map_err(user)?;
+    let s = train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, &mut on_log)?;
     pb.finish_and_clear();
     let loss_png = plot_losses(&req.out)?;
     Ok(TrainReport {
@@ -226,12 +287,12 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
     ];
     let title = format!("{} ({} log lines)", run.display(), logs.len());
     let Some((img, _)) =
-        crate::draw::loss_curve(&title, &curves).context("drawing the loss curve")?
+        report::draw::loss_curve(&title, &curves).context("drawing the loss curve")?
     else {
         return Ok(None);
     };
     let out = run.join("loss.png");
-    let bytes = crate::draw::png(&img).context("encoding the loss curve")?;
+    let bytes = report::draw::png(&img).context("encoding the loss curve")?;
     dataset::write_atomically(&out, &bytes)
         .with_context(|| format!("writing {}", out.display()))?;
     Ok(Some(out))

@@ -1,7 +1,7 @@
 //! Peak memory of `tpp build` against the number of CSV rows: 100k and 1M rows of captions that
 //! point at missing images (so the run measures the streaming machinery, not the models).
 //!
-//! `cargo bench -p pipeline --bench memory` (env `TPP_BENCH_ROWS`, default "100000,1000000").
+//! `cargo bench -p cli --bench memory` (env `TPP_BENCH_ROWS`, default "100000,1000000").
 //! Prints the peak resident set that `tpp build` reports for itself (VmHWM).
 
 use std::io::Write;

@@ -1,0 +1,188 @@
+//! `tpp build`: arguments → [`BuildConfig`] → [`pipeline::run_build`], with a progress bar
+//! and the summary.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+use dataset::ShardConfig;
+use detect::FilterConfig;
+use pipeline::captions::Columns;
+use pipeline::{BuildConfig, Progress, run_build};
+
+use crate::exit::UserError;
+
+const DEMO_DETECTOR: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../manifests/demo/detector.toml"
+);
+const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
+
+/// `tpp build` arguments.
+#[derive(Args, Debug)]
+pub struct BuildArgs {
+    /// Folder that the CSV's image paths are relative to.
+    #[arg(long)]
+    images: PathBuf,
+    /// Captions CSV with a header row (columns `image`, `caption`, optional `key`).
+    #[arg(long)]
+    captions: PathBuf,
+    /// Output folder (shards/, rejected.parquet, manifest.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Detector manifest (TOML) [default: the bundled demo detector].
+    #[arg(long)]
+    detector: Option<PathBuf>,
+    /// Lifter manifest (TOML) [default: the bundled demo lifter].
+    #[arg(long)]
+    lifter: Option<PathBuf>,
+    /// CSV column holding image paths.
+    #[arg(long, default_value = "image")]
+    image_column: String,
+    /// CSV column holding captions.
+    #[arg(long, default_value = "caption")]
+    caption_column: String,
+    /// CSV column holding keys [default: `key` if present, else the image value].
+    #[arg(long)]
+    key_column: Option<String>,
+    /// Rows per shard.
+    #[arg(long, default_value_t = ShardConfig::ROWS_PER_SHARD)]
+    shard_rows: usize,
+    /// Images per detector batch.
+    #[arg(long, default_value_t = BuildConfig::BATCH_SIZE)]
+    batch_size: usize,
+    /// Worker threads (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Largest image decoded, in megapixels (from the header, before decoding).
+    #[arg(long, default_value_t = BuildConfig::MAX_PIXELS as f64 / 1e6)]
+    max_megapixels: f64,
+    /// Minimum person score.
+    #[arg(long, default_value_t = FilterConfig::PERSON_SCORE)]
+    person_score: f32,
+    /// A second detection at this score makes a crowd.
+    #[arg(long, default_value_t = FilterConfig::CROWD_SCORE)]
+    crowd_score: f32,
+    /// NMS IoU threshold.
+    #[arg(long, default_value_t = FilterConfig::NMS_IOU)]
+    nms_iou: f32,
+    /// Minimum shorter side of the person box, in pixels.
+    #[arg(long, default_value_t = FilterConfig::MIN_BOX_SIDE)]
+    min_box_side: f32,
+    /// Score at which a keypoint is visible.
+    #[arg(long, default_value_t = FilterConfig::KEYPOINT_SCORE)]
+    keypoint_score: f32,
+    /// Visible keypoints required (of 17).
+    #[arg(long, default_value_t = FilterConfig::MIN_KEYPOINTS)]
+    min_keypoints: usize,
+    /// zstd level of the shards.
+    #[arg(long, default_value_t = ShardConfig::ZSTD_LEVEL)]
+    zstd_level: i32,
+    /// Build only part I of N (0-based): the rows whose key hashes to I (see the README); or
+    /// `auto`, from Slurm array or Kubernetes indexed-job variables.
+    #[arg(long, value_name = "I/N|auto")]
+    part: Option<String>,
+    /// Number of parts, for `--part auto` under a Kubernetes indexed job.
+    #[arg(long, value_name = "N")]
+    parts: Option<u32>,
+    /// The ONNX Runtime library (else TPP_ORT_LIB, ORT_DYLIB_PATH, or the set-up script's venv).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// Replace an existing build in --out.
+    #[arg(long)]
+    overwrite: bool,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar or summary on stderr.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+impl BuildArgs {
+    fn config(&self) -> Result<BuildConfig> {
+        let part = match &self.part {
+            None => dataset::Part::WHOLE,
+            Some(spec) => pipeline::partition::parse(spec, self.parts, &|v| std::env::var(v).ok())
+                .map_err(UserError)?,
+        };
+        Ok(BuildConfig {
+            part,
+            images: self.images.clone(),
+            captions: self.captions.clone(),
+            out: self.out.clone(),
+            detector: self
+                .detector
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(DEMO_DETECTOR)),
+            lifter: self
+                .lifter
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(DEMO_LIFTER)),
+            columns: Columns {
+                image: self.image_column.clone(),
+                caption: self.caption_column.clone(),
+                key: self.key_column.clone(),
+            },
+            filter: FilterConfig {
+                person_score: self.person_score,
+                crowd_score: self.crowd_score,
+                nms_iou: self.nms_iou,
+                min_box_side: self.min_box_side,
+                keypoint_score: self.keypoint_score,
+                min_keypoints: self.min_keypoints,
+            },
+            max_pixels: (self.max_megapixels * 1e6).round() as u64,
+            shard: ShardConfig {
+                rows_per_shard: self.shard_rows,
+                zstd_level: self.zstd_level,
+            },
+            batch_size: self.batch_size,
+            threads: self.threads,
+            ort_lib: self.ort_lib.clone(),
+            overwrite: self.overwrite,
+        })
+    }
+}
+
+/// Runs `tpp build`.
+pub fn run(args: &BuildArgs) -> Result<()> {
+    let pb = crate::progress::bar(
+        !args.quiet,
+        0,
+        "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} rows · {per_sec} · ETA {eta} · {msg}",
+    );
+    let summary = run_build(&args.config()?, &|p: &Progress| {
+        pb.set_length(p.records_total);
+        pb.set_position(p.records_done);
+        pb.set_message(format!("accepted {} · rejected {}", p.accepted, p.rejected));
+    })?;
+    pb.finish_and_clear();
+    if !args.quiet && summary.already_complete {
+        eprintln!(
+            "tpp: {} already holds this build, complete; nothing to do",
+            summary.out.display()
+        );
+    } else if !args.quiet {
+        if summary.resumed_at_record > 1 {
+            eprintln!("tpp: resumed at CSV record {}", summary.resumed_at_record);
+        }
+        eprintln!(
+            "tpp: {} rows read, {} accepted, {} rejected, {} shard(s) in {} ({:.1} s, {:.1} rows/s)",
+            summary.rows_read,
+            summary.accepted,
+            summary.rejected,
+            summary.shards,
+            summary.out.display(),
+            summary.elapsed_s,
+            summary.rows_per_s
+        );
+        for (reason, n) in &summary.rejected_by_reason {
+            eprintln!("tpp:   {reason}: {n}");
+        }
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(())
+}

@@ -1,0 +1,240 @@
+//! `tpp inspect`: summary, `--verify`, rows, `--render` and `--plot` of a shard, a build output or
+//! a merged dataset, through the `report` crate; this module decodes the image to render and
+//! prints.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use detect::FilterConfig;
+
+use crate::exit::{self, UserError};
+
+/// `tpp inspect` arguments.
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    /// A shard (.parquet), a `tpp build` output folder, or a `tpp merge` dataset folder.
+    path: PathBuf,
+    /// Check checksums, row counts, schema, metadata, finite values, rotations and unique keys;
+    /// exit code 3 if anything is wrong.
+    #[arg(long)]
+    verify: bool,
+    /// Print the first N rows.
+    #[arg(long, value_name = "N")]
+    rows: Option<usize>,
+    /// Print the row with this key.
+    #[arg(long, value_name = "KEY")]
+    key: Option<String>,
+    /// Draw the row with this key (image, box, keypoints, 3D stick figure) into --out.
+    #[arg(long, value_name = "KEY", requires = "out")]
+    render: Option<String>,
+    /// The PNG file for --render.
+    #[arg(long, value_name = "FILE.png")]
+    out: Option<PathBuf>,
+    /// Draw histograms of scores, box sizes and joint angles into this PNG file.
+    #[arg(long, value_name = "FILE.png")]
+    plot: Option<PathBuf>,
+    /// The images folder for --render (default: the one the build recorded).
+    #[arg(long)]
+    images: Option<PathBuf>,
+    /// JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+fn write_png(path: &std::path::Path, img: &opencv::core::Mat) -> Result<()> {
+    let bytes = report::draw::png(img).context("encoding the PNG")?;
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Runs `tpp inspect`; returns the exit code (3 when `--verify` finds problems).
+pub fn run(args: &InspectArgs) -> Result<u8> {
+    let d = report::open(&args.path)?;
+    if let Some(key) = &args.render {
+        let out = args
+            .out
+            .as_ref()
+            .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
+        render(&d, key, args.images.as_deref(), out)?;
+        return Ok(0);
+    }
+    if let Some(out) = &args.plot {
+        plot(&d, out)?;
+        return Ok(0);
+    }
+    if args.rows.is_some() || args.key.is_some() {
+        print_rows(&d, args)?;
+        return Ok(0);
+    }
+    if args.verify {
+        return verify(&d, args);
+    }
+    let s = report::summary(&d)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    } else {
+        print_summary(&args.path, &s);
+    }
+    Ok(0)
+}
+
+/// `--render KEY --out F.png`.
+fn render(
+    d: &dataset::Dataset,
+    key: &str,
+    images: Option<&std::path::Path>,
+    out: &std::path::Path,
+) -> Result<()> {
+    let row = report::select(d, None, Some(key))?.remove(0);
+    let dir = report::images_dir(d, images)?;
+    let path = dir.join(&row.image);
+    let image = pipeline::decode::decode(&path, u64::MAX).map_err(|e| {
+        UserError(format!(
+            "{}: cannot decode the image of `{key}`: {e:?}",
+            path.display()
+        ))
+    })?;
+    let (img, _) =
+        report::draw::render(&row, &image, FilterConfig::KEYPOINT_SCORE).context("drawing")?;
+    write_png(out, &img)?;
+    eprintln!("tpp: drew `{key}` into {}", out.display());
+    Ok(())
+}
+
+/// `--plot F.png`.
+fn plot(d: &dataset::Dataset, out: &std::path::Path) -> Result<()> {
+    let mut scores = Vec::new();
+    let mut shorts = Vec::new();
+    let mut dist = report::Distributions::default();
+    report::for_each_row(d, |r| {
+        scores.push(r.det_score);
+        shorts.push((r.bbox[2] - r.bbox[0]).min(r.bbox[3] - r.bbox[1]));
+        dist.add(r);
+    })?;
+    let data = report::draw::PlotData::new(&scores, &shorts, dist.joint_angle);
+    let img = report::draw::plot(&data, scores.len() as u64).context("drawing")?;
+    write_png(out, &img)?;
+    eprintln!("tpp: plotted {} rows into {}", scores.len(), out.display());
+    Ok(())
+}
+
+/// `--rows N` / `--key K`, on stdout.
+fn print_rows(d: &dataset::Dataset, args: &InspectArgs) -> Result<()> {
+    for r in report::select(d, args.rows, args.key.as_deref())? {
+        if args.json {
+            println!("{}", report::row_json(&r));
+        } else {
+            println!(
+                "{}\t{}\tscore {:.3}\tbox {:?}\t{}x{}",
+                r.key, r.image, r.det_score, r.bbox, r.width, r.height
+            );
+            println!("  caption: {:?}", r.caption);
+            println!("  root 6D: {:?}", &r.pose[pose::ROOT]);
+        }
+    }
+    Ok(())
+}
+
+/// Problems printed before "... and N more".
+const PROBLEMS_SHOWN: usize = 50;
+
+/// `--verify`: problems on stderr (and as JSON with `--json`); exit code 3 if any.
+fn verify(d: &dataset::Dataset, args: &InspectArgs) -> Result<u8> {
+    let (rows, problems) = report::verify(d)?;
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"rows": rows, "ok": problems.is_empty(), "problems": problems})
+        );
+    }
+    for p in problems.iter().take(PROBLEMS_SHOWN) {
+        eprintln!("tpp: {p}");
+    }
+    if problems.len() > PROBLEMS_SHOWN {
+        eprintln!(
+            "tpp: ... and {} more problems",
+            problems.len() - PROBLEMS_SHOWN
+        );
+    }
+    if problems.is_empty() {
+        eprintln!(
+            "tpp: {} verified: {rows} rows, no problems",
+            args.path.display()
+        );
+        return Ok(0);
+    }
+    eprintln!(
+        "tpp: {} FAILED verification: {} problem(s)",
+        args.path.display(),
+        problems.len()
+    );
+    Ok(exit::VERIFY_FAILED)
+}
+
+fn print_summary(path: &std::path::Path, s: &serde_json::Value) {
+    println!("{} ({})", path.display(), s["kind"].as_str().unwrap_or("?"));
+    println!(
+        "  rows {}  shards {}  bytes {}",
+        s["rows"], s["shards"], s["bytes"]
+    );
+    if s["counts"].is_object() {
+        let c = &s["counts"];
+        println!(
+            "  CSV rows {}  accepted {}  rejected {}  acceptance {:.1} %",
+            c["rows_read"],
+            c["accepted"],
+            c["rejected"],
+            100.0 * s["acceptance_rate"].as_f64().unwrap_or(0.0)
+        );
+        if let Some(by) = c["rejected_by_reason"].as_object() {
+            for (k, v) in by {
+                println!("    {k:<18} {v}");
+            }
+        }
+    }
+    for (name, label) in [
+        ("det_score", "det score"),
+        ("box_short_side", "box short side"),
+        ("box_long_side", "box long side"),
+    ] {
+        let d = &s[name];
+        if d["n"].as_u64().unwrap_or(0) > 0 {
+            println!(
+                "  {label:<15} min {:.3}  p05 {:.3}  p50 {:.3}  p95 {:.3}  max {:.3}",
+                d["min"].as_f64().unwrap_or(0.0),
+                d["p05"].as_f64().unwrap_or(0.0),
+                d["p50"].as_f64().unwrap_or(0.0),
+                d["p95"].as_f64().unwrap_or(0.0),
+                d["max"].as_f64().unwrap_or(0.0)
+            );
+        }
+    }
+    println!(
+        "  schema: {}",
+        s["schema"]
+            .as_array()
+            .map(|a| a
+                .iter()
+                .map(|f| format!(
+                    "{} {}",
+                    f["name"].as_str().unwrap_or(""),
+                    f["type"].as_str().unwrap_or("")
+                ))
+                .collect::<Vec<_>>()
+                .join(", "))
+            .unwrap_or_default()
+    );
+    for m in ["detector", "lifter"] {
+        let v = &s["models"][m];
+        if v.is_object() {
+            println!(
+                "  {m}: {} (sha256 {})",
+                v["model_path"].as_str().unwrap_or("?"),
+                v["sha256"].as_str().unwrap_or("?")
+            );
+        }
+    }
+    if s["config"].is_object() {
+        println!("  filter: {}", s["config"]["filter"]);
+    }
+}

@@ -1,0 +1,69 @@
+//! The `tpp` command line: parse arguments, dispatch to one module per command, report. Each
+//! command module turns its arguments into the library's settings struct, runs it, draws the
+//! progress bar and prints the summary.
+//!
+//! stdout carries only data (`--json`, `--rows`); progress and messages go to stderr. Exit codes
+//! are documented and decided in one place ([`exit`]).
+
+mod build;
+mod exit;
+mod inspect;
+mod merge;
+mod progress;
+mod sample;
+mod train;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "tpp",
+    version,
+    about = "Build, inspect and train on the Text Pseudo-Pose dataset (Make-An-Animation)",
+    long_about = "Build, inspect and train on the Text Pseudo-Pose dataset (Make-An-Animation).\n\n\
+                  Exit codes: 0 success; 1 a problem to fix (arguments, inputs, manifests, an output \
+                  made with other settings); 2 a failure while running (I/O, ONNX Runtime); 3 \
+                  `inspect --verify` found problems; 130 `train` stopped by Ctrl-C/SIGTERM after a \
+                  checkpoint."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Images + captions CSV → single-person filter → SMPL poses → Parquet shards in --out.
+    Build(build::BuildArgs),
+    /// The parts of a partitioned build → one dataset (--out/dataset.json).
+    Merge(merge::MergeArgs),
+    /// Summary, verification, rows, a rendered sample or histograms of any tpp data.
+    Inspect(inspect::InspectArgs),
+    /// Train a model into a run folder (--out).
+    #[command(subcommand)]
+    Train(train::TrainCommand),
+    /// Sample from a trained run into .npz files (and pictures).
+    #[command(subcommand)]
+    Sample(sample::SampleCommand),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Build(args) => build::run(args),
+        Command::Merge(args) => merge::run(args),
+        Command::Train(train::TrainCommand::Pose(args)) => train::train_pose(args),
+        Command::Sample(sample::SampleCommand::Pose(args)) => sample::sample_pose(args),
+        Command::Inspect(args) => match inspect::run(args) {
+            Ok(0) => Ok(()),
+            Ok(code) => return ExitCode::from(code),
+            Err(e) => Err(e),
+        },
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => exit::report(&e),
+    }
+}

@@ -1,0 +1,45 @@
+//! `tpp merge`: the parts of a partitioned build → one dataset ([`pipeline::merge::run_merge`]).
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+
+/// `tpp merge` arguments.
+#[derive(Args, Debug)]
+pub struct MergeArgs {
+    /// The parts' output folders (every part, 0 to N-1, once).
+    #[arg(required = true)]
+    parts: Vec<PathBuf>,
+    /// The dataset folder (gets dataset.json).
+    #[arg(long)]
+    out: PathBuf,
+    /// Move the shards and rejected files into --out instead of referencing them in place.
+    #[arg(long = "move")]
+    move_files: bool,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// Nothing on stderr but errors.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+/// Runs `tpp merge`.
+pub fn run(args: &MergeArgs) -> Result<()> {
+    let s = pipeline::merge::run_merge(&args.parts, &args.out, args.move_files)?;
+    if !args.quiet {
+        eprintln!(
+            "tpp: merged {} parts: {} shards, {} accepted, {} rejected rows, in {}",
+            s.parts,
+            s.shards,
+            s.accepted,
+            s.rejected,
+            args.out.join("dataset.json").display()
+        );
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    Ok(())
+}

@@ -1,0 +1,568 @@
+//! `build`: the pipeline from a captions CSV and an images folder to shards.
+//!
+//! [`run_build`] reads as its four seams: open the inputs (arguments, images folder, CSV,
+//! ONNX Runtime, models) → plan the output (complete, resume or fresh; [`output`]) → run the
+//! stages → finish (merge the rejected segments, write the manifest last).
+//!
+//! The stages run on two threads: a reader ([`reader`]) streams the CSV, checks each row and
+//! decodes and letterboxes images in parallel (rayon), one chunk of `batch_size` rows at a time;
+//! the model thread ([`infer`]) runs the detector and the lifter on each chunk and hands rows,
+//! in CSV order, to the [`sink`], which writes shards and checkpoints. A bounded channel between
+//! them keeps at most a few chunks in memory, whatever the size of the CSV.
+//!
+//! Every finished shard is a checkpoint ([`crate::state`]): a killed build, run again with the
+//! same command, skips the records its checkpoint covers and produces the same bytes as an
+//! uninterrupted run.
+
+mod fingerprint;
+mod infer;
+mod output;
+mod reader;
+mod sink;
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::sync_channel;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use dataset::{BuildManifest, Counts, Part, ShardConfig, ShardWriter, ToolInfo};
+use detect::{Detector, FilterConfig};
+use pose_lift::Lifter;
+use runtime::SessionOptions;
+use sha2::{Digest, Sha256};
+
+pub use fingerprint::{Fingerprint, ModelFingerprint, OutputSettings};
+
+use crate::captions::{Captions, Columns};
+use crate::models::{ModelInfo, load_detector, load_lifter};
+use crate::state::{self, State};
+use crate::{Error, Result, error_chain};
+use output::Plan;
+
+/// Everything `build` needs to know. Defaults are the named constants below.
+#[derive(Debug, Clone)]
+pub struct BuildConfig {
+    /// Folder the CSV's image paths are relative to.
+    pub images: PathBuf,
+    /// The captions CSV.
+    pub captions: PathBuf,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Detector manifest.
+    pub detector: PathBuf,
+    /// Lifter manifest.
+    pub lifter: PathBuf,
+    /// CSV column names.
+    pub columns: Columns,
+    /// Single-person filter thresholds.
+    pub filter: FilterConfig,
+    /// Largest image, in pixels, that is decoded.
+    pub max_pixels: u64,
+    /// How shards are cut and encoded.
+    pub shard: ShardConfig,
+    /// Which part of the rows to build.
+    pub part: Part,
+    /// Images per detector batch (and rows per pipeline chunk).
+    pub batch_size: usize,
+    /// Worker threads (decoding, and ONNX Runtime's intra-op pool); 0 = all cores.
+    pub threads: usize,
+    /// ONNX Runtime library, when not found automatically.
+    pub ort_lib: Option<PathBuf>,
+    /// Replace an existing output (even one with other settings) instead of resuming it.
+    pub overwrite: bool,
+}
+
+impl BuildConfig {
+    /// Default images per batch.
+    pub const BATCH_SIZE: usize = 16;
+    /// Default pixel limit (100 megapixels).
+    pub const MAX_PIXELS: u64 = 100_000_000;
+    /// Chunks that may wait between the reader and the models.
+    pub const QUEUE_CHUNKS: usize = 2;
+    /// Rejected rows held in memory before they are checkpointed on their own.
+    pub const REJECT_SEGMENT_ROWS: usize = 50_000;
+
+    /// The settings that shape the output (recorded in the manifest and every shard).
+    pub fn output_settings(&self) -> OutputSettings {
+        OutputSettings {
+            filter: self.filter,
+            max_pixels: self.max_pixels,
+            shard: self.shard,
+            columns: self.columns.clone(),
+        }
+    }
+
+    /// Checks the settings before anything is opened.
+    fn validate(&self) -> Result<()> {
+        self.filter
+            .validate()
+            .map_err(|e| Error::User(format!("invalid filter thresholds: {e}")))?;
+        if self.shard.rows_per_shard == 0 {
+            return Err(Error::User("--shard-rows must be at least 1".into()));
+        }
+        if self.batch_size == 0 {
+            return Err(Error::User("--batch-size must be at least 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// How far a build is, reported to the caller after every chunk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    /// CSV records done (all parts' records: they are all read).
+    pub records_done: u64,
+    /// CSV records in the file.
+    pub records_total: u64,
+    /// Rows accepted so far.
+    pub accepted: u64,
+    /// Rows rejected so far.
+    pub rejected: u64,
+}
+
+/// What a build did, printed at the end (`--json` on stdout).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Summary {
+    /// The output folder.
+    pub out: PathBuf,
+    /// The part built (`0/1` when not split).
+    pub part: Part,
+    /// CSV records of this part read.
+    pub rows_read: u64,
+    /// CSV records left to other parts.
+    pub rows_in_other_parts: u64,
+    /// Rows that became samples.
+    pub accepted: u64,
+    /// Rows that did not.
+    pub rejected: u64,
+    /// Rejections by reason code.
+    pub rejected_by_reason: BTreeMap<String, u64>,
+    /// Shards written.
+    pub shards: usize,
+    /// The CSV record this run started from (1 for a fresh build, more when resuming).
+    pub resumed_at_record: u64,
+    /// The output was already complete: nothing was done.
+    pub already_complete: bool,
+    /// Wall time in seconds.
+    pub elapsed_s: f64,
+    /// Records per second (all parts' records, as they are all read).
+    pub rows_per_s: f64,
+    /// Peak resident memory of this process, in MiB (Linux; 0 where unknown).
+    pub peak_rss_mib: f64,
+}
+
+impl Summary {
+    fn of(out: &Path, part: Part, counts: &Counts, shards: usize) -> Self {
+        Self {
+            out: out.to_path_buf(),
+            part,
+            rows_read: counts.rows_read,
+            rows_in_other_parts: counts.rows_in_other_parts,
+            accepted: counts.accepted,
+            rejected: counts.rejected,
+            rejected_by_reason: counts.rejected_by_reason.clone(),
+            shards,
+            resumed_at_record: 1,
+            already_complete: false,
+            elapsed_s: 0.0,
+            rows_per_s: 0.0,
+            peak_rss_mib: peak_rss_mib(),
+        }
+    }
+}
+
+/// The opened inputs of a build.
+struct Inputs {
+    root: PathBuf,
+    captions: Captions,
+    threads: usize,
+    ort_library: PathBuf,
+    detector: Detector,
+    detector_info: ModelInfo,
+    lifter: Lifter,
+    lifter_info: ModelInfo,
+}
+
+/// Checks the settings, the images folder and the CSV header, and loads the models: everything
+/// that can be refused before the output folder is touched.
+fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
+    cfg.validate()?;
+    let root = cfg
+        .images
+        .canonicalize()
+        .map_err(|e| Error::User(format!("images folder {}: {e}", cfg.images.display())))?;
+    if !root.is_dir() {
+        return Err(Error::User(format!(
+            "images folder {} is not a folder",
+            cfg.images.display()
+        )));
+    }
+    let captions = Captions::open(&cfg.captions, &cfg.columns).map_err(Error::User)?;
+    let threads = if cfg.threads == 0 {
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    } else {
+        cfg.threads
+    };
+    let lib = crate::ortlib::find(cfg.ort_lib.as_deref()).map_err(Error::User)?;
+    let env = runtime::init(&lib.path).map_err(|e| {
+        Error::User(format!(
+            "{} (found through {})\nhint: pass --ort-lib or run scripts/setup.sh",
+            error_chain(&e),
+            lib.source
+        ))
+    })?;
+    let opts = SessionOptions {
+        intra_threads: threads,
+        spin: false,
+    };
+    let (detector, detector_info) = load_detector(&env, &cfg.detector, opts)?;
+    let (lifter, lifter_info) = load_lifter(&env, &cfg.lifter, opts)?;
+    Ok(Inputs {
+        root,
+        captions,
+        threads,
+        ort_library: lib.path,
+        detector,
+        detector_info,
+        lifter,
+        lifter_info,
+    })
+}
+
+/// The captions file as the build saw it: records and sha256 (one streaming pass).
+struct Survey {
+    records: u64,
+    sha256: String,
+}
+
+/// Counts the records of the captions file and hashes it.
+fn survey(path: &Path) -> Result<Survey> {
+    struct Tee<R> {
+        inner: R,
+        hash: Sha256,
+    }
+    impl<R: Read> Read for Tee<R> {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = self.inner.read(buf)?;
+            self.hash.update(&buf[..n]);
+            Ok(n)
+        }
+    }
+    let f = std::fs::File::open(path).map_err(Error::io("open", path))?;
+    let mut tee = Tee {
+        inner: std::io::BufReader::with_capacity(1 << 20, f),
+        hash: Sha256::new(),
+    };
+    let mut records = 0u64;
+    {
+        let mut r = crate::captions::csv_builder().from_reader(&mut tee);
+        let mut rec = csv::ByteRecord::new();
+        loop {
+            match r.read_byte_record(&mut rec) {
+                Ok(true) => records += 1,
+                Ok(false) => break,
+                Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => {
+                    return Err(Error::Captions {
+                        path: path.to_path_buf(),
+                        record: records + 1,
+                        source: e,
+                    });
+                }
+                Err(_) => records += 1,
+            }
+        }
+    }
+    std::io::copy(&mut tee, &mut std::io::sink()).map_err(Error::io("read", path))?;
+    let sha256 = tee
+        .hash
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    Ok(Survey { records, sha256 })
+}
+
+/// The key-value metadata every shard and rejected file carries.
+fn file_metadata(cfg: &BuildConfig, inputs: &Inputs) -> Vec<(String, String)> {
+    let provenance = serde_json::json!({
+        "detector_sha256": inputs.detector_info.sha256,
+        "lifter_sha256": inputs.lifter_info.sha256,
+        "settings": cfg.output_settings(),
+        "part": cfg.part,
+    });
+    vec![("tpp.build".to_string(), provenance.to_string())]
+}
+
+/// Runs the reader and the model thread from the checkpoint `resumed` (or the start) to the
+/// end of the CSV, and returns the final checkpoint.
+fn run_stages(
+    cfg: &BuildConfig,
+    inputs: Inputs,
+    fingerprint: &serde_json::Value,
+    resumed: Option<State>,
+    records_total: u64,
+    on_progress: &dyn Fn(&Progress),
+) -> Result<State> {
+    let metadata = file_metadata(cfg, &inputs);
+    let start_record = resumed.as_ref().map_or(1, |s| s.next_record);
+    let st = resumed.unwrap_or(State {
+        version: state::STATE_VERSION,
+        fingerprint: fingerprint.clone(),
+        next_record: 1,
+        shards: Vec::new(),
+        rejected_segments: Vec::new(),
+        counts: Counts::default(),
+        done: false,
+    });
+    let mut sink = sink::Sink {
+        out: &cfg.out,
+        fingerprint,
+        zstd_level: cfg.shard.zstd_level,
+        metadata: &metadata,
+        shards: ShardWriter::resume(&cfg.out, cfg.shard, metadata.clone(), st.shards)?,
+        rejected: Vec::new(),
+        segments: st.rejected_segments,
+        counts: st.counts.clone(),
+        next_record: start_record,
+    };
+    if st.done {
+        return sink.finish();
+    }
+    on_progress(&Progress {
+        records_done: start_record - 1,
+        records_total,
+        accepted: st.counts.accepted,
+        rejected: st.counts.rejected,
+    });
+    run_threads(
+        cfg,
+        inputs,
+        &mut sink,
+        start_record,
+        records_total,
+        on_progress,
+    )?;
+    sink.finish()
+}
+
+/// The reader thread and the model thread, from `start_record` to the end of the CSV.
+fn run_threads(
+    cfg: &BuildConfig,
+    inputs: Inputs,
+    sink: &mut sink::Sink<'_>,
+    start_record: u64,
+    records_total: u64,
+    on_progress: &dyn Fn(&Progress),
+) -> Result<()> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(inputs.threads)
+        .thread_name(|i| format!("tpp-decode-{i}"))
+        .build()
+        .map_err(|e| Error::Internal(format!("cannot start the decoding threads: {e}")))?;
+    let Inputs {
+        root,
+        captions,
+        mut detector,
+        mut lifter,
+        ..
+    } = inputs;
+    let det_manifest = detector.manifest().clone();
+    let lift_manifest = lifter.manifest().clone();
+    let (tx, rx) = sync_channel(BuildConfig::QUEUE_CHUNKS);
+    let plan = reader::ReadPlan {
+        root,
+        part: cfg.part,
+        chunk: cfg.batch_size.max(1),
+        max_pixels: cfg.max_pixels,
+        detector: &det_manifest,
+        start_record,
+    };
+    std::thread::scope(|s| -> Result<()> {
+        let reader = s.spawn(|| reader::produce(captions, plan, &pool, tx));
+        let models = infer::Models {
+            detector: &mut detector,
+            lifter: &mut lifter,
+            lift_manifest: &lift_manifest,
+        };
+        let consumed = infer::consume(
+            rx,
+            models,
+            &cfg.filter,
+            &pool,
+            sink,
+            on_progress,
+            records_total,
+        );
+        let produced = reader
+            .join()
+            .map_err(|_| Error::Internal("the reader thread panicked".into()))?;
+        consumed?;
+        produced
+    })
+}
+
+/// Facts of this run only, for the manifest's `run` (never inside a Parquet file).
+struct RunFacts {
+    started: Instant,
+    started_unix: u64,
+    start_record: u64,
+    threads: usize,
+    ort_library: PathBuf,
+}
+
+/// Merges the rejected segments and writes the manifest (last), then drops the checkpoint.
+fn finish(
+    cfg: &BuildConfig,
+    fingerprint: &Fingerprint,
+    models: serde_json::Value,
+    metadata: &[(String, String)],
+    survey: &Survey,
+    final_state: State,
+    facts: RunFacts,
+) -> Result<Summary> {
+    let rejected = sink::merge_rejected(
+        &cfg.out,
+        &final_state.rejected_segments,
+        cfg.shard.zstd_level,
+        metadata,
+    )?;
+    let elapsed = facts.started.elapsed().as_secs_f64();
+    let peak = peak_rss_mib();
+    let manifest = BuildManifest {
+        format_version: dataset::MANIFEST_FORMAT_VERSION,
+        schema_version: dataset::SCHEMA_VERSION,
+        tool: ToolInfo {
+            name: "tpp".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
+        },
+        fingerprint: fingerprint.to_json(),
+        part: cfg.part,
+        inputs: serde_json::json!({
+            "images": fingerprint.images,
+            "captions": cfg.captions.canonicalize().unwrap_or(cfg.captions.clone()),
+            "captions_sha256": fingerprint.captions_sha256,
+            "captions_records": survey.records,
+        }),
+        models,
+        config: serde_json::to_value(cfg.output_settings()).unwrap_or_default(),
+        counts: final_state.counts.clone(),
+        shards: final_state.shards.clone(),
+        rejected,
+        run: serde_json::json!({
+            "started_unix": facts.started_unix,
+            "elapsed_s": elapsed,
+            "resumed_at_record": facts.start_record,
+            "host": host(),
+            "threads": facts.threads,
+            "batch_size": cfg.batch_size,
+            "ort_library": facts.ort_library,
+            "peak_rss_mib": peak,
+        }),
+    };
+    dataset::write_manifest(&cfg.out, &manifest)?;
+    output::clear_state(&cfg.out)?;
+    let mut summary = Summary::of(
+        &cfg.out,
+        cfg.part,
+        &final_state.counts,
+        final_state.shards.len(),
+    );
+    summary.resumed_at_record = facts.start_record;
+    summary.elapsed_s = elapsed;
+    summary.peak_rss_mib = peak;
+    if elapsed > 0.0 {
+        summary.rows_per_s = (survey.records + 1 - facts.start_record) as f64 / elapsed;
+    }
+    Ok(summary)
+}
+
+/// Runs a whole build (or resumes one), reporting progress after every chunk.
+pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<Summary> {
+    let started = Instant::now();
+    let started_unix = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let inputs = open_inputs(cfg)?;
+
+    std::fs::create_dir_all(&cfg.out).map_err(Error::io("create output folder", &cfg.out))?;
+    let _lock = state::lock(&cfg.out)?;
+    let survey = survey(&cfg.captions)?;
+    let fingerprint = Fingerprint {
+        schema_version: dataset::SCHEMA_VERSION,
+        captions_sha256: survey.sha256.clone(),
+        images: inputs.root.clone(),
+        detector: ModelFingerprint {
+            sha256: inputs.detector_info.sha256.clone(),
+            manifest: inputs.detector_info.manifest.clone(),
+        },
+        lifter: ModelFingerprint {
+            sha256: inputs.lifter_info.sha256.clone(),
+            manifest: inputs.lifter_info.manifest.clone(),
+        },
+        settings: cfg.output_settings(),
+        part: cfg.part,
+    };
+    let fingerprint_json = fingerprint.to_json();
+    let resumed = match output::plan(&cfg.out, &fingerprint_json, cfg.overwrite)? {
+        Plan::Complete(m) => {
+            let mut s = Summary::of(&cfg.out, m.part, &m.counts, m.shards.len());
+            s.resumed_at_record = survey.records + 1;
+            s.already_complete = true;
+            s.elapsed_s = started.elapsed().as_secs_f64();
+            return Ok(s);
+        }
+        Plan::Resume(st) => Some(st),
+        Plan::Fresh => None,
+    };
+
+    let facts = RunFacts {
+        started,
+        started_unix,
+        start_record: resumed.as_ref().map_or(1, |s| s.next_record),
+        threads: inputs.threads,
+        ort_library: inputs.ort_library.clone(),
+    };
+    let metadata = file_metadata(cfg, &inputs);
+    let models = serde_json::json!({
+        "detector": inputs.detector_info,
+        "lifter": inputs.lifter_info,
+    });
+    let final_state = run_stages(
+        cfg,
+        inputs,
+        &fingerprint_json,
+        resumed,
+        survey.records,
+        on_progress,
+    )?;
+    finish(
+        cfg,
+        &fingerprint,
+        models,
+        &metadata,
+        &survey,
+        final_state,
+        facts,
+    )
+}
+
+/// The peak resident set of this process, from /proc (0 where unavailable).
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+fn host() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .unwrap_or_default()
+}

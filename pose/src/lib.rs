@@ -1,0 +1,104 @@
+//! The pose frame every part of tpp shares: 135 floats per pose — the 6D rotations of the SMPL
+//! root and body joints 1–21 (SMPL joint order), then the translation x, y, z — with named
+//! ranges for its parts, the rotation maths ([`rotation`]) and the SMPL skeleton
+//! ([`skeleton`]: parents, neutral rest offsets, forward kinematics).
+//!
+//! `pose` has no dependencies and does no I/O: plain functions over arrays. It knows nothing of
+//! models, files or tensors; the crates that read or write poses (`pose_lift`, `dataset`,
+//! `train`, `report`) take the layout from here instead of spelling out indices.
+
+pub mod rotation;
+pub mod skeleton;
+
+use std::ops::Range;
+
+/// Body joints kept in a pose frame (SMPL joints 1–21; SMPL's two hand joints are dropped).
+pub const BODY_JOINTS: usize = 21;
+/// Joints whose rotations a frame holds: the root and the 21 body joints.
+pub const JOINTS: usize = 1 + BODY_JOINTS;
+/// Floats in one pose frame: 6D root + 21 × 6D body joints + 3 translation.
+pub const POSE_DIM: usize = 6 * JOINTS + 3;
+/// The root's 6D rotation.
+pub const ROOT: Range<usize> = 0..6;
+/// The body joints' 6D rotations (joints 1–21, six floats each).
+pub const BODY: Range<usize> = 6..6 * JOINTS;
+/// Every joint's 6D rotation (root, then body).
+pub const ROTATIONS: Range<usize> = 0..6 * JOINTS;
+/// The translation x, y, z.
+pub const TRANSLATION: Range<usize> = 6 * JOINTS..POSE_DIM;
+/// Floats of SMPL's axis-angle `body_pose` for joints 1–21.
+pub const BODY_AXIS_ANGLE: usize = 3 * BODY_JOINTS;
+
+/// One pose frame.
+pub type Pose = [f32; POSE_DIM];
+
+/// The six floats of joint `j`'s 6D rotation (0 = root).
+pub const fn joint(j: usize) -> Range<usize> {
+    6 * j..6 * j + 6
+}
+
+/// The 6D rotation of joint `j` (0 = root) of a frame.
+pub fn joint_6d(pose: &Pose, j: usize) -> [f32; 6] {
+    let mut out = [0f32; 6];
+    out.copy_from_slice(&pose[joint(j)]);
+    out
+}
+
+/// A frame's translation.
+pub fn translation(pose: &Pose) -> [f32; 3] {
+    [
+        pose[TRANSLATION.start],
+        pose[TRANSLATION.start + 1],
+        pose[TRANSLATION.start + 2],
+    ]
+}
+
+/// SMPL's axis-angle layout of a frame: `global_orient` [3], `body_pose` [63] (joints 1–21),
+/// `transl` [3]; `None` if a 6D pair is degenerate.
+pub fn to_smpl_axis_angle(pose: &Pose) -> Option<([f32; 3], [f32; BODY_AXIS_ANGLE], [f32; 3])> {
+    let aa = |j: usize| {
+        rotation::sixd_to_matrix(&joint_6d(pose, j)).map(|m| rotation::matrix_to_axis_angle(&m))
+    };
+    let root = aa(0)?;
+    let mut body = [0f32; BODY_AXIS_ANGLE];
+    for j in 1..JOINTS {
+        body[3 * (j - 1)..3 * j].copy_from_slice(&aa(j)?);
+    }
+    Some((root, body, translation(pose)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_ranges_tile_the_frame_in_order() {
+        assert_eq!(POSE_DIM, 135);
+        assert_eq!(ROOT.end, BODY.start);
+        assert_eq!(BODY.end, TRANSLATION.start);
+        assert_eq!(TRANSLATION.end, POSE_DIM);
+        assert_eq!(joint(21), 126..132);
+        assert_eq!(ROTATIONS, 0..132);
+    }
+
+    #[test]
+    fn axis_angle_layout_is_root_then_joints_1_to_21_then_translation() {
+        use rotation::{axis_angle_to_matrix, matrix_to_6d};
+        let mut pose = skeleton::rest_pose();
+        let set = |pose: &mut Pose, j: usize, aa: [f32; 3]| {
+            pose[joint(j)].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix(aa)));
+        };
+        set(&mut pose, 0, [0.3, 0.0, 0.0]);
+        set(&mut pose, 1, [0.0, 0.5, 0.0]);
+        set(&mut pose, 21, [0.0, 0.0, -0.7]);
+        pose[TRANSLATION].copy_from_slice(&[0.1, 0.2, 3.0]);
+        let (o, b, t) = to_smpl_axis_angle(&pose).expect("decodes");
+        let close = |a: &[f32], w: &[f32]| a.iter().zip(w).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert!(close(&o, &[0.3, 0.0, 0.0]), "{o:?}");
+        assert!(close(&b[0..3], &[0.0, 0.5, 0.0]), "{:?}", &b[0..3]);
+        assert!(close(&b[60..63], &[0.0, 0.0, -0.7]), "{:?}", &b[60..63]);
+        assert_eq!(t, [0.1, 0.2, 3.0]);
+        pose[joint(5)].fill(0.0);
+        assert!(to_smpl_axis_angle(&pose).is_none());
+    }
+}

@@ -1,0 +1,147 @@
+//! What the pictures share: colours, the stick-figure panel ([`View`]) and its drawing, text,
+//! and PNG encoding.
+
+use opencv::core::{Mat, Point, Rect, Scalar, Vector};
+use opencv::imgcodecs;
+use opencv::imgproc;
+use opencv::prelude::*;
+use pose::skeleton::{JOINTS, NAMES, PARENTS, forward_kinematics};
+
+/// BGR colours used in the pictures.
+pub mod colors {
+    /// Page background.
+    pub const BACKGROUND: (u8, u8, u8) = (255, 255, 255);
+    /// Header strip.
+    pub const HEADER: (u8, u8, u8) = (235, 235, 235);
+    /// Person box.
+    pub const BOX: (u8, u8, u8) = (0, 200, 0);
+    /// Visible keypoints.
+    pub const KEYPOINT: (u8, u8, u8) = (0, 0, 255);
+    /// Keypoints below the visibility score.
+    pub const KEYPOINT_LOW: (u8, u8, u8) = (150, 150, 150);
+    /// Bones of the body's left side.
+    pub const LEFT: (u8, u8, u8) = (255, 80, 0);
+    /// Bones of the body's right side.
+    pub const RIGHT: (u8, u8, u8) = (0, 60, 255);
+    /// Bones of the spine and head.
+    pub const CENTER: (u8, u8, u8) = (40, 40, 40);
+    /// Histogram bars.
+    pub const BAR: (u8, u8, u8) = (180, 110, 30);
+}
+
+pub(crate) fn sc(c: (u8, u8, u8)) -> Scalar {
+    Scalar::new(c.0 as f64, c.1 as f64, c.2 as f64, 0.0)
+}
+
+/// A square panel showing a stick figure from the front or the side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct View {
+    /// Left edge.
+    pub x0: i32,
+    /// Top edge.
+    pub y0: i32,
+    /// Width and height.
+    pub size: i32,
+    /// Pixels per metre.
+    pub metre: f64,
+    /// Side view (z to the right) rather than front view (x to the right).
+    pub side: bool,
+}
+
+impl View {
+    /// Where a joint (camera frame: x right, y down, z forward; metres, root-relative) lands:
+    /// the root at the panel's centre.
+    pub fn point(&self, p: [f32; 3]) -> (i32, i32) {
+        let (cx, cy) = (
+            self.x0 as f64 + self.size as f64 / 2.0,
+            self.y0 as f64 + self.size as f64 / 2.0,
+        );
+        let h = if self.side { p[2] } else { p[0] } as f64;
+        (
+            (cx + h * self.metre).round() as i32,
+            (cy + p[1] as f64 * self.metre).round() as i32,
+        )
+    }
+}
+
+/// Root-relative joint positions of a pose by forward kinematics (`None`: a rotation that does
+/// not decode).
+pub fn root_relative_joints(pose: &pose::Pose) -> Option<[[f32; 3]; JOINTS]> {
+    let joints = forward_kinematics(pose)?;
+    let root = joints[0];
+    Some(joints.map(|j| [j[0] - root[0], j[1] - root[1], j[2] - root[2]]))
+}
+
+/// Draws the panel frame, its title and the figure's bones and joints.
+pub(crate) fn figure(
+    canvas: &mut Mat,
+    rel: &[[f32; 3]; JOINTS],
+    v: View,
+    title: &str,
+) -> opencv::Result<()> {
+    imgproc::rectangle(
+        canvas,
+        Rect::new(v.x0, v.y0, v.size, v.size),
+        sc((200, 200, 200)),
+        1,
+        imgproc::LINE_8,
+        0,
+    )?;
+    text(canvas, title, v.x0 + 8, v.y0 + 18, 0.45)?;
+    let q = |j: usize| {
+        let (a, b) = v.point(rel[j]);
+        Point::new(a, b)
+    };
+    for (j, parent) in PARENTS.iter().enumerate() {
+        if let Some(par) = *parent {
+            imgproc::line(canvas, q(par), q(j), sc(side_of(j)), 3, imgproc::LINE_AA, 0)?;
+        }
+    }
+    for j in 0..JOINTS {
+        imgproc::circle(canvas, q(j), 4, sc(colors::CENTER), -1, imgproc::LINE_AA, 0)?;
+    }
+    Ok(())
+}
+
+fn side_of(j: usize) -> (u8, u8, u8) {
+    let n = NAMES[j];
+    if n.starts_with("left") {
+        colors::LEFT
+    } else if n.starts_with("right") {
+        colors::RIGHT
+    } else {
+        colors::CENTER
+    }
+}
+
+pub(crate) fn text(img: &mut Mat, s: &str, x: i32, y: i32, scale: f64) -> opencv::Result<()> {
+    // Hershey fonts are ASCII: show other characters as '?'.
+    let ascii: String = s
+        .chars()
+        .map(|c| {
+            if c.is_ascii() && !c.is_ascii_control() {
+                c
+            } else {
+                '?'
+            }
+        })
+        .collect();
+    imgproc::put_text(
+        img,
+        &ascii,
+        Point::new(x, y),
+        imgproc::FONT_HERSHEY_SIMPLEX,
+        scale,
+        sc((0, 0, 0)),
+        1,
+        imgproc::LINE_AA,
+        false,
+    )
+}
+
+/// Encodes a picture as PNG bytes.
+pub fn png(img: &Mat) -> opencv::Result<Vec<u8>> {
+    let mut buf = Vector::<u8>::new();
+    imgcodecs::imencode(".png", img, &mut buf, &Vector::new())?;
+    Ok(buf.to_vec())
+}

@@ -1,0 +1,213 @@
+//! A training run's `loss.png`: loss curves over steps on a log scale.
+
+use opencv::core::{self as cv, Mat, Point, Rect};
+use opencv::imgproc;
+
+use super::canvas::{colors, sc, text};
+
+/// Geometry of a loss-curve picture: steps on x (linear), values on y (log10).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CurveLayout {
+    /// First and last step shown.
+    pub steps: (f64, f64),
+    /// log10 of the lowest and highest value shown.
+    pub log_range: (f64, f64),
+}
+
+impl CurveLayout {
+    /// Picture size.
+    pub const SIZE: (i32, i32) = (960, 540);
+    /// The plot area inside the picture (room for tick labels and the legend around it).
+    pub const AREA: (i32, i32, i32, i32) = (80, 40, 860, 440);
+
+    /// Where `(step, value)` lands (`value` > 0).
+    pub fn point(&self, step: f64, value: f64) -> (i32, i32) {
+        let (x, y, w, h) = Self::AREA;
+        let fx = (step - self.steps.0) / (self.steps.1 - self.steps.0).max(1e-12);
+        let fy = (value.log10() - self.log_range.0) / (self.log_range.1 - self.log_range.0);
+        (
+            x + (fx * w as f64).round() as i32,
+            y + h - (fy * h as f64).round() as i32,
+        )
+    }
+}
+
+/// Curves of a loss plot: name, colour, and `(step, value)` points.
+pub type Curve<'a> = (&'a str, (u8, u8, u8), Vec<(f64, f64)>);
+
+/// Draws loss curves on a log scale; values ≤ 0 or not finite are left out. `None` when no
+/// curve has a point to draw.
+pub fn loss_curve(title: &str, curves: &[Curve]) -> opencv::Result<Option<(Mat, CurveLayout)>> {
+    let pts = || {
+        curves
+            .iter()
+            .flat_map(|c| c.2.iter())
+            .filter(|p| p.1 > 0.0 && p.1.is_finite())
+    };
+    let Some(first) = pts().next() else {
+        return Ok(None);
+    };
+    let (mut s0, mut s1, mut lo, mut hi) = (first.0, first.0, first.1, first.1);
+    for p in pts() {
+        s0 = s0.min(p.0);
+        s1 = s1.max(p.0);
+        lo = lo.min(p.1);
+        hi = hi.max(p.1);
+    }
+    if s1 <= s0 {
+        s1 = s0 + 1.0;
+    }
+    let (mut l0, mut l1) = (lo.log10(), hi.log10());
+    let pad = ((l1 - l0) * 0.05).max(0.05);
+    l0 -= pad;
+    l1 += pad;
+    let lay = CurveLayout {
+        steps: (s0, s1),
+        log_range: (l0, l1),
+    };
+    let (w, h) = CurveLayout::SIZE;
+    let (ax, ay, aw, ah) = CurveLayout::AREA;
+    let mut canvas = Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, sc(colors::BACKGROUND))?;
+    text(&mut canvas, title, ax, 26, 0.55)?;
+    // Ticks: five steps, and every power of ten (or five log-spaced values in a narrow range).
+    for i in 0..=4 {
+        let step = s0 + (s1 - s0) * i as f64 / 4.0;
+        let (x, _) = lay.point(step, 1.0);
+        imgproc::line(
+            &mut canvas,
+            Point::new(x, ay),
+            Point::new(x, ay + ah),
+            sc((235, 235, 235)),
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
+        text(
+            &mut canvas,
+            &format!("{step:.0}"),
+            x - 12,
+            ay + ah + 20,
+            0.42,
+        )?;
+    }
+    let decades: Vec<f64> = (l0.ceil() as i32..=l1.floor() as i32)
+        .map(|e| e as f64)
+        .collect();
+    let ticks: Vec<f64> = if decades.len() >= 2 {
+        decades
+    } else {
+        (0..=4)
+            .map(|i| l0 + (l1 - l0) * (i as f64 + 0.5) / 5.0)
+            .collect()
+    };
+    for e in ticks {
+        let v = 10f64.powf(e);
+        let (_, y) = lay.point(s0, v);
+        imgproc::line(
+            &mut canvas,
+            Point::new(ax, y),
+            Point::new(ax + aw, y),
+            sc((235, 235, 235)),
+            1,
+            imgproc::LINE_8,
+            0,
+        )?;
+        text(&mut canvas, &format!("{v:.3}"), 8, y + 5, 0.42)?;
+    }
+    imgproc::rectangle(
+        &mut canvas,
+        Rect::new(ax, ay, aw, ah),
+        sc((0, 0, 0)),
+        1,
+        imgproc::LINE_8,
+        0,
+    )?;
+    text(&mut canvas, "step", ax + aw / 2 - 16, h - 12, 0.45)?;
+    for (k, (name, colour, points)) in curves.iter().enumerate() {
+        let ok: Vec<Point> = points
+            .iter()
+            .filter(|p| p.1 > 0.0 && p.1.is_finite())
+            .map(|p| {
+                let (x, y) = lay.point(p.0, p.1);
+                Point::new(x, y)
+            })
+            .collect();
+        for pair in ok.windows(2) {
+            imgproc::line(
+                &mut canvas,
+                pair[0],
+                pair[1],
+                sc(*colour),
+                2,
+                imgproc::LINE_AA,
+                0,
+            )?;
+        }
+        if let [only] = ok.as_slice() {
+            imgproc::circle(&mut canvas, *only, 3, sc(*colour), -1, imgproc::LINE_AA, 0)?;
+        }
+        let lx = ax + aw - 200 + 100 * (k as i32 % 2);
+        let ly = 14 + 14 * (k as i32 / 2);
+        imgproc::line(
+            &mut canvas,
+            Point::new(lx, ly),
+            Point::new(lx + 20, ly),
+            sc(*colour),
+            2,
+            imgproc::LINE_8,
+            0,
+        )?;
+        text(&mut canvas, name, lx + 24, ly + 4, 0.4)?;
+    }
+    Ok(Some((canvas, lay)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use opencv::prelude::*;
+
+    fn at(m: &Mat, (x, y): (i32, i32)) -> (u8, u8, u8) {
+        let p = m.at_2d::<cv::Vec3b>(y, x).expect("inside");
+        (p[0], p[1], p[2])
+    }
+
+    #[test]
+    fn loss_curves_pass_through_their_points_on_a_log_scale() {
+        let loss: Vec<(f64, f64)> = (1..=10)
+            .map(|i| (i as f64 * 100.0, 1.0 / i as f64))
+            .collect();
+        let vb: Vec<(f64, f64)> = vec![(100.0, 0.01), (1000.0, 0.001), (500.0, -1.0)];
+        let curves = [
+            ("loss", (140, 60, 0), loss.clone()),
+            ("vb", (0, 160, 0), vb),
+        ];
+        let (img, lay) = loss_curve("t", &curves).expect("draws").expect("points");
+        assert_eq!((img.cols(), img.rows()), CurveLayout::SIZE);
+        assert_eq!(lay.steps, (100.0, 1000.0));
+        // The range spans the lowest (0.001) and highest (1) values, padded.
+        assert!(lay.log_range.0 < -3.0 && lay.log_range.1 > 0.0, "{lay:?}");
+        for &(step, v) in &loss {
+            assert_eq!(
+                at(&img, lay.point(step, v)),
+                (140, 60, 0),
+                "loss at step {step}"
+            );
+        }
+        assert_eq!(at(&img, lay.point(100.0, 0.01)), (0, 160, 0));
+        // Log scale: a tenfold drop moves by the same height anywhere.
+        let (a, b, c) = (
+            lay.point(100.0, 1.0).1,
+            lay.point(100.0, 0.1).1,
+            lay.point(100.0, 0.01).1,
+        );
+        assert!(((b - a) - (c - b)).abs() <= 1, "{a} {b} {c}");
+        // Off the curve: background.
+        assert_eq!(at(&img, lay.point(500.0, 0.9)), colors::BACKGROUND);
+        assert!(
+            loss_curve("t", &[("x", (0, 0, 0), vec![(1.0, 0.0)])])
+                .expect("runs")
+                .is_none()
+        );
+    }
+}

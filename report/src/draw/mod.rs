@@ -1,0 +1,19 @@
+//! Pictures, drawn with OpenCV, one file per picture: [`render`] (`tpp inspect --render`),
+//! [`plot`] (`tpp inspect --plot`), [`sheet`] (`tpp sample pose --png`) and [`curve`] (a
+//! training run's `loss.png`), on what [`canvas`] shares.
+//!
+//! The layouts are fixed and public ([`RenderLayout`], [`PlotLayout`], [`SheetLayout`],
+//! [`CurveLayout`]) so that tests can check what was drawn where. Nothing here reads or writes
+//! files: pictures come back as images, and [`png`] encodes them.
+
+pub mod canvas;
+pub mod curve;
+pub mod plot;
+pub mod render;
+pub mod sheet;
+
+pub use canvas::{View, colors, png, root_relative_joints};
+pub use curve::{Curve, CurveLayout, loss_curve};
+pub use plot::{Panel, PlotData, PlotLayout, plot};
+pub use render::{RenderLayout, render};
+pub use sheet::{SheetLayout, sample_sheet};

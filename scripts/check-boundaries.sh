@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Checks the crate boundaries that ARCHITECTURE.md states as absences, with `cargo tree`:
+# a boundary that is written down and not checked rots. Exit 1 naming every crossed one.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+fail=0
+
+# deps CRATE EDGES DEPTH: the package names CRATE reaches over those edge kinds.
+deps() {
+  cargo tree --offline --locked -p "$1" -e "$2" --depth "$3" --prefix none --format '{p}' 2>/dev/null |
+    awk '{print $1}' | sort -u
+}
+
+# forbid CRATE EDGES DEPTH WHY PACKAGE...: none of PACKAGE may appear.
+forbid() {
+  local crate=$1 edges=$2 depth=$3 why=$4
+  shift 4
+  local found
+  found=$(deps "$crate" "$edges" "$depth")
+  for p in "$@"; do
+    if grep -qx -- "$p" <<<"$found"; then
+      echo "boundary crossed: $crate reaches \`$p\` ($why)" >&2
+      fail=1
+    fi
+  done
+}
+
+forbid pose normal,dev 1 "the pose frame has no dependencies" \
+  ort opencv burn arrow parquet serde
+forbid dataset normal 1000 "dataset knows nothing of ONNX, images or models" \
+  ort opencv runtime detect pose_lift burn train
+forbid train normal,dev 1000 "train reads shards only; it links neither ONNX Runtime nor OpenCV" \
+  ort opencv runtime detect pose_lift pipeline report
+forbid pipeline normal 1000 "the build library has no CLI, progress bars or training" \
+  burn train clap indicatif report
+forbid report normal 1000 "inspection knows nothing of ONNX or training" \
+  ort runtime burn train pipeline clap indicatif
+forbid detect normal 1 "detect reaches ONNX Runtime only through runtime" ort ndarray
+forbid pose_lift normal 1 "pose_lift reaches ONNX Runtime only through runtime" ort ndarray
+forbid runtime normal 1000 "runtime knows no model format and no images" opencv detect pose_lift
+
+if [ "$fail" -ne 0 ]; then
+  echo "check-boundaries: see ARCHITECTURE.md, Invariants" >&2
+  exit 1
+fi
+echo "check-boundaries: ok" >&2

@@ -1,0 +1,183 @@
+//! The training data: shards streamed in a seeded shuffled order, rows it cannot use set aside
+//! with their reason ([`SkippedRow`]), and per-channel pose normalisation.
+
+use std::path::{Path, PathBuf};
+
+use pose::POSE_DIM;
+use serde::{Deserialize, Serialize};
+
+use crate::error::TrainError;
+use crate::rng::Rng;
+use crate::text::TextEncoder;
+
+/// Per-channel mean and standard deviation of the training poses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Normalization {
+    /// Mean per channel.
+    pub mean: Vec<f32>,
+    /// Standard deviation per channel (1 where a channel is constant, e.g. translation).
+    pub std: Vec<f32>,
+}
+
+impl Normalization {
+    /// Computed in one streaming pass (f64 sums) over the shards.
+    /// Rows [`read`] leaves out are left out here too.
+    pub fn compute(shards: &[PathBuf], enc: &TextEncoder) -> Result<Self, TrainError> {
+        let mut sum = vec![0f64; POSE_DIM];
+        let mut sq = vec![0f64; POSE_DIM];
+        let mut n = 0f64;
+        for s in shards {
+            for r in read(s, enc)?.0 {
+                for (k, v) in r.1.iter().enumerate() {
+                    sum[k] += *v as f64;
+                    sq[k] += (*v as f64) * (*v as f64);
+                }
+                n += 1.0;
+            }
+        }
+        if n == 0.0 {
+            return Err(TrainError::Data {
+                path: shards.first().cloned().unwrap_or_default(),
+                detail: "no rows".into(),
+            });
+        }
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let std = sum
+            .iter()
+            .zip(&sq)
+            .map(|(s, q)| {
+                let var = (q / n - (s / n) * (s / n)).max(0.0);
+                if var.sqrt() < 1e-6 {
+                    1.0
+                } else {
+                    var.sqrt() as f32
+                }
+            })
+            .collect();
+        Ok(Self { mean, std })
+    }
+
+    /// Normalises one frame.
+    pub fn apply(&self, pose: &[f32; POSE_DIM]) -> [f32; POSE_DIM] {
+        std::array::from_fn(|k| (pose[k] - self.mean[k]) / self.std[k])
+    }
+
+    /// Undoes [`Normalization::apply`].
+    pub fn invert(&self, x: &[f32]) -> Vec<f32> {
+        x.iter()
+            .enumerate()
+            .map(|(k, v)| v * self.std[k % POSE_DIM] + self.mean[k % POSE_DIM])
+            .collect()
+    }
+}
+
+/// A shard row the trainer leaves out, and why; a line of `skipped_rows.jsonl`.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct SkippedRow {
+    /// The shard.
+    pub shard: PathBuf,
+    /// Row in the shard (0-based).
+    pub row: usize,
+    /// The row's key.
+    pub key: String,
+    /// `caption_without_tokens` or `non_finite_pose`.
+    pub reason: String,
+}
+
+/// A shard's trainable rows (caption, pose) and the rows it leaves out.
+type ShardRows = (Vec<(String, [f32; POSE_DIM])>, Vec<SkippedRow>);
+
+fn read(path: &Path, enc: &TextEncoder) -> Result<ShardRows, TrainError> {
+    let rows = dataset::read_shard(path).map_err(|e| TrainError::Data {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let captions: Vec<&str> = rows.iter().map(|r| r.caption.as_str()).collect();
+    let content = enc.content_tokens(&captions)?;
+    let (mut keep, mut skipped) = (Vec::with_capacity(rows.len()), Vec::new());
+    for (i, (r, n)) in rows.into_iter().zip(content).enumerate() {
+        let reason = if n == 0 {
+            "caption_without_tokens"
+        } else if r.pose.iter().any(|v| !v.is_finite()) {
+            "non_finite_pose"
+        } else {
+            keep.push((r.caption, r.pose));
+            continue;
+        };
+        skipped.push(SkippedRow {
+            shard: path.to_path_buf(),
+            row: i,
+            key: r.key,
+            reason: reason.into(),
+        });
+    }
+    Ok((keep, skipped))
+}
+
+/// Rows from the shards, in a seeded shuffled order: shards in a shuffled order per epoch, rows
+/// drawn at random from a buffer of `capacity` rows.
+pub struct ShardStream {
+    shards: Vec<PathBuf>,
+    order: Vec<usize>,
+    next: usize,
+    buffer: Vec<(String, [f32; POSE_DIM])>,
+    capacity: usize,
+    rng: Rng,
+    /// Rows left out of the shards read so far (again each epoch), for the caller to record.
+    pub skipped: Vec<SkippedRow>,
+}
+
+impl ShardStream {
+    /// A stream over `shards`.
+    pub fn new(shards: Vec<PathBuf>, capacity: usize, rng: Rng) -> Self {
+        Self {
+            order: Vec::new(),
+            next: 0,
+            shards,
+            buffer: Vec::new(),
+            capacity: capacity.max(1),
+            rng,
+            skipped: Vec::new(),
+        }
+    }
+
+    fn refill(&mut self, enc: &TextEncoder) -> Result<(), TrainError> {
+        while self.buffer.len() < self.capacity {
+            if self.next >= self.order.len() {
+                if !self.buffer.is_empty() {
+                    return Ok(()); // drain before the next epoch begins
+                }
+                self.order = (0..self.shards.len()).collect();
+                for i in (1..self.order.len()).rev() {
+                    let j = self.rng.below(i + 1);
+                    self.order.swap(i, j);
+                }
+                self.next = 0;
+            }
+            let (rows, skipped) = read(&self.shards[self.order[self.next]], enc)?;
+            self.next += 1;
+            self.buffer.extend(rows);
+            self.skipped.extend(skipped);
+            if self.next == self.order.len() && self.buffer.is_empty() {
+                return Err(TrainError::Data {
+                    path: self.shards.first().cloned().unwrap_or_default(),
+                    detail: "the shards hold no trainable rows (see skipped_rows.jsonl)".into(),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The next row; `enc` decides which captions can be trained on.
+    pub fn next_row(&mut self, enc: &TextEncoder) -> Result<(String, [f32; POSE_DIM]), TrainError> {
+        self.refill(enc)?;
+        if self.buffer.is_empty() {
+            return Err(TrainError::Data {
+                path: self.shards.first().cloned().unwrap_or_default(),
+                detail: "the shards hold no rows".into(),
+            });
+        }
+        let i = self.rng.below(self.buffer.len());
+        Ok(self.buffer.swap_remove(i))
+    }
+}

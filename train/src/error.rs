@@ -1,0 +1,84 @@
+//! Errors of training and sampling, and which of them are the user's to fix.
+
+use std::path::{Path, PathBuf};
+
+/// Errors of training; each names what it was doing and the file.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The dataset has no shards or a shard is unreadable or of another schema.
+    #[error("dataset {path}: {detail}")]
+    Data {
+        /// The dataset or shard.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+    /// The settings do not fit together or with the data.
+    #[error("invalid training config: {0}")]
+    Config(String),
+    /// The text encoder failed.
+    #[error(transparent)]
+    Text(#[from] crate::text::TextError),
+    /// A parameter file failed.
+    #[error(transparent)]
+    Params(#[from] crate::params::ParamsError),
+    /// A JSON file of the run (or a checkpoint) could not be read, parsed or written.
+    #[error(transparent)]
+    RunFile(#[from] dataset::Error),
+    /// The optimiser's state could not be saved or loaded.
+    #[error("failed to {op} the optimiser state {path}")]
+    Optimizer {
+        /// "save" or "load".
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// burn's error, as text (its record error is not `std::error::Error`).
+        detail: String,
+    },
+    /// A metrics or skipped-rows line could not be serialised.
+    #[error("failed to serialise a line of {path}")]
+    Serialize {
+        /// The file.
+        path: PathBuf,
+        /// The JSON error.
+        #[source]
+        source: serde_json::Error,
+    },
+    /// A run file could not be read or written.
+    #[error("failed to {op} {path}")]
+    Io {
+        /// What was being done.
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+pub(crate) fn io<'a>(
+    op: &'static str,
+    path: &'a Path,
+) -> impl FnOnce(std::io::Error) -> TrainError + 'a {
+    move |source| TrainError::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl TrainError {
+    /// Whether the user can fix it (a dataset, config, text encoder or run folder that is not
+    /// what it should be) rather than a failure while running (a full disk, a backend error).
+    pub fn is_user(&self) -> bool {
+        match self {
+            TrainError::Data { .. } | TrainError::Config(_) => true,
+            TrainError::Text(e) => e.is_user(),
+            TrainError::Params(e) => e.is_user(),
+            TrainError::RunFile(e) => e.is_bad_input(),
+            TrainError::Optimizer { op, .. } => *op == "load",
+            TrainError::Serialize { .. } | TrainError::Io { .. } => false,
+        }
+    }
+}

@@ -1,0 +1,199 @@
+//! The files of a run folder that are not weights: the checkpoint (written after its step
+//! folder), the metrics log (cut back to the checkpoint on resume), the text encoder record,
+//! the skipped-rows log, and the JSON reader/writer they share.
+
+use std::collections::HashSet;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::SkippedRow;
+use crate::error::{TrainError, io};
+use crate::params;
+use crate::rng::Rng;
+use crate::text::TextEncoder;
+use crate::trainer::StepLog;
+
+/// Where a run stands; `checkpoint.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Checkpoint {
+    /// Steps done.
+    pub step: usize,
+    /// The generator after that step.
+    pub rng: Rng,
+    /// Steps skipped for a non-finite loss.
+    pub skipped: usize,
+    /// The folder (relative to the run) holding this step's weights, EMA and optimiser state.
+    pub dir: PathBuf,
+}
+
+/// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
+/// pointing at it, then the older folders go and the run's top-level copies are refreshed. A
+/// kill at any point leaves a `checkpoint.json` whose folder is complete.
+pub(crate) fn write_checkpoint(
+    run: &Path,
+    ck: &Checkpoint,
+    model: &crate::unet::PoseUNet,
+    ema: &crate::unet::PoseUNet,
+    save_optimizer: impl FnOnce(&Path) -> Result<(), TrainError>,
+) -> Result<(), TrainError> {
+    let dir = run.join(&ck.dir);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
+    }
+    std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
+    params::save(model, &dir.join("model.safetensors"))?;
+    params::save(ema, &dir.join("ema.safetensors"))?;
+    save_optimizer(&dir.join("optimizer.bin"))?;
+    dataset::write_json(&run.join("checkpoint.json"), ck, "checkpoint")?;
+    let all = run.join("checkpoints");
+    for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
+        if e.path() != dir {
+            std::fs::remove_dir_all(e.path()).map_err(io("remove", &e.path()))?;
+        }
+    }
+    for f in ["model.safetensors", "ema.safetensors"] {
+        let bytes = std::fs::read(dir.join(f)).map_err(io("read", &dir.join(f)))?;
+        dataset::write_atomically(&run.join(f), &bytes)?;
+    }
+    Ok(())
+}
+
+/// Keeps the metrics lines of steps up to `step` (a resumed run logs the later ones again).
+pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<StepLog>(l)
+                .map(|log| log.step <= step)
+                .unwrap_or(false)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    Ok(dataset::write_atomically(path, kept.as_bytes())?)
+}
+
+/// Which text encoder a run was trained with; `text_encoder.json`. Sampling finds the encoder
+/// by it, and a resumed run or a sampler given another encoder folder is refused.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct TextEncoderRecord {
+    /// The folder (as given to training; may differ on another node).
+    pub dir: PathBuf,
+    /// `bert` or `t5`.
+    pub family: String,
+    /// Token embedding width.
+    pub width: usize,
+    /// sha256 of `config.json`.
+    pub config_sha256: String,
+    /// sha256 of `tokenizer.json`.
+    pub tokenizer_sha256: String,
+}
+
+impl TextEncoderRecord {
+    /// The record of the encoder `enc` loaded from `dir`.
+    pub fn of(dir: &Path, enc: &TextEncoder) -> Result<Self, TrainError> {
+        let hash =
+            |f: &str| -> Result<String, TrainError> { Ok(dataset::hash_file(&dir.join(f))?.1) };
+        Ok(Self {
+            dir: std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf()),
+            family: enc.family().into(),
+            width: enc.width(),
+            config_sha256: hash("config.json")?,
+            tokenizer_sha256: hash("tokenizer.json")?,
+        })
+    }
+
+    /// Refuses an encoder other than the recorded one (the folder may have moved).
+    pub fn check(&self, other: &TextEncoderRecord, run: &Path) -> Result<(), TrainError> {
+        let same = (
+            &self.family,
+            self.width,
+            &self.config_sha256,
+            &self.tokenizer_sha256,
+        ) == (
+            &other.family,
+            other.width,
+            &other.config_sha256,
+            &other.tokenizer_sha256,
+        );
+        if same {
+            return Ok(());
+        }
+        Err(TrainError::Config(format!(
+            "{} was trained with the {} text encoder in {} (width {}, config.json sha256 {}); {} holds another ({} width {}, config.json sha256 {})",
+            run.display(),
+            self.family,
+            self.dir.display(),
+            self.width,
+            &self.config_sha256[..12.min(self.config_sha256.len())],
+            other.dir.display(),
+            other.family,
+            other.width,
+            &other.config_sha256[..12.min(other.config_sha256.len())],
+        )))
+    }
+}
+
+/// `skipped_rows.jsonl`: each left-out row once, across epochs and resumed runs.
+pub(crate) struct SkippedLog {
+    path: PathBuf,
+    seen: HashSet<(PathBuf, usize)>,
+    file: std::fs::File,
+}
+
+impl SkippedLog {
+    pub(crate) fn open(path: &Path) -> Result<Self, TrainError> {
+        let mut seen = HashSet::new();
+        if let Ok(text) = std::fs::read_to_string(path) {
+            // A line cut short by a kill is dropped; the row is recorded again when next read.
+            for r in text
+                .lines()
+                .filter_map(|l| serde_json::from_str::<SkippedRow>(l).ok())
+            {
+                seen.insert((r.shard, r.row));
+            }
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io("open", path))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            seen,
+            file,
+        })
+    }
+
+    /// Distinct rows recorded so far.
+    pub(crate) fn len(&self) -> usize {
+        self.seen.len()
+    }
+
+    pub(crate) fn record(&mut self, rows: Vec<SkippedRow>) -> Result<(), TrainError> {
+        for r in rows {
+            if self.seen.insert((r.shard.clone(), r.row)) {
+                let line = serde_json::to_string(&r).map_err(|source| TrainError::Serialize {
+                    path: self.path.clone(),
+                    source,
+                })?;
+                writeln!(self.file, "{line}").map_err(io("append to", &self.path))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A run file, written atomically (`dataset`'s JSON writer).
+pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainError> {
+    Ok(dataset::write_json(path, v, "run file")?)
+}
+
+/// A run file, read (`dataset`'s JSON reader; the error names the file).
+pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
+    Ok(dataset::read_json(path, "run file")?)
+}
