@@ -7,8 +7,13 @@ fail=0
 
 # deps CRATE EDGES DEPTH: the package names CRATE reaches over those edge kinds.
 deps() {
-  cargo tree --offline --locked -p "$1" -e "$2" --depth "$3" --prefix none --format '{p}' 2>/dev/null |
-    awk '{print $1}' | sort -u
+  local tree
+  # A failing `cargo tree` must fail the check, not pass it with an empty list.
+  tree=$(cargo tree --locked -p "$1" -e "$2" --depth "$3" --prefix none --format '{p}') || {
+    echo "check-boundaries: cargo tree -p $1 failed" >&2
+    exit 2
+  }
+  awk '{print $1}' <<<"$tree" | sort -u
 }
 
 # forbid CRATE EDGES DEPTH WHY PACKAGE...: none of PACKAGE may appear.
@@ -16,7 +21,8 @@ forbid() {
   local crate=$1 edges=$2 depth=$3 why=$4
   shift 4
   local found
-  found=$(deps "$crate" "$edges" "$depth")
+  found=$(deps "$crate" "$edges" "$depth") || exit 2
+  grep -qx -- "$crate" <<<"$found" || { echo "check-boundaries: no tree for $crate" >&2; exit 2; }
   for p in "$@"; do
     if grep -qx -- "$p" <<<"$found"; then
       echo "boundary crossed: $crate reaches \`$p\` ($why)" >&2
