@@ -183,3 +183,112 @@ pub(super) fn produce(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::captions::Columns;
+
+    fn detector_manifest() -> DetectorManifest {
+        let text = include_str!("../../../manifests/demo/detector.toml");
+        toml::from_str(text).expect("the demo detector manifest")
+    }
+
+    fn captions(csv: &str) -> Captions {
+        Captions::from_reader(
+            std::io::Cursor::new(csv.as_bytes().to_vec()),
+            &Columns::default(),
+        )
+        .expect("header")
+    }
+
+    fn kinds(todo: &[std::result::Result<(Row, PathBuf), Item>]) -> Vec<String> {
+        todo.iter()
+            .map(|t| match t {
+                Ok((row, _)) => format!("decode {}", row.key),
+                Err(Item::Rejected(r)) => format!("{} {}", r.reason.as_str(), r.key),
+                Err(Item::OtherPart(n)) => format!("other part {n}"),
+                Err(Item::Decoded { .. }) => "decoded".into(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_chunk_checks_rows_in_order_and_stops_at_the_decode_count() {
+        let dir = tempfile::tempdir().expect("tmp");
+        for name in ["a.png", "b.png", "c.png"] {
+            std::fs::write(dir.path().join(name), b"not decoded here").expect("write");
+        }
+        let det = detector_manifest();
+        let plan = ReadPlan {
+            root: dir.path().canonicalize().expect("root"),
+            part: Part::WHOLE,
+            chunk: 2,
+            max_pixels: 1_000_000,
+            detector: &det,
+            start_record: 1,
+        };
+        let mut c = captions(
+            "image,caption,key\na.png,one,k1\n../x.png,two,k2\nb.png,,k3\na.png,dup,k1\nmissing.png,five,k5\nb.png,six,k6\nc.png,seven,k7\n",
+        );
+        let mut seen = HashSet::new();
+        let first = next_chunk(&mut c, &plan, &mut seen).expect("chunk");
+        assert_eq!(
+            kinds(&first),
+            [
+                "decode k1",
+                "invalid_path k2",
+                "empty_caption k3",
+                "duplicate_key k1",
+                "missing_image k5",
+                "decode k6"
+            ]
+        );
+        let second = next_chunk(&mut c, &plan, &mut seen).expect("chunk");
+        assert_eq!(kinds(&second), ["decode k7"]);
+        assert!(
+            next_chunk(&mut c, &plan, &mut seen)
+                .expect("end")
+                .is_empty()
+        );
+    }
+
+    #[test]
+    fn records_before_the_checkpoint_only_feed_the_duplicate_index_and_other_parts_are_counted() {
+        let dir = tempfile::tempdir().expect("tmp");
+        std::fs::write(dir.path().join("a.png"), b"x").expect("write");
+        let det = detector_manifest();
+        let part = Part { index: 0, count: 2 };
+        let keys: Vec<String> = (0..8).map(|i| format!("k{i}")).collect();
+        let mut csv = String::from("image,caption,key\n");
+        for k in &keys {
+            csv.push_str(&format!("a.png,c,{k}\n"));
+        }
+        csv.push_str(&format!("a.png,again,{}\n", keys[0]));
+        let plan = ReadPlan {
+            root: dir.path().canonicalize().expect("root"),
+            part,
+            chunk: 100,
+            max_pixels: 1_000_000,
+            detector: &det,
+            start_record: 5,
+        };
+        let mut seen = HashSet::new();
+        let todo = next_chunk(&mut captions(&csv), &plan, &mut seen).expect("chunk");
+        let mut want = Vec::new();
+        for (i, k) in keys.iter().enumerate().skip(4) {
+            want.push(if part.contains(k) {
+                format!("decode {k}")
+            } else {
+                format!("other part {}", i + 1)
+            });
+        }
+        // The repeated key: a duplicate if its first row is in this part, else another part's.
+        want.push(if part.contains(&keys[0]) {
+            format!("duplicate_key {}", keys[0])
+        } else {
+            "other part 9".into()
+        });
+        assert_eq!(kinds(&todo), want);
+    }
+}

@@ -115,3 +115,99 @@ pub(super) fn merge_rejected(
     }
     Ok(w.finish()?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dataset::{Reason, ShardConfig};
+
+    fn pose_record(key: &str) -> PoseRecord {
+        PoseRecord {
+            key: key.into(),
+            caption: "c".into(),
+            image: "i.png".into(),
+            pose: pose::skeleton::rest_pose(),
+            betas: [0.0; 10],
+            camera: [1.0, 0.0, 0.0],
+            bbox: [0.0, 0.0, 10.0, 10.0],
+            keypoints: [0.0; 51],
+            det_score: 0.9,
+            width: 10,
+            height: 10,
+        }
+    }
+
+    fn rejected(record: u64) -> RejectRecord {
+        RejectRecord {
+            row: record as i64,
+            key: format!("r{record}"),
+            image: "i.png".into(),
+            caption: "c".into(),
+            reason: Reason::NoPerson,
+            detail: String::new(),
+        }
+    }
+
+    #[test]
+    fn a_full_shard_is_a_checkpoint_and_finish_writes_the_rest() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let out = dir.path();
+        // A build's lock creates the state folder before any row is written.
+        std::fs::create_dir_all(out.join(STATE_DIR)).expect("state folder");
+        let fp = serde_json::json!({"test": 1});
+        let cfg = ShardConfig {
+            rows_per_shard: 2,
+            zstd_level: 1,
+        };
+        let mut sink = Sink {
+            out,
+            fingerprint: &fp,
+            zstd_level: 1,
+            metadata: &[],
+            shards: ShardWriter::new(out, cfg, vec![]).expect("writer"),
+            rejected: Vec::new(),
+            segments: Vec::new(),
+            counts: Counts::default(),
+            next_record: 1,
+        };
+        sink.accept(pose_record("a"), 1).expect("accept");
+        sink.reject(rejected(2)).expect("reject");
+        sink.other_part(3);
+        assert!(
+            state::read_state(out).expect("read").is_none(),
+            "no shard yet"
+        );
+        sink.accept(pose_record("b"), 4).expect("accept");
+        let st = state::read_state(out).expect("read").expect("a checkpoint");
+        assert_eq!(st.next_record, 5);
+        assert_eq!(st.shards.len(), 1);
+        assert_eq!(
+            st.rejected_segments.len(),
+            1,
+            "the rejected rows go with it"
+        );
+        assert!(!st.done);
+        sink.accept(pose_record("c"), 5).expect("accept");
+        let last = sink.finish().expect("finish");
+        assert!(last.done);
+        assert_eq!(
+            last.shards.iter().map(|s| s.rows).collect::<Vec<_>>(),
+            [2, 1]
+        );
+        assert_eq!(
+            (
+                last.counts.rows_read,
+                last.counts.accepted,
+                last.counts.rejected
+            ),
+            (4, 3, 1)
+        );
+        assert_eq!(last.counts.rows_in_other_parts, 1);
+        let merged = merge_rejected(out, &last.rejected_segments, 1, &[]).expect("merge");
+        assert_eq!(merged.rows, 1);
+        assert_eq!(
+            dataset::read_rejected(&out.join(&merged.path)).expect("read")[0].key,
+            "r2"
+        );
+    }
+}

@@ -122,6 +122,8 @@ pub fn relative_bucket(relative: i64, num_buckets: usize, max_distance: usize) -
 
 impl T5Encoder {
     /// Loads `config.json`, the encoder's weights and `tokenizer.json` from `dir` onto `device`.
+    // Long on purpose: one tensor name after another, in the Hugging Face layout's order, so it
+    // reads against that layout line by line.
     pub fn load(dir: &Path, device: &Device) -> Result<Self, TextError> {
         let (cfg_path, config): (_, T5Config) = read_config(dir)?;
         let (gated, act) = match config.feed_forward_proj.as_str() {
