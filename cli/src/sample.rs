@@ -6,12 +6,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
+use dataset::npz::{self, Array};
 use pose::POSE_DIM;
 use serde::Serialize;
 use train::sampler::{Run, SampleConfig};
-
-use clap::{Args, Subcommand};
-use dataset::npz::{self, Array};
 
 use crate::exit::UserError;
 

@@ -7,10 +7,9 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
+use clap::{Args, Subcommand};
 use train::trainer::{StepLog, TrainConfig, TrainSummary};
 use train::unet::PoseUNetConfig;
-
-use clap::{Args, Subcommand};
 
 use crate::exit::{Interrupted, UserError};
 

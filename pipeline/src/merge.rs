@@ -174,8 +174,8 @@ fn read_parts(inputs: &[PathBuf]) -> Result<Vec<PartDir>> {
 }
 
 /// Checks that the parts are all `N` parts of one build, once each; sorts them by index and
-/// returns `N` and the fingerprint they share.
-fn check_parts(parts: &mut [PartDir]) -> Result<(u32, Fingerprint)> {
+/// returns the fingerprint they share.
+fn check_parts(parts: &mut [PartDir]) -> Result<Fingerprint> {
     let first = &parts[0];
     let count = first.manifest.part.count;
     let common = first.fingerprint.without_part();
@@ -216,7 +216,7 @@ fn check_parts(parts: &mut [PartDir]) -> Result<(u32, Fingerprint)> {
         return Err(Error::User(missing.join("; ")));
     }
     parts.sort_by_key(|p| p.manifest.part.index);
-    Ok((count, common))
+    Ok(common)
 }
 
 /// Every file as its manifest says, counts that add up, keys unique across parts.
@@ -435,7 +435,7 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
         )));
     }
     let mut parts = read_parts(inputs)?;
-    let (_, common) = check_parts(&mut parts)?;
+    let common = check_parts(&mut parts)?;
     check_integrity(&parts)?;
 
     std::fs::create_dir_all(out).map_err(Error::io("create", out))?;

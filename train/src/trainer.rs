@@ -256,22 +256,23 @@ struct RunState {
     skipped: usize,
 }
 
-/// Checks the settings and the text encoder against the model.
-fn check_inputs(
-    shards: &[PathBuf],
-    model_cfg: &PoseUNetConfig,
-    cfg: &TrainConfig,
-    encoder: &TextEncoder,
-    text_dir: &Path,
-    run: &Path,
-) -> Result<(), TrainError> {
+/// Checks the data and the settings, before anything slow (the text encoder) is loaded.
+fn check_inputs(shards: &[PathBuf], cfg: &TrainConfig, run: &Path) -> Result<(), TrainError> {
     if shards.is_empty() {
         return Err(TrainError::Data {
             path: run.to_path_buf(),
             detail: "no shards to train on".into(),
         });
     }
-    cfg.validate()?;
+    cfg.validate()
+}
+
+/// Checks that the text encoder gives the width the model expects.
+fn check_encoder(
+    model_cfg: &PoseUNetConfig,
+    encoder: &TextEncoder,
+    text_dir: &Path,
+) -> Result<(), TrainError> {
     if encoder.width() != model_cfg.text_dim {
         return Err(TrainError::Config(format!(
             "the model's text_dim is {}, the text encoder in {} gives {}",
@@ -512,8 +513,9 @@ pub fn train(
     device: &Device,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
+    check_inputs(&shards, cfg, run)?;
     let encoder = TextEncoder::load(text_dir, device)?;
-    check_inputs(&shards, model_cfg, cfg, &encoder, text_dir, run)?;
+    check_encoder(model_cfg, &encoder, text_dir)?;
     let mut st = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
     // The data order replays from the seed, so a resumed run draws the batches it would have.

@@ -300,11 +300,11 @@ fn run_stages(
     cfg: &BuildConfig,
     inputs: Inputs,
     fingerprint: &serde_json::Value,
+    metadata: &[(String, String)],
     resumed: Option<State>,
     records_total: u64,
     on_progress: &dyn Fn(&Progress),
 ) -> Result<State> {
-    let metadata = file_metadata(cfg, &inputs);
     let start_record = resumed.as_ref().map_or(1, |s| s.next_record);
     let st = resumed.unwrap_or(State {
         version: state::STATE_VERSION,
@@ -319,8 +319,8 @@ fn run_stages(
         out: &cfg.out,
         fingerprint,
         zstd_level: cfg.shard.zstd_level,
-        metadata: &metadata,
-        shards: ShardWriter::resume(&cfg.out, cfg.shard, metadata.clone(), st.shards)?,
+        metadata,
+        shards: ShardWriter::resume(&cfg.out, cfg.shard, metadata.to_vec(), st.shards)?,
         rejected: Vec::new(),
         segments: st.rejected_segments,
         counts: st.counts.clone(),
@@ -533,6 +533,7 @@ pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<S
         cfg,
         inputs,
         &fingerprint_json,
+        &metadata,
         resumed,
         survey.records,
         on_progress,
