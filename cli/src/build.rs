@@ -88,9 +88,12 @@ pub struct BuildArgs {
     /// The ONNX Runtime library (else TPP_ORT_LIB, ORT_DYLIB_PATH, or the set-up script's venv).
     #[arg(long)]
     ort_lib: Option<PathBuf>,
-    /// Replace an existing build in --out.
+    /// Replace an existing build in --out (only the files tpp wrote are removed).
     #[arg(long)]
     overwrite: bool,
+    /// Write into a non-empty --out that is not a tpp build, beside its files (none replaced).
+    #[arg(long)]
+    allow_non_empty: bool,
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -141,6 +144,7 @@ impl BuildArgs {
             threads: self.threads,
             ort_lib: self.ort_lib.clone(),
             overwrite: self.overwrite,
+            allow_non_empty: self.allow_non_empty,
         })
     }
 }

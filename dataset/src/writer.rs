@@ -248,6 +248,15 @@ impl ShardWriter {
         let bytes = encode_shard(&self.buf, self.cfg.zstd_level, &self.metadata)?;
         let name = format!("shard-{:05}.parquet", self.next);
         let path = self.dir.join(&name);
+        if path.exists() {
+            // The build cleared its own leftovers before it started: this file is someone else's.
+            return Err(Error::Invalid {
+                path,
+                detail:
+                    "exists and is not listed by this build's checkpoint; tpp does not replace it"
+                        .into(),
+            });
+        }
         write_atomically(&path, &bytes)?;
         let info = FileInfo {
             path: self.prefix.join(&name).to_string_lossy().into_owned(),

@@ -71,6 +71,8 @@ pub struct BuildConfig {
     pub ort_lib: Option<PathBuf>,
     /// Replace an existing output (even one with other settings) instead of resuming it.
     pub overwrite: bool,
+    /// Write into a non-empty folder that is not a tpp build (beside its files, none replaced).
+    pub allow_non_empty: bool,
 }
 
 impl BuildConfig {
@@ -486,6 +488,7 @@ pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<S
         .unwrap_or(0);
     let inputs = open_inputs(cfg)?;
 
+    output::claim(&cfg.out, &inputs.root, cfg.allow_non_empty)?;
     std::fs::create_dir_all(&cfg.out).map_err(Error::io("create output folder", &cfg.out))?;
     let _lock = state::lock(&cfg.out)?;
     let survey = survey(&cfg.captions)?;

@@ -1,11 +1,12 @@
 //! Planning the output folder: a finished build of the same fingerprint (nothing to do), an
-//! unfinished one to resume, or a fresh start — and the clean-up each needs. Only files that
-//! tpp writes are ever removed.
+//! unfinished one to resume, or a fresh start — and the clean-up each needs. A build claims
+//! only a new, empty or tpp folder that does not overlap its images, and removes only files
+//! its own state names (shards by their dense numbers, the top-level files, `.tpp/`).
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use dataset::BuildManifest;
+use dataset::{BuildManifest, ShardWriter};
 
 use crate::state::{self, STATE_DIR, State};
 use crate::{Error, Result};
@@ -20,55 +21,184 @@ pub(super) enum Plan {
     Fresh,
 }
 
-/// Our files in the output folder (nothing else there is touched).
-const OUTPUTS: [&str; 3] = ["manifest.json", "shards", "rejected.parquet"];
+/// The files a build writes at the top of the output folder (besides `shards/` and the state).
+const TOP_FILES: [&str; 4] = [
+    "manifest.json",
+    "manifest.json.tmp",
+    "rejected.parquet",
+    "rejected.parquet.tmp",
+];
 
 fn remove(p: &Path) -> Result<()> {
-    let r = if p.is_dir() {
-        std::fs::remove_dir_all(p)
-    } else {
-        std::fs::remove_file(p)
-    };
-    match r {
+    match std::fs::remove_file(p) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io("remove", p)(e)),
         _ => Ok(()),
     }
 }
 
-/// Removes everything a build of ours left, except the lock.
+/// Shard `i` and its half-written `.tmp`.
+fn shard_files(out: &Path, i: usize) -> [PathBuf; 2] {
+    let p = out.join(ShardWriter::shard_name(i));
+    let mut tmp = p.clone().into_os_string();
+    tmp.push(".tmp");
+    [p, PathBuf::from(tmp)]
+}
+
+/// `p` made absolute with its symlinks resolved, even where its last components do not exist
+/// yet (the nearest existing ancestor is canonicalised).
+fn resolved(p: &Path) -> PathBuf {
+    let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    let mut rest = Vec::new();
+    let mut cur = abs.as_path();
+    loop {
+        if let Ok(real) = cur.canonicalize() {
+            return rest.iter().rev().fold(real, |acc, c| acc.join(c));
+        }
+        match (cur.parent(), cur.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                cur = parent;
+            }
+            _ => return abs,
+        }
+    }
+}
+
+/// Whether `out` already is a tpp build folder (its state folder, or a manifest).
+fn is_ours(out: &Path) -> bool {
+    out.join(STATE_DIR).is_dir() || dataset::read_manifest(out).is_ok()
+}
+
+/// Refuses an output folder the build must not write into, before anything is created there:
+/// one that overlaps the images folder, a file, or a non-empty folder that is not a tpp build
+/// (unless `allow_non_empty`, and then only if none of the names tpp writes are taken).
+pub(super) fn claim(out: &Path, images: &Path, allow_non_empty: bool) -> Result<()> {
+    let real = resolved(out);
+    if real.starts_with(images) || images.starts_with(&real) {
+        return Err(Error::User(format!(
+            "--out {} and --images {} overlap; a build never writes among its input images: \
+             choose an output folder outside the images folder (and not above it)",
+            out.display(),
+            images.display()
+        )));
+    }
+    let meta = match std::fs::symlink_metadata(out) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(Error::io("inspect", out)(e)),
+        Ok(m) => m,
+    };
+    if !out.is_dir() {
+        let kind = if meta.file_type().is_file() {
+            "a file"
+        } else {
+            "not a folder"
+        };
+        return Err(Error::User(format!(
+            "--out {} is {kind}; give a folder (it is created if missing)",
+            out.display()
+        )));
+    }
+    if is_ours(out) {
+        return Ok(());
+    }
+    let mut entries: Vec<String> = std::fs::read_dir(out)
+        .map_err(Error::io("list", out))?
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    if entries.is_empty() {
+        return Ok(());
+    }
+    entries.sort();
+    if !allow_non_empty {
+        let shown: Vec<&str> = entries.iter().take(5).map(String::as_str).collect();
+        let more = entries.len().saturating_sub(shown.len());
+        let more = if more > 0 {
+            format!(" and {more} more")
+        } else {
+            String::new()
+        };
+        return Err(Error::User(format!(
+            "--out {} is not empty and is not a tpp build (it holds {}{more}); tpp does not \
+             write among files it did not make\nhint: use a new or empty folder, or pass \
+             --allow-non-empty to add the build beside them",
+            out.display(),
+            shown.join(", ")
+        )));
+    }
+    for name in TOP_FILES.iter().copied().chain(["shards"]) {
+        if out.join(name).exists() {
+            return Err(Error::User(format!(
+                "{} exists and is not tpp's; a build writes that name: move it away first",
+                out.join(name).display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Shards a finished or unfinished build lists, counted from 0 (they are numbered densely).
+fn listed_shards(out: &Path) -> usize {
+    let from_manifest = dataset::read_manifest(out).map_or(0, |m| m.shards.len());
+    let from_state = state::read_state(out)
+        .ok()
+        .flatten()
+        .map_or(0, |st| st.shards.len());
+    from_manifest.max(from_state)
+}
+
+/// Removes what builds of ours left (listed shards, the one a killed run may have written past
+/// its checkpoint, the top-level files, the state), except the lock. A file tpp did not name is
+/// never touched, even in `shards/`.
 pub(super) fn clear(out: &Path) -> Result<()> {
-    for n in OUTPUTS {
+    let listed = listed_shards(out);
+    let mut i = 0;
+    // Dense numbering: past the listed ones, only consecutive leftovers can be ours.
+    while i <= listed || shard_files(out, i).iter().any(|p| p.exists()) {
+        for p in shard_files(out, i) {
+            remove(&p)?;
+        }
+        i += 1;
+    }
+    for n in TOP_FILES {
         remove(&out.join(n))?;
     }
+    // Only if empty: a file someone else put there stays, with its folder.
+    let _ = std::fs::remove_dir(out.join("shards"));
     clear_state(out)
 }
 
-/// Removes the checkpoint and the rejected segments (not the lock).
+/// Removes the checkpoint and the rejected segments (not the lock). `.tpp/` is tpp's alone.
 pub(super) fn clear_state(out: &Path) -> Result<()> {
     let dir = out.join(STATE_DIR);
     if let Ok(entries) = std::fs::read_dir(&dir) {
         for e in entries.flatten() {
-            if e.file_name() != "lock" {
-                remove(&e.path())?;
+            let p = e.path();
+            if e.file_name() == "lock" {
+                continue;
+            }
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p).map_err(Error::io("remove", &p))?;
+            } else {
+                remove(&p)?;
             }
         }
     }
     Ok(())
 }
 
-/// Deletes files a killed run left behind that the checkpoint does not list (they are rewritten),
-/// and refuses a listed file whose size is not the one recorded.
+/// Deletes what a killed run wrote past its checkpoint (the next shard, unlisted segments, the
+/// top-level files), and refuses a listed file whose size is not the one recorded.
 fn clear_unlisted(out: &Path, st: &State) -> Result<()> {
+    for p in shard_files(out, st.shards.len()) {
+        remove(&p)?;
+    }
     let keep: HashSet<PathBuf> = st
-        .shards
+        .rejected_segments
         .iter()
-        .chain(&st.rejected_segments)
         .map(|f| out.join(&f.path))
         .collect();
-    for dir in [out.join("shards"), out.join(STATE_DIR)] {
-        let Ok(entries) = std::fs::read_dir(&dir) else {
-            continue;
-        };
+    if let Ok(entries) = std::fs::read_dir(out.join(STATE_DIR)) {
         for e in entries.flatten() {
             let p = e.path();
             let name = e.file_name().to_string_lossy().into_owned();
@@ -90,9 +220,10 @@ fn clear_unlisted(out: &Path, st: &State) -> Result<()> {
             )));
         }
     }
-    remove(&out.join("rejected.parquet"))?;
-    remove(&out.join("rejected.parquet.tmp"))?;
-    remove(&out.join("manifest.json.tmp"))
+    for n in TOP_FILES.iter().skip(1) {
+        remove(&out.join(n))?;
+    }
+    Ok(())
 }
 
 fn refuse(out: &Path, what: &str, old: &serde_json::Value, new: &serde_json::Value) -> Error {
