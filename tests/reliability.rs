@@ -134,3 +134,128 @@ fn an_output_path_that_is_a_file_is_a_user_error() {
     assert!(stderr(&r).contains("is a file"), "{}", stderr(&r));
     assert_eq!(std::fs::read(&file).expect("kept"), b"x");
 }
+
+#[test]
+fn the_pixel_limit_holds_for_what_the_decoder_decodes_and_bytes_are_bounded() {
+    let f = Fixture::new();
+    f.raw("liar.jpg", &misleading_jpeg(8000, 8000));
+    // A real 640×480 picture followed by far more bytes than such an image can need.
+    let mut m = canvas(640, 480, GREY);
+    person(&mut m, 200, 100, 300, 400);
+    let mut buf = opencv::core::Vector::<u8>::new();
+    opencv::imgcodecs::imencode(".png", &m, &mut buf, &opencv::core::Vector::new()).expect("enc");
+    let mut padded = buf.as_slice().to_vec();
+    padded.resize(padded.len() + (24 << 20), 0);
+    f.raw("padded.png", &padded);
+    ok_person(&f, "fine.png");
+    f.csv(
+        "image,caption",
+        &[
+            vec![b"liar.jpg", b"looks 1x1"],
+            vec![b"padded.png", b"24 MB of padding"],
+            vec![b"fine.png", b"a person"],
+        ],
+    );
+    let s = expect_code(&f.build(&["--max-megapixels", "1"]), 0);
+    assert_eq!(s["accepted"], 1, "{s}");
+    let rejected = read_rejected(&f.out());
+    let liar = rejected
+        .iter()
+        .find(|r| r.image == "liar.jpg")
+        .expect("liar rejected");
+    assert_eq!(
+        liar.reason,
+        dataset::Reason::ImageTooLarge,
+        "{}",
+        liar.detail
+    );
+    // Refused by OpenCV's own cap, before it allocated 8000×8000 (not after, by our check).
+    assert!(liar.detail.contains("decoder found"), "{}", liar.detail);
+    let padded = rejected
+        .iter()
+        .find(|r| r.image == "padded.png")
+        .expect("padded");
+    assert_eq!(
+        padded.reason,
+        dataset::Reason::ImageTooLarge,
+        "{}",
+        padded.detail
+    );
+    assert!(
+        padded.detail.contains("more than a 640x480 image needs"),
+        "{}",
+        padded.detail
+    );
+}
+
+/// Writes one shard holding `rows` of a built fixture with their image paths replaced.
+fn shard_with_images(f: &Fixture, images: &[&str]) -> std::path::PathBuf {
+    let base = read_shards(&f.out()).remove(0);
+    let rows: Vec<dataset::PoseRecord> = images
+        .iter()
+        .map(|img| dataset::PoseRecord {
+            key: format!("k-{img}"),
+            image: img.to_string(),
+            ..base.clone()
+        })
+        .collect();
+    let bytes = dataset::encode_shard(&rows, 3, &[]).expect("encode");
+    let path = f.path("crafted.parquet");
+    std::fs::write(&path, bytes).expect("write");
+    path
+}
+
+#[test]
+fn inspect_render_applies_the_build_s_path_rules_and_limits() {
+    let f = two_rows();
+    expect_code(&f.build(&[]), 0);
+    std::fs::write(f.path("secret.png"), b"x").expect("write");
+    std::os::unix::fs::symlink("/dev/zero", f.images.join("zero.png")).expect("symlink");
+    let fifo = f.images.join("fifo.png");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .expect("mkfifo")
+            .success()
+    );
+    f.raw("liar.jpg", &misleading_jpeg(8000, 8000));
+    let shard = shard_with_images(
+        &f,
+        &[
+            "../secret.png",
+            "/etc/passwd",
+            "zero.png",
+            "fifo.png",
+            "liar.jpg",
+            "a.png",
+        ],
+    );
+    let render = |img: &str| {
+        tpp(&[
+            "inspect",
+            shard.to_str().expect("utf8"),
+            "--render",
+            &format!("k-{img}"),
+            "--images",
+            f.images.to_str().expect("utf8"),
+            "--max-megapixels",
+            "1",
+            "--out",
+            f.path("r.png").to_str().expect("utf8"),
+        ])
+    };
+    for (img, why) in [
+        ("../secret.png", "escapes the images folder"),
+        ("/etc/passwd", "absolute path"),
+        ("zero.png", "outside the images folder"),
+        ("fifo.png", "not a regular file"),
+        ("liar.jpg", "decoder found"),
+    ] {
+        let o = render(img);
+        assert_eq!(o.status.code(), Some(1), "{img}: {}", stderr(&o));
+        assert!(stderr(&o).contains(why), "{img}: {}", stderr(&o));
+    }
+    let o = render("a.png");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}

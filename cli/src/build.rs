@@ -54,7 +54,8 @@ pub struct BuildArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
-    /// Largest image decoded, in megapixels (from the header, before decoding).
+    /// Largest image decoded, in megapixels (held by the header, by OpenCV's decoder and on the
+    /// decoded image; files are read only up to what such an image can need).
     #[arg(long, default_value_t = BuildConfig::MAX_PIXELS as f64 / 1e6)]
     max_megapixels: f64,
     /// Minimum person score.
@@ -103,6 +104,11 @@ pub struct BuildArgs {
 }
 
 impl BuildArgs {
+    /// The pixel limit, 0 when the flag is not a positive number (refused later, by name).
+    pub fn max_pixels(&self) -> u64 {
+        megapixels(self.max_megapixels)
+    }
+
     fn config(&self) -> Result<BuildConfig> {
         let part = match &self.part {
             None => dataset::Part::WHOLE,
@@ -135,7 +141,7 @@ impl BuildArgs {
                 keypoint_score: self.keypoint_score,
                 min_keypoints: self.min_keypoints,
             },
-            max_pixels: (self.max_megapixels * 1e6).round() as u64,
+            max_pixels: self.max_pixels(),
             shard: ShardConfig {
                 rows_per_shard: self.shard_rows,
                 zstd_level: self.zstd_level,
@@ -146,6 +152,15 @@ impl BuildArgs {
             overwrite: self.overwrite,
             allow_non_empty: self.allow_non_empty,
         })
+    }
+}
+
+/// Pixels of `mp` megapixels; 0 for NaN, infinite, zero or negative values.
+pub fn megapixels(mp: f64) -> u64 {
+    if mp.is_finite() && mp > 0.0 && mp * 1e6 < u64::MAX as f64 {
+        ((mp * 1e6).round() as u64).max(1)
+    } else {
+        0
     }
 }
 

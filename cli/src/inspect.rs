@@ -34,12 +34,28 @@ pub struct InspectArgs {
     /// Draw histograms of scores, box sizes and joint angles into this PNG file.
     #[arg(long, value_name = "FILE.png")]
     plot: Option<PathBuf>,
-    /// The images folder for --render (default: the one the build recorded).
+    /// The images folder for --render (default: the one the build recorded). The image path
+    /// must lie inside it, as in `tpp build`.
     #[arg(long)]
     images: Option<PathBuf>,
+    /// Largest image --render decodes, in megapixels.
+    #[arg(long, default_value_t = pipeline::BuildConfig::MAX_PIXELS as f64 / 1e6)]
+    max_megapixels: f64,
     /// JSON on stdout.
     #[arg(long)]
     json: bool,
+}
+
+impl InspectArgs {
+    /// Whether this run decodes an image.
+    pub fn renders(&self) -> bool {
+        self.render.is_some()
+    }
+
+    /// The pixel limit of --render (0 when the flag is not a positive number).
+    pub fn max_pixels(&self) -> u64 {
+        crate::build::megapixels(self.max_megapixels)
+    }
 }
 
 fn write_png(path: &std::path::Path, img: &opencv::core::Mat) -> Result<()> {
@@ -55,7 +71,7 @@ pub fn run(args: &InspectArgs) -> Result<u8> {
             .out
             .as_ref()
             .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
-        render(&d, key, args.images.as_deref(), out)?;
+        render(&d, key, args.images.as_deref(), args.max_pixels(), out)?;
         return Ok(0);
     }
     if let Some(out) = &args.plot {
@@ -83,17 +99,40 @@ fn render(
     d: &dataset::Dataset,
     key: &str,
     images: Option<&std::path::Path>,
+    max_pixels: u64,
     out: &std::path::Path,
 ) -> Result<()> {
+    use pipeline::decode::DecodeProblem;
+    use pipeline::paths::PathProblem;
+    if max_pixels == 0 {
+        return Err(UserError("--max-megapixels must be a positive number".into()).into());
+    }
     let row = report::select(d, None, Some(key))?.remove(0);
     let dir = report::images_dir(d, images)?;
-    let path = dir.join(&row.image);
-    let image = pipeline::decode::decode(&path, u64::MAX).map_err(|e| {
-        UserError(format!(
-            "{}: cannot decode the image of `{key}`: {e:?}",
-            path.display()
-        ))
-    })?;
+    let root = dir
+        .canonicalize()
+        .with_context(|| format!("images folder {}", dir.display()))
+        .map_err(|e| UserError(format!("{e:#}")))?;
+    // The same rules as the build: inside the folder, a regular file, within the limits.
+    let image = pipeline::paths::resolve(&root, &row.image)
+        .and_then(|p| pipeline::paths::open_checked(&root, &p))
+        .map_err(|p| {
+            let (PathProblem::Invalid(why) | PathProblem::Missing(why)) = p;
+            UserError(format!(
+                "the image of `{key}` ({}) under {}: {why}",
+                row.image,
+                root.display()
+            ))
+        })
+        .and_then(|f| {
+            pipeline::decode::decode_reader(f, max_pixels).map_err(|e| {
+                let (DecodeProblem::Undecodable(why) | DecodeProblem::TooLarge(why)) = e;
+                UserError(format!(
+                    "{}: cannot decode the image of `{key}`: {why}",
+                    root.join(&row.image).display()
+                ))
+            })
+        })?;
     let (img, _) =
         report::draw::render(&row, &image, FilterConfig::KEYPOINT_SCORE).context("drawing")?;
     write_png(out, &img)?;

@@ -6,6 +6,7 @@
 //! are documented and decided in one place ([`exit`]).
 
 mod build;
+mod decoder;
 mod exit;
 mod inspect;
 mod merge;
@@ -51,6 +52,11 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    match &cli.command {
+        Command::Build(args) => decoder::ensure_cap(args.max_pixels()),
+        Command::Inspect(args) if args.renders() => decoder::ensure_cap(args.max_pixels()),
+        _ => {}
+    }
     let result = match &cli.command {
         Command::Build(args) => build::run(args),
         Command::Merge(args) => merge::run(args),

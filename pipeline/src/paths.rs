@@ -1,5 +1,8 @@
-//! Image paths from the CSV: never absolute, never outside the images folder, symlinks included.
+//! Image paths from the CSV: never absolute, never outside the images folder, symlinks included;
+//! and opening them so that what is read is what was checked.
 
+use std::fs::File;
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Component, Path, PathBuf};
 
 /// Why a path was not accepted.
@@ -59,6 +62,41 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
     }
 }
 
+/// Opens `path` (from [`resolve`]) for reading, so that a file swapped after the check cannot be
+/// read instead: the last component is not followed (`O_NOFOLLOW`), a FIFO or device does not
+/// block the open (`O_NONBLOCK`), the descriptor must be a regular file, and the file it names
+/// must still lie inside `root` (checked through `/proc/self/fd`, which catches a swapped folder
+/// on the way too).
+pub fn open_checked(root: &Path, path: &Path) -> Result<File, PathProblem> {
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+        .map_err(|e| match e.raw_os_error() {
+            Some(libc::ELOOP) => {
+                PathProblem::Invalid("became a symbolic link after it was checked".into())
+            }
+            _ if e.kind() == std::io::ErrorKind::NotFound => {
+                PathProblem::Missing("no such file".into())
+            }
+            _ => PathProblem::Missing(format!("cannot open: {e}")),
+        })?;
+    let meta = file
+        .metadata()
+        .map_err(|e| PathProblem::Missing(format!("cannot stat: {e}")))?;
+    if !meta.is_file() {
+        return Err(PathProblem::Missing("not a regular file".into()));
+    }
+    let fd = format!("/proc/self/fd/{}", std::os::fd::AsRawFd::as_raw_fd(&file));
+    match std::fs::read_link(fd) {
+        Ok(real) if !real.starts_with(root) => Err(PathProblem::Invalid(format!(
+            "resolves outside the images folder (to {})",
+            real.display()
+        ))),
+        _ => Ok(file),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -103,5 +141,45 @@ mod tests {
         std::os::unix::fs::symlink(root.join("sub/a.jpg"), root.join("inside.jpg"))
             .expect("symlink");
         assert!(resolve(&root, "inside.jpg").is_ok());
+    }
+
+    #[test]
+    fn what_is_opened_is_what_was_checked() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let root = dir.path().join("images");
+        std::fs::create_dir_all(root.join("sub")).expect("mkdir");
+        std::fs::write(root.join("sub/a.jpg"), b"inside").expect("write");
+        std::fs::write(dir.path().join("secret.jpg"), b"secret").expect("write");
+        let root = root.canonicalize().expect("canon");
+        let checked = resolve(&root, "sub/a.jpg").expect("inside");
+        assert!(open_checked(&root, &checked).is_ok());
+        // The file swapped for a symlink to a file outside, after the check.
+        std::fs::remove_file(&checked).expect("rm");
+        std::os::unix::fs::symlink(dir.path().join("secret.jpg"), &checked).expect("symlink");
+        assert!(matches!(
+            open_checked(&root, &checked),
+            Err(PathProblem::Invalid(_))
+        ));
+        // Its folder swapped for a symlink to a folder outside.
+        std::fs::remove_file(&checked).expect("rm");
+        std::fs::remove_dir(root.join("sub")).expect("rmdir");
+        std::fs::create_dir(dir.path().join("elsewhere")).expect("mkdir");
+        std::fs::write(dir.path().join("elsewhere/a.jpg"), b"outside").expect("write");
+        std::os::unix::fs::symlink(dir.path().join("elsewhere"), root.join("sub")).expect("ln");
+        match open_checked(&root, &checked) {
+            Err(PathProblem::Invalid(d)) => assert!(d.contains("outside"), "{d}"),
+            other => panic!("{other:?}"),
+        }
+        // A FIFO neither blocks nor is read.
+        let fifo = root.join("fifo.jpg");
+        let made = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .expect("mkfifo");
+        assert!(made.success());
+        match open_checked(&root, &fifo) {
+            Err(PathProblem::Missing(d)) => assert!(d.contains("not a regular file"), "{d}"),
+            other => panic!("{other:?}"),
+        }
     }
 }

@@ -303,3 +303,34 @@ pub fn wait_until(what: &str, ready: impl Fn() -> bool) {
         std::thread::sleep(std::time::Duration::from_millis(2));
     }
 }
+
+/// A JPEG that libjpeg decodes at `w × h` while a naive header reader sees 1 × 1: a fill byte
+/// after SOI makes such a reader take the next marker's bytes as a length and skip to a fake
+/// SOF placed after the real image's end; the real SOF is patched to `w × h` (its scan is tiny:
+/// libjpeg fills the rest).
+pub fn misleading_jpeg(w: u16, h: u16) -> Vec<u8> {
+    let mut buf = Vector::<u8>::new();
+    imgcodecs::imencode(".jpg", &canvas(16, 16, GREY), &mut buf, &Vector::new()).expect("enc");
+    let real = buf.as_slice().to_vec();
+    let sof = real
+        .windows(2)
+        .position(|m| m == [0xFF, 0xC0])
+        .expect("baseline SOF");
+    let mut real = real;
+    real[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+    real[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+    // FF D8 | FF (fill) | FF E0 ...: the naive reader reads "FF FF" as a marker and "E0 00" as
+    // its length, so it skips to offset 2 + 2 + 0xE000.
+    let mut out = vec![0xFF, 0xD8, 0xFF];
+    out.extend_from_slice(&real[2..]);
+    let fake_at = 2 + 2 + 0xE000;
+    assert!(
+        out.len() < fake_at,
+        "the real JPEG fits before the fake SOF"
+    );
+    out.resize(fake_at, 0);
+    out.extend_from_slice(&[0xFF, 0xC0, 0x00, 0x11, 0x08, 0x00, 0x01, 0x00, 0x01, 0x03]);
+    out.extend_from_slice(&[0u8; 9]);
+    out.extend_from_slice(&[0xFF, 0xD9]);
+    out
+}

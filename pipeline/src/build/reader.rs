@@ -12,8 +12,8 @@ use rayon::prelude::*;
 
 use crate::Result;
 use crate::captions::{Captions, Row};
-use crate::decode::{DecodeProblem, decode};
-use crate::paths::{PathProblem, resolve};
+use crate::decode::{DecodeProblem, decode_reader};
+use crate::paths::{PathProblem, open_checked, resolve};
 
 /// A row after reading, checking and decoding.
 pub(super) enum Item {
@@ -64,14 +64,22 @@ fn check_row(
             "caption is empty or whitespace",
         ));
     }
-    resolve(root, &row.image).map_err(|p| match p {
-        PathProblem::Invalid(d) => reject(row, Reason::InvalidPath, d),
-        PathProblem::Missing(d) => reject(row, Reason::MissingImage, d),
-    })
+    resolve(root, &row.image).map_err(|p| path_reject(row, p))
 }
 
-fn decode_row(row: Row, path: &Path, max_pixels: u64, det: &DetectorManifest) -> Item {
-    match decode(path, max_pixels) {
+fn path_reject(row: &Row, p: PathProblem) -> RejectRecord {
+    match p {
+        PathProblem::Invalid(d) => reject(row, Reason::InvalidPath, d),
+        PathProblem::Missing(d) => reject(row, Reason::MissingImage, d),
+    }
+}
+
+fn decode_row(row: Row, root: &Path, path: &Path, max_pixels: u64, det: &DetectorManifest) -> Item {
+    let file = match open_checked(root, path) {
+        Ok(f) => f,
+        Err(p) => return Item::Rejected(path_reject(&row, p)),
+    };
+    match decode_reader(file, max_pixels) {
         Ok(image) => match Detector::prepare(det, &image) {
             Ok(prepared) => Item::Decoded {
                 row,
@@ -172,7 +180,9 @@ pub(super) fn produce(
         let items: Vec<Item> = pool.install(|| {
             todo.into_par_iter()
                 .map(|t| match t {
-                    Ok((row, path)) => decode_row(row, &path, plan.max_pixels, plan.detector),
+                    Ok((row, path)) => {
+                        decode_row(row, &plan.root, &path, plan.max_pixels, plan.detector)
+                    }
                     Err(item) => item,
                 })
                 .collect()
