@@ -259,3 +259,113 @@ fn inspect_render_applies_the_build_s_path_rules_and_limits() {
     let o = render("a.png");
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
 }
+
+#[test]
+fn captions_from_a_pipe_are_refused_not_half_read() {
+    let f = two_rows();
+    let csv = std::fs::read(f.path("captions.csv")).expect("csv");
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));
+    cmd.args(["build", "-q", "--captions", "/dev/stdin", "--images"])
+        .arg(&f.images)
+        .arg("--out")
+        .arg(f.out())
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let mut child = cmd.spawn().expect("spawn");
+    let mut stdin = child.stdin.take().expect("stdin");
+    // The writer may see a closed pipe once tpp has refused: that is the point.
+    let _ = std::io::Write::write_all(&mut stdin, &csv);
+    drop(stdin);
+    let o = collect_bounded(child);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("not a regular file"), "{}", stderr(&o));
+    assert!(!f.out().join("manifest.json").exists());
+    // A named pipe with no writer: refused at once, not waited on.
+    let fifo = f.path("fifo.csv");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .expect("mkfifo")
+            .success()
+    );
+    let o = tpp(&[
+        "build",
+        "-q",
+        "--captions",
+        fifo.to_str().expect("utf8"),
+        "--images",
+        f.images.to_str().expect("utf8"),
+        "--out",
+        f.out().to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+}
+
+#[test]
+fn model_paths_must_be_regular_onnx_files_of_bounded_size() {
+    let f = two_rows();
+    let fifo = f.path("fifo.onnx");
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .expect("mkfifo")
+            .success()
+    );
+    std::fs::write(f.path("text.onnx"), b"this is not an ONNX model").expect("write");
+    let manifest = std::fs::read_to_string(demo("detector.toml")).expect("demo manifest");
+    for (model, why) in [
+        (fifo.display().to_string(), "not a regular file"),
+        ("/dev/zero".to_string(), "not a regular file"),
+        (
+            f.path("text.onnx").display().to_string(),
+            "failed to load the ONNX model",
+        ),
+    ] {
+        let toml = manifest.replace("model = \"detector.onnx\"", &format!("model = \"{model}\""));
+        assert_ne!(toml, manifest, "the demo manifest names detector.onnx");
+        let path = f.path("det.toml");
+        std::fs::write(&path, toml).expect("write");
+        let r = build_into(&f, &f.out(), &["--detector", path.to_str().expect("utf8")]);
+        assert_eq!(r.status.code(), Some(1), "{model}: {}", stderr(&r));
+        assert!(stderr(&r).contains(why), "{model}: {}", stderr(&r));
+    }
+    // The manifest itself, too.
+    let r = build_into(&f, &f.out(), &["--detector", "/dev/zero"]);
+    assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
+    assert!(stderr(&r).contains("not a regular file"), "{}", stderr(&r));
+}
+
+#[test]
+fn verify_holds_the_manifest_counts_to_the_rejected_rows_file() {
+    let f = Fixture::new();
+    ok_person(&f, "a.png");
+    f.csv(
+        "image,caption",
+        &[vec![b"a.png", b"a person"], vec![b"gone.png", b"missing"]],
+    );
+    expect_code(&f.build(&[]), 0);
+    let out = f.out();
+    let verify = || tpp(&["inspect", out.to_str().expect("utf8"), "--verify"]);
+    assert_eq!(verify().status.code(), Some(0), "{}", stderr(&verify()));
+    let path = out.join("manifest.json");
+    let original = std::fs::read_to_string(&path).expect("manifest");
+    let edit = |f: &dyn Fn(&mut serde_json::Value)| {
+        let mut m: serde_json::Value = serde_json::from_str(&original).expect("json");
+        f(&mut m);
+        std::fs::write(&path, serde_json::to_string(&m).expect("json")).expect("write");
+        let o = verify();
+        assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+        String::from_utf8_lossy(&o.stdout).into_owned() + &stderr(&o)
+    };
+    let text = edit(&|m| m["counts"]["rejected_by_reason"] = serde_json::json!({"no_person": 1}));
+    assert!(
+        text.contains("counts.rejected_by_reason is no_person 1, the rejected-rows file(s) hold missing_image 1"),
+        "{text}"
+    );
+    let text = edit(&|m| m["counts"]["rejected"] = serde_json::json!(2));
+    assert!(text.contains("counts.rejected is 2, the rejected-rows file(s) hold 1"), "{text}");
+    assert!(text.contains("counts.rows_read is 2"), "{text}");
+}

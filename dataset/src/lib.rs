@@ -17,8 +17,8 @@ pub use dataset_manifest::{
     write_dataset_manifest,
 };
 pub use manifest::{
-    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, Part, ToolInfo, key_hash, part_of,
-    read_json, read_manifest, write_json, write_manifest,
+    BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, MAX_JSON_BYTES, Part, ToolInfo,
+    key_hash, part_of, read_json, read_manifest, read_regular, write_json, write_manifest,
 };
 pub use reader::{read_rejected, read_shard};
 pub use schema::{

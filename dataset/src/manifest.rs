@@ -128,16 +128,64 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T, what: &'static str) -> R
     write_atomically(path, &text)
 }
 
+/// The largest JSON file read (a manifest of 35M rows in 10k-row shards is under 2 MB).
+pub const MAX_JSON_BYTES: u64 = 256 << 20;
+
+/// Reads a whole regular file of at most `max_bytes`. A FIFO or device is refused without
+/// blocking (`O_NONBLOCK` on open) and without reading it; a larger file, before reading it.
+pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>, Error> {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let io = |op| {
+        move |source| Error::Io {
+            op,
+            path: path.to_path_buf(),
+            source,
+        }
+    };
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .open(path)
+        .map_err(io("read"))?;
+    let meta = f.metadata().map_err(io("read"))?;
+    let invalid = |detail: String| Error::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    };
+    if !meta.is_file() {
+        let kind = if meta.is_dir() {
+            "a folder"
+        } else {
+            "a pipe, socket or device"
+        };
+        return Err(invalid(format!("is {kind}, not a regular file")));
+    }
+    if meta.len() > max_bytes {
+        return Err(invalid(format!(
+            "is {} bytes, more than the {max_bytes} this file may have",
+            meta.len()
+        )));
+    }
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    f.by_ref()
+        .take(max_bytes + 1)
+        .read_to_end(&mut bytes)
+        .map_err(io("read"))?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(invalid(format!(
+            "grew past {max_bytes} bytes while it was read"
+        )));
+    }
+    Ok(bytes)
+}
+
 /// Reads JSON from `path`; `what` names the file in errors.
 pub fn read_json<T: serde::de::DeserializeOwned>(
     path: &Path,
     what: &'static str,
 ) -> Result<T, Error> {
-    let text = std::fs::read(path).map_err(|source| Error::Io {
-        op: "read",
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = read_regular(path, MAX_JSON_BYTES)?;
     serde_json::from_slice(&text).map_err(|source| Error::Json {
         op: "parse",
         what,

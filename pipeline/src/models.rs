@@ -23,13 +23,17 @@ pub struct ModelInfo {
     pub manifest: serde_json::Value,
 }
 
+/// The largest model manifest read.
+pub const MAX_MANIFEST_BYTES: u64 = 1 << 20;
+/// The largest ONNX file read (protobuf's own limit is 2 GiB; larger models keep their weights
+/// as external data, which tpp does not load).
+pub const MAX_MODEL_BYTES: u64 = 2 << 30;
+
 fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, PathBuf)> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        Error::User(format!(
-            "cannot read model manifest {}: {e}",
-            path.display()
-        ))
-    })?;
+    let bytes = dataset::read_regular(path, MAX_MANIFEST_BYTES)
+        .map_err(|e| Error::User(format!("cannot read model manifest: {}", error_chain(&e))))?;
+    let text = String::from_utf8(bytes)
+        .map_err(|_| Error::User(format!("model manifest {} is not UTF-8", path.display())))?;
     let m: T = toml::from_str(&text)
         .map_err(|e| Error::User(format!("invalid model manifest {}: {e}", path.display())))?;
     let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
@@ -38,11 +42,11 @@ fn read_manifest<T: serde::de::DeserializeOwned>(path: &Path) -> Result<(T, Path
 
 fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8>, String)> {
     let path = dir.join(rel);
-    let bytes = std::fs::read(&path).map_err(|e| {
+    let bytes = dataset::read_regular(&path, MAX_MODEL_BYTES).map_err(|e| {
         Error::User(format!(
-            "cannot read model {} (named by {}): {e}\nhint: scripts/setup.sh generates the demo models",
-            path.display(),
-            manifest.display()
+            "cannot read the model named by {}: {}\nhint: scripts/setup.sh generates the demo models",
+            manifest.display(),
+            error_chain(&e)
         ))
     })?;
     let sha: String = Sha256::digest(&bytes)
@@ -102,7 +106,9 @@ pub fn load_detector(
             matches!(
                 e,
                 detect::Error::Manifest(_)
-                    | detect::Error::Runtime(runtime::Error::Mismatch { .. })
+                    | detect::Error::Runtime(
+                        runtime::Error::Mismatch { .. } | runtime::Error::Session { .. }
+                    )
             )
         },
         Error::Detect,
@@ -123,7 +129,9 @@ pub fn load_lifter(
             matches!(
                 e,
                 pose_lift::Error::Manifest(_)
-                    | pose_lift::Error::Runtime(runtime::Error::Mismatch { .. })
+                    | pose_lift::Error::Runtime(
+                        runtime::Error::Mismatch { .. } | runtime::Error::Session { .. }
+                    )
             )
         },
         Error::Lift,

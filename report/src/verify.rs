@@ -1,8 +1,10 @@
 //! `--verify`: every file against its manifest, the schema and metadata, finite values,
-//! orthonormal 6D rotations, boxes and sizes, unique keys, counts that add up. Problems are
+//! orthonormal 6D rotations, boxes inside the image, keypoints near it, scores in [0, 1],
+//! non-empty keys and captions, unique keys, and manifest counts that agree with the shards and
+//! with the rejected-rows file (totals and per reason). Problems are
 //! data ([`Problem`]), each naming the file, row and key.
 
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use dataset::{Dataset, FileInfo, PoseRecord};
@@ -88,7 +90,10 @@ fn check_row(file: &Path, i: usize, r: &PoseRecord, out: &mut Vec<Problem>) {
         }
     }
     if !(r.bbox[0] <= r.bbox[2] && r.bbox[1] <= r.bbox[3]) {
-        bad(format!("bbox {:?} has x1 > x2 or y1 > y2", r.bbox));
+        bad(format!(
+            "bbox [{}, {}, {}, {}] has x1 > x2 or y1 > y2",
+            r.bbox[0], r.bbox[1], r.bbox[2], r.bbox[3]
+        ));
     }
     if r.width <= 0 || r.height <= 0 {
         bad(format!(
@@ -96,7 +101,49 @@ fn check_row(file: &Path, i: usize, r: &PoseRecord, out: &mut Vec<Problem>) {
             r.width, r.height
         ));
     }
+    if !(0.0..=1.0).contains(&r.det_score) {
+        bad(format!("det_score {} is outside [0, 1]", r.det_score));
+    }
+    if r.key.is_empty() {
+        bad("the key is empty".into());
+    }
+    if r.caption.trim().is_empty() {
+        bad("the caption is empty or whitespace".into());
+    }
+    let (w, h) = (r.width as f32, r.height as f32);
+    // The build clips boxes to the image; keypoints may lie a little outside it (a cut-off
+    // limb), but not further than the image's own size.
+    let inside = |v: f32, hi: f32| (-BOX_SLACK..=hi + BOX_SLACK).contains(&v);
+    if r.width > 0
+        && r.height > 0
+        && !(inside(r.bbox[0], w)
+            && inside(r.bbox[2], w)
+            && inside(r.bbox[1], h)
+            && inside(r.bbox[3], h))
+    {
+        bad(format!(
+            "bbox [{}, {}, {}, {}] lies outside the {}x{} image",
+            r.bbox[0], r.bbox[1], r.bbox[2], r.bbox[3], r.width, r.height
+        ));
+    }
+    for (k, kp) in r.keypoints.chunks_exact(3).enumerate() {
+        let near = |v: f32, size: f32| (-size..=2.0 * size).contains(&v);
+        if r.width > 0 && r.height > 0 && !(near(kp[0], w) && near(kp[1], h)) {
+            bad(format!(
+                "keypoint {k} at ({}, {}) lies far outside the {}x{} image",
+                kp[0], kp[1], r.width, r.height
+            ));
+            break;
+        }
+        if !(0.0..=1.0).contains(&kp[2]) {
+            bad(format!("keypoint {k} score {} is outside [0, 1]", kp[2]));
+            break;
+        }
+    }
 }
+
+/// How far (pixels) a box may pass the image's edge before it is a problem (float rounding).
+pub const BOX_SLACK: f32 = 0.5;
 
 fn check_file(path: &Path, info: &FileInfo, out: &mut Vec<Problem>) -> bool {
     match dataset::check_file(path, info) {
@@ -196,10 +243,17 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
             }
         }
     }
+    let mut rejected_rows = 0u64;
+    let mut by_reason: BTreeMap<String, u64> = BTreeMap::new();
     for (path, info) in d.rejected() {
         if check_file(&path, &info, &mut problems) {
             match dataset::read_rejected(&path) {
-                Ok(r) if r.len() as u64 == info.rows => {}
+                Ok(r) if r.len() as u64 == info.rows => {
+                    rejected_rows += info.rows;
+                    for x in &r {
+                        *by_reason.entry(x.reason.as_str().to_string()).or_default() += 1;
+                    }
+                }
                 Ok(r) => problems.push(Problem {
                     file: path.clone(),
                     row: None,
@@ -220,20 +274,67 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
         Dataset::Merged(dir, m) => Some((dir.join("dataset.json"), &m.counts)),
         Dataset::Shard(_) => None,
     };
-    if let Some((file, c)) = counts
-        && c.accepted != manifest_rows
-    {
-        problems.push(Problem {
-            file,
-            row: None,
-            key: None,
-            message: format!(
+    if let Some((file, c)) = counts {
+        let mut bad = |message: String| {
+            problems.push(Problem {
+                file: file.clone(),
+                row: None,
+                key: None,
+                message,
+            })
+        };
+        if c.accepted != manifest_rows {
+            bad(format!(
                 "counts.accepted is {}, the shards listed hold {manifest_rows}",
                 c.accepted
-            ),
-        });
+            ));
+        }
+        if c.accepted + c.rejected != c.rows_read {
+            bad(format!(
+                "counts.rows_read is {}, but accepted {} + rejected {} is {}",
+                c.rows_read,
+                c.accepted,
+                c.rejected,
+                c.accepted + c.rejected
+            ));
+        }
+        // Only when every rejected file could be read (else its own problem says why).
+        let all_read = d.rejected().iter().map(|(_, i)| i.rows).sum::<u64>() == rejected_rows;
+        if all_read && c.rejected != rejected_rows {
+            bad(format!(
+                "counts.rejected is {}, the rejected-rows file(s) hold {rejected_rows}",
+                c.rejected
+            ));
+        }
+        let listed: BTreeMap<&String, &u64> = c
+            .rejected_by_reason
+            .iter()
+            .filter(|(_, n)| **n > 0)
+            .collect();
+        let found: BTreeMap<&String, &u64> = by_reason.iter().collect();
+        if all_read && listed != found {
+            bad(format!(
+                "counts.rejected_by_reason is {}, the rejected-rows file(s) hold {}",
+                reasons(&c.rejected_by_reason),
+                reasons(&by_reason)
+            ));
+        }
     }
     Ok((rows, problems))
+}
+
+/// `code n, code n` (plain words, not Rust's map syntax).
+fn reasons(m: &BTreeMap<String, u64>) -> String {
+    let v: Vec<String> = m
+        .iter()
+        .filter(|(_, n)| **n > 0)
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect();
+    if v.is_empty() {
+        "none".into()
+    } else {
+        v.join(", ")
+    }
 }
 
 #[cfg(test)]
@@ -268,5 +369,91 @@ mod tests {
             "{text:?}"
         );
         assert!(text[1].contains("joint 4 (left_knee)"), "{text:?}");
+    }
+
+    #[test]
+    fn scores_boxes_keypoints_keys_and_captions_are_held_to_what_the_schema_promises() {
+        let good = PoseRecord {
+            key: "k".into(),
+            caption: "c".into(),
+            image: "i".into(),
+            pose: pose::skeleton::rest_pose(),
+            betas: [0.0; 10],
+            camera: [1.0, 0.0, 0.0],
+            bbox: [0.0, 0.0, 100.0, 50.0],
+            keypoints: std::array::from_fn(|i| if i % 3 == 2 { 0.5 } else { 5.0 }),
+            det_score: 0.9,
+            width: 100,
+            height: 50,
+        };
+        let problems = |r: &PoseRecord| {
+            let mut out = Vec::new();
+            check_row(Path::new("s.parquet"), 0, r, &mut out);
+            out.into_iter().map(|p| p.message).collect::<Vec<_>>()
+        };
+        assert!(problems(&good).is_empty(), "{:?}", problems(&good));
+        let mut near = good.clone();
+        near.keypoints[0] = -20.0; // a cut-off limb just outside: fine
+        near.keypoints[2] = 0.1;
+        assert!(problems(&near).is_empty(), "{:?}", problems(&near));
+        let cases: Vec<(PoseRecord, &str)> = vec![
+            (
+                PoseRecord {
+                    det_score: 1.5,
+                    ..good.clone()
+                },
+                "det_score 1.5 is outside [0, 1]",
+            ),
+            (
+                PoseRecord {
+                    det_score: -0.1,
+                    ..good.clone()
+                },
+                "outside [0, 1]",
+            ),
+            (
+                PoseRecord {
+                    bbox: [0.0, 0.0, 5000.0, 50.0],
+                    ..good.clone()
+                },
+                "lies outside the 100x50 image",
+            ),
+            (
+                PoseRecord {
+                    bbox: [-30.0, 0.0, 10.0, 50.0],
+                    ..good.clone()
+                },
+                "lies outside",
+            ),
+            (
+                PoseRecord {
+                    key: String::new(),
+                    ..good.clone()
+                },
+                "the key is empty",
+            ),
+            (
+                PoseRecord {
+                    caption: "  ".into(),
+                    ..good.clone()
+                },
+                "caption is empty",
+            ),
+        ];
+        for (r, want) in cases {
+            let p = problems(&r);
+            assert!(p.len() == 1 && p[0].contains(want), "{want}: {p:?}");
+        }
+        let mut far = good.clone();
+        far.keypoints[3 * 4] = 1e6;
+        let p = problems(&far);
+        assert!(
+            p.len() == 1 && p[0].contains("keypoint 4") && p[0].contains("far outside"),
+            "{p:?}"
+        );
+        let mut score = good.clone();
+        score.keypoints[3 * 2 + 2] = 7.0;
+        let p = problems(&score);
+        assert!(p.len() == 1 && p[0].contains("keypoint 2 score 7"), "{p:?}");
     }
 }

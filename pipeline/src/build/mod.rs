@@ -21,7 +21,6 @@ mod reader;
 mod sink;
 
 use std::collections::BTreeMap;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::sync_channel;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
@@ -30,11 +29,10 @@ use dataset::{BuildManifest, Counts, Part, ShardConfig, ShardWriter, ToolInfo};
 use detect::{Detector, FilterConfig};
 use pose_lift::Lifter;
 use runtime::SessionOptions;
-use sha2::{Digest, Sha256};
 
 pub use fingerprint::{Fingerprint, ModelFingerprint, OutputSettings};
 
-use crate::captions::{Captions, Columns};
+use crate::captions::{Captions, Columns, Survey};
 use crate::models::{ModelInfo, load_detector, load_lifter};
 use crate::state::{self, State};
 use crate::{Error, Result, error_chain};
@@ -230,59 +228,6 @@ fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
         lifter,
         lifter_info,
     })
-}
-
-/// The captions file as the build saw it: records and sha256 (one streaming pass).
-struct Survey {
-    records: u64,
-    sha256: String,
-}
-
-/// Counts the records of the captions file and hashes it.
-fn survey(path: &Path) -> Result<Survey> {
-    struct Tee<R> {
-        inner: R,
-        hash: Sha256,
-    }
-    impl<R: Read> Read for Tee<R> {
-        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
-            let n = self.inner.read(buf)?;
-            self.hash.update(&buf[..n]);
-            Ok(n)
-        }
-    }
-    let f = std::fs::File::open(path).map_err(Error::io("open", path))?;
-    let mut tee = Tee {
-        inner: std::io::BufReader::with_capacity(1 << 20, f),
-        hash: Sha256::new(),
-    };
-    let mut records = 0u64;
-    {
-        let mut r = crate::captions::csv_builder().from_reader(&mut tee);
-        let mut rec = csv::ByteRecord::new();
-        loop {
-            match r.read_byte_record(&mut rec) {
-                Ok(true) => records += 1,
-                Ok(false) => break,
-                Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => {
-                    return Err(Error::Captions {
-                        path: path.to_path_buf(),
-                        record: records + 1,
-                        source: e,
-                    });
-                }
-                Err(_) => records += 1,
-            }
-        }
-    }
-    std::io::copy(&mut tee, &mut std::io::sink()).map_err(Error::io("read", path))?;
-    let sha256 = tee
-        .hash
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect();
-    Ok(Survey { records, sha256 })
 }
 
 /// The key-value metadata every shard and rejected file carries.
@@ -486,12 +431,13 @@ pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<S
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    let inputs = open_inputs(cfg)?;
+    let mut inputs = open_inputs(cfg)?;
 
     output::claim(&cfg.out, &inputs.root, cfg.allow_non_empty)?;
     std::fs::create_dir_all(&cfg.out).map_err(Error::io("create output folder", &cfg.out))?;
     let _lock = state::lock(&cfg.out)?;
-    let survey = survey(&cfg.captions)?;
+    let survey = inputs.captions.survey()?;
+    inputs.captions.expect(survey.clone());
     let fingerprint = Fingerprint {
         schema_version: dataset::SCHEMA_VERSION,
         captions_sha256: survey.sha256.clone(),
