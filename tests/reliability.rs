@@ -366,6 +366,125 @@ fn verify_holds_the_manifest_counts_to_the_rejected_rows_file() {
         "{text}"
     );
     let text = edit(&|m| m["counts"]["rejected"] = serde_json::json!(2));
-    assert!(text.contains("counts.rejected is 2, the rejected-rows file(s) hold 1"), "{text}");
+    assert!(
+        text.contains("counts.rejected is 2, the rejected-rows file(s) hold 1"),
+        "{text}"
+    );
     assert!(text.contains("counts.rows_read is 2"), "{text}");
+}
+
+#[test]
+fn every_bad_number_or_argument_is_refused_at_start_with_exit_1_naming_it() {
+    let f = two_rows();
+    let cases: &[(&[&str], &str)] = &[
+        (&["--max-megapixels", "nan"], "--max-megapixels"),
+        (&["--max-megapixels", "0"], "--max-megapixels"),
+        (&["--zstd-level", "100"], "--zstd-level 100"),
+        (&["--threads", "100000"], "--threads 100000"),
+        (&["--batch-size", "100000"], "--batch-size 100000"),
+        (&["--parts", "4"], "--parts is read only with --part auto"),
+        (&["--part", "0/2", "--parts", "4"], "--parts is read only"),
+        (&["--person-score", "nan"], "person_score"),
+        (&["--shard-rows", "-5"], "-5"),
+        (&["--no-such-flag"], "--no-such-flag"),
+    ];
+    for (extra, want) in cases {
+        let r = build_into(&f, &f.out(), extra);
+        assert_eq!(r.status.code(), Some(1), "{extra:?}: {}", stderr(&r));
+        assert!(stderr(&r).contains(want), "{extra:?}: {}", stderr(&r));
+        assert!(
+            !f.out().join("shards").exists(),
+            "{extra:?} wrote something"
+        );
+    }
+    // Manifests' numbers, too.
+    let det = std::fs::read_to_string(demo("detector.toml")).expect("detector manifest");
+    let lift = std::fs::read_to_string(demo("lifter.toml")).expect("lifter manifest");
+    let manifests = [
+        (
+            "--detector",
+            edit_toml(&det, "[input]", "mean = [nan, 0.0, 0.0]"),
+            "mean must be finite",
+        ),
+        (
+            "--lifter",
+            edit_toml(&lift, "[input]", "crop_scale = 1e30"),
+            "crop_scale = 1000000",
+        ),
+    ];
+    for (flag, toml, want) in manifests {
+        let path = demo_copy(&f, flag, &toml);
+        let r = build_into(&f, &f.out(), &[flag, path.to_str().expect("utf8")]);
+        assert_eq!(r.status.code(), Some(1), "{flag}: {}", stderr(&r));
+        assert!(stderr(&r).contains(want), "{flag}: {}", stderr(&r));
+    }
+    // Help is not an error.
+    assert_eq!(tpp(&["build", "--help"]).status.code(), Some(0));
+}
+
+/// `toml` with the key of `line` removed wherever it was and `line` put right after the
+/// `section` header.
+fn edit_toml(toml: &str, section: &str, line: &str) -> String {
+    let key = line.split('=').next().expect("key").trim();
+    let kept: Vec<&str> = toml
+        .lines()
+        .filter(|l| {
+            !l.trim_start().starts_with(&format!("{key} "))
+                && !l.trim_start().starts_with(&format!("{key}="))
+        })
+        .collect();
+    let kept = kept.join("\n");
+    assert!(kept.contains(section), "{section} in {toml}");
+    kept.replacen(section, &format!("{section}\n{line}"), 1)
+}
+
+/// Writes a manifest next to the demo models (its `model` path is relative to it).
+fn demo_copy(f: &Fixture, flag: &str, toml: &str) -> std::path::PathBuf {
+    let name = if flag == "--detector" {
+        "detector.onnx"
+    } else {
+        "lifter.onnx"
+    };
+    let toml = toml.replace(
+        &format!("model = \"{name}\""),
+        &format!("model = \"{}\"", demo(name).display()),
+    );
+    let path = f.path(&format!("{}.toml", &flag[2..]));
+    std::fs::write(&path, toml).expect("write");
+    path
+}
+
+#[test]
+fn quiet_silences_the_decoder_s_warnings_but_not_errors() {
+    let f = Fixture::new();
+    // Decodes (within the limit) with libjpeg's "Corrupt JPEG data" warnings on stderr.
+    f.raw("warns.jpg", &misleading_jpeg(600, 400));
+    ok_person(&f, "a.png");
+    f.csv(
+        "image,caption",
+        &[vec![b"warns.jpg", b"noisy"], vec![b"a.png", b"a person"]],
+    );
+    let loud = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .arg("build")
+        .arg("--images")
+        .arg(&f.images)
+        .arg("--captions")
+        .arg(f.path("captions.csv"))
+        .arg("--out")
+        .arg(f.path("loud"))
+        .output_bounded()
+        .expect("run tpp");
+    assert_eq!(loud.status.code(), Some(0), "{}", stderr(&loud));
+    assert!(
+        stderr(&loud).contains("Corrupt JPEG") || stderr(&loud).contains("premature end"),
+        "the fixture must make libjpeg warn, else this test proves nothing: {}",
+        stderr(&loud)
+    );
+    let quiet = build_into(&f, &f.path("quiet"), &[]); // the fixture's command passes -q
+    assert_eq!(quiet.status.code(), Some(0));
+    assert_eq!(stderr(&quiet), "", "-q printed something");
+    // An error still reaches stderr under -q.
+    let r = build_into(&f, &f.path("err"), &["--detector", "/nonexistent.toml"]);
+    assert_eq!(r.status.code(), Some(1));
+    assert!(stderr(&r).contains("/nonexistent.toml"), "{}", stderr(&r));
 }

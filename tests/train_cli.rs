@@ -334,7 +334,38 @@ fn bad_input_is_named() {
     let run = f.path("run");
     let out = train(&f.path("nothing"), &run, &[]);
     expect_code(&out, 1);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not a shard, a build output"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing: no such file or folder"));
+
+    // A build that accepted no row: the message names the dataset, not the run folder.
+    let empty = Fixture::new();
+    empty.csv("image,caption", &[vec![b"gone.png", b"missing"]]);
+    expect_code(&empty.build(&[]), 0);
+    let out = train(&empty.out(), &run, &[]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!(
+            "dataset {} holds no shards",
+            empty.out().display()
+        )),
+        "{err}"
+    );
+
+    // A shard swapped after the build: refused before training, named.
+    let swapped = built();
+    let shard = swapped.out().join("shards/shard-00000.parquet");
+    let mut bytes = std::fs::read(&shard).expect("shard");
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xFF;
+    std::fs::write(&shard, &bytes).expect("write");
+    let out = train(&swapped.out(), &swapped.path("run"), &["--steps", "1"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("shard-00000.parquet") && err.contains("sha256"),
+        "{err}"
+    );
+    assert!(!swapped.path("run/checkpoint.json").exists());
 
     std::fs::write(f.path("train.toml"), "steps = 3\nlearning_rate = 0.1\n").expect("write");
     let out = train(&f.out(), &run, &["--config", s(&f.path("train.toml"))]);
@@ -384,7 +415,47 @@ fn bad_input_is_named() {
     let out = sample(&f.path("nothing"), &f.path("x.npz"), &["--prompt", "hi"]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("text_encoder.json"));
+    // Numbers that would make the run unusable are refused at start, by name.
+    for (toml, want) in [
+        ("lr = nan\n", "lr = NaN"),
+        ("lr = -1.0\n", "lr = -1"),
+        ("ema_decay = 5.0\n", "ema_decay = 5"),
+        ("grad_clip = -1.0\n", "grad_clip = -1"),
+        ("weight_decay = nan\n", "weight_decay = NaN"),
+    ] {
+        std::fs::write(f.path("bad.toml"), toml).expect("write");
+        let out = train(&f.out(), &run, &["--config", s(&f.path("bad.toml"))]);
+        expect_code(&out, 1);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{toml}: {err}");
+        assert!(!run.join("checkpoint.json").exists());
+    }
     expect_code(&train(&f.out(), &run, &["--steps", "1"]), 0);
+    for (extra, want) in [
+        (&["--guidance", "nan"][..], "guidance = NaN"),
+        (&["--guidance", "inf"][..], "guidance = inf"),
+        (&["--num", "2000000"][..], "2000000 poses"),
+    ] {
+        let mut args = vec!["--prompt", "fine"];
+        args.extend_from_slice(extra);
+        let out = sample(&run, &f.path("x.npz"), &args);
+        expect_code(&out, 1);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{extra:?}: {err}");
+    }
+    // More poses than one batch: sampled batch by batch, every one of them.
+    let many = f.path("many.npz");
+    let n = train::sampler::SampleConfig::BATCH + 3;
+    let out = sample(&run, &many, &["--prompt", "fine", "--num", &n.to_string()]);
+    expect_code(&out, 0);
+    let npz = read_npz(&many);
+    assert_eq!(npz["shapes"]["pose6d"], serde_json::json!([n, 135]));
+    let first = &npz["pose6d"][0];
+    let last = &npz["pose6d"][n - 1];
+    assert!(
+        first != last,
+        "the last batch is its own noise, not a copy of the first"
+    );
     // A run started with one model size does not resume with another.
     let out = train(&f.out(), &run, &["--steps", "2", "--preset", "base"]);
     expect_code(&out, 1);

@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use dataset::ShardConfig;
 use detect::FilterConfig;
@@ -98,7 +98,8 @@ pub struct BuildArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// No progress bar or summary on stderr.
+    /// Errors only on stderr: no progress bar, summary, or OpenCV/libjpeg warnings (each
+    /// image's problem is still recorded in rejected.parquet).
     #[arg(short, long)]
     quiet: bool,
 }
@@ -111,6 +112,14 @@ impl BuildArgs {
 
     fn config(&self) -> Result<BuildConfig> {
         let part = match &self.part {
+            None if self.parts.is_some() => {
+                return Err(UserError(
+                    "--parts is read only with --part auto (for a Kubernetes indexed job); \
+                     with --part I/N the count is N"
+                        .into(),
+                )
+                .into());
+            }
             None => dataset::Part::WHOLE,
             Some(spec) => pipeline::partition::parse(spec, self.parts, &|v| std::env::var(v).ok())
                 .map_err(UserError)?,
@@ -166,6 +175,10 @@ pub fn megapixels(mp: f64) -> u64 {
 
 /// Runs `tpp build`.
 pub fn run(args: &BuildArgs) -> Result<()> {
+    if args.quiet {
+        // Errors still reach the terminal, through the kept copy of stderr.
+        crate::stderr::silence_libraries().context("silencing stderr for -q")?;
+    }
     let pb = crate::progress::bar(
         !args.quiet,
         0,

@@ -56,11 +56,11 @@ pub fn code_of(e: &anyhow::Error) -> u8 {
 pub fn report(e: &anyhow::Error) -> ExitCode {
     let code = code_of(e);
     if code == INTERRUPTED {
-        eprintln!("tpp: {e}");
+        crate::stderr::write_line(&format!("tpp: {e}"));
     } else {
-        eprintln!("tpp: error: {e}");
+        crate::stderr::write_line(&format!("tpp: error: {e}"));
         for cause in e.chain().skip(1) {
-            eprintln!("  caused by: {cause}");
+            crate::stderr::write_line(&format!("  caused by: {cause}"));
         }
     }
     ExitCode::from(code)

@@ -12,6 +12,7 @@ mod inspect;
 mod merge;
 mod progress;
 mod sample;
+mod stderr;
 mod train;
 
 use std::process::ExitCode;
@@ -51,7 +52,15 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            // --help and --version are not errors; every argument error is the user's: 1.
+            let code = if e.use_stderr() { exit::USER } else { 0 };
+            let _ = e.print();
+            return ExitCode::from(code);
+        }
+    };
     match &cli.command {
         Command::Build(args) => decoder::ensure_cap(args.max_pixels()),
         Command::Inspect(args) if args.renders() => decoder::ensure_cap(args.max_pixels()),

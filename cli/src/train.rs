@@ -170,10 +170,51 @@ pub struct TrainRequest {
     pub progress: bool,
 }
 
+/// The dataset's shards, each checked against what its manifest records: the size always, the
+/// sha256 too when a run starts (a resumed run trusts what its start checked, and the size).
+fn check_shards(data: &Path, d: &dataset::Dataset, fresh: bool) -> Result<Vec<PathBuf>> {
+    let shards = d.shards();
+    if shards.is_empty() {
+        return Err(UserError(format!(
+            "dataset {} holds no shards (did its build accept any row? see `tpp inspect {}`)",
+            data.display(),
+            data.display()
+        ))
+        .into());
+    }
+    for (path, info) in &shards {
+        let Some(info) = info else { continue };
+        let len = std::fs::metadata(path)
+            .map_err(|e| UserError(format!("shard {}: {e}", path.display())))?
+            .len();
+        if len != info.bytes {
+            return Err(UserError(format!(
+                "shard {} is {len} bytes, its manifest says {}: the dataset was changed after it \
+                 was written (check it with `tpp inspect {} --verify`)",
+                path.display(),
+                info.bytes,
+                data.display()
+            ))
+            .into());
+        }
+        if fresh {
+            dataset::check_file(path, info).map_err(|e| {
+                UserError(format!(
+                    "{} (check the dataset with `tpp inspect {} --verify`)",
+                    dataset::error_chain(&e),
+                    data.display()
+                ))
+            })?;
+        }
+    }
+    Ok(shards.into_iter().map(|(p, _)| p).collect())
+}
+
 /// Runs (or resumes) a training run.
 pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     let d = dataset::resolve(&req.data).map_err(|e| UserError(dataset::error_chain(&e)))?;
-    let shards: Vec<PathBuf> = d.shards().into_iter().map(|(p, _)| p).collect();
+    let fresh = !req.out.join("checkpoint.json").exists();
+    let shards = check_shards(&req.data, &d, fresh)?;
     let mut cfg = match &req.config {
         Some(p) => {
             let text = std::fs::read_to_string(p)

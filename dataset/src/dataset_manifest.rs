@@ -105,6 +105,12 @@ impl Dataset {
 
 /// Opens a shard, a build folder (`manifest.json`) or a merged dataset (`dataset.json`).
 pub fn resolve(path: &Path) -> Result<Dataset, Error> {
+    if std::fs::symlink_metadata(path).is_err() {
+        return Err(Error::Invalid {
+            path: path.to_path_buf(),
+            detail: "no such file or folder".into(),
+        });
+    }
     if path.is_file() {
         return Ok(Dataset::Shard(path.to_path_buf()));
     }

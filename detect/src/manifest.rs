@@ -80,6 +80,9 @@ impl DetectorManifest {
         if self.input.std.iter().any(|s| *s == 0.0 || !s.is_finite()) {
             return Err("input std must be finite and non-zero".into());
         }
+        if self.input.mean.iter().any(|m| !m.is_finite()) {
+            return Err("input mean must be finite".into());
+        }
         Ok(())
     }
 

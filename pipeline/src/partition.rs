@@ -17,6 +17,11 @@ pub fn parse(
     if spec == "auto" {
         return from_env(parts_flag, env);
     }
+    if parts_flag.is_some() {
+        return Err(format!(
+            "--parts is read only with --part auto; with --part {spec} the count is the N of I/N"
+        ));
+    }
     let (i, n) = spec
         .split_once('/')
         .ok_or_else(|| format!("--part `{spec}`: expected I/N (e.g. 0/8) or auto"))?;

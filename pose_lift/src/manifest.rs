@@ -83,6 +83,9 @@ pub struct LifterInput {
     pub crop_scale: f32,
 }
 
+/// The largest crop, as a multiple of the person box's longer side.
+pub const MAX_CROP_SCALE: f32 = 10.0;
+
 fn default_crop_scale() -> f32 {
     1.2
 }
@@ -129,9 +132,12 @@ impl LifterManifest {
         if self.input.std.iter().any(|s| *s == 0.0 || !s.is_finite()) {
             return Err("input std must be finite and non-zero".into());
         }
-        if !(self.input.crop_scale > 0.0 && self.input.crop_scale.is_finite()) {
+        if self.input.mean.iter().any(|m| !m.is_finite()) {
+            return Err("input mean must be finite".into());
+        }
+        if !(self.input.crop_scale > 0.0 && self.input.crop_scale <= MAX_CROP_SCALE) {
             return Err(format!(
-                "crop_scale = {} must be positive",
+                "crop_scale = {} must be in (0, {MAX_CROP_SCALE}] (a multiple of the box's longer side)",
                 self.input.crop_scale
             ));
         }

@@ -19,12 +19,6 @@ fn kind(d: &Dataset) -> &'static str {
 
 /// Opens a dataset path, as a user error when it is not one.
 pub fn open(path: &Path) -> Result<Dataset> {
-    if std::fs::symlink_metadata(path).is_err() {
-        return Err(Error::User(format!(
-            "{}: no such file or folder",
-            path.display()
-        )));
-    }
     dataset::resolve(path).map_err(|e| Error::User(dataset::error_chain(&e)))
 }
 

@@ -16,6 +16,12 @@ pub enum TrainError {
     /// The settings do not fit together or with the data.
     #[error("invalid training config: {0}")]
     Config(String),
+    /// A sampling setting is out of range.
+    #[error("invalid sampling setting: {0}")]
+    Sampling(String),
+    /// The tensor backend failed (not the user's input).
+    #[error("the tensor backend failed to {0}")]
+    Backend(String),
     /// The text encoder failed.
     #[error(transparent)]
     Text(#[from] crate::text::TextError),
@@ -73,7 +79,8 @@ impl TrainError {
     /// what it should be) rather than a failure while running (a full disk, a backend error).
     pub fn is_user(&self) -> bool {
         match self {
-            TrainError::Data { .. } | TrainError::Config(_) => true,
+            TrainError::Data { .. } | TrainError::Config(_) | TrainError::Sampling(_) => true,
+            TrainError::Backend(_) => false,
             TrainError::Text(e) => e.is_user(),
             TrainError::Params(e) => e.is_user(),
             TrainError::RunFile(e) => e.is_bad_input(),

@@ -44,6 +44,40 @@ pub struct SampleConfig {
     pub sampler: Sampler,
 }
 
+impl SampleConfig {
+    /// Poses denoised at once.
+    pub const BATCH: usize = 256;
+    /// The most poses one call returns (540 MB of output).
+    pub const MAX_POSES: usize = 1_000_000;
+    /// The largest guidance scale accepted (far past any useful one; CFG papers use 1–10).
+    pub const MAX_GUIDANCE: f64 = 100.0;
+
+    /// Checks every setting for `prompts` prompts; the error names the setting.
+    pub fn validate(&self, prompts: usize) -> Result<(), TrainError> {
+        let bad = |m: String| Err(TrainError::Sampling(m));
+        if !self.guidance.is_finite() || self.guidance.abs() > Self::MAX_GUIDANCE {
+            return bad(format!(
+                "guidance = {}: must be a finite number in [-{m}, {m}]",
+                self.guidance,
+                m = Self::MAX_GUIDANCE
+            ));
+        }
+        if self.num == 0 || self.steps == 0 {
+            return bad("num and steps must be at least 1".into());
+        }
+        let total = prompts.saturating_mul(self.num);
+        if total > Self::MAX_POSES {
+            return bad(format!(
+                "{prompts} prompt(s) × num {} = {total} poses, more than the {} one run writes; \
+                 sample in several runs (different --seed values)",
+                self.num,
+                Self::MAX_POSES
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl Default for SampleConfig {
     fn default() -> Self {
         Self {
@@ -97,23 +131,47 @@ impl Run {
     }
 
     /// `cfg.num` poses for each prompt, in shard layout (de-normalised): `[prompts × num][135]`.
+    /// Poses are denoised [`SampleConfig::BATCH`] at a time, so that memory does not grow with
+    /// the number asked for (only the output does: 540 bytes a pose).
     pub fn sample(
         &self,
         prompts: &[&str],
         cfg: &SampleConfig,
         device: &Device,
     ) -> Result<Vec<[f32; POSE_DIM]>, TrainError> {
-        let seq = timesteps(cfg.steps, self.schedule.steps);
-        let steps = seq.len();
-        let respaced = respaced(&self.schedule, &seq);
-        let n = prompts.len() * cfg.num;
+        cfg.validate(prompts.len())?;
+        // Checked per prompt, so that an error names the prompt, not its n-th copy.
+        self.encoder.tokenize_content(prompts)?;
         let texts: Vec<&str> = prompts
             .iter()
             .flat_map(|p| std::iter::repeat_n(*p, cfg.num))
             .collect();
-        // Checked per prompt, so that an error names the prompt, not its n-th copy.
-        self.encoder.tokenize_content(prompts)?;
-        let cond = self.encoder.encode(&texts, false, device)?;
+        let mut rng = Rng(cfg.seed);
+        let mut poses = Vec::with_capacity(texts.len());
+        for batch in texts.chunks(SampleConfig::BATCH) {
+            let data = self.sample_batch(batch, cfg, &mut rng, device)?;
+            let data = self.norm.invert(&data);
+            poses.extend(
+                data.chunks_exact(POSE_DIM)
+                    .map(|c| std::array::from_fn::<f32, POSE_DIM, _>(|k| c[k])),
+            );
+        }
+        Ok(poses)
+    }
+
+    /// One batch of poses, one per text, normalised.
+    fn sample_batch(
+        &self,
+        texts: &[&str],
+        cfg: &SampleConfig,
+        rng: &mut Rng,
+        device: &Device,
+    ) -> Result<Vec<f32>, TrainError> {
+        let seq = timesteps(cfg.steps, self.schedule.steps);
+        let steps = seq.len();
+        let respaced = respaced(&self.schedule, &seq);
+        let n = texts.len();
+        let cond = self.encoder.encode(texts, false, device)?;
         let null = self.encoder.encode(&vec![""; n], false, device)?;
         // The text's keys and values do not change between steps: projected once.
         let cond_kv = self
@@ -122,7 +180,6 @@ impl Run {
         let null_kv = self
             .model
             .text_context(null.tokens.clone(), null.mask.clone());
-        let mut rng = Rng(cfg.seed);
         let mut normal = |k: usize| -> Tensor<2> {
             let v: Vec<f32> = (0..k).map(|_| rng.normal()).collect();
             Tensor::from_data(TensorData::new(v, [k / POSE_DIM, POSE_DIM]), device)
@@ -157,16 +214,10 @@ impl Run {
                 }
             };
         }
-        let data = x
-            .into_data()
+        x.into_data()
             .convert::<f32>()
             .try_into_vec::<f32>()
-            .unwrap_or_default();
-        let poses = self.norm.invert(&data);
-        Ok(poses
-            .chunks_exact(POSE_DIM)
-            .map(|c| std::array::from_fn(|k| c[k]))
-            .collect())
+            .map_err(|_| TrainError::Backend("read the samples back as f32".into()))
     }
 }
 
@@ -198,4 +249,45 @@ fn respaced(schedule: &Schedule, seq: &[usize]) -> Schedule {
             })
             .collect(),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn guidance_counts_and_totals_are_checked_before_any_work() {
+        let d = SampleConfig::default;
+        assert!(d().validate(3).is_ok());
+        for (cfg, prompts, want) in [
+            (
+                SampleConfig {
+                    guidance: f64::NAN,
+                    ..d()
+                },
+                1,
+                "guidance = NaN",
+            ),
+            (
+                SampleConfig {
+                    guidance: f64::INFINITY,
+                    ..d()
+                },
+                1,
+                "guidance = inf",
+            ),
+            (SampleConfig { num: 0, ..d() }, 1, "at least 1"),
+            (
+                SampleConfig {
+                    num: 200_000,
+                    ..d()
+                },
+                6,
+                "1200000 poses",
+            ),
+        ] {
+            let e = cfg.validate(prompts).expect_err(want).to_string();
+            assert!(e.contains(want), "{want}: {e}");
+        }
+    }
 }

@@ -96,6 +96,9 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The largest learning rate accepted (AdamW diverges long before).
+    pub const MAX_LR: f64 = 1.0;
+
     /// Checks every setting; the error names the setting and the value.
     pub fn validate(&self) -> Result<(), TrainError> {
         let bad = |name: &str, v: &dyn std::fmt::Display, want: &str| {
@@ -116,6 +119,37 @@ impl TrainConfig {
         }
         if !(0.0..=1.0).contains(&self.cond_drop) {
             return bad("cond_drop", &self.cond_drop, "must be in [0, 1]");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= Self::MAX_LR) {
+            return bad("lr", &self.lr, "must be a number in (0, 1]");
+        }
+        let weight_decay = self.weight_decay as f64;
+        if !(weight_decay.is_finite() && (0.0..=1.0).contains(&weight_decay)) {
+            return bad(
+                "weight_decay",
+                &self.weight_decay,
+                "must be a number in [0, 1]",
+            );
+        }
+        if !(self.grad_clip.is_finite() && self.grad_clip > 0.0) {
+            return bad("grad_clip", &self.grad_clip, "must be a positive number");
+        }
+        if !(0.0..1.0).contains(&self.ema_decay) {
+            return bad("ema_decay", &self.ema_decay, "must be in [0, 1)");
+        }
+        if let Some(w) = self.vb_weight
+            && !(w.is_finite() && (0.0..=f32::MAX as f64).contains(&w))
+        {
+            return bad("vb_weight", &w, "must be a number >= 0 (and an f32)");
+        }
+        for (name, v) in [
+            ("checkpoint_every", self.checkpoint_every),
+            ("log_every", self.log_every),
+            ("shuffle_buffer", self.shuffle_buffer),
+        ] {
+            if v == 0 {
+                return bad(name, &v, "must be at least 1");
+            }
         }
         Ok(())
     }
@@ -259,10 +293,10 @@ struct RunState {
 /// Checks the data and the settings, before anything slow (the text encoder) is loaded.
 fn check_inputs(shards: &[PathBuf], cfg: &TrainConfig, run: &Path) -> Result<(), TrainError> {
     if shards.is_empty() {
-        return Err(TrainError::Data {
-            path: run.to_path_buf(),
-            detail: "no shards to train on".into(),
-        });
+        return Err(TrainError::Config(format!(
+            "no shards to train {} on",
+            run.display()
+        )));
     }
     cfg.validate()
 }
@@ -567,6 +601,143 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_step_with_a_non_finite_loss_changes_nothing() {
+        let device = Device::flex().autodiff();
+        let cfg = TrainConfig {
+            batch_size: 4,
+            ..TrainConfig::default()
+        };
+        let model_cfg = PoseUNetConfig::new(vec![32])
+            .with_blocks_per_level(1)
+            .with_heads(4)
+            .with_groups(2)
+            .with_text_dim(8);
+        device.seed(1);
+        let model = params::name_ids(model_cfg.init(&device).expect("model"));
+        let st = RunState {
+            norm: Normalization {
+                mean: vec![0.0; POSE_DIM],
+                std: vec![1.0; POSE_DIM],
+            },
+            model: model.clone(),
+            ema: model,
+            optim: AdamWConfig::new().init(),
+            rng: Rng(1),
+            start: 0,
+            skipped: 0,
+        };
+        let text = || crate::text::TextBatch {
+            tokens: Tensor::zeros([4, 3, 8], &device),
+            mask: Tensor::<2, Bool>::from_data(TensorData::new(vec![false; 12], [4, 3]), &device),
+            pooled: Tensor::zeros([4, 8], &device),
+        };
+        let before = params::collect(&st.model);
+        let schedule = Schedule::cosine(cfg.diffusion_steps);
+        let mut poisoned = vec![0.1f32; 4 * POSE_DIM];
+        poisoned[7] = f32::NAN;
+        let (st, terms) = step(st, &schedule, &cfg, (poisoned, text()), 1e-3, &device);
+        assert!(terms.is_none(), "a NaN pose gives a non-finite loss");
+        assert_eq!(
+            params::collect(&st.model),
+            before,
+            "the skipped step changed the model"
+        );
+        assert_eq!(
+            params::collect(&st.ema),
+            before,
+            "the skipped step changed the EMA"
+        );
+        // A finite batch does move the weights (so the comparison above can fail).
+        let (st, terms) = step(
+            st,
+            &schedule,
+            &cfg,
+            (vec![0.1; 4 * POSE_DIM], text()),
+            1e-3,
+            &device,
+        );
+        assert!(terms.is_some());
+        assert_ne!(params::collect(&st.model), before);
+    }
+
+    #[test]
+    fn every_number_that_would_spoil_a_run_is_refused_by_name() {
+        assert!(TrainConfig::default().validate().is_ok());
+        let d = TrainConfig::default;
+        let cases: Vec<(TrainConfig, &str)> = vec![
+            (
+                TrainConfig {
+                    lr: f64::NAN,
+                    ..d()
+                },
+                "lr = NaN",
+            ),
+            (TrainConfig { lr: -1e-4, ..d() }, "lr = -0.0001"),
+            (TrainConfig { lr: 1e6, ..d() }, "lr = 1000000"),
+            (
+                TrainConfig {
+                    ema_decay: 5.0,
+                    ..d()
+                },
+                "ema_decay = 5",
+            ),
+            (
+                TrainConfig {
+                    ema_decay: f32::NAN,
+                    ..d()
+                },
+                "ema_decay = NaN",
+            ),
+            (
+                TrainConfig {
+                    grad_clip: -1.0,
+                    ..d()
+                },
+                "grad_clip = -1",
+            ),
+            (
+                TrainConfig {
+                    grad_clip: f32::INFINITY,
+                    ..d()
+                },
+                "grad_clip = inf",
+            ),
+            (
+                TrainConfig {
+                    weight_decay: f32::NAN,
+                    ..d()
+                },
+                "weight_decay = NaN",
+            ),
+            (
+                TrainConfig {
+                    cond_drop: f64::NAN,
+                    ..d()
+                },
+                "cond_drop = NaN",
+            ),
+            (
+                TrainConfig {
+                    vb_weight: Some(f64::NAN),
+                    ..d()
+                },
+                "vb_weight = NaN",
+            ),
+            (
+                TrainConfig {
+                    log_every: 0,
+                    ..d()
+                },
+                "log_every = 0",
+            ),
+        ];
+        for (cfg, want) in cases {
+            let e = cfg.validate().expect_err(want).to_string();
+            assert!(e.contains(want), "{want}: {e}");
+        }
+    }
 
     #[test]
     fn learning_rate_warms_up_then_decays_to_zero() {

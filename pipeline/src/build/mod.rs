@@ -76,6 +76,10 @@ pub struct BuildConfig {
 impl BuildConfig {
     /// Default images per batch.
     pub const BATCH_SIZE: usize = 16;
+    /// The largest batch accepted.
+    pub const MAX_BATCH_SIZE: usize = 4096;
+    /// Threads accepted per core (`--threads` above this is refused).
+    pub const THREADS_PER_CORE: usize = 8;
     /// Default pixel limit (100 megapixels).
     pub const MAX_PIXELS: u64 = 100_000_000;
     /// Chunks that may wait between the reader and the models.
@@ -101,8 +105,33 @@ impl BuildConfig {
         if self.shard.rows_per_shard == 0 {
             return Err(Error::User("--shard-rows must be at least 1".into()));
         }
-        if self.batch_size == 0 {
-            return Err(Error::User("--batch-size must be at least 1".into()));
+        if self.batch_size == 0 || self.batch_size > Self::MAX_BATCH_SIZE {
+            return Err(Error::User(format!(
+                "--batch-size {} must be in 1..={}",
+                self.batch_size,
+                Self::MAX_BATCH_SIZE
+            )));
+        }
+        if self.max_pixels == 0 {
+            return Err(Error::User(
+                "--max-megapixels must be a positive number".into(),
+            ));
+        }
+        let zstd = self.shard.zstd_level;
+        if !(1..=22).contains(&zstd) {
+            return Err(Error::User(format!(
+                "--zstd-level {zstd} must be in 1..=22"
+            )));
+        }
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let most = cores * Self::THREADS_PER_CORE;
+        if self.threads > most {
+            return Err(Error::User(format!(
+                "--threads {} is more than {most} ({} per core on this machine's {cores}); \
+                 more threads than that only slow a build down",
+                self.threads,
+                Self::THREADS_PER_CORE
+            )));
         }
         Ok(())
     }
