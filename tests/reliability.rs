@@ -26,8 +26,11 @@ fn two_rows() -> Fixture {
     f
 }
 
+/// The command's stderr, checked for Rust debug formatting on the way.
 fn stderr(out: &std::process::Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
+    let s = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_plain(&s);
+    s
 }
 
 fn build_into(f: &Fixture, out: &Path, extra: &[&str]) -> std::process::Output {

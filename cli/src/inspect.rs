@@ -164,8 +164,16 @@ fn print_rows(d: &dataset::Dataset, args: &InspectArgs) -> Result<()> {
             println!("{}", report::row_json(&r));
         } else {
             println!(
-                "{}\t{}\tscore {:.3}\tbox {:?}\t{}x{}",
-                r.key, r.image, r.det_score, r.bbox, r.width, r.height
+                "{}\t{}\tscore {:.3}\tbox [{:.1}, {:.1}, {:.1}, {:.1}]\t{}x{}",
+                r.key,
+                r.image,
+                r.det_score,
+                r.bbox[0],
+                r.bbox[1],
+                r.bbox[2],
+                r.bbox[3],
+                r.width,
+                r.height
             );
             println!("  caption: {:?}", r.caption);
             println!("  root 6D: {:?}", &r.pose[pose::ROOT]);
@@ -273,7 +281,10 @@ fn print_summary(path: &std::path::Path, s: &serde_json::Value) {
             );
         }
     }
-    if s["config"].is_object() {
-        println!("  filter: {}", s["config"]["filter"]);
+    if let Some(filter) = s["config"]["filter"].as_object() {
+        let mut f = s["config"]["filter"].clone();
+        dataset::tidy_floats(&mut f);
+        let items: Vec<String> = filter.keys().map(|k| format!("{k} {}", f[k])).collect();
+        println!("  filter: {}", items.join(", "));
     }
 }

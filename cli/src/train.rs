@@ -144,6 +144,15 @@ pub fn device() -> Result<burn::prelude::Device> {
     Ok(burn::prelude::Device::default())
 }
 
+/// The device in plain words, for summaries: "the CPU (flex)" or "a GPU (wgpu)".
+pub fn describe(d: &burn::prelude::Device) -> String {
+    match d.as_dispatch() {
+        burn_dispatch::DispatchDevice::Flex(_) => "the CPU (flex)".into(),
+        // The only other backend this binary can be built with (`--features wgpu`).
+        _ => "a GPU (wgpu)".into(),
+    }
+}
+
 /// The all-MiniLM-L6-v2 folder that `scripts/setup.sh` installs.
 pub fn default_text_encoder() -> Option<PathBuf> {
     train::text::installed_minilm()
@@ -265,7 +274,7 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     Ok(TrainReport {
         interrupted: interrupted.load(Ordering::SeqCst),
         summary: s,
-        device: format!("{base:?}"),
+        device: describe(&base),
         text_encoder: text,
         loss_png,
     })

@@ -18,7 +18,8 @@ pub use dataset_manifest::{
 };
 pub use manifest::{
     BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, MAX_JSON_BYTES, Part, ToolInfo,
-    key_hash, part_of, read_json, read_manifest, read_regular, write_json, write_manifest,
+    json_value, key_hash, part_of, read_json, read_manifest, read_regular, tidy_floats, write_json,
+    write_manifest,
 };
 pub use reader::{read_rejected, read_shard};
 pub use schema::{

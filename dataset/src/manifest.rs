@@ -180,6 +180,38 @@ pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>, Error> {
     Ok(bytes)
 }
 
+/// `v` as a JSON value with every f32 written as its shortest decimal: serde_json's `to_value`
+/// widens an f32 to the nearest f64 (0.6 becomes 0.6000000238418579), its `to_string` does not.
+pub fn json_value<T: serde::Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_string(v)
+        .ok()
+        .and_then(|s| serde_json::from_str(&s).ok())
+        .unwrap_or(serde_json::Value::Null)
+}
+
+/// Rewrites every number that is exactly an f32 as that f32's shortest decimal, so that values
+/// written through `to_value` (by earlier versions) compare equal to [`json_value`]'s.
+pub fn tidy_floats(v: &mut serde_json::Value) {
+    use serde_json::Value;
+    match v {
+        Value::Number(n) if n.is_f64() => {
+            if let Some(x) = n.as_f64() {
+                let f = x as f32;
+                if f.is_finite()
+                    && f as f64 == x
+                    && let Ok(short) = f.to_string().parse::<f64>()
+                    && let Some(m) = serde_json::Number::from_f64(short)
+                {
+                    *n = m;
+                }
+            }
+        }
+        Value::Array(a) => a.iter_mut().for_each(tidy_floats),
+        Value::Object(o) => o.values_mut().for_each(tidy_floats),
+        _ => {}
+    }
+}
+
 /// Reads JSON from `path`; `what` names the file in errors.
 pub fn read_json<T: serde::de::DeserializeOwned>(
     path: &Path,
@@ -219,6 +251,28 @@ mod tests {
 
     /// The documented hash, against values computed with Python's hashlib:
     /// `int.from_bytes(sha256(key)[:8], "big") % n`.
+    #[test]
+    fn f32_values_are_written_and_compared_without_float_noise() {
+        #[derive(serde::Serialize)]
+        struct S {
+            score: f32,
+            exact: f64,
+        }
+        let v = json_value(&S {
+            score: 0.6,
+            exact: 0.1,
+        });
+        assert_eq!(v.to_string(), r#"{"exact":0.1,"score":0.6}"#);
+        let mut old = serde_json::to_value(S {
+            score: 0.6,
+            exact: 0.1,
+        })
+        .expect("value");
+        assert_eq!(old["score"].to_string(), "0.6000000238418579");
+        tidy_floats(&mut old);
+        assert_eq!(old, v);
+    }
+
     #[test]
     fn part_hash_is_the_documented_one() {
         let cases: [(&str, [u32; 4]); 4] = [

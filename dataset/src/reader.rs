@@ -30,7 +30,7 @@ fn open(path: &Path, want: &arrow::datatypes::Schema) -> Result<Vec<RecordBatch>
                 return Err(Error::Invalid {
                     path: path.to_path_buf(),
                     detail: format!(
-                        "column {i} is `{}` {:?}, expected `{}` {:?}",
+                        "column {i} is `{}` {}, expected `{}` {}",
                         g.name(),
                         g.data_type(),
                         w.name(),

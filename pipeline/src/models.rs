@@ -72,8 +72,7 @@ where
 {
     let (m, dir): (M, _) = read_manifest(manifest_path)?;
     let (model_path, bytes, sha256) = read_model(&dir, model_of(&m), manifest_path)?;
-    let manifest = serde_json::to_value(&m)
-        .map_err(|e| Error::Internal(format!("serialising {}: {e}", manifest_path.display())))?;
+    let manifest = dataset::json_value(&m);
     let model = build(&model_path.display().to_string(), &bytes, m).map_err(|e| {
         if is_user(&e) {
             Error::User(error_chain(&e))

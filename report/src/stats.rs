@@ -79,10 +79,14 @@ impl Histogram {
         if self.n == 0 {
             return serde_json::json!({"n": 0});
         }
-        serde_json::json!({
-            "n": self.n, "min": self.min, "p05": self.quantile(0.05), "p50": self.quantile(0.5),
-            "p95": self.quantile(0.95), "max": self.max, "mean": self.sum / self.n as f64,
-        })
+        // As f32, the precision of the data: f64 would print binning noise (0.8250000000000001).
+        let q = |p: f64| self.quantile(p).map(|v| v as f32);
+        let mut v = serde_json::json!({
+            "n": self.n, "min": self.min as f32, "p05": q(0.05), "p50": q(0.5),
+            "p95": q(0.95), "max": self.max as f32, "mean": (self.sum / self.n as f64) as f32,
+        });
+        dataset::tidy_floats(&mut v);
+        v
     }
 }
 

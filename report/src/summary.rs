@@ -102,7 +102,13 @@ pub fn summary(d: &Dataset) -> Result<serde_json::Value> {
     let angles: BTreeMap<&str, serde_json::Value> = pose::skeleton::NAMES
         .iter()
         .zip(&dist.joint_angle)
-        .map(|(n, h)| (*n, serde_json::json!({"p50": h.quantile(0.5), "p95": h.quantile(0.95), "max": if h.n > 0 { h.max } else { 0.0 }})))
+        .map(|(n, h)| {
+            let f = |v: Option<f64>| v.map(|v| v as f32);
+            let max = if h.n > 0 { h.max } else { 0.0 };
+            let mut v = serde_json::json!({"p50": f(h.quantile(0.5)), "p95": f(h.quantile(0.95)), "max": max as f32});
+            dataset::tidy_floats(&mut v);
+            (*n, v)
+        })
         .collect();
     Ok(serde_json::json!({
         "kind": kind(d),

@@ -127,10 +127,22 @@ pub fn tpp<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> Output {
         .expect("run tpp")
 }
 
-/// Panics with the command's stderr unless it exited with `code`.
+/// Patterns of Rust's `Debug` formatting, which no message a user sees may carry.
+pub const DEBUG_PATTERNS: [&str; 6] = ["Some(", "None)", "Device<", "Ok(", "Err(", " { "];
+
+/// Panics if `text` (a command's stderr) shows a Rust type's `Debug` formatting.
+pub fn assert_plain(text: &str) {
+    for p in DEBUG_PATTERNS {
+        assert!(!text.contains(p), "debug formatting `{p}` in:\n{text}");
+    }
+}
+
+/// Panics with the command's stderr unless it exited with `code`, or if its stderr shows Rust
+/// debug formatting.
 pub fn expect_code(out: &Output, code: i32) -> serde_json::Value {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(code), "stderr:\n{stderr}");
+    assert_plain(&stderr);
     if code == 0 {
         serde_json::from_slice(&out.stdout).expect("stdout is the JSON summary")
     } else {

@@ -56,7 +56,7 @@ pub struct Fingerprint {
 impl Fingerprint {
     /// As stored in checkpoints and manifests.
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::to_value(self).unwrap_or(serde_json::Value::Null)
+        dataset::json_value(self)
     }
 
     /// The same build, of the whole rather than of one part (what the parts of a build share).

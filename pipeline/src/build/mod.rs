@@ -421,7 +421,7 @@ fn finish(
             "captions_records": survey.records,
         }),
         models,
-        config: serde_json::to_value(cfg.output_settings()).unwrap_or_default(),
+        config: dataset::json_value(&cfg.output_settings()),
         counts: final_state.counts.clone(),
         shards: final_state.shards.clone(),
         rejected,

@@ -226,7 +226,17 @@ fn clear_unlisted(out: &Path, st: &State) -> Result<()> {
     Ok(())
 }
 
+/// Whether a stored fingerprint is `new` (read as tidied: earlier versions wrote f32 noise).
+fn same(old: &serde_json::Value, new: &serde_json::Value) -> bool {
+    let mut old = old.clone();
+    dataset::tidy_floats(&mut old);
+    &old == new
+}
+
 fn refuse(out: &Path, what: &str, old: &serde_json::Value, new: &serde_json::Value) -> Error {
+    let mut old = old.clone();
+    dataset::tidy_floats(&mut old);
+    let old = &old;
     let diffs = state::diff(old, new);
     Error::User(format!(
         "{} holds {what} made with other inputs, models or settings:\n  {}\nhint: use another --out, or pass --overwrite to replace it",
@@ -241,7 +251,7 @@ pub(super) fn plan(out: &Path, fingerprint: &serde_json::Value, overwrite: bool)
         clear(out)?;
     }
     if let Ok(m) = dataset::read_manifest(out) {
-        if &m.fingerprint != fingerprint {
+        if !same(&m.fingerprint, fingerprint) {
             return Err(refuse(out, "a finished build", &m.fingerprint, fingerprint));
         }
         clear_state(out)?;
@@ -253,7 +263,7 @@ pub(super) fn plan(out: &Path, fingerprint: &serde_json::Value, overwrite: bool)
         )));
     }
     match state::read_state(out)? {
-        Some(st) if &st.fingerprint != fingerprint => Err(refuse(
+        Some(st) if !same(&st.fingerprint, fingerprint) => Err(refuse(
             out,
             "an unfinished build",
             &st.fingerprint,
