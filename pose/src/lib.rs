@@ -1,12 +1,14 @@
 //! The pose frame every part of tpp shares: 135 floats per pose — the 6D rotations of the SMPL
 //! root and body joints 1–21 (SMPL joint order), then the translation x, y, z — with named
-//! ranges for its parts, the rotation maths ([`rotation`]) and the SMPL skeleton
-//! ([`skeleton`]: parents, neutral rest offsets, forward kinematics).
+//! ranges for its parts, the rotation maths ([`rotation`]), the SMPL skeleton ([`skeleton`]:
+//! parents, neutral rest offsets, forward kinematics) and the body frames ([`frame`]: the
+//! training frame, each source's conversion into it, mirroring, motion normalisation).
 //!
 //! `pose` has no dependencies and does no I/O: plain functions over arrays. It knows nothing of
 //! models, files or tensors; the crates that read or write poses (`pose_lift`, `dataset`,
 //! `train`, `report`) take the layout from here instead of spelling out indices.
 
+pub mod frame;
 pub mod rotation;
 pub mod skeleton;
 
