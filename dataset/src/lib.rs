@@ -7,6 +7,7 @@
 
 mod dataset_manifest;
 mod manifest;
+pub mod motion;
 pub mod npz;
 mod reader;
 mod schema;

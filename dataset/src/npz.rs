@@ -1,7 +1,10 @@
-//! NumPy `.npz` files, written by hand: an uncompressed zip archive (stored entries with CRC-32)
-//! of `.npy` version 1.0 arrays, which `numpy.load` reads without `allow_pickle`. Only what
-//! `tpp sample` writes: little-endian float32 and int64 arrays and fixed-width unicode strings.
-//! Nothing is read back here; the tests read the files with numpy.
+//! NumPy `.npz` files. Writing, by hand: an uncompressed zip archive (stored entries with
+//! CRC-32) of `.npy` version 1.0 arrays, which `numpy.load` reads without `allow_pickle`; only
+//! what `tpp sample` writes (little-endian float32 and int64 arrays, fixed-width unicode
+//! strings). Reading ([`read`]): any `np.savez` or `np.savez_compressed` file (stored or
+//! deflated entries, zip64 included, through the `zip` crate) of numeric, bool and
+//! fixed-width string arrays, as AMASS and GTA-Human ship them; object (pickled) arrays are
+//! never unpickled, only reported.
 
 use std::path::Path;
 
@@ -164,9 +167,322 @@ pub fn write(path: &Path, arrays: &[(&str, Array)]) -> std::io::Result<()> {
     crate::write_atomically(path, &bytes).map_err(std::io::Error::other)
 }
 
+/// The values of an array read from an `.npy`, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Values {
+    /// `f8`.
+    F64(Vec<f64>),
+    /// `f4`.
+    F32(Vec<f32>),
+    /// Any signed or unsigned integer, widened.
+    I64(Vec<i64>),
+    /// `b1`.
+    Bool(Vec<bool>),
+    /// `U{n}` (UTF-32) or `S{n}` (bytes, read as UTF-8), trailing NULs removed.
+    Str(Vec<String>),
+    /// A dtype this reader does not decode (e.g. `|O`, pickled objects): its `descr`.
+    Unsupported(String),
+}
+
+/// One array of an `.npz` file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NpyArray {
+    /// Its shape (empty for a 0-d array).
+    pub shape: Vec<usize>,
+    /// Its values.
+    pub values: Values,
+}
+
+impl NpyArray {
+    /// The values as f64 (floats and integers), or `None`.
+    pub fn to_f64(&self) -> Option<Vec<f64>> {
+        match &self.values {
+            Values::F64(v) => Some(v.clone()),
+            Values::F32(v) => Some(v.iter().map(|&x| x as f64).collect()),
+            Values::I64(v) => Some(v.iter().map(|&x| x as f64).collect()),
+            Values::Bool(v) => Some(v.iter().map(|&x| f64::from(u8::from(x))).collect()),
+            _ => None,
+        }
+    }
+
+    /// The single string of a 0-d (or one-element) string array, `str` and `bytes` alike.
+    pub fn to_str(&self) -> Option<&str> {
+        match &self.values {
+            Values::Str(v) if v.len() == 1 => Some(&v[0]),
+            _ => None,
+        }
+    }
+
+    /// Elements (the product of the shape).
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// Whether it has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Why an `.npz` could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    /// The file could not be opened or read.
+    #[error("cannot read {path}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Not a zip archive, or a damaged one.
+    #[error("{path} is not a readable .npz (zip) archive")]
+    Zip {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The cause.
+        #[source]
+        source: zip::result::ZipError,
+    },
+    /// An entry is not a valid `.npy`.
+    #[error("{path}: array `{name}`: {detail}")]
+    Npy {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The array.
+        name: String,
+        /// What is wrong.
+        detail: String,
+    },
+}
+
+/// Reads every array of the `.npz` at `path`; its uncompressed contents may hold at most
+/// `max_bytes`.
+pub fn read(
+    path: &Path,
+    max_bytes: u64,
+) -> Result<std::collections::BTreeMap<String, NpyArray>, ReadError> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|source| ReadError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    if !file.metadata().is_ok_and(|m| m.is_file()) {
+        return Err(ReadError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::other("not a regular file"),
+        });
+    }
+    let zip_err = |source| ReadError::Zip {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut zip = zip::ZipArchive::new(std::io::BufReader::new(file)).map_err(zip_err)?;
+    let mut out = std::collections::BTreeMap::new();
+    let mut budget = max_bytes;
+    for i in 0..zip.len() {
+        let mut entry = zip.by_index(i).map_err(zip_err)?;
+        let name = entry.name().trim_end_matches(".npy").to_string();
+        let bad = |detail: String| ReadError::Npy {
+            path: path.to_path_buf(),
+            name: name.clone(),
+            detail,
+        };
+        if entry.size() > budget {
+            return Err(bad(format!(
+                "{} bytes uncompressed, more than the {max_bytes} an .npz may hold here",
+                entry.size()
+            )));
+        }
+        let mut bytes = Vec::with_capacity(entry.size() as usize);
+        (&mut entry)
+            .take(budget + 1)
+            .read_to_end(&mut bytes)
+            .map_err(|e| bad(format!("cannot inflate: {e}")))?;
+        if bytes.len() as u64 > budget {
+            return Err(bad(format!(
+                "more than the {max_bytes} bytes an .npz may hold here"
+            )));
+        }
+        budget -= bytes.len() as u64;
+        out.insert(name.clone(), parse_npy(&bytes).map_err(bad)?);
+    }
+    Ok(out)
+}
+
+/// The value of `'key': ` in an `.npy` header dict.
+fn header_field<'a>(header: &'a str, key: &str) -> Option<&'a str> {
+    let at = header.find(&format!("'{key}'"))? + key.len() + 2;
+    let rest = header[at..].trim_start().strip_prefix(':')?.trim_start();
+    let end = if rest.starts_with('(') {
+        rest.find(')')? + 1
+    } else if let Some(q) = rest.strip_prefix('\'') {
+        q.find('\'')? + 2
+    } else {
+        rest.find([',', '}']).unwrap_or(rest.len())
+    };
+    Some(rest[..end].trim())
+}
+
+/// Parses one `.npy` (versions 1–3).
+pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
+    if b.len() < 10 || !b.starts_with(b"\x93NUMPY") {
+        return Err("not an .npy (no \\x93NUMPY magic)".into());
+    }
+    let (len, start) = match b[6] {
+        1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
+        2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
+        v => return Err(format!("unknown .npy version {v}")),
+    };
+    let header = b
+        .get(start..start + len)
+        .and_then(|h| std::str::from_utf8(h).ok())
+        .ok_or("truncated or non-text header")?;
+    let descr = header_field(header, "descr")
+        .and_then(|d| d.strip_prefix('\'')?.strip_suffix('\''))
+        .ok_or_else(|| format!("no descr in header {header}"))?;
+    if header_field(header, "fortran_order") == Some("True") {
+        return Err("Fortran-ordered arrays are not read".into());
+    }
+    let shape_text = header_field(header, "shape").ok_or("no shape in header")?;
+    let shape: Vec<usize> = shape_text
+        .trim_matches(|c| c == '(' || c == ')')
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| format!("bad shape {shape_text}"))
+        })
+        .collect::<Result<_, _>>()?;
+    let n: usize = shape.iter().product();
+    let body = &b[start + len..];
+    let (order, kind, width) = {
+        let mut c = descr.chars();
+        let order = c.next().ok_or("empty descr")?;
+        let kind = c.next().ok_or("short descr")?;
+        let width: usize = c.as_str().parse().map_err(|_| format!("dtype {descr}"))?;
+        (order, kind, width)
+    };
+    let big = order == '>';
+    let need = n
+        .checked_mul(if kind == 'U' { 4 * width } else { width })
+        .ok_or("array too large")?;
+    if !matches!(kind, 'f' | 'i' | 'u' | 'b' | 'U' | 'S') {
+        return Ok(NpyArray {
+            shape,
+            values: Values::Unsupported(descr.to_string()),
+        });
+    }
+    if body.len() < need {
+        return Err(format!(
+            "{} data bytes, the header needs {need}",
+            body.len()
+        ));
+    }
+    let chunks = || body[..need].chunks_exact(if kind == 'U' { 4 * width } else { width });
+    macro_rules! nums {
+        ($t:ty, $w:expr) => {
+            chunks()
+                .map(|c| {
+                    let a: [u8; $w] = c.try_into().unwrap_or([0; $w]);
+                    if big {
+                        <$t>::from_be_bytes(a)
+                    } else {
+                        <$t>::from_le_bytes(a)
+                    }
+                })
+                .collect::<Vec<$t>>()
+        };
+    }
+    let values = match (kind, width) {
+        ('f', 8) => Values::F64(nums!(f64, 8)),
+        ('f', 4) => Values::F32(nums!(f32, 4)),
+        ('i', 8) => Values::I64(nums!(i64, 8)),
+        ('i', 4) => Values::I64(nums!(i32, 4).into_iter().map(i64::from).collect()),
+        ('i', 2) => Values::I64(nums!(i16, 2).into_iter().map(i64::from).collect()),
+        ('i', 1) => Values::I64(body[..need].iter().map(|&x| i64::from(x as i8)).collect()),
+        ('u', 8) => Values::I64(nums!(u64, 8).into_iter().map(|x| x as i64).collect()),
+        ('u', 4) => Values::I64(nums!(u32, 4).into_iter().map(i64::from).collect()),
+        ('u', 2) => Values::I64(nums!(u16, 2).into_iter().map(i64::from).collect()),
+        ('u', 1) => Values::I64(body[..need].iter().map(|&x| i64::from(x)).collect()),
+        ('b', 1) => Values::Bool(body[..need].iter().map(|&x| x != 0).collect()),
+        ('U', _) => Values::Str(
+            chunks()
+                .map(|c| {
+                    c.chunks_exact(4)
+                        .map(|u| {
+                            let a = [u[0], u[1], u[2], u[3]];
+                            if big {
+                                u32::from_be_bytes(a)
+                            } else {
+                                u32::from_le_bytes(a)
+                            }
+                        })
+                        .take_while(|&u| u != 0)
+                        .filter_map(char::from_u32)
+                        .collect()
+                })
+                .collect(),
+        ),
+        ('S', _) => Values::Str(
+            chunks()
+                .map(|c| {
+                    let end = c.iter().position(|&x| x == 0).unwrap_or(c.len());
+                    String::from_utf8_lossy(&c[..end]).into_owned()
+                })
+                .collect(),
+        ),
+        _ => Values::Unsupported(descr.to_string()),
+    };
+    Ok(NpyArray { shape, values })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn what_the_writer_writes_the_reader_reads() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("a.npz");
+        write(
+            &p,
+            &[
+                (
+                    "x",
+                    Array::F32 {
+                        shape: &[2, 2],
+                        data: &[1.0, 2.0, 3.0, 4.5],
+                    },
+                ),
+                (
+                    "n",
+                    Array::I64 {
+                        shape: &[3],
+                        data: &[-1, 0, 7],
+                    },
+                ),
+                (
+                    "s",
+                    Array::Str {
+                        data: &["héllo".into()],
+                        scalar: true,
+                    },
+                ),
+            ],
+        )
+        .expect("write");
+        let got = read(&p, 1 << 20).expect("read");
+        assert_eq!(got["x"].shape, vec![2, 2]);
+        assert_eq!(got["x"].values, Values::F32(vec![1.0, 2.0, 3.0, 4.5]));
+        assert_eq!(got["n"].values, Values::I64(vec![-1, 0, 7]));
+        assert_eq!(got["s"].shape, Vec::<usize>::new());
+        assert_eq!(got["s"].to_str(), Some("héllo"));
+        let e = read(&p, 10).expect_err("over the cap");
+        assert!(e.to_string().contains("more than"), "{e}");
+    }
 
     #[test]
     fn npy_headers_are_padded_to_64_bytes_and_end_in_a_newline() {

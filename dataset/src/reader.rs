@@ -10,7 +10,11 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use crate::Error;
 use crate::schema::{PoseRecord, Reason, RejectRecord, rejected_schema, shard_schema};
 
-fn open(path: &Path, want: &arrow::datatypes::Schema) -> Result<Vec<RecordBatch>, Error> {
+/// Opens a Parquet file whose leading columns must be `want`'s (names and types), and reads it.
+pub(crate) fn open(
+    path: &Path,
+    want: &arrow::datatypes::Schema,
+) -> Result<Vec<RecordBatch>, Error> {
     let file = File::open(path).map_err(|source| Error::Io {
         op: "open",
         path: path.to_path_buf(),
