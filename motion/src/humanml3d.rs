@@ -1,0 +1,185 @@
+//! HumanML3D's clip selection, reproduced exactly (its `raw_pose_processing.ipynb`): the
+//! integer down-sampling stride `int(fps / 20)`, the per-dataset head trims, then
+//! `[start_frame:end_frame]` of `index.csv`; its splits; its loader's length limits.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+/// The frame rate `index.csv`'s frame numbers are at.
+pub const FPS: f64 = 20.0;
+/// HumanML3D's loader keeps clips of at least this many frames...
+pub const MIN_FRAMES: usize = 40;
+/// ...and fewer than this.
+pub const MAX_FRAMES: usize = 200;
+
+/// One `index.csv` row.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IndexRow {
+    /// 1-based record number.
+    pub row: u64,
+    /// `source_path` as written (`./pose_data/KIT/3/x_poses.npy`).
+    pub source_path: String,
+    /// `start_frame`.
+    pub start: i64,
+    /// `end_frame`.
+    pub end: i64,
+    /// `new_name` without `.npy` (`000000`).
+    pub name: String,
+}
+
+impl IndexRow {
+    /// The dataset folder (`KIT`), the first component after `pose_data/`.
+    pub fn dataset(&self) -> &str {
+        self.relative().split('/').next().unwrap_or("")
+    }
+
+    /// The path below `pose_data/` (`KIT/3/x_poses.npy`).
+    pub fn relative(&self) -> &str {
+        let s = self.source_path.trim_start_matches("./");
+        s.strip_prefix("pose_data/").unwrap_or(s)
+    }
+
+    /// The AMASS file it was made from, relative to the AMASS root (`KIT/3/x_poses.npz`).
+    pub fn amass_file(&self) -> String {
+        let r = self.relative();
+        format!("{}.npz", r.strip_suffix(".npy").unwrap_or(r))
+    }
+}
+
+/// An `index.csv` record: a row, or its number and why it cannot be read.
+pub type IndexRecord = Result<IndexRow, (u64, String)>;
+
+/// Reads `index.csv` (`source_path,start_frame,end_frame,new_name`). A row that cannot be read
+/// is returned as `Err((row, why))`, in its place.
+pub fn read_index(path: &Path) -> Result<Vec<IndexRecord>, String> {
+    let mut r = csv::ReaderBuilder::new()
+        .flexible(true)
+        .from_path(path)
+        .map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+    let header = r
+        .headers()
+        .map_err(|e| format!("{}: cannot read the header: {e}", path.display()))?
+        .clone();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| h.trim() == name)
+            .ok_or_else(|| format!("{}: no column `{name}` in the header", path.display()))
+    };
+    let (src, start, end, name) = (
+        col("source_path")?,
+        col("start_frame")?,
+        col("end_frame")?,
+        col("new_name")?,
+    );
+    let mut out = Vec::new();
+    for (i, rec) in r.records().enumerate() {
+        let row = i as u64 + 1;
+        let rec = match rec {
+            Ok(rec) => rec,
+            Err(e) => {
+                out.push(Err((row, format!("malformed CSV record: {e}"))));
+                continue;
+            }
+        };
+        let field = |k: usize| rec.get(k).map(str::trim);
+        let parse = |k: usize| field(k).and_then(|v| v.parse::<i64>().ok());
+        match (field(src), parse(start), parse(end), field(name)) {
+            (Some(s), Some(a), Some(b), Some(n)) if !s.is_empty() && !n.is_empty() => {
+                out.push(Ok(IndexRow {
+                    row,
+                    source_path: s.to_string(),
+                    start: a,
+                    end: b,
+                    name: n.strip_suffix(".npy").unwrap_or(n).to_string(),
+                }))
+            }
+            _ => out.push(Err((
+                row,
+                "needs source_path, integer start_frame and end_frame, and new_name".into(),
+            ))),
+        }
+    }
+    Ok(out)
+}
+
+/// HumanML3D's down-sampling stride for a source rate: `int(fps / 20)` (59.99 → 2: its
+/// documented quirk, kept so that `index.csv`'s frame numbers line up).
+pub fn stride(fps: f64) -> usize {
+    (fps / FPS).floor().max(0.0) as usize
+}
+
+/// Frames HumanML3D drops from the head of a source (after down-sampling), by dataset.
+pub fn head_trim(source_path: &str) -> usize {
+    let f = FPS as usize;
+    if source_path.contains("Eyes_Japan_Dataset") || source_path.contains("MPI_HDM05") {
+        3 * f
+    } else if source_path.contains("TotalCapture") || source_path.contains("MPI_Limits") {
+        f
+    } else if source_path.contains("Transitions_mocap") {
+        f / 2
+    } else {
+        0
+    }
+}
+
+/// The split each name is in (`train.txt`, `val.txt`, `test.txt`); missing files are empty.
+pub fn read_splits(dir: &Path) -> Result<HashMap<String, &'static str>, String> {
+    let mut out = HashMap::new();
+    for split in ["train", "val", "test"] {
+        let p = dir.join(format!("{split}.txt"));
+        let text = match std::fs::read_to_string(&p) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(format!("cannot read {}: {e}", p.display())),
+        };
+        for id in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
+            out.insert(id.to_string(), split);
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strides_are_humanml3d_s_integer_rule() {
+        let got: Vec<usize> = [60.0, 100.0, 120.0, 250.0, 59.99, 120.00004577636719]
+            .iter()
+            .map(|&f| stride(f))
+            .collect();
+        assert_eq!(got, vec![3, 5, 6, 12, 2, 6]);
+    }
+
+    #[test]
+    fn head_trims_by_dataset() {
+        assert_eq!(head_trim("./pose_data/Eyes_Japan_Dataset/x/y.npy"), 60);
+        assert_eq!(head_trim("./pose_data/MPI_HDM05/x.npy"), 60);
+        assert_eq!(head_trim("./pose_data/TotalCapture/x.npy"), 20);
+        assert_eq!(head_trim("./pose_data/MPI_Limits/x.npy"), 20);
+        assert_eq!(head_trim("./pose_data/Transitions_mocap/x.npy"), 10);
+        assert_eq!(head_trim("./pose_data/KIT/3/x.npy"), 0);
+    }
+
+    #[test]
+    fn index_rows_and_their_files() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let p = dir.path().join("index.csv");
+        std::fs::write(
+            &p,
+            "source_path,start_frame,end_frame,new_name\n\
+             ./pose_data/KIT/3/kick_high_left02_poses.npy,0,117,000000.npy\n\
+             ./pose_data/humanact12/humanact12/P11.npy,0,-1,000001.npy\n\
+             ./pose_data/KIT/x.npy,zero,10,000002.npy\n",
+        )
+        .expect("write");
+        let rows = read_index(&p).expect("index");
+        let r = rows[0].as_ref().expect("row");
+        assert_eq!((r.row, r.dataset(), r.name.as_str()), (1, "KIT", "000000"));
+        assert_eq!(r.amass_file(), "KIT/3/kick_high_left02_poses.npz");
+        assert_eq!(rows[1].as_ref().expect("row").dataset(), "humanact12");
+        assert_eq!(rows[2].as_ref().expect_err("bad").0, 3);
+    }
+}

@@ -1,0 +1,867 @@
+//! Stage 2's data: `tpp motion import` turns the public downloads — AMASS `.npz` files,
+//! HumanML3D's `index.csv`, texts and splits, and optionally GTA-Human sequences — into motion
+//! shards in the training frame ([`pose::frame`]), each text clip doubled by its mirror image.
+//!
+//! [`run_import`] reads as its stages: read `index.csv` → for each row, in parallel chunks, load
+//! its AMASS source, select the clip exactly as HumanML3D does ([`humanml3d`]), convert the
+//! frames to the training frame, cut one example per caption range ([`text`]), normalise each
+//! (root at x = z = 0, facing +z), and add its mirror (HumanML3D's `M` text when shipped, else
+//! whole-word left ↔ right) → GTA-Human sequences, resampled to 20 fps, without captions →
+//! shards in index order, `rejected.parquet`, `manifest.json` last.
+//!
+//! Bad input never stops an import: every `index.csv` row becomes examples or a recorded
+//! [`Reason`]. This crate draws no progress bar (a callback reports progress), reads no
+//! images and knows nothing of training.
+
+pub mod humanml3d;
+pub mod resample;
+pub mod source;
+pub mod text;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dataset::FileInfo;
+use dataset::motion::{MotionRecord, MotionReject, encode_motion_rejected, encode_motion_shard};
+use pose::Pose;
+use pose::frame::{Frame, mirror, normalize_motion, smpl_to_pose};
+use rayon::prelude::*;
+use sha2::{Digest, Sha256};
+
+use humanml3d::IndexRow;
+use text::Caption;
+
+/// Why an `index.csv` row, an example or a text line did not become (part of) an example.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Reason {
+    /// The `index.csv` record cannot be read.
+    BadIndexRow,
+    /// The source has no SMPL parameters (HumanAct12 ships joint positions only).
+    NoSmpl,
+    /// The AMASS file (or its dataset folder) is not in `--amass`.
+    MissingSource,
+    /// The source file cannot be read, lacks an array, or holds NaN.
+    UnreadableSource,
+    /// The source runs at under 20 fps (HumanML3D's stride would be 0).
+    LowFrameRate,
+    /// `start_frame:end_frame` lies outside the trimmed, down-sampled clip.
+    BadFrameRange,
+    /// No `texts/<name>.txt`.
+    MissingText,
+    /// A text line that is not `caption#tokens#start#end` (the other lines are used).
+    BadTextLine,
+    /// No usable caption line.
+    NoCaption,
+    /// Fewer frames than the minimum (40 at 20 fps).
+    TooShort,
+    /// At least the maximum of frames (200 at 20 fps).
+    TooLong,
+}
+
+impl Reason {
+    /// Every reason, in a fixed order.
+    pub const ALL: [Reason; 11] = [
+        Reason::BadIndexRow,
+        Reason::NoSmpl,
+        Reason::MissingSource,
+        Reason::UnreadableSource,
+        Reason::LowFrameRate,
+        Reason::BadFrameRange,
+        Reason::MissingText,
+        Reason::BadTextLine,
+        Reason::NoCaption,
+        Reason::TooShort,
+        Reason::TooLong,
+    ];
+
+    /// The code written to `rejected.parquet` and the manifest.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reason::BadIndexRow => "bad_index_row",
+            Reason::NoSmpl => "no_smpl",
+            Reason::MissingSource => "missing_source",
+            Reason::UnreadableSource => "unreadable_source",
+            Reason::LowFrameRate => "low_frame_rate",
+            Reason::BadFrameRange => "bad_frame_range",
+            Reason::MissingText => "missing_text",
+            Reason::BadTextLine => "bad_text_line",
+            Reason::NoCaption => "no_caption",
+            Reason::TooShort => "too_short",
+            Reason::TooLong => "too_long",
+        }
+    }
+}
+
+/// Errors that stop an import (bad rows never do).
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A problem the user can fix: a missing folder, a bad setting, an output folder in use.
+    #[error("{0}")]
+    User(String),
+    /// A file-system operation failed.
+    #[error("failed to {op} {path}")]
+    Io {
+        /// What was being done.
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// Writing a shard or a manifest failed.
+    #[error(transparent)]
+    Dataset(#[from] dataset::Error),
+}
+
+impl Error {
+    /// Whether the user can fix it (exit code 1), rather than a failure while running.
+    pub fn is_user(&self) -> bool {
+        match self {
+            Error::User(_) => true,
+            Error::Io { .. } => false,
+            Error::Dataset(e) => e.is_bad_input(),
+        }
+    }
+}
+
+type Result<T, E = Error> = std::result::Result<T, E>;
+
+fn io<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> Error + 'a {
+    move |source| Error::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// What an import needs. Defaults are the named constants.
+#[derive(Debug, Clone)]
+pub struct ImportConfig {
+    /// The AMASS root (one folder per dataset: `KIT/`, `CMU/`, ...; SMPL+H G files).
+    pub amass: PathBuf,
+    /// The HumanML3D folder (`index.csv`, `texts/`, `train.txt`, `val.txt`, `test.txt`).
+    pub humanml3d: PathBuf,
+    /// GTA-Human sequences converted to `.npz` (`scripts/gta_to_npz.py`), if any.
+    pub gta: Option<PathBuf>,
+    /// GTA-Human's capture rate (not documented by its authors).
+    pub gta_fps: f64,
+    /// The output folder.
+    pub out: PathBuf,
+    /// Examples per shard.
+    pub shard_rows: usize,
+    /// zstd level.
+    pub zstd_level: i32,
+}
+
+impl ImportConfig {
+    /// Default examples per shard.
+    pub const SHARD_ROWS: usize = 1000;
+    /// Default zstd level.
+    pub const ZSTD_LEVEL: i32 = 3;
+    /// Default GTA-Human rate: the rate its own visualiser plays sequences at (the capture
+    /// rate is not documented).
+    pub const GTA_FPS: f64 = 15.0;
+    /// `index.csv` rows processed at once (bounds memory: a few hundred examples).
+    pub const CHUNK: usize = 64;
+
+    fn validate(&self) -> Result<()> {
+        if !(self.gta_fps.is_finite() && self.gta_fps > 0.0 && self.gta_fps <= 1000.0) {
+            return Err(Error::User(format!(
+                "--gta-fps {} must be a frame rate in (0, 1000]",
+                self.gta_fps
+            )));
+        }
+        if self.shard_rows == 0 {
+            return Err(Error::User("--shard-rows must be at least 1".into()));
+        }
+        if !(1..=22).contains(&self.zstd_level) {
+            return Err(Error::User(format!(
+                "--zstd-level {} must be in 1..=22",
+                self.zstd_level
+            )));
+        }
+        for (flag, dir) in [
+            ("--amass", Some(&self.amass)),
+            ("--humanml3d", Some(&self.humanml3d)),
+            ("--gta", self.gta.as_ref()),
+        ] {
+            if let Some(d) = dir
+                && !d.is_dir()
+            {
+                return Err(Error::User(format!(
+                    "{flag} {} is not a folder",
+                    d.display()
+                )));
+            }
+        }
+        if !self.humanml3d.join("index.csv").is_file() {
+            return Err(Error::User(format!(
+                "--humanml3d {} has no index.csv (it is in the HumanML3D repository)",
+                self.humanml3d.display()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// How far an import is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    /// Sources done (`index.csv` rows, then GTA-Human files).
+    pub done: u64,
+    /// Sources in all.
+    pub total: u64,
+    /// Examples written so far.
+    pub examples: u64,
+}
+
+/// What an import did (`--json` on stdout, and the manifest's `counts`).
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct Counts {
+    /// `index.csv` records.
+    pub index_rows: u64,
+    /// Records that gave at least one example (with its mirror).
+    pub rows_imported: u64,
+    /// Records that gave none (each in `rejected.parquet` with its reason).
+    pub rows_rejected: u64,
+    /// Examples written, mirrored ones and GTA-Human included.
+    pub examples: u64,
+    /// Of which mirrored.
+    pub mirrored: u64,
+    /// Of which from GTA-Human (no captions).
+    pub unconditional: u64,
+    /// Examples per split (`train`, `val`, `test`, `none`).
+    pub by_split: BTreeMap<String, u64>,
+    /// Frames in all examples.
+    pub frames: u64,
+    /// Hours of motion in all examples.
+    pub hours: f64,
+    /// Entries of `rejected.parquet` by reason (rows, examples and text lines).
+    pub rejected_by_reason: BTreeMap<String, u64>,
+    /// GTA-Human files read.
+    pub gta_files: u64,
+}
+
+/// The summary of an import.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Summary {
+    /// The output folder.
+    pub out: PathBuf,
+    /// The counts.
+    pub counts: Counts,
+    /// Shards written.
+    pub shards: usize,
+    /// Wall time, seconds.
+    pub elapsed_s: f64,
+    /// Peak resident memory, MiB (Linux; 0 where unknown).
+    pub peak_rss_mib: f64,
+}
+
+/// What one source gave.
+#[derive(Default)]
+struct Outcome {
+    examples: Vec<MotionRecord>,
+    rejects: Vec<(Reason, MotionReject)>,
+    /// Whether the row counts as imported.
+    imported: bool,
+}
+
+fn reject(
+    row: &IndexRow,
+    key: &str,
+    reason: Reason,
+    detail: impl Into<String>,
+) -> (Reason, MotionReject) {
+    (
+        reason,
+        MotionReject {
+            row: row.row as i64,
+            key: key.to_string(),
+            source: row.source_path.clone(),
+            reason: reason.as_str().to_string(),
+            detail: detail.into(),
+        },
+    )
+}
+
+/// The captions of one example: (key suffix, frame range in the clip, lines).
+struct Group<'a> {
+    range: Option<String>,
+    from: usize,
+    to: usize,
+    lines: Vec<&'a Caption>,
+}
+
+/// Groups caption lines by range: the whole clip first, then each sub-range in order of first
+/// appearance (HumanML3D's loader: `motion[int(f*20):int(t*20)]`, a separate example).
+fn groups(lines: &[Caption], clip: usize) -> Vec<Group<'_>> {
+    let mut out: Vec<Group<'_>> = Vec::new();
+    for c in lines {
+        let (range, from, to) = if c.whole() {
+            (None, 0, clip)
+        } else {
+            let f = (c.start * humanml3d::FPS) as usize;
+            let t = ((c.end * humanml3d::FPS) as usize).min(clip);
+            (Some(c.range.clone()), f.min(clip), t)
+        };
+        match out.iter_mut().find(|g| g.range == range) {
+            Some(g) => g.lines.push(c),
+            None => out.push(Group {
+                range,
+                from,
+                to,
+                lines: vec![c],
+            }),
+        }
+    }
+    out.sort_by_key(|g| g.range.is_some());
+    out
+}
+
+/// Builds the examples of one clip (already in the training frame) from its caption lines.
+#[allow(clippy::too_many_arguments)]
+fn examples_of(
+    row: &IndexRow,
+    clip: &[Pose],
+    lines: &[Caption],
+    mirrored: bool,
+    split: &str,
+    fps: f32,
+    betas: [f32; 10],
+    out: &mut Outcome,
+) {
+    let base = if mirrored {
+        format!("M{}", row.name)
+    } else {
+        row.name.clone()
+    };
+    for g in groups(lines, clip.len()) {
+        let key = match &g.range {
+            None => base.clone(),
+            Some(r) => format!("{base}@{r}"),
+        };
+        let n = g.to.saturating_sub(g.from);
+        if n < humanml3d::MIN_FRAMES {
+            out.rejects.push(reject(
+                row,
+                &key,
+                Reason::TooShort,
+                format!("{n} frames, fewer than {}", humanml3d::MIN_FRAMES),
+            ));
+            continue;
+        }
+        if n >= humanml3d::MAX_FRAMES {
+            out.rejects.push(reject(
+                row,
+                &key,
+                Reason::TooLong,
+                format!("{n} frames, at least {}", humanml3d::MAX_FRAMES),
+            ));
+            continue;
+        }
+        let mut frames = clip[g.from..g.to].to_vec();
+        normalize_motion(&mut frames);
+        if mirrored {
+            frames = frames.iter().map(mirror).collect();
+        }
+        out.examples.push(MotionRecord {
+            key,
+            split: split.to_string(),
+            source: row.amass_file(),
+            start_frame: (row.start as usize + g.from) as i32,
+            end_frame: (row.start as usize + g.to) as i32,
+            mirrored,
+            fps,
+            pose: frames,
+            betas,
+            captions: g.lines.iter().map(|c| c.caption.clone()).collect(),
+            tokens: g.lines.iter().map(|c| c.tokens.clone()).collect(),
+        });
+        out.imported = true;
+    }
+}
+
+/// Reads a text file of the HumanML3D folder, recording its bad lines.
+fn captions_of(row: &IndexRow, path: &Path, out: &mut Outcome) -> Option<Vec<Caption>> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let (good, bad) = text::parse(&text);
+    for b in bad {
+        let key = format!(
+            "{}#{}",
+            path.file_stem()
+                .map(|s| s.to_string_lossy())
+                .unwrap_or_default(),
+            b.line
+        );
+        out.rejects.push(reject(
+            row,
+            &key,
+            Reason::BadTextLine,
+            format!("{} line {}: {}", path.display(), b.line, b.detail),
+        ));
+    }
+    Some(good)
+}
+
+/// Everything one `index.csv` row gives.
+fn import_row(
+    cfg: &ImportConfig,
+    splits: &std::collections::HashMap<String, &'static str>,
+    row: &IndexRow,
+) -> Outcome {
+    let mut out = Outcome::default();
+    let name = row.name.clone();
+    if row.dataset() == "humanact12" || row.end < 0 {
+        out.rejects.push(reject(
+            row,
+            &name,
+            Reason::NoSmpl,
+            "HumanAct12 ships joint positions only (no SMPL parameters)",
+        ));
+        return out;
+    }
+    let file = cfg.amass.join(row.amass_file());
+    if !file.is_file() {
+        let dataset = cfg.amass.join(row.dataset());
+        let detail = if dataset.is_dir() {
+            format!("no file {}", file.display())
+        } else {
+            format!("no dataset folder {} in --amass", dataset.display())
+        };
+        out.rejects
+            .push(reject(row, &name, Reason::MissingSource, detail));
+        return out;
+    }
+    let src = match source::read_amass(&file) {
+        Ok(s) => s,
+        Err(e) => {
+            out.rejects.push(reject(
+                row,
+                &name,
+                Reason::UnreadableSource,
+                format!("{}: {e}", file.display()),
+            ));
+            return out;
+        }
+    };
+    let stride = humanml3d::stride(src.fps);
+    if stride == 0 {
+        out.rejects.push(reject(
+            row,
+            &name,
+            Reason::LowFrameRate,
+            format!("{} fps, under {}", src.fps, humanml3d::FPS),
+        ));
+        return out;
+    }
+    let down: Vec<_> = src.frames.iter().step_by(stride).collect();
+    let trim = humanml3d::head_trim(&row.source_path);
+    let len = down.len().saturating_sub(trim);
+    if row.start < 0 || row.end as usize > len || row.start >= row.end {
+        out.rejects.push(reject(
+            row,
+            &name,
+            Reason::BadFrameRange,
+            format!(
+                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {} fps and trimming {trim})",
+                row.start,
+                row.end,
+                src.frames.len(),
+                src.fps
+            ),
+        ));
+        return out;
+    }
+    let clip: Vec<Pose> = down[trim + row.start as usize..trim + row.end as usize]
+        .iter()
+        .map(|f| smpl_to_pose(f, Frame::AmassZUp))
+        .collect();
+    let fps = (src.fps / stride as f64) as f32;
+    let texts = cfg.humanml3d.join("texts");
+    let Some(lines) = captions_of(row, &texts.join(format!("{name}.txt")), &mut out) else {
+        out.rejects.push(reject(
+            row,
+            &name,
+            Reason::MissingText,
+            format!("no {}", texts.join(format!("{name}.txt")).display()),
+        ));
+        return out;
+    };
+    if lines.is_empty() {
+        out.rejects.push(reject(
+            row,
+            &name,
+            Reason::NoCaption,
+            "no usable caption line",
+        ));
+        return out;
+    }
+    let split = |id: &str| splits.get(id).copied().unwrap_or("").to_string();
+    examples_of(
+        row,
+        &clip,
+        &lines,
+        false,
+        &split(&name),
+        fps,
+        src.betas,
+        &mut out,
+    );
+    let mname = format!("M{name}");
+    let mlines = captions_of(row, &texts.join(format!("{mname}.txt")), &mut out)
+        .filter(|l| !l.is_empty())
+        .unwrap_or_else(|| lines.iter().map(text::mirror).collect());
+    let msplit = splits
+        .get(mname.as_str())
+        .map(|s| s.to_string())
+        .unwrap_or_else(|| split(&name));
+    examples_of(row, &clip, &mlines, true, &msplit, fps, src.betas, &mut out);
+    if !out.imported {
+        // Every example was refused (each recorded): the row is accounted for as rejected.
+        out.rejects.sort_by_key(|(r, _)| *r == Reason::BadTextLine);
+    }
+    out
+}
+
+/// One GTA-Human file: resampled to 20 fps, in the training frame, no captions.
+fn import_gta(cfg: &ImportConfig, root: &Path, file: &Path, row: u64) -> Outcome {
+    let mut out = Outcome::default();
+    let rel = file
+        .strip_prefix(root)
+        .unwrap_or(file)
+        .to_string_lossy()
+        .into_owned();
+    let pseudo = IndexRow {
+        row,
+        source_path: format!("gta/{rel}"),
+        start: 0,
+        end: 0,
+        name: format!("gta/{}", rel.strip_suffix(".npz").unwrap_or(&rel)),
+    };
+    let src = match source::read_gta(file, cfg.gta_fps) {
+        Ok(s) => s,
+        Err(e) => {
+            out.rejects.push(reject(
+                &pseudo,
+                &pseudo.name,
+                Reason::UnreadableSource,
+                format!("{}: {e}", file.display()),
+            ));
+            return out;
+        }
+    };
+    let frames = resample::resample(&src.frames, src.fps, humanml3d::FPS);
+    if frames.len() < humanml3d::MIN_FRAMES {
+        out.rejects.push(reject(
+            &pseudo,
+            &pseudo.name,
+            Reason::TooShort,
+            format!(
+                "{} frames at 20 fps, fewer than {}",
+                frames.len(),
+                humanml3d::MIN_FRAMES
+            ),
+        ));
+        return out;
+    }
+    let mut pose: Vec<Pose> = frames
+        .iter()
+        .map(|f| smpl_to_pose(f, Frame::Camera))
+        .collect();
+    normalize_motion(&mut pose);
+    out.examples.push(MotionRecord {
+        key: pseudo.name.clone(),
+        split: "train".into(),
+        source: pseudo.source_path.clone(),
+        start_frame: 0,
+        end_frame: pose.len() as i32,
+        mirrored: false,
+        fps: humanml3d::FPS as f32,
+        pose,
+        betas: src.betas,
+        captions: vec![],
+        tokens: vec![],
+    });
+    out.imported = true;
+    out
+}
+
+/// `.npz` files under `dir`, sorted.
+fn npz_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).map_err(io("list", &d))? {
+            let p = e.map_err(io("list", &d))?.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "npz") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The output folder's files; an earlier import there is replaced, anything else refused.
+fn claim(out: &Path) -> Result<()> {
+    let Ok(entries) = std::fs::read_dir(out) else {
+        return std::fs::create_dir_all(out).map_err(io("create", out));
+    };
+    let names: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    if names.is_empty() {
+        return Ok(());
+    }
+    let manifest: Option<serde_json::Value> =
+        dataset::read_json(&out.join("manifest.json"), "manifest").ok();
+    let Some(m) = manifest.filter(|m| m["kind"] == "motions") else {
+        return Err(Error::User(format!(
+            "--out {} is not empty and is not a tpp motion import; use a new or empty folder",
+            out.display()
+        )));
+    };
+    // Only what the earlier import lists, then its manifest.
+    let listed = m["shards"].as_array().cloned().unwrap_or_default();
+    for f in listed.iter().chain(std::iter::once(&m["rejected"])) {
+        if let Some(rel) = f["path"].as_str()
+            && (rel.starts_with("shards/motions-") || rel == "rejected.parquet")
+        {
+            let p = out.join(rel);
+            if let Err(e) = std::fs::remove_file(&p)
+                && e.kind() != std::io::ErrorKind::NotFound
+            {
+                return Err(io("remove", &p)(e));
+            }
+        }
+    }
+    std::fs::remove_file(out.join("manifest.json"))
+        .map_err(io("remove", &out.join("manifest.json")))
+}
+
+/// Writes examples into shards of `shard_rows`.
+struct Shards<'a> {
+    out: &'a Path,
+    cfg: &'a ImportConfig,
+    metadata: Vec<(String, String)>,
+    buf: Vec<MotionRecord>,
+    written: Vec<FileInfo>,
+}
+
+impl Shards<'_> {
+    fn push(&mut self, r: MotionRecord) -> Result<()> {
+        self.buf.push(r);
+        if self.buf.len() >= self.cfg.shard_rows {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let rel = format!("shards/motions-{:05}.parquet", self.written.len());
+        let bytes = encode_motion_shard(&self.buf, self.cfg.zstd_level, &self.metadata)?;
+        let path = self.out.join(&rel);
+        dataset::write_atomically(&path, &bytes)?;
+        self.written.push(FileInfo {
+            path: rel,
+            rows: self.buf.len() as u64,
+            bytes: bytes.len() as u64,
+            sha256: hex(&Sha256::digest(&bytes)),
+        });
+        self.buf.clear();
+        Ok(())
+    }
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
+}
+
+/// Runs an import, reporting progress after every chunk of sources.
+pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result<Summary> {
+    let started = Instant::now();
+    cfg.validate()?;
+    let index_path = cfg.humanml3d.join("index.csv");
+    let index_bytes = std::fs::read(&index_path).map_err(io("read", &index_path))?;
+    let index = humanml3d::read_index(&index_path).map_err(Error::User)?;
+    let splits = humanml3d::read_splits(&cfg.humanml3d).map_err(Error::User)?;
+    let gta_files = match &cfg.gta {
+        Some(d) => npz_files(d)?,
+        None => Vec::new(),
+    };
+    claim(&cfg.out)?;
+    std::fs::create_dir_all(cfg.out.join("shards"))
+        .map_err(io("create", &cfg.out.join("shards")))?;
+    let provenance = serde_json::json!({
+        "index_sha256": hex(&Sha256::digest(&index_bytes)),
+        "frame": Frame::Training.name(),
+    });
+    let mut shards = Shards {
+        out: &cfg.out,
+        cfg,
+        metadata: vec![("tpp.motion_import".into(), provenance.to_string())],
+        buf: Vec::new(),
+        written: Vec::new(),
+    };
+    let mut counts = Counts {
+        index_rows: index.len() as u64,
+        ..Counts::default()
+    };
+    let mut rejected: Vec<MotionReject> = Vec::new();
+    let total = (index.len() + gta_files.len()) as u64;
+    let mut done = 0u64;
+    let mut fps_of_frames = 0f64;
+    let mut take = |o: Outcome,
+                    from_index: bool,
+                    counts: &mut Counts,
+                    shards: &mut Shards<'_>,
+                    rejected: &mut Vec<MotionReject>|
+     -> Result<()> {
+        if from_index {
+            if o.imported {
+                counts.rows_imported += 1;
+            } else {
+                counts.rows_rejected += 1;
+            }
+        } else {
+            counts.gta_files += 1;
+        }
+        for (reason, r) in o.rejects {
+            *counts
+                .rejected_by_reason
+                .entry(reason.as_str().to_string())
+                .or_default() += 1;
+            rejected.push(r);
+        }
+        for e in o.examples {
+            counts.examples += 1;
+            counts.mirrored += u64::from(e.mirrored);
+            counts.unconditional += u64::from(e.captions.is_empty());
+            let split = if e.split.is_empty() {
+                "none"
+            } else {
+                e.split.as_str()
+            };
+            *counts.by_split.entry(split.to_string()).or_default() += 1;
+            counts.frames += e.pose.len() as u64;
+            fps_of_frames += e.pose.len() as f64 / e.fps as f64;
+            shards.push(e)?;
+        }
+        Ok(())
+    };
+    for chunk in index.chunks(ImportConfig::CHUNK) {
+        let outcomes: Vec<Outcome> = chunk
+            .par_iter()
+            .map(|r| match r {
+                Ok(row) => import_row(cfg, &splits, row),
+                Err((n, why)) => {
+                    let row = IndexRow {
+                        row: *n,
+                        source_path: String::new(),
+                        start: 0,
+                        end: 0,
+                        name: format!("row {n}"),
+                    };
+                    let mut o = Outcome::default();
+                    o.rejects
+                        .push(reject(&row, &row.name, Reason::BadIndexRow, why.clone()));
+                    o
+                }
+            })
+            .collect();
+        for o in outcomes {
+            take(o, true, &mut counts, &mut shards, &mut rejected)?;
+        }
+        done += chunk.len() as u64;
+        on_progress(&Progress {
+            done,
+            total,
+            examples: counts.examples,
+        });
+    }
+    if let Some(root) = &cfg.gta {
+        for (k, chunk) in gta_files.chunks(ImportConfig::CHUNK).enumerate() {
+            let outcomes: Vec<Outcome> = chunk
+                .par_iter()
+                .enumerate()
+                .map(|(i, f)| import_gta(cfg, root, f, (k * ImportConfig::CHUNK + i + 1) as u64))
+                .collect();
+            for o in outcomes {
+                take(o, false, &mut counts, &mut shards, &mut rejected)?;
+            }
+            done += chunk.len() as u64;
+            on_progress(&Progress {
+                done,
+                total,
+                examples: counts.examples,
+            });
+        }
+    }
+    shards.flush()?;
+    counts.hours = fps_of_frames / 3600.0;
+    let rej_bytes = encode_motion_rejected(&rejected, cfg.zstd_level, &shards.metadata)?;
+    let rej_path = cfg.out.join("rejected.parquet");
+    dataset::write_atomically(&rej_path, &rej_bytes)?;
+    let rejected_info = FileInfo {
+        path: "rejected.parquet".into(),
+        rows: rejected.len() as u64,
+        bytes: rej_bytes.len() as u64,
+        sha256: hex(&Sha256::digest(&rej_bytes)),
+    };
+    let elapsed = started.elapsed().as_secs_f64();
+    let peak = peak_rss_mib();
+    let manifest = serde_json::json!({
+        "format_version": 1,
+        "kind": "motions",
+        "tool": {"name": "tpp", "version": env!("CARGO_PKG_VERSION")},
+        "frame": Frame::Training.name(),
+        "motion_schema_version": dataset::motion::MOTION_SCHEMA_VERSION,
+        "inputs": {
+            "amass": std::path::absolute(&cfg.amass).unwrap_or(cfg.amass.clone()),
+            "humanml3d": std::path::absolute(&cfg.humanml3d).unwrap_or(cfg.humanml3d.clone()),
+            "index_sha256": provenance["index_sha256"],
+            "gta": cfg.gta.as_ref().map(|g| std::path::absolute(g).unwrap_or(g.clone())),
+        },
+        "settings": {
+            "fps": humanml3d::FPS,
+            "stride": "int(source fps / 20), as HumanML3D",
+            "min_frames": humanml3d::MIN_FRAMES,
+            "max_frames": humanml3d::MAX_FRAMES,
+            "gta_fps": cfg.gta_fps,
+            "shard_rows": cfg.shard_rows,
+            "zstd_level": cfg.zstd_level,
+        },
+        "counts": counts,
+        "shards": shards.written,
+        "rejected": rejected_info,
+        "run": {"elapsed_s": elapsed, "peak_rss_mib": peak},
+    });
+    dataset::write_json(&cfg.out.join("manifest.json"), &manifest, "manifest")?;
+    Ok(Summary {
+        out: cfg.out.clone(),
+        counts,
+        shards: shards.written.len(),
+        elapsed_s: elapsed,
+        peak_rss_mib: peak,
+    })
+}

@@ -1,0 +1,142 @@
+//! Reading one motion source into SMPL frames: an AMASS `.npz` (SMPL+H `poses` [T, 156] or
+//! SMPL-X [T, 165]; the root and 21 body joints are `poses[:, :66]` in both) or a GTA-Human
+//! sequence converted to `.npz` (`global_orient` [n, 3], `body_pose` [n, 69], `transl` [n, 3],
+//! `betas` [n, 10]) by `scripts/gta_to_npz.py`.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use dataset::npz::NpyArray;
+use pose::JOINTS;
+use pose::frame::SmplFrame;
+
+/// The most bytes one source file may hold uncompressed (an AMASS file is tens of MB).
+pub const MAX_SOURCE_BYTES: u64 = 1 << 30;
+
+/// A motion as its source stores it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Source {
+    /// Frames per second of `frames`.
+    pub fps: f64,
+    /// The frames.
+    pub frames: Vec<SmplFrame>,
+    /// The first 10 shape coefficients.
+    pub betas: [f32; 10],
+    /// `male`, `female`, `neutral` (decoded whether stored as str or bytes), if recorded.
+    pub gender: Option<String>,
+}
+
+fn need<'a>(
+    a: &'a BTreeMap<String, NpyArray>,
+    keys: &[&'a str],
+) -> Result<(&'a str, &'a NpyArray), String> {
+    keys.iter()
+        .find_map(|k| a.get(*k).map(|v| (*k, v)))
+        .ok_or_else(|| format!("no array `{}`", keys.join("` or `")))
+}
+
+fn matrix(a: &NpyArray, name: &str, min_cols: usize) -> Result<(usize, usize, Vec<f64>), String> {
+    let v = a
+        .to_f64()
+        .ok_or_else(|| format!("`{name}` is not numeric"))?;
+    match a.shape.as_slice() {
+        [t, c] if *c >= min_cols => Ok((*t, *c, v)),
+        s => Err(format!(
+            "`{name}` has shape {s:?}, expected [frames, ≥{min_cols}]"
+        )),
+    }
+}
+
+fn first10(v: &[f64]) -> Result<[f32; 10], String> {
+    if v.len() < 10 {
+        return Err(format!(
+            "`betas` has {} values, expected at least 10",
+            v.len()
+        ));
+    }
+    Ok(std::array::from_fn(|k| v[k] as f32))
+}
+
+fn check_finite(frames: &[SmplFrame]) -> Result<(), String> {
+    for (i, f) in frames.iter().enumerate() {
+        let all = f.root.iter().chain(f.body.iter().flatten()).chain(&f.trans);
+        if all.clone().any(|v| !v.is_finite()) {
+            return Err(format!("frame {i} holds NaN or infinity"));
+        }
+    }
+    Ok(())
+}
+
+/// Reads an AMASS `.npz`.
+pub fn read_amass(path: &Path) -> Result<Source, String> {
+    let a = dataset::npz::read(path, MAX_SOURCE_BYTES).map_err(|e| dataset::error_chain(&e))?;
+    let (_, poses) = need(&a, &["poses"])?;
+    let (t, c, poses) = matrix(poses, "poses", 3 * JOINTS)?;
+    let (_, trans) = need(&a, &["trans"])?;
+    let (tt, tc, trans) = matrix(trans, "trans", 3)?;
+    if tt != t {
+        return Err(format!("`poses` has {t} frames, `trans` {tt}"));
+    }
+    let (name, fps) = need(&a, &["mocap_framerate", "mocap_frame_rate"])?;
+    let fps = fps
+        .to_f64()
+        .and_then(|v| v.first().copied())
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .ok_or_else(|| format!("`{name}` is not a positive number"))?;
+    let (_, betas) = need(&a, &["betas"])?;
+    let betas = first10(&betas.to_f64().ok_or("`betas` is not numeric")?)?;
+    let gender = a.get("gender").and_then(|g| g.to_str()).map(str::to_string);
+    let frames: Vec<SmplFrame> = (0..t)
+        .map(|i| {
+            let row = &poses[i * c..i * c + 3 * JOINTS];
+            SmplFrame {
+                root: [row[0], row[1], row[2]],
+                body: std::array::from_fn(|j| [row[3 + 3 * j], row[4 + 3 * j], row[5 + 3 * j]]),
+                trans: [trans[i * tc], trans[i * tc + 1], trans[i * tc + 2]],
+            }
+        })
+        .collect();
+    check_finite(&frames)?;
+    Ok(Source {
+        fps,
+        frames,
+        betas,
+        gender,
+    })
+}
+
+/// Reads a GTA-Human sequence converted to `.npz`; `fps` is its capture rate (not recorded in
+/// the files).
+pub fn read_gta(path: &Path, fps: f64) -> Result<Source, String> {
+    let a = dataset::npz::read(path, MAX_SOURCE_BYTES).map_err(|e| dataset::error_chain(&e))?;
+    let (_, go) = need(&a, &["global_orient"])?;
+    let (t, gc, go) = matrix(go, "global_orient", 3)?;
+    let (_, bp) = need(&a, &["body_pose"])?;
+    let (bt, bc, bp) = matrix(bp, "body_pose", 3 * (JOINTS - 1))?;
+    let (_, tr) = need(&a, &["transl"])?;
+    let (tt, tc, tr) = matrix(tr, "transl", 3)?;
+    if bt != t || tt != t {
+        return Err(format!(
+            "`global_orient` has {t} frames, `body_pose` {bt}, `transl` {tt}"
+        ));
+    }
+    let (_, betas) = need(&a, &["betas"])?;
+    let betas = first10(&betas.to_f64().ok_or("`betas` is not numeric")?)?;
+    let frames: Vec<SmplFrame> = (0..t)
+        .map(|i| SmplFrame {
+            root: [go[i * gc], go[i * gc + 1], go[i * gc + 2]],
+            body: std::array::from_fn(|j| {
+                let b = &bp[i * bc + 3 * j..i * bc + 3 * j + 3];
+                [b[0], b[1], b[2]]
+            }),
+            trans: [tr[i * tc], tr[i * tc + 1], tr[i * tc + 2]],
+        })
+        .collect();
+    check_finite(&frames)?;
+    Ok(Source {
+        fps,
+        frames,
+        betas,
+        gender: None,
+    })
+}

@@ -1,0 +1,198 @@
+//! HumanML3D's text files: one `caption#tokens#start#end` per line (seconds; `0.0#0.0` = the
+//! whole clip), and the left ↔ right rewriting of a caption for a mirrored clip when
+//! HumanML3D does not ship its `M` text.
+
+/// One caption line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Caption {
+    /// The caption.
+    pub caption: String,
+    /// spaCy's `word/POS` tokens, space-separated.
+    pub tokens: String,
+    /// Start, seconds (NaN read as 0, as HumanML3D's loader does).
+    pub start: f64,
+    /// End, seconds; `start == end == 0` is the whole clip.
+    pub end: f64,
+    /// The range as written, for keys (`1.5-3.0`).
+    pub range: String,
+}
+
+impl Caption {
+    /// Whether it covers the whole clip.
+    pub fn whole(&self) -> bool {
+        self.start == 0.0 && self.end == 0.0
+    }
+}
+
+/// A line that could not be read: its 1-based number and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BadLine {
+    /// 1-based line number.
+    pub line: usize,
+    /// What is wrong.
+    pub detail: String,
+}
+
+fn seconds(s: &str) -> Option<f64> {
+    let v: f64 = s.trim().parse().ok()?;
+    // HumanML3D's loader: `f_tag = 0.0 if np.isnan(f_tag) else f_tag`.
+    Some(if v.is_nan() { 0.0 } else { v })
+}
+
+/// Parses a text file: its captions, and the lines that are not captions.
+pub fn parse(text: &str) -> (Vec<Caption>, Vec<BadLine>) {
+    let mut good = Vec::new();
+    let mut bad = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim_end_matches('\r');
+        if line.trim().is_empty() {
+            continue;
+        }
+        let parts: Vec<&str> = line.split('#').collect();
+        let fail = |detail: String| BadLine {
+            line: i + 1,
+            detail,
+        };
+        if parts.len() != 4 {
+            bad.push(fail(format!(
+                "{} `#`-separated fields, expected 4 (caption#tokens#start#end)",
+                parts.len()
+            )));
+            continue;
+        }
+        let (Some(start), Some(end)) = (seconds(parts[2]), seconds(parts[3])) else {
+            bad.push(fail(format!(
+                "start `{}` or end `{}` is not a number of seconds",
+                parts[2], parts[3]
+            )));
+            continue;
+        };
+        if parts[0].trim().is_empty() {
+            bad.push(fail("the caption is empty".into()));
+            continue;
+        }
+        if start < 0.0 || (end < start && !(start == 0.0 && end == 0.0)) {
+            bad.push(fail(format!(
+                "the range {start}–{end} s is empty or negative"
+            )));
+            continue;
+        }
+        good.push(Caption {
+            caption: parts[0].to_string(),
+            tokens: parts[1].to_string(),
+            start,
+            end,
+            range: format!("{}-{}", parts[2].trim(), parts[3].trim()),
+        });
+    }
+    (good, bad)
+}
+
+/// The whole-word replacements of a mirrored caption, each applied once, in one pass (a
+/// chained `str.replace` turns "counterclockwise" into "countercounterclockwise").
+const SWAPS: [(&str, &str); 5] = [
+    ("left", "right"),
+    ("right", "left"),
+    ("clockwise", "counterclockwise"),
+    ("counterclockwise", "clockwise"),
+    ("anticlockwise", "clockwise"),
+];
+
+fn swap_word(w: &str) -> Option<String> {
+    let lower = w.to_lowercase();
+    let (_, to) = SWAPS.iter().find(|(from, _)| *from == lower)?;
+    // Keep the capitalisation of the first letter.
+    Some(if w.chars().next().is_some_and(char::is_uppercase) {
+        let mut c = to.chars();
+        c.next()
+            .map(|f| f.to_uppercase().chain(c).collect())
+            .unwrap_or_default()
+    } else {
+        to.to_string()
+    })
+}
+
+/// A caption with left and right (and the senses of rotation) exchanged, word by word.
+pub fn mirror_caption(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    let mut word = String::new();
+    let flush = |word: &mut String, out: &mut String| {
+        match swap_word(word) {
+            Some(w) => out.push_str(&w),
+            None => out.push_str(word),
+        }
+        word.clear();
+    };
+    for c in s.chars() {
+        if c.is_alphanumeric() {
+            word.push(c);
+        } else {
+            flush(&mut word, &mut out);
+            out.push(c);
+        }
+    }
+    flush(&mut word, &mut out);
+    out
+}
+
+/// Tokens (`word/POS` pairs) with the word of each pair mirrored.
+pub fn mirror_tokens(s: &str) -> String {
+    s.split(' ')
+        .map(|t| match t.split_once('/') {
+            Some((w, pos)) => format!("{}/{pos}", swap_word(w).unwrap_or_else(|| w.to_string())),
+            None => swap_word(t).unwrap_or_else(|| t.to_string()),
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A caption line mirrored.
+pub fn mirror(c: &Caption) -> Caption {
+    Caption {
+        caption: mirror_caption(&c.caption),
+        tokens: mirror_tokens(&c.tokens),
+        ..c.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lines_whole_clip_sub_ranges_nan_and_bad_lines() {
+        let text = "a man walks.#a/DET man/NOUN walk/VERB#0.0#0.0\n\
+                    he turns left#he/PRON turn/VERB left/ADV#1.5#3.0\n\
+                    only two#fields\n\
+                    nan start#x/X#nan#0.0\n\
+                    bad#x/X#one#2\n";
+        let (good, bad) = parse(text);
+        assert_eq!(good.len(), 3);
+        assert!(good[0].whole());
+        assert_eq!(
+            (good[1].start, good[1].end, good[1].range.as_str()),
+            (1.5, 3.0, "1.5-3.0")
+        );
+        assert!(good[2].whole(), "NaN is read as 0");
+        assert_eq!(bad.iter().map(|b| b.line).collect::<Vec<_>>(), vec![3, 5]);
+    }
+
+    #[test]
+    fn mirroring_swaps_whole_words_once() {
+        assert_eq!(
+            mirror_caption(
+                "Left hand up, then turns counterclockwise and right; leftover clockwise."
+            ),
+            "Right hand up, then turns clockwise and left; leftover counterclockwise."
+        );
+        assert_eq!(mirror_caption("spins anticlockwise"), "spins clockwise");
+        assert_eq!(
+            mirror_caption(&mirror_caption("left to right")),
+            "left to right"
+        );
+        assert_eq!(
+            mirror_tokens("raise/VERB left/ADJ hand/NOUN counterclockwise/ADV"),
+            "raise/VERB right/ADJ hand/NOUN clockwise/ADV"
+        );
+    }
+}
