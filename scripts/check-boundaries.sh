@@ -41,6 +41,8 @@ forbid pipeline normal 1000 "the build library has no CLI, progress bars or trai
   burn train clap indicatif report
 forbid report normal 1000 "inspection knows nothing of ONNX or training" \
   ort runtime burn train pipeline clap indicatif
+forbid motion normal 1000 "motion import reads motion files only: no images, ONNX, training or CLI" \
+  ort opencv runtime detect pose_lift pipeline burn train clap indicatif
 forbid detect normal 1 "detect reaches ONNX Runtime only through runtime" ort ndarray
 forbid pose_lift normal 1 "pose_lift reaches ONNX Runtime only through runtime" ort ndarray
 forbid runtime normal 1000 "runtime knows no model format and no images" opencv detect pose_lift

@@ -39,6 +39,9 @@ pub fn code_of(e: &anyhow::Error) -> u8 {
         if let Some(e) = c.downcast_ref::<pipeline::Error>() {
             return user(e.is_user());
         }
+        if let Some(e) = c.downcast_ref::<motion::Error>() {
+            return user(e.is_user());
+        }
         if let Some(e) = c.downcast_ref::<report::Error>() {
             return user(e.is_user());
         }

@@ -10,6 +10,7 @@ mod decoder;
 mod exit;
 mod inspect;
 mod merge;
+mod motion;
 mod progress;
 mod sample;
 mod stderr;
@@ -43,6 +44,9 @@ enum Command {
     Merge(merge::MergeArgs),
     /// Summary, verification, rows, a rendered sample or histograms of any tpp data.
     Inspect(inspect::InspectArgs),
+    /// Motion data for stage 2 (AMASS + HumanML3D → motion shards).
+    #[command(subcommand)]
+    Motion(motion::MotionCommand),
     /// Train a model into a run folder (--out).
     #[command(subcommand)]
     Train(train::TrainCommand),
@@ -69,6 +73,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Build(args) => build::run(args),
         Command::Merge(args) => merge::run(args),
+        Command::Motion(motion::MotionCommand::Import(args)) => motion::import(args),
         Command::Train(train::TrainCommand::Pose(args)) => train::train_pose(args),
         Command::Sample(sample::SampleCommand::Pose(args)) => sample::sample_pose(args),
         Command::Inspect(args) => match inspect::run(args) {

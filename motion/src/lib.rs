@@ -268,6 +268,16 @@ struct Outcome {
     imported: bool,
 }
 
+/// A source file's problem, naming the file once.
+fn with_path(file: &Path, e: String) -> String {
+    let name = file.display().to_string();
+    if e.contains(&name) {
+        e
+    } else {
+        format!("{name}: {e}")
+    }
+}
+
 fn reject(
     row: &IndexRow,
     key: &str,
@@ -441,7 +451,7 @@ fn import_row(
                 row,
                 &name,
                 Reason::UnreadableSource,
-                format!("{}: {e}", file.display()),
+                with_path(&file, e),
             ));
             return out;
         }
@@ -526,15 +536,16 @@ fn import_row(
 }
 
 /// One GTA-Human file: resampled to 20 fps, in the training frame, no captions.
-fn import_gta(cfg: &ImportConfig, root: &Path, file: &Path, row: u64) -> Outcome {
+fn import_gta(cfg: &ImportConfig, root: &Path, file: &Path) -> Outcome {
     let mut out = Outcome::default();
     let rel = file
         .strip_prefix(root)
         .unwrap_or(file)
         .to_string_lossy()
         .into_owned();
+    // Row 0: not an `index.csv` row.
     let pseudo = IndexRow {
-        row,
+        row: 0,
         source_path: format!("gta/{rel}"),
         start: 0,
         end: 0,
@@ -547,7 +558,7 @@ fn import_gta(cfg: &ImportConfig, root: &Path, file: &Path, row: u64) -> Outcome
                 &pseudo,
                 &pseudo.name,
                 Reason::UnreadableSource,
-                format!("{}: {e}", file.display()),
+                with_path(file, e),
             ));
             return out;
         }
@@ -800,12 +811,9 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
         });
     }
     if let Some(root) = &cfg.gta {
-        for (k, chunk) in gta_files.chunks(ImportConfig::CHUNK).enumerate() {
-            let outcomes: Vec<Outcome> = chunk
-                .par_iter()
-                .enumerate()
-                .map(|(i, f)| import_gta(cfg, root, f, (k * ImportConfig::CHUNK + i + 1) as u64))
-                .collect();
+        for chunk in gta_files.chunks(ImportConfig::CHUNK) {
+            let outcomes: Vec<Outcome> =
+                chunk.par_iter().map(|f| import_gta(cfg, root, f)).collect();
             for o in outcomes {
                 take(o, false, &mut counts, &mut shards, &mut rejected)?;
             }

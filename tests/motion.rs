@@ -1,0 +1,218 @@
+//! End-to-end tests of `tpp motion import` on a generated AMASS + HumanML3D + GTA-Human tree
+//! (`scripts/make_motion_fixture.py`; AMASS itself may not be redistributed): every index row
+//! accounted for, every example recomputed by an independent NumPy/SciPy implementation
+//! (`tests/oracle/motion_import.py`), mirror symmetry, and the output folder rules.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::*;
+
+struct Tree {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+}
+
+impl Tree {
+    fn new() -> Self {
+        let dir = tempfile::tempdir().expect("tmp");
+        let root = dir.path().to_path_buf();
+        let py = |script: &str, args: &[&Path]| {
+            let o = Command::new(python())
+                .arg(common::root().join(script))
+                .args(args)
+                .output_bounded()
+                .expect("python");
+            assert!(
+                o.status.success(),
+                "{script}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        py("scripts/make_motion_fixture.py", &[&root]);
+        py(
+            "scripts/gta_to_npz.py",
+            &[&root.join("gta/annotations"), &root.join("gta/npz")],
+        );
+        Self { _dir: dir, root }
+    }
+
+    fn p(&self, rel: &str) -> PathBuf {
+        self.root.join(rel)
+    }
+
+    fn import(&self, out: &Path, extra: &[&str]) -> std::process::Output {
+        let mut args: Vec<String> = vec!["motion".into(), "import".into()];
+        for (flag, rel) in [
+            ("--amass", "amass"),
+            ("--humanml3d", "humanml3d"),
+            ("--gta", "gta/npz"),
+        ] {
+            args.push(flag.into());
+            args.push(self.p(rel).display().to_string());
+        }
+        args.push("--out".into());
+        args.push(out.display().to_string());
+        args.push("--json".into());
+        args.push("-q".into());
+        args.extend(extra.iter().map(|s| s.to_string()));
+        tpp(&args)
+    }
+}
+
+fn shard_rows(out: &Path) -> Vec<dataset::motion::MotionRecord> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(out.join("shards"))
+        .expect("shards")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    files.sort();
+    files
+        .iter()
+        .flat_map(|p| dataset::motion::read_motion_shard(p).expect("motion shard"))
+        .collect()
+}
+
+#[test]
+fn every_index_row_is_imported_or_rejected_and_every_example_matches_an_independent_reimplementation()
+ {
+    let t = Tree::new();
+    let out = t.p("motions");
+    let s = expect_code(&t.import(&out, &[]), 0);
+    let c = &s["counts"];
+    assert_eq!(c["index_rows"], 18, "{s}");
+    assert_eq!(
+        c["rows_imported"].as_u64().expect("n") + c["rows_rejected"].as_u64().expect("n"),
+        18
+    );
+    // Each row that gave no example is in rejected.parquet with the reason the generator meant.
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(t.p("expected_rows.json")).expect("expected"),
+    )
+    .expect("json");
+    let rejected =
+        dataset::motion::read_motion_rejected(&out.join("rejected.parquet")).expect("rejected");
+    let rows = shard_rows(&out);
+    for (row, want) in expected.as_object().expect("object") {
+        let row: i64 = row.parse().expect("row number");
+        let reasons: Vec<&str> = rejected
+            .iter()
+            .filter(|r| r.row == row && r.reason != "bad_text_line")
+            .map(|r| r.reason.as_str())
+            .collect();
+        if want == "imported" {
+            assert!(
+                reasons.iter().all(|r| *r == "too_long"),
+                "row {row}: {reasons:?}"
+            );
+        } else {
+            assert!(
+                !reasons.is_empty() && reasons.iter().all(|r| r == want),
+                "row {row}: want {want}, got {reasons:?}"
+            );
+        }
+    }
+    assert!(
+        rejected
+            .iter()
+            .any(|r| r.reason == "bad_text_line" && r.detail.contains("000000.txt line 4"))
+    );
+    // Every text clip twice (with its mirror), plus one GTA-Human sequence without captions.
+    assert_eq!(c["examples"], 23, "{s}");
+    assert_eq!(c["mirrored"], 11);
+    assert_eq!(c["unconditional"], 1);
+    assert_eq!(rows.len(), 23);
+
+    // The independent reimplementation, reading the shards with pyarrow.
+    let o = Command::new(python())
+        .arg(common::root().join("tests/oracle/motion_import.py"))
+        .args([t.p("amass"), t.p("humanml3d"), t.p("gta/npz"), out.clone()])
+        .output_bounded()
+        .expect("oracle");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let oracle: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    assert_eq!(oracle["expected"], oracle["found"], "keys differ");
+    assert_eq!(oracle["problems"], serde_json::json!([]), "{oracle}");
+    let err = oracle["max_abs_error"].as_f64().expect("error");
+    assert!(
+        err < 1e-5,
+        "largest pose difference {err} at {}",
+        oracle["worst_key"]
+    );
+
+    // Captions: HumanML3D's shipped M text is used as is; otherwise whole words are swapped.
+    let by = |k: &str| {
+        rows.iter()
+            .find(|r| r.key == k)
+            .unwrap_or_else(|| panic!("no {k}"))
+    };
+    assert_eq!(
+        by("M000001").captions,
+        vec!["a person walks (shipped mirror text)."]
+    );
+    assert_eq!(
+        by("M000002").captions,
+        vec!["turns clockwise to the right, then clockwise."]
+    );
+    assert!(by("M000002").tokens[0].contains("clockwise/ADV to/ADP the/DET right/NOUN"));
+    assert_eq!(by("000000@1.0-3.5").pose.len(), 50);
+    assert_eq!(by("000012@2.0-6.0").split, "");
+    assert_eq!(by("000001").split, "val");
+    assert!(
+        (by("000005").fps - 30.0).abs() < 0.01,
+        "59.99 fps takes every 2nd frame"
+    );
+    assert!((by("000004").fps - 250.0 / 12.0).abs() < 0.01);
+
+    // A mirrored "raises the left hand" is the clip built mirror-symmetric.
+    let (m, right) = (by("M000015"), by("000016"));
+    assert_eq!(m.pose.len(), right.pose.len());
+    let worst = m
+        .pose
+        .iter()
+        .flatten()
+        .zip(right.pose.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-5,
+        "mirror of the left-hand clip differs from the right-hand clip by {worst}"
+    );
+    // Normalised: the first frame's root at x = z = 0, facing +z.
+    for r in &rows {
+        let p = &r.pose[0];
+        let t = pose::translation(p);
+        assert!(t[0].abs() < 1e-5 && t[2].abs() < 1e-5, "{}: {t:?}", r.key);
+        assert!(pose::frame::heading(p).abs() < 1e-5, "{}", r.key);
+    }
+}
+
+#[test]
+fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_is_refused() {
+    let t = Tree::new();
+    let out = t.p("motions");
+    expect_code(&t.import(&out, &["--shard-rows", "5"]), 0);
+    let read = |p: &Path| std::fs::read(p).expect("read");
+    let first = read(&out.join("shards/motions-00000.parquet"));
+    assert!(out.join("shards/motions-00004.parquet").exists());
+    expect_code(&t.import(&out, &["--shard-rows", "5"]), 0);
+    assert_eq!(read(&out.join("shards/motions-00000.parquet")), first);
+    // Fewer, larger shards: the old ones beyond are gone, nothing else is touched.
+    std::fs::write(out.join("notes.txt"), b"mine").expect("write");
+    expect_code(&t.import(&out, &[]), 0);
+    assert!(!out.join("shards/motions-00001.parquet").exists());
+    assert_eq!(read(&out.join("notes.txt")), b"mine");
+
+    let foreign = t.p("foreign");
+    std::fs::create_dir_all(&foreign).expect("mkdir");
+    std::fs::write(foreign.join("data.parquet"), b"x").expect("write");
+    let o = t.import(&foreign, &[]);
+    expect_code(&o, 1);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a tpp motion import"));
+    assert_eq!(read(&foreign.join("data.parquet")), b"x");
+
+    let o = t.import(&t.p("other"), &["--fps", "30"]);
+    expect_code(&o, 1);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("20 fps"));
+}
