@@ -216,3 +216,56 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
     expect_code(&o, 1);
     assert!(String::from_utf8_lossy(&o.stderr).contains("20 fps"));
 }
+
+#[test]
+fn inspect_summarises_verifies_and_renders_motion_data() {
+    let t = Tree::new();
+    let out = t.p("motions");
+    expect_code(&t.import(&out, &[]), 0);
+    let o = tpp(&["inspect", out.to_str().expect("utf8"), "--json"]);
+    let s = expect_code(&o, 0);
+    assert_eq!(
+        (s["examples"].as_u64(), s["mirrored"].as_u64()),
+        (Some(23), Some(11))
+    );
+    assert_eq!(s["by_split"]["val"], 2);
+    assert_eq!(s["by_source"]["KIT"], 6);
+    let o = tpp(&["inspect", out.to_str().expect("utf8"), "--verify"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(String::from_utf8_lossy(&o.stderr).contains("23 examples, no problems"));
+    let png = t.p("strip.png");
+    let o = tpp(&[
+        "inspect",
+        out.to_str().expect("utf8"),
+        "--render",
+        "M000015",
+        "--out",
+        png.to_str().expect("utf8"),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let img =
+        opencv::imgcodecs::imread(png.to_str().expect("utf8"), opencv::imgcodecs::IMREAD_COLOR)
+            .expect("png");
+    use opencv::prelude::*;
+    let lay = report::draw::FilmstripLayout { panels: 8 };
+    assert_eq!((img.cols(), img.rows()), lay.size());
+    // A shard altered after the import fails verification, named.
+    let shard = out.join("shards/motions-00000.parquet");
+    let mut bytes = std::fs::read(&shard).expect("read");
+    let n = bytes.len();
+    bytes[n / 2] ^= 0x55;
+    std::fs::write(&shard, bytes).expect("write");
+    let o = tpp(&["inspect", out.to_str().expect("utf8"), "--verify"]);
+    assert_eq!(o.status.code(), Some(3));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("motions-00000.parquet"));
+}

@@ -65,6 +65,9 @@ fn write_png(path: &std::path::Path, img: &opencv::core::Mat) -> Result<()> {
 
 /// Runs `tpp inspect`; returns the exit code (3 when `--verify` finds problems).
 pub fn run(args: &InspectArgs) -> Result<u8> {
+    if report::motions::is_motions(&args.path) {
+        return motions(args);
+    }
     let d = report::open(&args.path)?;
     if let Some(key) = &args.render {
         let out = args
@@ -188,6 +191,138 @@ const PROBLEMS_SHOWN: usize = 50;
 /// `--verify`: problems on stderr (and as JSON with `--json`); exit code 3 if any.
 fn verify(d: &dataset::Dataset, args: &InspectArgs) -> Result<u8> {
     let (rows, problems) = report::verify(d)?;
+    Ok(report_problems(args, rows, "rows", &problems))
+}
+
+/// `tpp inspect` on motion data: the summary, `--verify`, `--rows`/`--key`, `--render`.
+fn motions(args: &InspectArgs) -> Result<u8> {
+    let m = report::motions::open_motions(&args.path)?;
+    if let Some(key) = &args.render {
+        let out = args
+            .out
+            .as_ref()
+            .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
+        let r = report::motions::find_motion(&m, key)?;
+        let title = match r.captions.first() {
+            Some(c) => format!("{key}: {c}"),
+            None => format!("{key} (no caption)"),
+        };
+        let (img, _) = report::draw::filmstrip(&title, &r.pose, r.fps).context("drawing")?;
+        write_png(out, &img)?;
+        eprintln!(
+            "tpp: drew `{key}` ({} frames) into {}",
+            r.pose.len(),
+            out.display()
+        );
+        return Ok(0);
+    }
+    if args.verify {
+        let (n, problems) = report::motions::verify_motions(&m)?;
+        return Ok(report_problems(args, n, "examples", &problems));
+    }
+    if args.rows.is_some() || args.key.is_some() {
+        let mut shown = 0usize;
+        let mut found = false;
+        report::motions::for_each_motion(&m, |_, _, r| {
+            let wanted = match (&args.key, args.rows) {
+                (Some(k), _) => *k == r.key,
+                (None, Some(n)) => shown < n,
+                (None, None) => false,
+            };
+            if !wanted {
+                return;
+            }
+            shown += 1;
+            found = true;
+            if args.json {
+                let j = serde_json::json!({
+                    "key": r.key, "split": r.split, "source": r.source,
+                    "start_frame": r.start_frame, "end_frame": r.end_frame, "mirrored": r.mirrored,
+                    "fps": r.fps, "frames": r.pose.len(), "captions": r.captions, "tokens": r.tokens,
+                });
+                let mut j = j;
+                dataset::tidy_floats(&mut j);
+                println!("{j}");
+            } else {
+                println!(
+                    "{}	{}	{} frames at {:.1} fps	{}{}",
+                    r.key,
+                    if r.split.is_empty() { "-" } else { &r.split },
+                    r.pose.len(),
+                    r.fps,
+                    r.source,
+                    if r.mirrored { " (mirrored)" } else { "" }
+                );
+                for c in &r.captions {
+                    println!("  caption: {c}");
+                }
+            }
+        })?;
+        if let (Some(k), false) = (&args.key, found) {
+            return Err(UserError(format!("no example with key `{k}`")).into());
+        }
+        return Ok(0);
+    }
+    let s = report::motions::motion_summary(&m)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(0);
+    }
+    println!(
+        "{} ({})",
+        args.path.display(),
+        s["kind"].as_str().unwrap_or("?")
+    );
+    println!(
+        "  examples {}  frames {}  hours {:.2}  shards {}",
+        s["examples"],
+        s["frames"],
+        s["hours"].as_f64().unwrap_or(0.0),
+        s["shards"]
+    );
+    println!(
+        "  mirrored {} ({:.1} %)  without captions {}",
+        s["mirrored"],
+        100.0 * s["mirrored_share"].as_f64().unwrap_or(0.0),
+        s["unconditional"]
+    );
+    let list = |v: &serde_json::Value| {
+        v.as_object()
+            .map(|o| {
+                o.iter()
+                    .map(|(k, n)| format!("{k} {n}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+            .unwrap_or_default()
+    };
+    println!("  by split: {}", list(&s["by_split"]));
+    println!("  by source: {}", list(&s["by_source"]));
+    let f = &s["frames_per_example"];
+    if f["n"].as_u64().unwrap_or(0) > 0 {
+        println!(
+            "  frames per example  min {}  p50 {}  max {}",
+            f["min"], f["p50"], f["max"]
+        );
+    }
+    if let Some(c) = s["counts"].as_object() {
+        println!(
+            "  index rows {}  imported {}  rejected {}",
+            c.get("index_rows").unwrap_or(&serde_json::Value::Null),
+            c.get("rows_imported").unwrap_or(&serde_json::Value::Null),
+            c.get("rows_rejected").unwrap_or(&serde_json::Value::Null)
+        );
+        if let Some(by) = c.get("rejected_by_reason").and_then(|v| v.as_object()) {
+            for (k, v) in by {
+                println!("    {k:<18} {v}");
+            }
+        }
+    }
+    Ok(0)
+}
+
+/// Prints `--verify`'s problems and returns the exit code (3 if any).
+fn report_problems(args: &InspectArgs, rows: u64, what: &str, problems: &[report::Problem]) -> u8 {
     if args.json {
         println!(
             "{}",
@@ -205,17 +340,17 @@ fn verify(d: &dataset::Dataset, args: &InspectArgs) -> Result<u8> {
     }
     if problems.is_empty() {
         eprintln!(
-            "tpp: {} verified: {rows} rows, no problems",
+            "tpp: {} verified: {rows} {what}, no problems",
             args.path.display()
         );
-        return Ok(0);
+        return 0;
     }
     eprintln!(
         "tpp: {} FAILED verification: {} problem(s)",
         args.path.display(),
         problems.len()
     );
-    Ok(exit::VERIFY_FAILED)
+    exit::VERIFY_FAILED
 }
 
 fn print_summary(path: &std::path::Path, s: &serde_json::Value) {

@@ -1,13 +1,15 @@
 //! Inspection of tpp data, for people who must trust it before they train on it: the typed
 //! summary ([`summary`]), `--verify` ([`verify`]), row selection ([`rows`]), the streaming
 //! statistics behind them ([`stats`]), and every picture tpp draws ([`draw`]: a rendered sample,
-//! histograms, sample sheets, loss curves).
+//! histograms, sample sheets, loss curves, motion filmstrips), and the same for motion data
+//! ([`motions`]).
 //!
 //! `report` reads shards and manifests through `dataset` and never modifies them; it decodes no
 //! images (the caller hands it decoded pixels) and writes no files (pictures come back as images
 //! or PNG bytes). It knows nothing of ONNX, training or the command line.
 
 pub mod draw;
+pub mod motions;
 pub mod rows;
 pub mod stats;
 pub mod summary;

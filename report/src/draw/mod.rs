@@ -1,6 +1,6 @@
 //! Pictures, drawn with OpenCV, one file per picture: [`render`] (`tpp inspect --render`),
-//! [`plot`] (`tpp inspect --plot`), [`sheet`] (`tpp sample pose --png`) and [`curve`] (a
-//! training run's `loss.png`), on what [`canvas`] shares.
+//! [`plot`] (`tpp inspect --plot`), [`sheet`] (`tpp sample pose --png`), [`filmstrip`] (a
+//! motion example) and [`curve`] (a training run's `loss.png`), on what [`canvas`] shares.
 //!
 //! The layouts are fixed and public ([`RenderLayout`], [`PlotLayout`], [`SheetLayout`],
 //! [`CurveLayout`]) so that tests can check what was drawn where. Nothing here reads or writes
@@ -8,12 +8,14 @@
 
 pub mod canvas;
 pub mod curve;
+pub mod filmstrip;
 pub mod plot;
 pub mod render;
 pub mod sheet;
 
 pub use canvas::{View, colors, png, root_relative_joints};
 pub use curve::{Curve, CurveLayout, loss_curve};
+pub use filmstrip::{FilmstripLayout, filmstrip};
 pub use plot::{Panel, PlotData, PlotLayout, plot};
 pub use render::{RenderLayout, render};
 pub use sheet::{SheetLayout, sample_sheet};

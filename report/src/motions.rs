@@ -1,0 +1,357 @@
+//! Inspection of motion data (`tpp motion import`'s output, or one motion shard): the summary
+//! (examples, frames, hours, per split and source dataset, mirrored share), `--verify`
+//! (files against the manifest, finite values, rotations, normalisation, counts) and the rows
+//! for `--render` (a filmstrip, drawn by [`crate::draw::filmstrip`]).
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+
+use dataset::FileInfo;
+use dataset::motion::{MotionRecord, read_motion_rejected, read_motion_shard};
+use pose::rotation::{rotation_error, sixd_to_matrix};
+use pose::{JOINTS, joint_6d};
+
+use crate::verify::{Problem, ROTATION_TOLERANCE};
+use crate::{Error, Result};
+
+/// Motion data opened for inspection.
+#[derive(Debug, Clone)]
+pub struct Motions {
+    /// The import folder, when it is one.
+    pub dir: Option<PathBuf>,
+    /// Its `manifest.json`.
+    pub manifest: Option<serde_json::Value>,
+    /// The shards, with what the manifest records of each.
+    pub shards: Vec<(PathBuf, Option<FileInfo>)>,
+}
+
+/// Whether `path` is motion data: an import folder (`manifest.json` of kind `motions`) or a
+/// motion shard.
+pub fn is_motions(path: &Path) -> bool {
+    if path.is_dir() {
+        dataset::read_json::<serde_json::Value>(&path.join("manifest.json"), "manifest")
+            .is_ok_and(|m| m["kind"] == "motions")
+    } else {
+        dataset::motion::is_motion_shard(path)
+    }
+}
+
+/// Opens an import folder or a motion shard.
+pub fn open_motions(path: &Path) -> Result<Motions> {
+    if !path.is_dir() {
+        return Ok(Motions {
+            dir: None,
+            manifest: None,
+            shards: vec![(path.to_path_buf(), None)],
+        });
+    }
+    let m: serde_json::Value = dataset::read_json(&path.join("manifest.json"), "manifest")?;
+    let shards: Vec<FileInfo> = serde_json::from_value(m["shards"].clone()).map_err(|e| {
+        Error::User(format!(
+            "{}: the manifest's shards are unreadable ({e})",
+            path.display()
+        ))
+    })?;
+    Ok(Motions {
+        dir: Some(path.to_path_buf()),
+        shards: shards
+            .into_iter()
+            .map(|f| (path.join(&f.path), Some(f)))
+            .collect(),
+        manifest: Some(m),
+    })
+}
+
+/// Every example in turn.
+pub fn for_each_motion(m: &Motions, mut f: impl FnMut(&Path, usize, &MotionRecord)) -> Result<()> {
+    for (p, _) in &m.shards {
+        for (i, r) in read_motion_shard(p)?.iter().enumerate() {
+            f(p, i, r);
+        }
+    }
+    Ok(())
+}
+
+/// The example with `key`.
+pub fn find_motion(m: &Motions, key: &str) -> Result<MotionRecord> {
+    for (p, _) in &m.shards {
+        if let Some(r) = read_motion_shard(p)?.into_iter().find(|r| r.key == key) {
+            return Ok(r);
+        }
+    }
+    Err(Error::User(format!("no example with key `{key}`")))
+}
+
+/// The summary, as JSON.
+pub fn motion_summary(m: &Motions) -> Result<serde_json::Value> {
+    let mut examples = 0u64;
+    let mut frames = 0u64;
+    let mut seconds = 0f64;
+    let mut mirrored = 0u64;
+    let mut unconditional = 0u64;
+    let mut by_split: BTreeMap<String, u64> = BTreeMap::new();
+    let mut by_source: BTreeMap<String, u64> = BTreeMap::new();
+    let mut lengths = crate::Histogram::new(0.0, 400.0, 400);
+    for_each_motion(m, |_, _, r| {
+        examples += 1;
+        frames += r.pose.len() as u64;
+        seconds += r.pose.len() as f64 / r.fps.max(1e-6) as f64;
+        mirrored += u64::from(r.mirrored);
+        unconditional += u64::from(r.captions.is_empty());
+        let split = if r.split.is_empty() { "none" } else { &r.split };
+        *by_split.entry(split.to_string()).or_default() += 1;
+        let dataset = r.source.split('/').next().unwrap_or("").to_string();
+        *by_source.entry(dataset).or_default() += 1;
+        lengths.add(r.pose.len() as f64);
+    })?;
+    let share = if examples > 0 {
+        mirrored as f64 / examples as f64
+    } else {
+        0.0
+    };
+    Ok(serde_json::json!({
+        "kind": if m.dir.is_some() { "motions" } else { "motion shard" },
+        "shards": m.shards.len(),
+        "examples": examples,
+        "frames": frames,
+        "hours": seconds / 3600.0,
+        "mirrored": mirrored,
+        "mirrored_share": share,
+        "unconditional": unconditional,
+        "by_split": by_split,
+        "by_source": by_source,
+        "frames_per_example": lengths.stats(),
+        "counts": m.manifest.as_ref().map(|x| x["counts"].clone()),
+        "frame": m.manifest.as_ref().map(|x| x["frame"].clone()),
+    }))
+}
+
+fn check_example(file: &Path, i: usize, r: &MotionRecord, out: &mut Vec<Problem>) {
+    let mut bad = |message: String| {
+        out.push(Problem {
+            file: file.to_path_buf(),
+            row: Some(i),
+            key: Some(r.key.clone()),
+            message,
+        })
+    };
+    if r.key.is_empty() {
+        bad("the key is empty".into());
+    }
+    if r.pose.is_empty() {
+        bad("no frames".into());
+        return;
+    }
+    if r.captions.len() != r.tokens.len() {
+        bad(format!(
+            "{} captions but {} token lines",
+            r.captions.len(),
+            r.tokens.len()
+        ));
+    }
+    if let Some(c) = r.captions.iter().position(|c| c.trim().is_empty()) {
+        bad(format!("caption {c} is empty"));
+    }
+    if !(r.fps.is_finite() && r.fps > 0.0) {
+        bad(format!("fps {} is not a positive number", r.fps));
+    }
+    if r.end_frame - r.start_frame != r.pose.len() as i32 {
+        bad(format!(
+            "frames {}:{} but {} frames stored",
+            r.start_frame,
+            r.end_frame,
+            r.pose.len()
+        ));
+    }
+    for (f, p) in r.pose.iter().enumerate() {
+        if let Some(k) = p.iter().position(|v| !v.is_finite()) {
+            bad(format!("frame {f}: pose[{k}] is {}", p[k]));
+            return;
+        }
+        for j in 0..JOINTS {
+            match sixd_to_matrix(&joint_6d(p, j)) {
+                Some(m) if rotation_error(&m) <= ROTATION_TOLERANCE => {}
+                _ => {
+                    bad(format!(
+                        "frame {f}, joint {j}: 6D does not decode to a proper rotation"
+                    ));
+                    return;
+                }
+            }
+            let d = joint_6d(p, j);
+            let n1 = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let n2 = (d[3] * d[3] + d[4] * d[4] + d[5] * d[5]).sqrt();
+            let dot = d[0] * d[3] + d[1] * d[4] + d[2] * d[5];
+            if (n1 - 1.0).abs() > ROTATION_TOLERANCE
+                || (n2 - 1.0).abs() > ROTATION_TOLERANCE
+                || dot.abs() > ROTATION_TOLERANCE
+            {
+                bad(format!(
+                    "frame {f}, joint {j}: 6D columns are not orthonormal"
+                ));
+                return;
+            }
+        }
+    }
+    let first = &r.pose[0];
+    let t = pose::translation(first);
+    if t[0].abs() > 1e-3 || t[2].abs() > 1e-3 || pose::frame::heading(first).abs() > 1e-3 {
+        bad(format!(
+            "not normalised: the first frame's root is at x {:.4}, z {:.4}, heading {:.4} rad",
+            t[0],
+            t[2],
+            pose::frame::heading(first)
+        ));
+    }
+}
+
+/// Checks what the motion schema and the manifest promise; returns the examples read and the
+/// problems found.
+pub fn verify_motions(m: &Motions) -> Result<(u64, Vec<Problem>)> {
+    let mut problems = Vec::new();
+    let mut seen = HashSet::new();
+    let mut examples = 0u64;
+    let file_problem = |path: &Path, message: String| Problem {
+        file: path.to_path_buf(),
+        row: None,
+        key: None,
+        message,
+    };
+    for (path, info) in &m.shards {
+        if let Some(info) = info
+            && let Err(e) = dataset::check_file(path, info)
+        {
+            problems.push(file_problem(path, dataset::error_chain(&e)));
+            continue;
+        }
+        let rows = match read_motion_shard(path) {
+            Ok(r) => r,
+            Err(e) => {
+                problems.push(file_problem(path, dataset::error_chain(&e)));
+                continue;
+            }
+        };
+        if let Some(info) = info
+            && rows.len() as u64 != info.rows
+        {
+            problems.push(file_problem(
+                path,
+                format!("{} examples, the manifest says {}", rows.len(), info.rows),
+            ));
+        }
+        for (i, r) in rows.iter().enumerate() {
+            examples += 1;
+            check_example(path, i, r, &mut problems);
+            if !seen.insert(r.key.clone()) {
+                problems.push(Problem {
+                    file: path.clone(),
+                    row: Some(i),
+                    key: Some(r.key.clone()),
+                    message: "key appears more than once".into(),
+                });
+            }
+        }
+    }
+    if let (Some(dir), Some(man)) = (&m.dir, &m.manifest) {
+        let file = dir.join("manifest.json");
+        let c = &man["counts"];
+        let n = |k: &str| c[k].as_u64().unwrap_or(0);
+        if n("examples") != examples {
+            problems.push(file_problem(
+                &file,
+                format!(
+                    "counts.examples is {}, the shards hold {examples}",
+                    n("examples")
+                ),
+            ));
+        }
+        if n("rows_imported") + n("rows_rejected") != n("index_rows") {
+            problems.push(file_problem(
+                &file,
+                format!(
+                    "counts.index_rows is {}, but imported {} + rejected {} is {}",
+                    n("index_rows"),
+                    n("rows_imported"),
+                    n("rows_rejected"),
+                    n("rows_imported") + n("rows_rejected")
+                ),
+            ));
+        }
+        match serde_json::from_value::<FileInfo>(man["rejected"].clone()) {
+            Ok(info) => {
+                let p = dir.join(&info.path);
+                match dataset::check_file(&p, &info).and_then(|()| read_motion_rejected(&p)) {
+                    Ok(rej) => {
+                        let mut by: BTreeMap<String, u64> = BTreeMap::new();
+                        for r in &rej {
+                            *by.entry(r.reason.clone()).or_default() += 1;
+                        }
+                        let listed: BTreeMap<String, u64> =
+                            serde_json::from_value(c["rejected_by_reason"].clone())
+                                .unwrap_or_default();
+                        if listed != by {
+                            problems.push(file_problem(&file, format!(
+                                "counts.rejected_by_reason disagrees with {} ({} entries there)",
+                                p.display(),
+                                rej.len()
+                            )));
+                        }
+                    }
+                    Err(e) => problems.push(file_problem(&p, dataset::error_chain(&e))),
+                }
+            }
+            Err(_) => problems.push(file_problem(
+                &file,
+                "the manifest names no rejected file".into(),
+            )),
+        }
+    }
+    Ok((examples, problems))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_unnormalised_or_bent_example_is_named() {
+        let mut frames = vec![pose::skeleton::rest_pose(); 3];
+        let ok = MotionRecord {
+            key: "k".into(),
+            split: "train".into(),
+            source: "KIT/x.npz".into(),
+            start_frame: 0,
+            end_frame: 3,
+            mirrored: false,
+            fps: 20.0,
+            pose: frames.clone(),
+            betas: [0.0; 10],
+            captions: vec!["walks".into()],
+            tokens: vec!["walk/VERB".into()],
+        };
+        let check = |r: &MotionRecord| {
+            let mut out = Vec::new();
+            check_example(Path::new("m.parquet"), 0, r, &mut out);
+            out.into_iter().map(|p| p.message).collect::<Vec<_>>()
+        };
+        assert!(check(&ok).is_empty(), "{:?}", check(&ok));
+        frames[0][pose::TRANSLATION.start] = 0.5;
+        let p = check(&MotionRecord {
+            pose: frames.clone(),
+            ..ok.clone()
+        });
+        assert!(p.len() == 1 && p[0].contains("not normalised"), "{p:?}");
+        frames[0][pose::TRANSLATION.start] = 0.0;
+        frames[2][6 * 4] = 1.3;
+        let p = check(&MotionRecord {
+            pose: frames,
+            ..ok.clone()
+        });
+        assert!(p.len() == 1 && p[0].contains("frame 2, joint 4"), "{p:?}");
+        let p = check(&MotionRecord {
+            tokens: vec![],
+            ..ok
+        });
+        assert!(p[0].contains("1 captions but 0 token lines"), "{p:?}");
+    }
+}
