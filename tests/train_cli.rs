@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use common::*;
 use opencv::prelude::*;
-use report::draw::{CurveLayout, SheetLayout, colors, root_relative_joints};
+use report::draw::{CurveLayout, SheetLayout, colors, viewed_joints};
 
 fn built() -> Fixture {
     let f = Fixture::new();
@@ -208,6 +208,8 @@ fn trains_on_a_build_resumes_plots_and_samples() {
     assert_eq!(z["prompt_index"], serde_json::json!([0, 0, 1, 1]));
     assert_eq!(z["settings"]["sample"]["seed"], 9);
     assert_eq!(z["settings"]["sample"]["sampler"], "ddpm");
+    // A new run trains, and samples, in the training frame (y up, facing +z).
+    assert_eq!(z["settings"]["frame"], "training-y-up");
 
     // Every joint of every sample is drawn where the sheet's layout puts it.
     let sheet = imread(&png);
@@ -219,7 +221,7 @@ fn trains_on_a_build_resumes_plots_and_samples() {
     for i in 0..4 {
         let pose: [f32; 135] =
             std::array::from_fn(|k| z["pose6d"][i][k].as_f64().expect("number") as f32);
-        let rel = root_relative_joints(&pose).expect("decodes");
+        let rel = viewed_joints(&pose, pose::frame::Frame::Training).expect("decodes");
         for side in [false, true] {
             let v = lay.view(i / 2, i % 2, side);
             for (j, p) in rel.iter().enumerate() {

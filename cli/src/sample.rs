@@ -31,7 +31,8 @@ pub struct SamplePoseArgs {
     #[arg(long = "prompt", required = true)]
     prompts: Vec<String>,
     /// The .npz to write: pose6d [N,135], global_orient [N,3], body_pose [N,63] (axis-angle,
-    /// SMPL joints 1-21), transl [N,3], prompt [N], prompt_index [N], settings (JSON).
+    /// SMPL joints 1-21), transl [N,3], prompt [N], prompt_index [N], settings (JSON, with the
+    /// body frame: `training-y-up` for runs of this tpp).
     #[arg(long)]
     out: PathBuf,
     /// Also draw every sample as a stick figure (front and side) into this PNG.
@@ -143,6 +144,8 @@ pub struct SampleSummary {
     pub seconds_per_pose: f64,
     /// Poses with a joint rotation that does not decode (NaN in the axis-angle arrays).
     pub undecodable: usize,
+    /// The body frame of the poses (the run's).
+    pub frame: &'static str,
 }
 
 fn check_writable(path: &Path, what: &str) -> Result<()> {
@@ -185,9 +188,9 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
             poses.len()
         );
     }
-    write_npz(req, &prompts, &poses, &arrays)?;
+    write_npz(req, &prompts, &poses, &arrays, run.frame())?;
     if let Some(png) = &req.png {
-        let (img, _) = report::draw::sample_sheet(&prompts, &poses, req.cfg.num)
+        let (img, _) = report::draw::sample_sheet(&prompts, &poses, req.cfg.num, run.frame())
             .context("drawing the samples")?;
         let bytes = report::draw::png(&img).context("encoding the PNG")?;
         dataset::write_atomically(png, &bytes)
@@ -201,6 +204,7 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
         seconds,
         seconds_per_pose: seconds / poses.len().max(1) as f64,
         undecodable: arrays.undecodable,
+        frame: run.frame().name(),
     })
 }
 
@@ -247,6 +251,7 @@ fn write_npz(
     prompts: &[&str],
     poses: &[pose::Pose],
     smpl: &SmplArrays,
+    frame: pose::frame::Frame,
 ) -> Result<()> {
     let n = poses.len();
     let pose6d: Vec<f32> = poses.iter().flatten().copied().collect();
@@ -259,6 +264,7 @@ fn write_npz(
         serde_json::to_string(&serde_json::json!({
             "run": std::path::absolute(&req.run).unwrap_or_else(|_| req.run.clone()),
             "sample": req.cfg,
+            "frame": frame.name(),
         }))
         .context("serialising the settings")?,
     ];

@@ -114,6 +114,42 @@ pub fn read_rejected(path: &Path) -> Result<Vec<RejectRecord>, Error> {
     Ok(out)
 }
 
+/// The key-value metadata key that names the body frame of a pose shard's poses.
+pub const FRAME_KEY: &str = "tpp.frame";
+
+/// The body frame of a pose shard's poses: its `tpp.frame` metadata, or the regressor's camera
+/// frame when it has none (every pose shard tpp has written comes from the regressor).
+pub fn shard_frame(path: &Path) -> Result<pose::frame::Frame, Error> {
+    use parquet::file::reader::FileReader;
+    let f = File::open(path).map_err(|source| Error::Io {
+        op: "open",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let r =
+        parquet::file::reader::SerializedFileReader::new(f).map_err(|source| Error::Parquet {
+            op: "read",
+            path: path.to_path_buf(),
+            source,
+        })?;
+    let name = r
+        .metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .and_then(|kv| {
+            kv.iter()
+                .find(|k| k.key == FRAME_KEY)
+                .and_then(|k| k.value.clone())
+        });
+    match name {
+        None => Ok(pose::frame::Frame::Camera),
+        Some(n) => pose::frame::Frame::parse(&n).ok_or_else(|| Error::Invalid {
+            path: path.to_path_buf(),
+            detail: format!("metadata {FRAME_KEY} is `{n}`, not a body frame tpp knows"),
+        }),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

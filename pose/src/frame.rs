@@ -148,6 +148,25 @@ pub fn smpl_to_pose(f: &SmplFrame, from: Frame) -> Pose {
     out
 }
 
+/// A pose (6D root, translation) moved from frame `from` to frame `to`: the root rotation and
+/// the translation are turned by `A_to⁻¹·A_from`; local joint rotations do not change.
+pub fn convert(p: &Pose, from: Frame, to: Frame) -> Pose {
+    if from == to {
+        return *p;
+    }
+    let (a, b) = (from.to_training(), to.to_training());
+    // A_to⁻¹ = A_toᵀ (a rotation).
+    let bt: [[f64; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| b[j][i]));
+    let m = mul(&bt, &a);
+    let mut out = *p;
+    let turn = |v: &[f32]| apply(&m, &[v[0] as f64, v[1] as f64, v[2] as f64]).map(|x| x as f32);
+    let c = &p[joint(0)];
+    let (c1, c2) = (turn(&c[0..3]), turn(&c[3..6]));
+    out[joint(0)].copy_from_slice(&[c1[0], c1[1], c1[2], c2[0], c2[1], c2[2]]);
+    out[TRANSLATION].copy_from_slice(&turn(&p[TRANSLATION]));
+    out
+}
+
 /// The mirror image of a pose across the plane x = 0 (left ↔ right): every rotation, root
 /// included, becomes `M·R·M` with `M = diag(−1, 1, 1)` (in axis-angle, y and z negated), left
 /// and right joints trade places ([`FLIP_PERM`]), and the translation's x is negated. Exact
@@ -263,6 +282,25 @@ mod tests {
         let same = smpl_to_pose(&still([0.0; 3], [1.0, 2.0, 3.0]), Frame::Training);
         assert!(is_identity(&root_matrix(&same).expect("rotation")));
         assert_eq!(crate::translation(&same), [1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn converting_between_frames_agrees_with_converting_from_the_source() {
+        let mut f = still([0.4, -1.2, 0.3], [0.5, -0.2, 2.5]);
+        f.body[5] = [0.3, 0.1, -0.2];
+        let cam = smpl_to_pose(&f, Frame::Training);
+        // A pose given in camera coordinates, moved to the training frame, is the one
+        // `smpl_to_pose` makes from the camera-frame parameters.
+        let moved = convert(&cam, Frame::Camera, Frame::Training);
+        let direct = smpl_to_pose(&f, Frame::Camera);
+        for (a, b) in moved.iter().zip(direct.iter()) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        let back = convert(&moved, Frame::Training, Frame::Camera);
+        for (a, b) in back.iter().zip(cam.iter()) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        assert_eq!(convert(&cam, Frame::AmassZUp, Frame::AmassZUp), cam);
     }
 
     #[test]

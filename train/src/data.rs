@@ -1,9 +1,12 @@
-//! The training data: shards streamed in a seeded shuffled order, rows it cannot use set aside
-//! with their reason ([`SkippedRow`]), and per-channel pose normalisation.
+//! The training data: shards streamed in a seeded shuffled order, each pose moved from its
+//! shard's body frame (`tpp.frame`) into the run's ([`pose::frame`]: the training frame for
+//! new runs), rows it cannot use set aside with their reason ([`SkippedRow`]), and per-channel
+//! pose normalisation.
 
 use std::path::{Path, PathBuf};
 
 use pose::POSE_DIM;
+use pose::frame::Frame;
 use serde::{Deserialize, Serialize};
 
 use crate::error::TrainError;
@@ -17,17 +20,29 @@ pub struct Normalization {
     pub mean: Vec<f32>,
     /// Standard deviation per channel (1 where a channel is constant, e.g. translation).
     pub std: Vec<f32>,
+    /// The body frame the run trains in (its name); runs from before frames were recorded
+    /// trained in the regressor's camera frame.
+    #[serde(default = "camera")]
+    pub frame: String,
+}
+
+fn camera() -> String {
+    Frame::Camera.name().into()
 }
 
 impl Normalization {
-    /// Computed in one streaming pass (f64 sums) over the shards.
+    /// Computed in one streaming pass (f64 sums) over the shards, their poses moved to `frame`.
     /// Rows [`read`] leaves out are left out here too.
-    pub fn compute(shards: &[PathBuf], enc: &TextEncoder) -> Result<Self, TrainError> {
+    pub fn compute(
+        shards: &[PathBuf],
+        enc: &TextEncoder,
+        frame: Frame,
+    ) -> Result<Self, TrainError> {
         let mut sum = vec![0f64; POSE_DIM];
         let mut sq = vec![0f64; POSE_DIM];
         let mut n = 0f64;
         for s in shards {
-            for r in read(s, enc)?.0 {
+            for r in read(s, enc, frame)?.0 {
                 for (k, v) in r.1.iter().enumerate() {
                     sum[k] += *v as f64;
                     sq[k] += (*v as f64) * (*v as f64);
@@ -54,7 +69,21 @@ impl Normalization {
                 }
             })
             .collect();
-        Ok(Self { mean, std })
+        Ok(Self {
+            mean,
+            std,
+            frame: frame.name().into(),
+        })
+    }
+
+    /// The run's body frame.
+    pub fn frame(&self) -> Result<Frame, TrainError> {
+        Frame::parse(&self.frame).ok_or_else(|| {
+            TrainError::Config(format!(
+                "normalization.json names the body frame `{}`, which this tpp does not know",
+                self.frame
+            ))
+        })
     }
 
     /// Normalises one frame.
@@ -87,11 +116,13 @@ pub struct SkippedRow {
 /// A shard's trainable rows (caption, pose) and the rows it leaves out.
 type ShardRows = (Vec<(String, [f32; POSE_DIM])>, Vec<SkippedRow>);
 
-fn read(path: &Path, enc: &TextEncoder) -> Result<ShardRows, TrainError> {
-    let rows = dataset::read_shard(path).map_err(|e| TrainError::Data {
+fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows, TrainError> {
+    let data_err = |e: dataset::Error| TrainError::Data {
         path: path.to_path_buf(),
         detail: e.to_string(),
-    })?;
+    };
+    let rows = dataset::read_shard(path).map_err(data_err)?;
+    let from = dataset::shard_frame(path).map_err(data_err)?;
     let captions: Vec<&str> = rows.iter().map(|r| r.caption.as_str()).collect();
     let content = enc.content_tokens(&captions)?;
     let (mut keep, mut skipped) = (Vec::with_capacity(rows.len()), Vec::new());
@@ -101,7 +132,7 @@ fn read(path: &Path, enc: &TextEncoder) -> Result<ShardRows, TrainError> {
         } else if r.pose.iter().any(|v| !v.is_finite()) {
             "non_finite_pose"
         } else {
-            keep.push((r.caption, r.pose));
+            keep.push((r.caption, pose::frame::convert(&r.pose, from, frame)));
             continue;
         };
         skipped.push(SkippedRow {
@@ -125,12 +156,15 @@ pub struct ShardStream {
     rng: Rng,
     /// Rows left out of the shards read so far (again each epoch), for the caller to record.
     pub skipped: Vec<SkippedRow>,
+    /// The frame poses are given in.
+    frame: Frame,
 }
 
 impl ShardStream {
-    /// A stream over `shards`.
-    pub fn new(shards: Vec<PathBuf>, capacity: usize, rng: Rng) -> Self {
+    /// A stream over `shards`, its poses in `frame`.
+    pub fn new(shards: Vec<PathBuf>, capacity: usize, rng: Rng, frame: Frame) -> Self {
         Self {
+            frame,
             order: Vec::new(),
             next: 0,
             shards,
@@ -154,7 +188,7 @@ impl ShardStream {
                 }
                 self.next = 0;
             }
-            let (rows, skipped) = read(&self.shards[self.order[self.next]], enc)?;
+            let (rows, skipped) = read(&self.shards[self.order[self.next]], enc, self.frame)?;
             self.next += 1;
             self.buffer.extend(rows);
             self.skipped.extend(skipped);
@@ -179,5 +213,22 @@ impl ShardStream {
         }
         let i = self.rng.below(self.buffer.len());
         Ok(self.buffer.swap_remove(i))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_from_before_frames_were_recorded_is_a_camera_frame_run() {
+        let old: Normalization =
+            serde_json::from_str(r#"{"mean": [0.0], "std": [1.0]}"#).expect("old file");
+        assert_eq!(old.frame().expect("known"), Frame::Camera);
+        let odd: Normalization =
+            serde_json::from_str(r#"{"mean": [0.0], "std": [1.0], "frame": "z-down"}"#)
+                .expect("json");
+        let e = odd.frame().expect_err("unknown").to_string();
+        assert!(e.contains("`z-down`"), "{e}");
     }
 }

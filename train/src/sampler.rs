@@ -115,6 +115,7 @@ impl Run {
         let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
         let train: TrainConfig = read_json(&run.join("train.json"))?;
         let norm: Normalization = read_json(&run.join("normalization.json"))?;
+        norm.frame()?;
         let model = params::load(
             cfg.init(device).map_err(TrainError::Config)?,
             &run.join("ema.safetensors"),
@@ -128,6 +129,11 @@ impl Run {
             schedule: Schedule::cosine(train.diffusion_steps),
             encoder,
         })
+    }
+
+    /// The body frame the run trained in, which its samples are in.
+    pub fn frame(&self) -> pose::frame::Frame {
+        self.norm.frame().unwrap_or(pose::frame::Frame::Camera)
     }
 
     /// `cfg.num` poses for each prompt, in shard layout (de-normalised): `[prompts × num][135]`.

@@ -344,7 +344,8 @@ fn open_run(
     let ckpt_path = run.join("checkpoint.json");
     let norm_path = run.join("normalization.json");
     if !ckpt_path.exists() {
-        let norm = Normalization::compute(shards, encoder)?;
+        // New runs train in the training frame (y up, facing +z), as stage 2 does.
+        let norm = Normalization::compute(shards, encoder, pose::frame::Frame::Training)?;
         write_json(&norm_path, &norm)?;
         write_json(&run.join("config.json"), model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
@@ -553,7 +554,12 @@ pub fn train(
     let mut st = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
     // The data order replays from the seed, so a resumed run draws the batches it would have.
-    let mut stream = ShardStream::new(shards, cfg.shuffle_buffer, Rng(cfg.seed ^ 0x5EED));
+    let mut stream = ShardStream::new(
+        shards,
+        cfg.shuffle_buffer,
+        Rng(cfg.seed ^ 0x5EED),
+        st.norm.frame()?,
+    );
     let mut cache = TextCache {
         map: HashMap::new(),
         limit: cfg.text_cache,
@@ -620,6 +626,7 @@ mod tests {
             norm: Normalization {
                 mean: vec![0.0; POSE_DIM],
                 std: vec![1.0; POSE_DIM],
+                frame: pose::frame::Frame::Training.name().into(),
             },
             model: model.clone(),
             ema: model,

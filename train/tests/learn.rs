@@ -9,6 +9,7 @@ mod common;
 
 use burn::prelude::*;
 use common::shards_of;
+use pose::frame::Frame;
 use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
 use pose::skeleton::rest_pose;
 use train::sampler::{Run, SampleConfig, Sampler};
@@ -135,7 +136,13 @@ fn captions_that_decide_poses_are_learned() {
         assert_eq!(samples.len(), 12);
         for (i, s) in samples.iter().enumerate() {
             let own = i / 4;
-            let d: Vec<f32> = targets.iter().map(|t| dist(&s[..132], &t[..132])).collect();
+            // The shards are in the regressor's camera frame; the run trains and samples in the
+            // training frame.
+            let d: Vec<f32> = targets
+                .iter()
+                .map(|t| pose::frame::convert(t, Frame::Camera, Frame::Training))
+                .map(|t| dist(&s[..132], &t[..132]))
+                .collect();
             let nearest = (0..3).min_by(|a, b| d[*a].total_cmp(&d[*b])).expect("3");
             assert_eq!(
                 nearest, own,

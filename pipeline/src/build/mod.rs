@@ -267,7 +267,14 @@ fn file_metadata(cfg: &BuildConfig, inputs: &Inputs) -> Vec<(String, String)> {
         "settings": cfg.output_settings(),
         "part": cfg.part,
     });
-    vec![("tpp.build".to_string(), provenance.to_string())]
+    vec![
+        ("tpp.build".to_string(), provenance.to_string()),
+        // The regressor's output, as it gave it; trainers convert on read.
+        (
+            dataset::FRAME_KEY.to_string(),
+            pose::frame::Frame::Camera.name().to_string(),
+        ),
+    ]
 }
 
 /// Runs the reader and the model thread from the checkpoint `resumed` (or the start) to the

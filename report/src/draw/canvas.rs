@@ -72,6 +72,17 @@ pub fn root_relative_joints(pose: &pose::Pose) -> Option<[[f32; 3]; JOINTS]> {
     Some(joints.map(|j| [j[0] - root[0], j[1] - root[1], j[2] - root[2]]))
 }
 
+/// Root-relative joint positions of a pose given in `frame`, in the camera coordinates the
+/// views draw (x right, y down): a training-frame pose (y up, facing +z) is seen by a viewer at
+/// +z. `None`: a rotation that does not decode.
+pub fn viewed_joints(pose: &pose::Pose, frame: pose::frame::Frame) -> Option<[[f32; 3]; JOINTS]> {
+    root_relative_joints(&pose::frame::convert(
+        pose,
+        frame,
+        pose::frame::Frame::Camera,
+    ))
+}
+
 /// Draws the panel frame, its title and the figure's bones and joints.
 pub(crate) fn figure(
     canvas: &mut Mat,

@@ -5,7 +5,7 @@
 use opencv::core::{self as cv, Mat, Rect};
 use opencv::imgproc;
 
-use super::canvas::{View, colors, figure, root_relative_joints, sc, text};
+use super::canvas::{View, colors, figure, sc, text, viewed_joints};
 
 /// Geometry of a filmstrip: `panels` columns, a front row and a side row under a header.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -87,7 +87,7 @@ pub fn filmstrip(
         0.42,
     )?;
     for (i, &f) in lay.frames(frames.len()).iter().enumerate() {
-        let Some(rel) = root_relative_joints(&frames[f]) else {
+        let Some(cam) = viewed_joints(&frames[f], pose::frame::Frame::Training) else {
             text(
                 &mut canvas,
                 "does not decode",
@@ -97,9 +97,6 @@ pub fn filmstrip(
             )?;
             continue;
         };
-        // The views take camera coordinates (y down): the training frame is y up, facing the
-        // viewer at +z, i.e. 180 degrees about x from the camera's.
-        let cam = rel.map(|p| [p[0], -p[1], -p[2]]);
         let t = f as f32 / fps.max(1e-6);
         figure(
             &mut canvas,
@@ -130,8 +127,7 @@ mod tests {
         let (img, lay) = filmstrip("k", &frames, 20.0).expect("draw");
         assert_eq!((img.cols(), img.rows()), lay.size());
         let v = lay.view(0, false);
-        let rel = root_relative_joints(&frames[0]).expect("fk");
-        let cam = rel.map(|p| [p[0], -p[1], -p[2]]);
+        let cam = viewed_joints(&frames[0], pose::frame::Frame::Training).expect("fk");
         // The head (joint 15) is drawn above the root.
         assert!(v.point(cam[15]).1 < v.point(cam[0]).1);
         use opencv::prelude::*;

@@ -13,7 +13,7 @@ pub mod plot;
 pub mod render;
 pub mod sheet;
 
-pub use canvas::{View, colors, png, root_relative_joints};
+pub use canvas::{View, colors, png, root_relative_joints, viewed_joints};
 pub use curve::{Curve, CurveLayout, loss_curve};
 pub use filmstrip::{FilmstripLayout, filmstrip};
 pub use plot::{Panel, PlotData, PlotLayout, plot};

@@ -3,7 +3,7 @@
 use opencv::core::{self as cv, Mat, Rect};
 use opencv::imgproc;
 
-use super::canvas::{View, colors, figure, root_relative_joints, sc, text};
+use super::canvas::{View, colors, figure, sc, text, viewed_joints};
 
 /// Geometry of a `tpp sample pose --png` sheet: one row per prompt, one cell per sample, each
 /// cell a front and a side view under a caption strip.
@@ -43,12 +43,13 @@ impl SheetLayout {
     }
 }
 
-/// Draws sampled poses, `per_prompt` consecutive poses for each prompt. A pose whose rotations
-/// do not decode leaves its cell empty but for a note.
+/// Draws sampled poses (in `frame`), `per_prompt` consecutive poses for each prompt. A pose
+/// whose rotations do not decode leaves its cell empty but for a note.
 pub fn sample_sheet(
     prompts: &[&str],
     poses: &[pose::Pose],
     per_prompt: usize,
+    frame: pose::frame::Frame,
 ) -> opencv::Result<(Mat, SheetLayout)> {
     let lay = SheetLayout {
         rows: prompts.len(),
@@ -76,7 +77,7 @@ pub fn sample_sheet(
             let Some(pose) = poses.get(r * per_prompt + c) else {
                 continue;
             };
-            match root_relative_joints(pose) {
+            match viewed_joints(pose, frame) {
                 Some(rel) => {
                     figure(
                         &mut canvas,
