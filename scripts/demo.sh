@@ -9,7 +9,8 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 bash scripts/setup.sh
 cargo build --release --locked -p cli --bin tpp
-./target/release/tpp build --images example/images --captions example/captions.csv --out example/out --overwrite "$@"
+./target/release/tpp build --images example/images --captions example/captions.csv --out example/out \
+    --detector manifests/demo/detector.toml --lifter manifests/demo/lifter.toml --overwrite "$@"
 echo "demo: shards in example/out/shards, rejected rows in example/out/rejected.parquet, manifest in example/out/manifest.json" >&2
 rm -rf example/run
 ./target/release/tpp train pose --data example/out --out example/run --preset tiny --steps 300 --batch-size 16

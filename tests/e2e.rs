@@ -547,8 +547,13 @@ fn user_errors_exit_1_with_a_message_naming_the_problem() {
         err.contains("/nonexistent/libonnxruntime.so") && err.contains("hint:"),
         "{err}"
     );
+    let (det, lift) = (demo("detector.toml"), demo("lifter.toml"));
     let out = tpp(&[
         "build",
+        "--detector",
+        det.to_str().expect("utf8"),
+        "--lifter",
+        lift.to_str().expect("utf8"),
         "--images",
         "/nonexistent",
         "--captions",
@@ -558,4 +563,98 @@ fn user_errors_exit_1_with_a_message_naming_the_problem() {
     ]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent"));
+}
+
+#[test]
+fn a_build_with_the_demo_models_cannot_be_mistaken_for_a_real_one() {
+    let f = Fixture::new();
+    ok_person(&f, "ok.png");
+    f.csv("image,caption", &[vec![b"ok.png", b"a person"]]);
+    // No default models: a forgotten flag is an error that says how to ask for the demo ones.
+    let o = tpp(&[
+        "build",
+        "--images",
+        f.images.to_str().expect("utf8"),
+        "--captions",
+        f.path("captions.csv").to_str().expect("utf8"),
+        "--out",
+        f.out().to_str().expect("utf8"),
+    ]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("needs --detector and --lifter")
+            && err.contains("manifests/demo/detector.toml"),
+        "{err}"
+    );
+    assert!(!f.out().exists());
+    // With them: said at the start and in the summary, recorded, and repeated by inspect.
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));
+    cmd.args(["build", "--images"])
+        .arg(&f.images)
+        .arg("--captions")
+        .arg(f.path("captions.csv"))
+        .arg("--out")
+        .arg(f.out());
+    demo_models(&mut cmd, &[]);
+    let o = cmd.output_bounded().expect("run tpp");
+    assert_eq!(o.status.code(), Some(0));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.matches("synthetic demo models").count(), 2, "{err}");
+    let m: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(f.out().join("manifest.json")).expect("manifest"),
+    )
+    .expect("json");
+    assert_eq!(m["demo_models"], true);
+    let o = tpp(&["inspect", f.out().to_str().expect("utf8")]);
+    assert!(
+        String::from_utf8_lossy(&o.stdout)
+            .contains("WARNING: built with the synthetic demo models")
+    );
+    let s = expect_code(
+        &tpp(&["inspect", f.out().to_str().expect("utf8"), "--json"]),
+        0,
+    );
+    assert_eq!(s["demo_models"], true);
+    // A real model (a copy of the demo manifest without the mark) is not flagged.
+    let toml = std::fs::read_to_string(demo("detector.toml"))
+        .expect("manifest")
+        .lines()
+        .filter(|l| !l.starts_with("synthetic"))
+        .collect::<Vec<_>>()
+        .join("\n")
+        .replace(
+            "model = \"detector.onnx\"",
+            &format!("model = \"{}\"", demo("detector.onnx").display()),
+        );
+    let det = f.path("det.toml");
+    std::fs::write(&det, toml).expect("write");
+    let lift = std::fs::read_to_string(demo("lifter.toml"))
+        .expect("manifest")
+        .lines()
+        .filter(|l| !l.starts_with("synthetic"))
+        .collect::<Vec<_>>()
+        .join("\n")
+        .replace(
+            "model = \"lifter.onnx\"",
+            &format!("model = \"{}\"", demo("lifter.onnx").display()),
+        );
+    let lif = f.path("lift.toml");
+    std::fs::write(&lif, lift).expect("write");
+    let out = f.path("real");
+    let o = f
+        .command(
+            &out,
+            &[
+                "--detector",
+                det.to_str().expect("utf8"),
+                "--lifter",
+                lif.to_str().expect("utf8"),
+                "--json",
+            ],
+        )
+        .output_bounded()
+        .expect("run");
+    let s = expect_code(&o, 0);
+    assert_eq!(s["demo_models"], false);
 }

@@ -270,6 +270,8 @@ fn captions_from_a_pipe_are_refused_not_half_read() {
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));
     cmd.args(["build", "-q", "--captions", "/dev/stdin", "--images"])
         .arg(&f.images)
+        .args(["--detector", demo("detector.toml").to_str().expect("utf8")])
+        .args(["--lifter", demo("lifter.toml").to_str().expect("utf8")])
         .arg("--out")
         .arg(f.out())
         .stdin(std::process::Stdio::piped())
@@ -296,6 +298,10 @@ fn captions_from_a_pipe_are_refused_not_half_read() {
     let o = tpp(&[
         "build",
         "-q",
+        "--detector",
+        demo("detector.toml").to_str().expect("utf8"),
+        "--lifter",
+        demo("lifter.toml").to_str().expect("utf8"),
         "--captions",
         fifo.to_str().expect("utf8"),
         "--images",
@@ -475,6 +481,8 @@ fn quiet_silences_the_decoder_s_warnings_but_not_errors() {
         .arg(f.path("captions.csv"))
         .arg("--out")
         .arg(f.path("loud"))
+        .args(["--detector", demo("detector.toml").to_str().expect("utf8")])
+        .args(["--lifter", demo("lifter.toml").to_str().expect("utf8")])
         .output_bounded()
         .expect("run tpp");
     assert_eq!(loud.status.code(), Some(0), "{}", stderr(&loud));

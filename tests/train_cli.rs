@@ -140,6 +140,9 @@ fn trains_on_a_build_resumes_plots_and_samples() {
         (summary["steps"].as_u64(), summary["resumed_at"].as_u64()),
         (Some(3), Some(0))
     );
+    // The fixture was built with the demo models, and the run says so.
+    assert_eq!(summary["demo_models"], true);
+    assert_eq!(summary["device"], "the CPU (flex)");
     for file in [
         "config.json",
         "train.json",

@@ -9,6 +9,13 @@
 use std::path::Path;
 use std::time::Instant;
 
+/// The synthetic demo models (benchmarks time the pipeline, not a model).
+const DEMO_DETECTOR: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../manifests/demo/detector.toml"
+);
+const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
+
 use opencv::core::{self as cv, Mat, Vector};
 use opencv::{imgcodecs, imgproc};
 
@@ -112,6 +119,7 @@ fn main() {
     let res = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
         .args(["build", "--images"])
         .arg(work.path().join("images"))
+        .args(["--detector", DEMO_DETECTOR, "--lifter", DEMO_LIFTER])
         .args(["--captions", &captions, "--out"])
         .arg(&out)
         .args([

@@ -8,6 +8,13 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
 
+/// The synthetic demo models (benchmarks time the pipeline, not a model).
+const DEMO_DETECTOR: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../manifests/demo/detector.toml"
+);
+const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
+
 fn main() {
     let sizes: Vec<usize> = std::env::var("TPP_BENCH_ROWS")
         .unwrap_or_else(|_| "100000,1000000".into())
@@ -40,6 +47,7 @@ fn main() {
         let res = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
             .args(["build", "--images"])
             .arg(work.path().join("images"))
+            .args(["--detector", DEMO_DETECTOR, "--lifter", DEMO_LIFTER])
             .arg("--captions")
             .arg(&csv)
             .arg("--out")

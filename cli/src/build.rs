@@ -12,11 +12,8 @@ use pipeline::{BuildConfig, Progress, run_build};
 
 use crate::exit::UserError;
 
-const DEMO_DETECTOR: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../manifests/demo/detector.toml"
-);
-const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
+/// Said when a build uses a synthetic model, at the start and in the summary.
+const DEMO_WARNING: &str = "tpp: WARNING: this build uses the synthetic demo models (they detect red regions and regress poses from colour statistics; they do not see people): its output is a pipeline test, not a dataset; point --detector and --lifter at real exports (manifests/README.md)";
 
 /// `tpp build` arguments.
 #[derive(Args, Debug)]
@@ -30,10 +27,12 @@ pub struct BuildArgs {
     /// Output folder (shards/, rejected.parquet, manifest.json).
     #[arg(long)]
     out: PathBuf,
-    /// Detector manifest (TOML) [default: the bundled demo detector].
+    /// Detector manifest (TOML) for a YOLO-pose export (manifests/README.md shows one); the
+    /// synthetic demo detector is manifests/demo/detector.toml.
     #[arg(long)]
     detector: Option<PathBuf>,
-    /// Lifter manifest (TOML) [default: the bundled demo lifter].
+    /// Lifter manifest (TOML) for an HMR 2.0 / PyMAF-X style SMPL regressor export; the
+    /// synthetic demo lifter is manifests/demo/lifter.toml.
     #[arg(long)]
     lifter: Option<PathBuf>,
     /// CSV column holding image paths.
@@ -104,6 +103,22 @@ pub struct BuildArgs {
     quiet: bool,
 }
 
+/// The model manifests, which a build never takes by default: a forgotten flag must not build
+/// a dataset with the demo models.
+fn models(args: &BuildArgs) -> Result<(PathBuf, PathBuf)> {
+    match (&args.detector, &args.lifter) {
+        (Some(d), Some(l)) => Ok((d.clone(), l.clone())),
+        _ => Err(UserError(
+            "tpp build needs --detector and --lifter: the manifests of your detector and SMPL \
+             regressor exports (manifests/README.md shows both)\nhint: to try the pipeline on the \
+             synthetic demo models, pass --detector manifests/demo/detector.toml --lifter \
+             manifests/demo/lifter.toml (they detect red regions, not people)"
+                .into(),
+        )
+        .into()),
+    }
+}
+
 impl BuildArgs {
     /// The pixel limit, 0 when the flag is not a positive number (refused later, by name).
     pub fn max_pixels(&self) -> u64 {
@@ -129,14 +144,8 @@ impl BuildArgs {
             images: self.images.clone(),
             captions: self.captions.clone(),
             out: self.out.clone(),
-            detector: self
-                .detector
-                .clone()
-                .unwrap_or_else(|| PathBuf::from(DEMO_DETECTOR)),
-            lifter: self
-                .lifter
-                .clone()
-                .unwrap_or_else(|| PathBuf::from(DEMO_LIFTER)),
+            detector: models(self)?.0,
+            lifter: models(self)?.1,
             columns: Columns {
                 image: self.image_column.clone(),
                 caption: self.caption_column.clone(),
@@ -179,6 +188,13 @@ pub fn run(args: &BuildArgs) -> Result<()> {
         // Errors still reach the terminal, through the kept copy of stderr.
         crate::stderr::silence_libraries().context("silencing stderr for -q")?;
     }
+    let (detector, lifter) = models(args)?;
+    let demo = [&detector, &lifter]
+        .iter()
+        .any(|m| pipeline::models::is_synthetic(m));
+    if demo && !args.quiet {
+        eprintln!("{DEMO_WARNING}");
+    }
     let pb = crate::progress::bar(
         !args.quiet,
         0,
@@ -211,6 +227,9 @@ pub fn run(args: &BuildArgs) -> Result<()> {
         );
         for (reason, n) in &summary.rejected_by_reason {
             eprintln!("tpp:   {reason}: {n}");
+        }
+        if summary.demo_models {
+            eprintln!("{DEMO_WARNING}");
         }
     }
     if args.json {

@@ -355,6 +355,11 @@ fn report_problems(args: &InspectArgs, rows: u64, what: &str, problems: &[report
 
 fn print_summary(path: &std::path::Path, s: &serde_json::Value) {
     println!("{} ({})", path.display(), s["kind"].as_str().unwrap_or("?"));
+    if s["demo_models"] == true {
+        println!(
+            "  WARNING: built with the synthetic demo models (they detect red regions, not people): not a real dataset"
+        );
+    }
     println!(
         "  rows {}  shards {}  bytes {}",
         s["rows"], s["shards"], s["bytes"]

@@ -222,6 +222,12 @@ fn check_shards(data: &Path, d: &dataset::Dataset, fresh: bool) -> Result<Vec<Pa
 /// Runs (or resumes) a training run.
 pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     let d = dataset::resolve(&req.data).map_err(|e| UserError(dataset::error_chain(&e)))?;
+    if d.demo_models() && req.progress {
+        eprintln!(
+            "tpp: WARNING: {} was built with the synthetic demo models (they detect red regions, not people): this trains on a pipeline test, not on a dataset",
+            req.data.display()
+        );
+    }
     let fresh = !req.out.join("checkpoint.json").exists();
     let shards = check_shards(&req.data, &d, fresh)?;
     let mut cfg = match &req.config {
@@ -277,6 +283,7 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
         device: describe(&base),
         text_encoder: text,
         loss_png,
+        demo_models: d.demo_models(),
     })
 }
 
@@ -294,6 +301,8 @@ pub struct TrainReport {
     pub loss_png: Option<PathBuf>,
     /// Stopped by Ctrl-C / SIGINT / SIGTERM (after writing a checkpoint).
     pub interrupted: bool,
+    /// The dataset was built with the synthetic demo models.
+    pub demo_models: bool,
 }
 
 /// Set by the first Ctrl-C, SIGINT or SIGTERM: the run stops at its next metrics line, after a

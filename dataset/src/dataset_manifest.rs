@@ -103,6 +103,23 @@ impl Dataset {
     }
 }
 
+impl Dataset {
+    /// Whether it was made with a synthetic demo model (its manifest says so, or a model
+    /// manifest it records is marked `synthetic`); unknown for a lone shard (false).
+    pub fn demo_models(&self) -> bool {
+        let synthetic = |models: &serde_json::Value| {
+            ["detector", "lifter"]
+                .iter()
+                .any(|m| models[m]["manifest"]["synthetic"] == true)
+        };
+        match self {
+            Dataset::Shard(_) => false,
+            Dataset::Build(_, m) => m.demo_models || synthetic(&m.models),
+            Dataset::Merged(_, m) => synthetic(&m.models),
+        }
+    }
+}
+
 /// Opens a shard, a build folder (`manifest.json`) or a merged dataset (`dataset.json`).
 pub fn resolve(path: &Path) -> Result<Dataset, Error> {
     if std::fs::symlink_metadata(path).is_err() {

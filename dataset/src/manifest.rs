@@ -113,6 +113,9 @@ pub struct BuildManifest {
     pub rejected: FileInfo,
     /// Facts of this run only (start, end, host, threads, throughput): never inside the shards.
     pub run: serde_json::Value,
+    /// Made with a synthetic demo model (it detects red regions, not people): not a dataset.
+    #[serde(default)]
+    pub demo_models: bool,
 }
 
 /// Writes `value` as pretty JSON to `path` atomically; `what` names the file in errors

@@ -21,6 +21,10 @@ pub struct DetectorManifest {
     pub format: DetectorFormat,
     /// Path of the ONNX file, relative to the manifest.
     pub model: String,
+    /// A synthetic stand-in (`scripts/make_demo.py`'s demo models), not a trained model:
+    /// builds that use one say so in their manifest and in every summary.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub synthetic: bool,
     /// The input tensor.
     pub input: DetectorInput,
     /// The output tensor.

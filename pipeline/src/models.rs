@@ -91,6 +91,16 @@ where
     ))
 }
 
+/// Whether the model manifest at `path` declares a synthetic stand-in (`synthetic = true`, as
+/// the demo models' do); false when it cannot be read (loading will say why).
+pub fn is_synthetic(path: &Path) -> bool {
+    dataset::read_regular(path, MAX_MANIFEST_BYTES)
+        .ok()
+        .and_then(|b| String::from_utf8(b).ok())
+        .and_then(|t| t.parse::<toml::Table>().ok())
+        .is_some_and(|t| t.get("synthetic").and_then(toml::Value::as_bool) == Some(true))
+}
+
 /// Loads and checks the detector.
 pub fn load_detector(
     env: &Environment,

@@ -52,6 +52,10 @@ pub struct LifterManifest {
     pub format: LifterFormat,
     /// Path of the ONNX file, relative to the manifest.
     pub model: String,
+    /// A synthetic stand-in (`scripts/make_demo.py`'s demo models), not a trained model:
+    /// builds that use one say so in their manifest and in every summary.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub synthetic: bool,
     /// Which body model the joints belong to.
     pub body_model: BodyModel,
     /// How rotations are encoded.

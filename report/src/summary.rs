@@ -112,6 +112,7 @@ pub fn summary(d: &Dataset) -> Result<serde_json::Value> {
         .collect();
     Ok(serde_json::json!({
         "kind": kind(d),
+        "demo_models": d.demo_models(),
         "rows": rows,
         "shards": shards.len(),
         "bytes": bytes,

@@ -96,7 +96,8 @@ impl Fixture {
         path
     }
 
-    /// `tpp build -q` on this fixture's images and captions into `out`, with extra arguments.
+    /// `tpp build -q` on this fixture's images and captions into `out`, with extra arguments
+    /// (and the demo models, unless `extra` names models).
     pub fn command(&self, out: &Path, extra: &[&str]) -> Command {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_tpp"));
         cmd.arg("build")
@@ -106,8 +107,9 @@ impl Fixture {
             .arg(self.path("captions.csv"))
             .arg("--out")
             .arg(out)
-            .arg("-q")
-            .args(extra);
+            .arg("-q");
+        demo_models(&mut cmd, extra);
+        cmd.args(extra);
         cmd
     }
 
@@ -117,6 +119,15 @@ impl Fixture {
             .arg("--json")
             .output_bounded()
             .expect("run tpp")
+    }
+}
+
+/// Adds `--detector`/`--lifter` with the demo manifests, for each that `extra` does not name.
+pub fn demo_models(cmd: &mut Command, extra: &[&str]) {
+    for (flag, name) in [("--detector", "detector.toml"), ("--lifter", "lifter.toml")] {
+        if !extra.contains(&flag) {
+            cmd.arg(flag).arg(demo(name));
+        }
     }
 }
 

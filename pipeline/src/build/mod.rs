@@ -179,6 +179,8 @@ pub struct Summary {
     pub rows_per_s: f64,
     /// Peak resident memory of this process, in MiB (Linux; 0 where unknown).
     pub peak_rss_mib: f64,
+    /// Made with a synthetic demo model: not a real dataset.
+    pub demo_models: bool,
 }
 
 impl Summary {
@@ -197,6 +199,7 @@ impl Summary {
             elapsed_s: 0.0,
             rows_per_s: 0.0,
             peak_rss_mib: peak_rss_mib(),
+            demo_models: false,
         }
     }
 }
@@ -412,6 +415,9 @@ fn finish(
     )?;
     let elapsed = facts.started.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
+    let demo_models = ["detector", "lifter"]
+        .iter()
+        .any(|m| models[m]["manifest"]["synthetic"] == true);
     let manifest = BuildManifest {
         format_version: dataset::MANIFEST_FORMAT_VERSION,
         schema_version: dataset::SCHEMA_VERSION,
@@ -442,6 +448,7 @@ fn finish(
             "ort_library": facts.ort_library,
             "peak_rss_mib": peak,
         }),
+        demo_models,
     };
     dataset::write_manifest(&cfg.out, &manifest)?;
     output::clear_state(&cfg.out)?;
@@ -454,6 +461,7 @@ fn finish(
     summary.resumed_at_record = facts.start_record;
     summary.elapsed_s = elapsed;
     summary.peak_rss_mib = peak;
+    summary.demo_models = demo_models;
     if elapsed > 0.0 {
         summary.rows_per_s = (survey.records + 1 - facts.start_record) as f64 / elapsed;
     }
@@ -493,6 +501,7 @@ pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<S
     let resumed = match output::plan(&cfg.out, &fingerprint_json, cfg.overwrite)? {
         Plan::Complete(m) => {
             let mut s = Summary::of(&cfg.out, m.part, &m.counts, m.shards.len());
+            s.demo_models = m.demo_models;
             s.resumed_at_record = survey.records + 1;
             s.already_complete = true;
             s.elapsed_s = started.elapsed().as_secs_f64();
