@@ -617,30 +617,23 @@ fn a_build_with_the_demo_models_cannot_be_mistaken_for_a_real_one() {
     );
     assert_eq!(s["demo_models"], true);
     // A real model (a copy of the demo manifest without the mark) is not flagged.
-    let toml = std::fs::read_to_string(demo("detector.toml"))
-        .expect("manifest")
-        .lines()
-        .filter(|l| !l.starts_with("synthetic"))
-        .collect::<Vec<_>>()
-        .join("\n")
-        .replace(
-            "model = \"detector.onnx\"",
-            &format!("model = \"{}\"", demo("detector.onnx").display()),
-        );
-    let det = f.path("det.toml");
-    std::fs::write(&det, toml).expect("write");
-    let lift = std::fs::read_to_string(demo("lifter.toml"))
-        .expect("manifest")
-        .lines()
-        .filter(|l| !l.starts_with("synthetic"))
-        .collect::<Vec<_>>()
-        .join("\n")
-        .replace(
-            "model = \"lifter.onnx\"",
-            &format!("model = \"{}\"", demo("lifter.onnx").display()),
-        );
-    let lif = f.path("lift.toml");
-    std::fs::write(&lif, lift).expect("write");
+    let unmarked = |name: &str, model: &str| {
+        let toml = std::fs::read_to_string(demo(name))
+            .expect("manifest")
+            .lines()
+            .filter(|l| !l.starts_with("synthetic"))
+            .collect::<Vec<_>>()
+            .join("\n")
+            .replace(
+                &format!("model = \"{model}\""),
+                &format!("model = \"{}\"", demo(model).display()),
+            );
+        let path = f.path(name);
+        std::fs::write(&path, toml).expect("write");
+        path
+    };
+    let det = unmarked("detector.toml", "detector.onnx");
+    let lif = unmarked("lifter.toml", "lifter.onnx");
     let out = f.path("real");
     let o = f
         .command(

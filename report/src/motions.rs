@@ -8,10 +8,9 @@ use std::path::{Path, PathBuf};
 
 use dataset::FileInfo;
 use dataset::motion::{MotionRecord, read_motion_rejected, read_motion_shard};
-use pose::rotation::{rotation_error, sixd_to_matrix};
 use pose::{JOINTS, joint_6d};
 
-use crate::verify::{Problem, ROTATION_TOLERANCE};
+use crate::verify::{Problem, sixd_problem};
 use crate::{Error, Result};
 
 /// Motion data opened for inspection.
@@ -169,26 +168,8 @@ fn check_example(file: &Path, i: usize, r: &MotionRecord, out: &mut Vec<Problem>
             return;
         }
         for j in 0..JOINTS {
-            match sixd_to_matrix(&joint_6d(p, j)) {
-                Some(m) if rotation_error(&m) <= ROTATION_TOLERANCE => {}
-                _ => {
-                    bad(format!(
-                        "frame {f}, joint {j}: 6D does not decode to a proper rotation"
-                    ));
-                    return;
-                }
-            }
-            let d = joint_6d(p, j);
-            let n1 = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let n2 = (d[3] * d[3] + d[4] * d[4] + d[5] * d[5]).sqrt();
-            let dot = d[0] * d[3] + d[1] * d[4] + d[2] * d[5];
-            if (n1 - 1.0).abs() > ROTATION_TOLERANCE
-                || (n2 - 1.0).abs() > ROTATION_TOLERANCE
-                || dot.abs() > ROTATION_TOLERANCE
-            {
-                bad(format!(
-                    "frame {f}, joint {j}: 6D columns are not orthonormal"
-                ));
+            if let Some(why) = sixd_problem(&joint_6d(p, j)) {
+                bad(format!("frame {f}, joint {j}: {why}"));
                 return;
             }
         }

@@ -44,6 +44,26 @@ impl std::fmt::Display for Problem {
 /// Tolerance for the 6D columns' norms and dot product, and for decoded rotations.
 pub const ROTATION_TOLERANCE: f32 = 1e-3;
 
+/// What is wrong with a 6D rotation, if anything: columns not orthonormal (within
+/// [`ROTATION_TOLERANCE`]), or not decoding to a proper rotation.
+pub fn sixd_problem(d: &[f32; 6]) -> Option<String> {
+    let n1 = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let n2 = (d[3] * d[3] + d[4] * d[4] + d[5] * d[5]).sqrt();
+    let dot = d[0] * d[3] + d[1] * d[4] + d[2] * d[5];
+    if (n1 - 1.0).abs() > ROTATION_TOLERANCE
+        || (n2 - 1.0).abs() > ROTATION_TOLERANCE
+        || dot.abs() > ROTATION_TOLERANCE
+    {
+        return Some(format!(
+            "6D columns are not orthonormal (|c1| {n1:.4}, |c2| {n2:.4}, c1·c2 {dot:.4})"
+        ));
+    }
+    match sixd_to_matrix(d) {
+        Some(m) if rotation_error(&m) <= ROTATION_TOLERANCE => None,
+        _ => Some("6D does not decode to a proper rotation".into()),
+    }
+}
+
 /// Checks one row; problems are pushed to `out`.
 fn check_row(file: &Path, i: usize, r: &PoseRecord, out: &mut Vec<Problem>) {
     let mut bad = |m: String| {
@@ -68,25 +88,8 @@ fn check_row(file: &Path, i: usize, r: &PoseRecord, out: &mut Vec<Problem>) {
         }
     }
     for j in 0..JOINTS {
-        let d: [f32; 6] = r.pose[6 * j..6 * j + 6].try_into().unwrap_or([0.0; 6]);
-        let n1 = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        let n2 = (d[3] * d[3] + d[4] * d[4] + d[5] * d[5]).sqrt();
-        let dot = d[0] * d[3] + d[1] * d[4] + d[2] * d[5];
-        let name = pose::skeleton::NAMES[j];
-        if (n1 - 1.0).abs() > ROTATION_TOLERANCE
-            || (n2 - 1.0).abs() > ROTATION_TOLERANCE
-            || dot.abs() > ROTATION_TOLERANCE
-        {
-            bad(format!(
-                "joint {j} ({name}): 6D columns are not orthonormal (|c1| {n1:.4}, |c2| {n2:.4}, c1·c2 {dot:.4})"
-            ));
-            continue;
-        }
-        match sixd_to_matrix(&d) {
-            Some(m) if rotation_error(&m) <= ROTATION_TOLERANCE => {}
-            _ => bad(format!(
-                "joint {j} ({name}): 6D does not decode to a proper rotation"
-            )),
+        if let Some(why) = sixd_problem(&pose::joint_6d(&r.pose, j)) {
+            bad(format!("joint {j} ({}): {why}", pose::skeleton::NAMES[j]));
         }
     }
     if !(r.bbox[0] <= r.bbox[2] && r.bbox[1] <= r.bbox[3]) {
