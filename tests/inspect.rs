@@ -298,3 +298,41 @@ fn plot_draws_bars_in_the_bins_that_hold_the_data() {
         );
     }
 }
+
+#[test]
+fn shards_written_by_other_tools_are_read_by_meaning() {
+    let f = built();
+    let src = f.out().join("shards/shard-00000.parquet");
+    let (fixed, loose) = (f.path("fixed.parquet"), f.path("loose.parquet"));
+    let o = std::process::Command::new(python())
+        .arg("-c")
+        .arg(REWRITE_SHARD)
+        .args([&src, &fixed, &loose])
+        .output_bounded()
+        .expect("pyarrow");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Same rows as tpp's own shard, whatever the Arrow types and column order.
+    assert_eq!(
+        dataset::read_shard(&fixed).expect("read by meaning"),
+        dataset::read_shard(&src).expect("tpp's")
+    );
+    let o = inspect(&[fixed.to_str().expect("utf8"), "--verify"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // Bad rows are named (file, row, key), not a crash or a refusal of the whole file.
+    let o = inspect(&[loose.to_str().expect("utf8"), "--verify"]);
+    assert_eq!(o.status.code(), Some(3));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("row 1 (key p1.png): `pose` has 100 values, expected 135"),
+        "{err}"
+    );
+    assert!(err.contains("row 2 (key p2.png): `bbox` is null"), "{err}");
+    assert_plain(&err);
+    let rows = dataset::read_shard_rows(&loose).expect("rows");
+    assert_eq!(rows.iter().filter(|r| r.is_ok()).count(), 2);
+}

@@ -594,3 +594,34 @@ fn sigterm_stops_training_at_a_checkpoint_with_exit_code_130() {
     );
     assert_eq!(resumed["resumed_at"].as_u64(), Some(step));
 }
+
+#[test]
+fn a_shard_written_by_pyarrow_trains_and_its_bad_rows_are_recorded_not_fatal() {
+    let f = built();
+    let src = f.out().join("shards/shard-00000.parquet");
+    let (fixed, loose) = (f.path("fixed.parquet"), f.path("loose.parquet"));
+    let o = std::process::Command::new(python())
+        .arg("-c")
+        .arg(REWRITE_SHARD)
+        .args([&src, &fixed, &loose])
+        .output_bounded()
+        .expect("pyarrow");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    expect_code(&train(&fixed, &f.path("run-fixed"), &["--steps", "1"]), 0);
+    let run = f.path("run-loose");
+    expect_code(&train(&loose, &run, &["--steps", "1"]), 0);
+    let skipped = std::fs::read_to_string(run.join("skipped_rows.jsonl")).expect("skipped rows");
+    let lines: Vec<serde_json::Value> = skipped
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json"))
+        .collect();
+    assert_eq!(lines.len(), 2, "{skipped}");
+    assert!(lines.iter().all(|l| l["reason"] == "malformed_row"));
+    assert_eq!(
+        lines
+            .iter()
+            .map(|l| l["key"].as_str().unwrap_or(""))
+            .collect::<Vec<_>>(),
+        vec!["p1.png", "p2.png"]
+    );
+}

@@ -22,7 +22,7 @@ pub use manifest::{
     json_value, key_hash, part_of, read_json, read_manifest, read_regular, tidy_floats, write_json,
     write_manifest,
 };
-pub use reader::{FRAME_KEY, read_rejected, read_shard, shard_frame};
+pub use reader::{FRAME_KEY, RowProblem, read_rejected, read_shard, read_shard_rows, shard_frame};
 pub use schema::{
     POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc,
     shard_schema,

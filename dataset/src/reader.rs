@@ -8,7 +8,7 @@ use arrow::datatypes::{Float32Type, Int32Type, Int64Type};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use crate::Error;
-use crate::schema::{PoseRecord, Reason, RejectRecord, rejected_schema, shard_schema};
+use crate::schema::{POSE_DIM, PoseRecord, Reason, RejectRecord, rejected_schema};
 
 /// Opens a Parquet file whose leading columns must be `want`'s (names and types), and reads it.
 pub(crate) fn open(
@@ -59,35 +59,278 @@ pub(crate) fn open(
         })
 }
 
-fn fixed<const N: usize>(col: &dyn Array, row: usize) -> [f32; N] {
-    let list = col.as_fixed_size_list();
-    let values = list.value(row);
-    let v = values.as_primitive::<Float32Type>();
-    std::array::from_fn(|i| v.value(i))
+/// A shard row that cannot be read: its 0-based row, its key (when readable) and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RowProblem {
+    /// 0-based row in the file.
+    pub row: usize,
+    /// The row's key, or empty.
+    pub key: String,
+    /// What is wrong, naming the column.
+    pub detail: String,
 }
 
-/// Reads every row of a shard.
-pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
-    let mut out = Vec::new();
-    for b in open(path, &shard_schema())? {
-        let s = |i: usize| b.column(i).as_string::<i32>();
-        for r in 0..b.num_rows() {
-            out.push(PoseRecord {
-                key: s(0).value(r).to_string(),
-                caption: s(1).value(r).to_string(),
-                image: s(2).value(r).to_string(),
-                pose: fixed(b.column(3), r),
-                betas: fixed(b.column(4), r),
-                camera: fixed(b.column(5), r),
-                bbox: fixed(b.column(6), r),
-                keypoints: fixed(b.column(7), r),
-                det_score: b.column(8).as_primitive::<Float32Type>().value(r),
-                width: b.column(9).as_primitive::<Int32Type>().value(r),
-                height: b.column(10).as_primitive::<Int32Type>().value(r),
-            });
+/// One column of a pose shard, as whatever Arrow type the writer chose.
+enum Col<'a> {
+    Str(Box<dyn Fn(usize) -> Option<String> + 'a>),
+    Float(Box<dyn Fn(usize) -> Option<f32> + 'a>),
+    Int(Box<dyn Fn(usize) -> Option<i32> + 'a>),
+    List(Box<dyn Fn(usize) -> Result<Vec<f32>, String> + 'a>),
+}
+
+fn floats(a: &dyn Array) -> Result<Vec<f32>, String> {
+    use arrow::datatypes::{DataType, Float64Type};
+    if a.null_count() > 0 {
+        return Err("holds a null".into());
+    }
+    match a.data_type() {
+        DataType::Float32 => Ok(a.as_primitive::<Float32Type>().values().to_vec()),
+        // Accepted and narrowed (pandas and DuckDB write doubles).
+        DataType::Float64 => Ok(a
+            .as_primitive::<Float64Type>()
+            .values()
+            .iter()
+            .map(|&v| v as f32)
+            .collect()),
+        t => Err(format!("holds {t}, not floats")),
+    }
+}
+
+/// The reader of column `name` of batch `b`, by meaning: strings of any width, floats of
+/// 32 or 64 bits, integers, and lists (fixed-size, 32- or 64-bit offsets) of floats with any
+/// inner field name and nullability.
+fn column<'a>(b: &'a RecordBatch, name: &str, want: &str) -> Result<Col<'a>, String> {
+    use arrow::datatypes::{DataType, Float64Type, Int16Type};
+    let a = b
+        .column_by_name(name)
+        .ok_or_else(|| format!("no column `{name}`"))?
+        .as_ref();
+    let col = match (want, a.data_type()) {
+        ("str", DataType::Utf8) => {
+            let v = a.as_string::<i32>();
+            Col::Str(Box::new(move |r| {
+                v.is_valid(r).then(|| v.value(r).to_string())
+            }))
         }
+        ("str", DataType::LargeUtf8) => {
+            let v = a.as_string::<i64>();
+            Col::Str(Box::new(move |r| {
+                v.is_valid(r).then(|| v.value(r).to_string())
+            }))
+        }
+        ("str", DataType::Utf8View) => {
+            let v = a.as_string_view();
+            Col::Str(Box::new(move |r| {
+                v.is_valid(r).then(|| v.value(r).to_string())
+            }))
+        }
+        ("float", DataType::Float32) => {
+            let v = a.as_primitive::<Float32Type>();
+            Col::Float(Box::new(move |r| v.is_valid(r).then(|| v.value(r))))
+        }
+        ("float", DataType::Float64) => {
+            let v = a.as_primitive::<Float64Type>();
+            Col::Float(Box::new(move |r| v.is_valid(r).then(|| v.value(r) as f32)))
+        }
+        ("int", DataType::Int32) => {
+            let v = a.as_primitive::<Int32Type>();
+            Col::Int(Box::new(move |r| v.is_valid(r).then(|| v.value(r))))
+        }
+        ("int", DataType::Int64) => {
+            let v = a.as_primitive::<Int64Type>();
+            Col::Int(Box::new(move |r| {
+                v.is_valid(r)
+                    .then(|| i32::try_from(v.value(r)).ok())
+                    .flatten()
+            }))
+        }
+        ("int", DataType::Int16) => {
+            let v = a.as_primitive::<Int16Type>();
+            Col::Int(Box::new(move |r| {
+                v.is_valid(r).then(|| i32::from(v.value(r)))
+            }))
+        }
+        ("list", DataType::FixedSizeList(..)) => {
+            let v = a.as_fixed_size_list();
+            Col::List(Box::new(move |r| {
+                if v.is_null(r) {
+                    Err("is null".into())
+                } else {
+                    floats(v.value(r).as_ref())
+                }
+            }))
+        }
+        ("list", DataType::List(_)) => {
+            let v = a.as_list::<i32>();
+            Col::List(Box::new(move |r| {
+                if v.is_null(r) {
+                    Err("is null".into())
+                } else {
+                    floats(v.value(r).as_ref())
+                }
+            }))
+        }
+        ("list", DataType::LargeList(_)) => {
+            let v = a.as_list::<i64>();
+            Col::List(Box::new(move |r| {
+                if v.is_null(r) {
+                    Err("is null".into())
+                } else {
+                    floats(v.value(r).as_ref())
+                }
+            }))
+        }
+        (_, t) => return Err(format!("column `{name}` is {t}, expected {want}")),
+    };
+    Ok(col)
+}
+
+/// Reads every row of a pose shard by meaning (see [`column`]): the documented columns by name,
+/// in any order, extra columns ignored, tpp's metadata not required. A row of the wrong length
+/// or with a null is an `Err` in its place, naming the column.
+pub fn read_shard_rows(path: &Path) -> Result<Vec<Result<PoseRecord, RowProblem>>, Error> {
+    let file = File::open(path).map_err(|source| Error::Io {
+        op: "open",
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let pq = |source| Error::Parquet {
+        op: "read",
+        path: path.to_path_buf(),
+        source,
+    };
+    let batches = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(pq)?
+        .build()
+        .map_err(pq)?
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|source| Error::Arrow {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    let invalid = |detail: String| Error::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let mut out = Vec::new();
+    let mut base = 0usize;
+    for b in &batches {
+        let get = |name, want| column(b, name, want).map_err(invalid);
+        let (key, caption, image) = (
+            get("key", "str")?,
+            get("caption", "str")?,
+            get("image", "str")?,
+        );
+        let lists = [
+            ("pose", POSE_DIM),
+            ("betas", 10),
+            ("camera", 3),
+            ("bbox", 4),
+            ("keypoints", 51),
+        ];
+        let lists: Vec<(&str, usize, Col<'_>)> = lists
+            .iter()
+            .map(|&(n, len)| get(n, "list").map(|c| (n, len, c)))
+            .collect::<Result<_, _>>()?;
+        let (score, width, height) = (
+            get("det_score", "float")?,
+            get("width", "int")?,
+            get("height", "int")?,
+        );
+        for r in 0..b.num_rows() {
+            out.push(row_of(
+                r,
+                base + r,
+                &key,
+                &caption,
+                &image,
+                &lists,
+                &score,
+                &width,
+                &height,
+            ));
+        }
+        base += b.num_rows();
     }
     Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn row_of(
+    r: usize,
+    row: usize,
+    key: &Col<'_>,
+    caption: &Col<'_>,
+    image: &Col<'_>,
+    lists: &[(&str, usize, Col<'_>)],
+    score: &Col<'_>,
+    width: &Col<'_>,
+    height: &Col<'_>,
+) -> Result<PoseRecord, RowProblem> {
+    let k = match key {
+        Col::Str(f) => f(r),
+        _ => None,
+    };
+    let fail = |detail: String| RowProblem {
+        row,
+        key: k.clone().unwrap_or_default(),
+        detail,
+    };
+    let text = |c: &Col<'_>, name: &str| match c {
+        Col::Str(f) => f(r).ok_or_else(|| fail(format!("`{name}` is null"))),
+        _ => Err(fail(format!("`{name}` is not a string"))),
+    };
+    let key = text(key, "key")?;
+    let (caption, image) = (text(caption, "caption")?, text(image, "image")?);
+    let mut got: Vec<Vec<f32>> = Vec::with_capacity(lists.len());
+    for (name, len, c) in lists {
+        let v = match c {
+            Col::List(f) => f(r).map_err(|e| fail(format!("`{name}` {e}")))?,
+            _ => return Err(fail(format!("`{name}` is not a list"))),
+        };
+        if v.len() != *len {
+            return Err(fail(format!(
+                "`{name}` has {} values, expected {len}",
+                v.len()
+            )));
+        }
+        got.push(v);
+    }
+    let arr = |i: usize| got[i].clone();
+    let det_score = match score {
+        Col::Float(f) => f(r).ok_or_else(|| fail("`det_score` is null".into()))?,
+        _ => return Err(fail("`det_score` is not a float".into())),
+    };
+    let int = |c: &Col<'_>, name: &str| match c {
+        Col::Int(f) => f(r).ok_or_else(|| fail(format!("`{name}` is null or out of range"))),
+        _ => Err(fail(format!("`{name}` is not an integer"))),
+    };
+    Ok(PoseRecord {
+        key,
+        caption,
+        image,
+        pose: arr(0).try_into().map_err(|_| fail("pose".into()))?,
+        betas: arr(1).try_into().map_err(|_| fail("betas".into()))?,
+        camera: arr(2).try_into().map_err(|_| fail("camera".into()))?,
+        bbox: arr(3).try_into().map_err(|_| fail("bbox".into()))?,
+        keypoints: arr(4).try_into().map_err(|_| fail("keypoints".into()))?,
+        det_score,
+        width: int(width, "width")?,
+        height: int(height, "height")?,
+    })
+}
+
+/// Reads every row of a shard; the first row that cannot be read is an error naming it.
+pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
+    read_shard_rows(path)?
+        .into_iter()
+        .map(|r| {
+            r.map_err(|p| Error::Invalid {
+                path: path.to_path_buf(),
+                detail: format!("row {} (key {}): {}", p.row, p.key, p.detail),
+            })
+        })
+        .collect()
 }
 
 /// Reads every row of a rejected-rows file.
@@ -246,6 +489,6 @@ mod tests {
         let err = read_shard(&dir.path().join("rejected.parquet"))
             .expect_err("must fail")
             .to_string();
-        assert!(err.contains("column 0 is `row`"), "{err}");
+        assert!(err.contains("no column `pose`"), "{err}");
     }
 }

@@ -179,26 +179,30 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
             manifest_rows += info.rows;
         }
         match shard_metadata(&path) {
+            // A shard written by another tool (DuckDB, polars, pyarrow) carries no tpp
+            // metadata: its provenance is unknown, which is not a problem; a tpp shard of
+            // another schema version is.
             Ok(meta) => {
-                let v = meta.get("tpp.schema_version").cloned().unwrap_or_default();
-                if v != dataset::SCHEMA_VERSION.to_string() {
-                    problems.push(Problem {
-                        file: path.clone(),
-                        row: None,
-                        key: None,
-                        message: format!(
-                            "metadata tpp.schema_version is `{v}`, expected {}",
-                            dataset::SCHEMA_VERSION
-                        ),
-                    });
-                }
-                if !meta.contains_key("tpp.schema") {
-                    problems.push(Problem {
-                        file: path.clone(),
-                        row: None,
-                        key: None,
-                        message: "metadata lacks tpp.schema".into(),
-                    });
+                if let Some(v) = meta.get("tpp.schema_version") {
+                    if *v != dataset::SCHEMA_VERSION.to_string() {
+                        problems.push(Problem {
+                            file: path.clone(),
+                            row: None,
+                            key: None,
+                            message: format!(
+                                "metadata tpp.schema_version is `{v}`, expected {}",
+                                dataset::SCHEMA_VERSION
+                            ),
+                        });
+                    }
+                    if !meta.contains_key("tpp.schema") {
+                        problems.push(Problem {
+                            file: path.clone(),
+                            row: None,
+                            key: None,
+                            message: "metadata lacks tpp.schema".into(),
+                        });
+                    }
                 }
             }
             Err(e) => {
@@ -211,7 +215,7 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
                 continue;
             }
         }
-        let recs = match dataset::read_shard(&path) {
+        let read = match dataset::read_shard_rows(&path) {
             Ok(r) => r,
             Err(e) => {
                 problems.push(Problem {
@@ -223,17 +227,33 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
                 continue;
             }
         };
+        let total = read.len();
+        let mut recs = Vec::with_capacity(total);
+        for (i, r) in read.into_iter().enumerate() {
+            match r {
+                Ok(rec) => recs.push((i, rec)),
+                Err(p) => {
+                    rows += 1;
+                    problems.push(Problem {
+                        file: path.clone(),
+                        row: Some(p.row),
+                        key: (!p.key.is_empty()).then_some(p.key),
+                        message: p.detail,
+                    });
+                }
+            }
+        }
         if let Some(info) = &info
-            && recs.len() as u64 != info.rows
+            && total as u64 != info.rows
         {
             problems.push(Problem {
                 file: path.clone(),
                 row: None,
                 key: None,
-                message: format!("{} rows, the manifest says {}", recs.len(), info.rows),
+                message: format!("{total} rows, the manifest says {}", info.rows),
             });
         }
-        for (i, r) in recs.iter().enumerate() {
+        for (i, r) in recs.iter().map(|(i, r)| (*i, r)) {
             rows += 1;
             check_row(&path, i, r, &mut problems);
             if !seen.insert(dataset::key_hash(&r.key)) {

@@ -357,3 +357,32 @@ pub fn misleading_jpeg(w: u16, h: u16) -> Vec<u8> {
     out.extend_from_slice(&[0xFF, 0xD9]);
     out
 }
+
+/// Rewrites a built shard with pyarrow the way other tools write Parquet: `element` inner
+/// fields, variable-length lists of doubles, reordered and extra columns, no tpp metadata.
+pub const REWRITE_SHARD: &str = r#"
+import sys, pyarrow as pa, pyarrow.parquet as pq
+src, fixed_out, loose_out = sys.argv[1:4]
+t = pq.read_table(src)
+cols = {n: t.column(n).to_pylist() for n in t.column_names}
+n = t.num_rows
+fixed = {}
+for name in ["pose", "betas", "camera", "bbox", "keypoints"]:
+    width = len(cols[name][0])
+    fixed[name] = pa.array(cols[name], type=pa.list_(pa.field("element", pa.float32()), width))
+order = ["height", "width", "det_score", "keypoints", "bbox", "camera", "betas", "pose", "image", "caption", "key"]
+arrays = [fixed.get(c, pa.array(cols[c])) for c in order] + [pa.array(["extra"] * n)]
+pq.write_table(pa.Table.from_arrays(arrays, names=order + ["note"]), fixed_out)
+loose = {c: pa.array(cols[c]) for c in ["key", "caption", "image"]}
+for name in ["pose", "betas", "camera", "bbox", "keypoints"]:
+    rows = [list(map(float, r)) for r in cols[name]]
+    if name == "pose":
+        rows[1] = rows[1][:100]           # a row of the wrong length
+    if name == "bbox":
+        rows[2] = None                    # a null list
+    loose[name] = pa.array(rows, type=pa.list_(pa.float64()))
+loose["det_score"] = pa.array(cols["det_score"], type=pa.float64())
+loose["width"] = pa.array(cols["width"], type=pa.int64())
+loose["height"] = pa.array(cols["height"], type=pa.int64())
+pq.write_table(pa.table(loose), loose_out)
+"#;

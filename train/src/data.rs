@@ -109,7 +109,8 @@ pub struct SkippedRow {
     pub row: usize,
     /// The row's key.
     pub key: String,
-    /// `caption_without_tokens` or `non_finite_pose`.
+    /// `caption_without_tokens`, `non_finite_pose`, or `malformed_row` (a list of the wrong
+    /// length, a null).
     pub reason: String,
 }
 
@@ -121,12 +122,25 @@ fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows, Train
         path: path.to_path_buf(),
         detail: e.to_string(),
     };
-    let rows = dataset::read_shard(path).map_err(data_err)?;
+    let read = dataset::read_shard_rows(path).map_err(data_err)?;
     let from = dataset::shard_frame(path).map_err(data_err)?;
-    let captions: Vec<&str> = rows.iter().map(|r| r.caption.as_str()).collect();
+    // A row that cannot be read (a wrong length, a null) is left out and recorded.
+    let (mut rows, mut skipped) = (Vec::with_capacity(read.len()), Vec::new());
+    for (i, r) in read.into_iter().enumerate() {
+        match r {
+            Ok(rec) => rows.push((i, rec)),
+            Err(p) => skipped.push(SkippedRow {
+                shard: path.to_path_buf(),
+                row: i,
+                key: p.key,
+                reason: "malformed_row".into(),
+            }),
+        }
+    }
+    let captions: Vec<&str> = rows.iter().map(|(_, r)| r.caption.as_str()).collect();
     let content = enc.content_tokens(&captions)?;
-    let (mut keep, mut skipped) = (Vec::with_capacity(rows.len()), Vec::new());
-    for (i, (r, n)) in rows.into_iter().zip(content).enumerate() {
+    let mut keep = Vec::with_capacity(rows.len());
+    for ((i, r), n) in rows.into_iter().zip(content) {
         let reason = if n == 0 {
             "caption_without_tokens"
         } else if r.pose.iter().any(|v| !v.is_finite()) {
