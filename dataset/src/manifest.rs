@@ -25,6 +25,19 @@ pub struct FileInfo {
     pub sha256: String,
 }
 
+impl FileInfo {
+    /// What a manifest records of `bytes`, written at `path` with `rows` rows.
+    pub fn of(path: String, rows: u64, bytes: &[u8]) -> Self {
+        use sha2::{Digest, Sha256};
+        Self {
+            path,
+            rows,
+            bytes: bytes.len() as u64,
+            sha256: crate::writer::hex(&Sha256::digest(bytes)),
+        }
+    }
+}
+
 /// Row counts of a build.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Counts {

@@ -96,6 +96,14 @@ fn floats(a: &dyn Array) -> Result<Vec<f32>, String> {
     }
 }
 
+/// A list column from its row accessor (`None` for a null row).
+fn list<'a>(row: impl Fn(usize) -> Option<arrow::array::ArrayRef> + 'a) -> Col<'a> {
+    Col::List(Box::new(move |r| match row(r) {
+        Some(v) => floats(v.as_ref()),
+        None => Err("is null".into()),
+    }))
+}
+
 /// The reader of column `name` of batch `b`, by meaning: strings of any width, floats of
 /// 32 or 64 bits, integers, and lists (fixed-size, 32- or 64-bit offsets) of floats with any
 /// inner field name and nullability.
@@ -152,33 +160,15 @@ fn column<'a>(b: &'a RecordBatch, name: &str, want: &str) -> Result<Col<'a>, Str
         }
         ("list", DataType::FixedSizeList(..)) => {
             let v = a.as_fixed_size_list();
-            Col::List(Box::new(move |r| {
-                if v.is_null(r) {
-                    Err("is null".into())
-                } else {
-                    floats(v.value(r).as_ref())
-                }
-            }))
+            list(move |r| (!v.is_null(r)).then(|| v.value(r)))
         }
         ("list", DataType::List(_)) => {
             let v = a.as_list::<i32>();
-            Col::List(Box::new(move |r| {
-                if v.is_null(r) {
-                    Err("is null".into())
-                } else {
-                    floats(v.value(r).as_ref())
-                }
-            }))
+            list(move |r| (!v.is_null(r)).then(|| v.value(r)))
         }
         ("list", DataType::LargeList(_)) => {
             let v = a.as_list::<i64>();
-            Col::List(Box::new(move |r| {
-                if v.is_null(r) {
-                    Err("is null".into())
-                } else {
-                    floats(v.value(r).as_ref())
-                }
-            }))
+            list(move |r| (!v.is_null(r)).then(|| v.value(r)))
         }
         (_, t) => return Err(format!("column `{name}` is {t}, expected {want}")),
     };

@@ -258,12 +258,11 @@ impl ShardWriter {
             });
         }
         write_atomically(&path, &bytes)?;
-        let info = FileInfo {
-            path: self.prefix.join(&name).to_string_lossy().into_owned(),
-            rows: self.buf.len() as u64,
-            bytes: bytes.len() as u64,
-            sha256: hex(&Sha256::digest(&bytes)),
-        };
+        let info = FileInfo::of(
+            self.prefix.join(&name).to_string_lossy().into_owned(),
+            self.buf.len() as u64,
+            &bytes,
+        );
         self.buf.clear();
         self.next += 1;
         self.written.push(info.clone());

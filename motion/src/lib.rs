@@ -681,12 +681,8 @@ impl Shards<'_> {
         let bytes = encode_motion_shard(&self.buf, self.cfg.zstd_level, &self.metadata)?;
         let path = self.out.join(&rel);
         dataset::write_atomically(&path, &bytes)?;
-        self.written.push(FileInfo {
-            path: rel,
-            rows: self.buf.len() as u64,
-            bytes: bytes.len() as u64,
-            sha256: hex(&Sha256::digest(&bytes)),
-        });
+        self.written
+            .push(FileInfo::of(rel, self.buf.len() as u64, &bytes));
         self.buf.clear();
         Ok(())
     }
@@ -830,12 +826,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
     let rej_bytes = encode_motion_rejected(&rejected, cfg.zstd_level, &shards.metadata)?;
     let rej_path = cfg.out.join("rejected.parquet");
     dataset::write_atomically(&rej_path, &rej_bytes)?;
-    let rejected_info = FileInfo {
-        path: "rejected.parquet".into(),
-        rows: rejected.len() as u64,
-        bytes: rej_bytes.len() as u64,
-        sha256: hex(&Sha256::digest(&rej_bytes)),
-    };
+    let rejected_info = FileInfo::of("rejected.parquet".into(), rejected.len() as u64, &rej_bytes);
     let elapsed = started.elapsed().as_secs_f64();
     let peak = peak_rss_mib();
     let manifest = serde_json::json!({
