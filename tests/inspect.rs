@@ -303,14 +303,7 @@ fn plot_draws_bars_in_the_bins_that_hold_the_data() {
 fn shards_written_by_other_tools_are_read_by_meaning() {
     let f = built();
     let src = f.out().join("shards/shard-00000.parquet");
-    let (fixed, loose) = (f.path("fixed.parquet"), f.path("loose.parquet"));
-    let o = std::process::Command::new(python())
-        .arg("-c")
-        .arg(REWRITE_SHARD)
-        .args([&src, &fixed, &loose])
-        .output_bounded()
-        .expect("pyarrow");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (fixed, loose) = rewrite_shard(&src, f.dir.path());
     // Same rows as tpp's own shard, whatever the Arrow types and column order.
     assert_eq!(
         dataset::read_shard(&fixed).expect("read by meaning"),

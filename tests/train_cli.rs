@@ -599,14 +599,7 @@ fn sigterm_stops_training_at_a_checkpoint_with_exit_code_130() {
 fn a_shard_written_by_pyarrow_trains_and_its_bad_rows_are_recorded_not_fatal() {
     let f = built();
     let src = f.out().join("shards/shard-00000.parquet");
-    let (fixed, loose) = (f.path("fixed.parquet"), f.path("loose.parquet"));
-    let o = std::process::Command::new(python())
-        .arg("-c")
-        .arg(REWRITE_SHARD)
-        .args([&src, &fixed, &loose])
-        .output_bounded()
-        .expect("pyarrow");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (fixed, loose) = rewrite_shard(&src, f.dir.path());
     expect_code(&train(&fixed, &f.path("run-fixed"), &["--steps", "1"]), 0);
     let run = f.path("run-loose");
     expect_code(&train(&loose, &run, &["--steps", "1"]), 0);

@@ -331,7 +331,7 @@ fn strings_of(list: &ListArray, i: usize) -> Vec<String> {
 /// Reads every example of a motion shard (the schema is checked first).
 pub fn read_motion_shard(path: &Path) -> Result<Vec<MotionRecord>, Error> {
     let mut out = Vec::new();
-    for b in crate::reader::open(path, &motion_schema())? {
+    for b in crate::reader::open(path, Some(&motion_schema()))? {
         let str_col = |i: usize| b.column(i).as_string::<i32>().clone();
         let (key, split, source) = (str_col(0), str_col(1), str_col(2));
         let start = b.column(3).as_primitive::<Int32Type>().clone();
@@ -390,7 +390,7 @@ pub fn read_motion_shard(path: &Path) -> Result<Vec<MotionRecord>, Error> {
 /// Reads a motion import's rejected rows.
 pub fn read_motion_rejected(path: &Path) -> Result<Vec<MotionReject>, Error> {
     let mut out = Vec::new();
-    for b in crate::reader::open(path, &motion_rejected_schema())? {
+    for b in crate::reader::open(path, Some(&motion_rejected_schema()))? {
         let row = b.column(0).as_primitive::<Int64Type>().clone();
         let s = |i: usize| b.column(i).as_string::<i32>().clone();
         let (key, source, reason, detail) = (s(1), s(2), s(3), s(4));

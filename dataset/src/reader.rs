@@ -10,10 +10,11 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use crate::Error;
 use crate::schema::{POSE_DIM, PoseRecord, Reason, RejectRecord, rejected_schema};
 
-/// Opens a Parquet file whose leading columns must be `want`'s (names and types), and reads it.
+/// Opens a Parquet file and reads it; with `want`, its leading columns must be `want`'s (names
+/// and types), checked before any row is read.
 pub(crate) fn open(
     path: &Path,
-    want: &arrow::datatypes::Schema,
+    want: Option<&arrow::datatypes::Schema>,
 ) -> Result<Vec<RecordBatch>, Error> {
     let file = File::open(path).map_err(|source| Error::Io {
         op: "open",
@@ -27,7 +28,7 @@ pub(crate) fn open(
     };
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
     let got = builder.schema();
-    for (i, w) in want.fields().iter().enumerate() {
+    for (i, w) in want.iter().flat_map(|w| w.fields().iter()).enumerate() {
         match got.fields().get(i) {
             Some(g) if g.name() == w.name() && g.data_type() == w.data_type() => {}
             Some(g) => {
@@ -179,25 +180,7 @@ fn column<'a>(b: &'a RecordBatch, name: &str, want: &str) -> Result<Col<'a>, Str
 /// in any order, extra columns ignored, tpp's metadata not required. A row of the wrong length
 /// or with a null is an `Err` in its place, naming the column.
 pub fn read_shard_rows(path: &Path) -> Result<Vec<Result<PoseRecord, RowProblem>>, Error> {
-    let file = File::open(path).map_err(|source| Error::Io {
-        op: "open",
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let pq = |source| Error::Parquet {
-        op: "read",
-        path: path.to_path_buf(),
-        source,
-    };
-    let batches = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(pq)?
-        .build()
-        .map_err(pq)?
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|source| Error::Arrow {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    let batches = open(path, None)?;
     let invalid = |detail: String| Error::Invalid {
         path: path.to_path_buf(),
         detail,
@@ -326,7 +309,7 @@ pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
 /// Reads every row of a rejected-rows file.
 pub fn read_rejected(path: &Path) -> Result<Vec<RejectRecord>, Error> {
     let mut out = Vec::new();
-    for b in open(path, &rejected_schema())? {
+    for b in open(path, Some(&rejected_schema()))? {
         let s = |i: usize| b.column(i).as_string::<i32>();
         for r in 0..b.num_rows() {
             let code = s(4).value(r);

@@ -528,10 +528,6 @@ fn import_row(
         .map(|s| s.to_string())
         .unwrap_or_else(|| split(&name));
     examples_of(row, &clip, &mlines, true, &msplit, fps, src.betas, &mut out);
-    if !out.imported {
-        // Every example was refused (each recorded): the row is accounted for as rejected.
-        out.rejects.sort_by_key(|(r, _)| *r == Reason::BadTextLine);
-    }
     out
 }
 

@@ -386,3 +386,16 @@ loose["width"] = pa.array(cols["width"], type=pa.int64())
 loose["height"] = pa.array(cols["height"], type=pa.int64())
 pq.write_table(pa.table(loose), loose_out)
 "#;
+
+/// Runs [`REWRITE_SHARD`] on `src`: returns the well-formed rewrite and the one with bad rows.
+pub fn rewrite_shard(src: &Path, dir: &Path) -> (PathBuf, PathBuf) {
+    let (fixed, loose) = (dir.join("fixed.parquet"), dir.join("loose.parquet"));
+    let o = Command::new(python())
+        .arg("-c")
+        .arg(REWRITE_SHARD)
+        .args([src, &fixed, &loose])
+        .output_bounded()
+        .expect("pyarrow");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    (fixed, loose)
+}
