@@ -17,6 +17,7 @@ pub mod params;
 pub mod rng;
 pub mod run_files;
 pub mod sampler;
+pub mod temporal;
 pub mod text;
 pub mod trainer;
 pub mod unet;

@@ -4,6 +4,11 @@
 //! (scale-shift), and every level has cross-attention from the pose features to the text
 //! tokens (padding masked). The output has 2 × 135 channels: v, then the raw variance
 //! interpolation of [`crate::diffusion::Schedule::model_log_variance`].
+//!
+//! The same network runs on motions ([`PoseUNet::forward_frames`]: `F` frames of each sample as
+//! rows `b·F + f`, every frame attending to its sample's text) with a hook called after every
+//! 1×1 convolution and every cross-attention block ([`Site`]): stage 2's temporal layers
+//! ([`crate::temporal`]) go there. With no hook, each frame is the stage-1 model's pose.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{
@@ -189,6 +194,35 @@ fn conv1x1(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     y.reshape([b, cout, 1, 1])
 }
 
+/// Where stage 2 inserts its temporal layers: after every 1×1 convolution, and after every
+/// cross-attention block.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Site {
+    /// After a 1×1 convolution (its output).
+    Conv,
+    /// After a cross-attention block (its residual output).
+    Attn,
+}
+
+/// What runs at each [`Site`], in the order the network reaches them; `[B·F, C, 1, 1]` in and out.
+pub type Hook<'a> = &'a mut dyn FnMut(Site, Tensor<4>) -> Tensor<4>;
+
+/// A 1×1 convolution followed by the hook's layer.
+fn conv_then(conv: &Conv2d, x: Tensor<4>, hook: Hook<'_>) -> Tensor<4> {
+    hook(Site::Conv, conv1x1(conv, x))
+}
+
+/// `[B, W]` → `[B·F, W]`, each sample's row repeated for its `F` frames.
+pub(crate) fn per_frame(x: Tensor<2>, frames: usize) -> Tensor<2> {
+    if frames == 1 {
+        return x;
+    }
+    let [b, w] = x.dims();
+    x.unsqueeze_dim::<3>(1)
+        .expand([b, frames, w])
+        .reshape([b * frames, w])
+}
+
 /// Multi-head cross-attention from one query vector per sample to the text tokens, as burn's
 /// `CrossAttention` (same projections, initialisation and masking) but with the key and value
 /// projections applied to the tokens as one `[B·L, d]` matrix: burn's 3-D linear layers
@@ -235,21 +269,31 @@ impl TextAttention {
         )
     }
 
-    /// `q` `[B, C]` attending to precomputed keys and values; `mask` `[B, L]` (true =
-    /// padding) → `[B, C]`.
+    /// `q` `[B·F, C]` (the `F` frames of each sample) attending to the sample's precomputed
+    /// keys and values; `mask` `[B, L]` (true = padding) → `[B·F, C]`. With `F` = 1 this is one
+    /// query per sample, as in stage 1; with more, the frames of a sample share its text.
     fn attend(
         &self,
         q: Tensor<2>,
         (k, v): &(Tensor<4>, Tensor<4>),
         mask: Tensor<2, Bool>,
+        frames: usize,
     ) -> Tensor<2> {
-        let [b, c] = q.dims();
+        let [bf, c] = q.dims();
+        let b = bf / frames;
         let l = k.dims()[2];
         let (h, dh) = (self.heads, c / self.heads);
-        let q = self.query.forward(q).reshape([b, h, 1, dh]);
-        let scores = q.matmul(k.clone().transpose()) / (dh as f64).sqrt(); // [B, H, 1, L]
-        let scores = scores.mask_fill(mask.reshape([b, 1, 1, l]).expand([b, h, 1, l]), -1.0e4);
-        let ctx = softmax(scores, 3).matmul(v.clone()).reshape([b, c]);
+        let q = self
+            .query
+            .forward(q)
+            .reshape([b, frames, h, dh])
+            .swap_dims(1, 2); // [B, H, F, dh]
+        let scores = q.matmul(k.clone().transpose()) / (dh as f64).sqrt(); // [B, H, F, L]
+        let scores = scores.mask_fill(mask.reshape([b, 1, 1, l]).expand([b, h, frames, l]), -1.0e4);
+        let ctx = softmax(scores, 3)
+            .matmul(v.clone())
+            .swap_dims(1, 2)
+            .reshape([bf, c]);
         self.output.forward(ctx)
     }
 }
@@ -261,6 +305,25 @@ impl TextAttention {
 pub struct TextContext {
     kv: Vec<(Tensor<4>, Tensor<4>)>,
     mask: Tensor<2, Bool>,
+}
+
+impl TextContext {
+    /// The text of the samples `idx` (in that order).
+    pub fn select(&self, idx: &Tensor<1, Int>) -> Self {
+        Self {
+            kv: self
+                .kv
+                .iter()
+                .map(|(k, v)| {
+                    (
+                        k.clone().select(0, idx.clone()),
+                        v.clone().select(0, idx.clone()),
+                    )
+                })
+                .collect(),
+            mask: self.mask.clone().select(0, idx.clone()),
+        }
+    }
 }
 
 /// A residual block: GN → SiLU → 1×1 conv, scale-shift by the conditioning, GN → SiLU → dropout →
@@ -293,16 +356,18 @@ impl ResBlock {
         }
     }
 
-    fn forward(&self, x: Tensor<4>, emb: Tensor<2>) -> Tensor<4> {
-        let h = conv1x1(&self.conv1, silu(self.norm1.forward(x.clone())));
-        let [b, c, _, _] = h.dims();
-        let e = self.emb.forward(silu(emb)).reshape([b, 2 * c, 1, 1]);
-        let scale = e.clone().slice([0..b, 0..c]);
-        let shift = e.slice([0..b, c..2 * c]);
+    /// `x` `[B·F, C, 1, 1]`, `emb` the conditioning of the `B` samples `[B, temb]`.
+    fn forward(&self, x: Tensor<4>, emb: Tensor<2>, frames: usize, hook: Hook<'_>) -> Tensor<4> {
+        let h = conv_then(&self.conv1, silu(self.norm1.forward(x.clone())), hook);
+        let [bf, c, _, _] = h.dims();
+        // Projected once per sample, then shared by its frames.
+        let e = per_frame(self.emb.forward(silu(emb)), frames).reshape([bf, 2 * c, 1, 1]);
+        let scale = e.clone().slice([0..bf, 0..c]);
+        let shift = e.slice([0..bf, c..2 * c]);
         let h = self.norm2.forward(h) * (scale + 1.0) + shift;
-        let h = conv1x1(&self.conv2, self.dropout.forward(silu(h)));
+        let h = conv_then(&self.conv2, self.dropout.forward(silu(h)), hook);
         let x = match &self.skip {
-            Some(p) => conv1x1(p, x),
+            Some(p) => conv_then(p, x, hook),
             None => x,
         };
         x + h
@@ -331,11 +396,13 @@ impl AttnBlock {
         x: Tensor<4>,
         kv: &(Tensor<4>, Tensor<4>),
         mask: Tensor<2, Bool>,
+        frames: usize,
+        hook: Hook<'_>,
     ) -> Tensor<4> {
-        let [b, c, _, _] = x.dims();
-        let q = self.norm.forward(x.clone()).reshape([b, c]);
-        let a = self.dropout.forward(self.attn.attend(q, kv, mask));
-        x + a.reshape([b, c, 1, 1])
+        let [bf, c, _, _] = x.dims();
+        let q = self.norm.forward(x.clone()).reshape([bf, c]);
+        let a = self.dropout.forward(self.attn.attend(q, kv, mask, frames));
+        hook(Site::Attn, x + a.reshape([bf, c, 1, 1]))
     }
 }
 
@@ -360,8 +427,11 @@ impl Level {
         emb: Tensor<2>,
         kv: &(Tensor<4>, Tensor<4>),
         mask: Tensor<2, Bool>,
+        frames: usize,
+        hook: Hook<'_>,
     ) -> Tensor<4> {
-        self.attn.forward(self.res.forward(x, emb), kv, mask)
+        let h = self.res.forward(x, emb, frames, hook);
+        self.attn.forward(h, kv, mask, frames, hook)
     }
 }
 
@@ -446,7 +516,22 @@ impl PoseUNet {
         text: &TextContext,
         pooled: Tensor<2>,
     ) -> Tensor<2> {
-        let [b, d] = x.dims();
+        self.forward_frames(x, 1, t, text, pooled, &mut |_: Site, h: Tensor<4>| h)
+    }
+
+    /// The network on `F` = `frames` frames of each of `B` samples: `x` `[B·F, pose_dim]` (row
+    /// `b·F + f`), steps `t`, text and pooled text of the `B` samples; `hook` runs at every
+    /// [`Site`] (stage 2's temporal layers; the identity for stage 1) → `[B·F, out_dim]`.
+    pub fn forward_frames(
+        &self,
+        x: Tensor<2>,
+        frames: usize,
+        t: &[usize],
+        text: &TextContext,
+        pooled: Tensor<2>,
+        hook: Hook<'_>,
+    ) -> Tensor<2> {
+        let [bf, d] = x.dims();
         let device = x.device();
         let emb = self
             .time2
@@ -459,24 +544,31 @@ impl PoseUNet {
         let mask = || text.mask.clone();
         let mut kv = text.kv.iter();
         let mut next = || kv.next().expect("one key/value pair per attention block");
-        let mut h = conv1x1(&self.input, x.reshape([b, d, 1, 1]));
+        let mut h = conv_then(&self.input, x.reshape([bf, d, 1, 1]), hook);
         let mut skips = Vec::with_capacity(self.down.len());
         for level in &self.down {
-            h = level.forward(h, emb.clone(), next(), mask());
+            h = level.forward(h, emb.clone(), next(), mask(), frames, hook);
             skips.push(h.clone());
         }
-        h = self.mid_res1.forward(h, emb.clone());
-        h = self.mid_attn.forward(h, next(), mask());
-        h = self.mid_res2.forward(h, emb.clone());
+        h = self.mid_res1.forward(h, emb.clone(), frames, hook);
+        h = self.mid_attn.forward(h, next(), mask(), frames, hook);
+        h = self.mid_res2.forward(h, emb.clone(), frames, hook);
         for level in &self.up {
             let skip = skips.pop().unwrap_or_else(|| h.clone());
-            h = level.forward(Tensor::cat(vec![h, skip], 1), emb.clone(), next(), mask());
+            h = level.forward(
+                Tensor::cat(vec![h, skip], 1),
+                emb.clone(),
+                next(),
+                mask(),
+                frames,
+                hook,
+            );
         }
         // No norm before the head: with a 1×1 "image", a norm would divide out each sample's
         // feature scale, which the v target depends on.
-        let out = conv1x1(&self.out, silu(h));
+        let out = conv_then(&self.out, silu(h), hook);
         let [_, c, _, _] = out.dims();
-        out.reshape([b, c])
+        out.reshape([bf, c])
     }
 }
 
