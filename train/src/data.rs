@@ -114,10 +114,16 @@ pub struct SkippedRow {
     pub reason: String,
 }
 
-/// A shard's trainable rows (caption, pose) and the rows it leaves out.
-type ShardRows = (Vec<(String, [f32; POSE_DIM])>, Vec<SkippedRow>);
+/// A shard's trainable rows and the rows it leaves out.
+pub type ShardRows<R> = (Vec<R>, Vec<SkippedRow>);
 
-fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows, TrainError> {
+/// Reads one shard's trainable rows, in `frame`; `enc` decides which captions can be trained on.
+pub type ShardReader<R> = fn(&Path, &TextEncoder, Frame) -> Result<ShardRows<R>, TrainError>;
+
+/// A pose shard row the trainer uses: caption and pose.
+pub type PoseRow = (String, [f32; POSE_DIM]);
+
+fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows<PoseRow>, TrainError> {
     let data_err = |e: dataset::Error| TrainError::Data {
         path: path.to_path_buf(),
         detail: e.to_string(),
@@ -160,12 +166,14 @@ fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows, Train
 }
 
 /// Rows from the shards, in a seeded shuffled order: shards in a shuffled order per epoch, rows
-/// drawn at random from a buffer of `capacity` rows.
-pub struct ShardStream {
+/// drawn at random from a buffer of `capacity` rows. Pose rows by default; motion rows with
+/// [`ShardStream::with_reader`].
+pub struct ShardStream<R = PoseRow> {
     shards: Vec<PathBuf>,
     order: Vec<usize>,
     next: usize,
-    buffer: Vec<(String, [f32; POSE_DIM])>,
+    buffer: Vec<R>,
+    read: ShardReader<R>,
     capacity: usize,
     rng: Rng,
     /// Rows left out of the shards read so far (again each epoch), for the caller to record.
@@ -175,9 +183,23 @@ pub struct ShardStream {
 }
 
 impl ShardStream {
-    /// A stream over `shards`, its poses in `frame`.
+    /// A stream of pose rows over `shards`, its poses in `frame`.
     pub fn new(shards: Vec<PathBuf>, capacity: usize, rng: Rng, frame: Frame) -> Self {
+        Self::with_reader(shards, capacity, rng, frame, read)
+    }
+}
+
+impl<R> ShardStream<R> {
+    /// A stream over `shards` whose rows `read` gives.
+    pub fn with_reader(
+        shards: Vec<PathBuf>,
+        capacity: usize,
+        rng: Rng,
+        frame: Frame,
+        read: ShardReader<R>,
+    ) -> Self {
         Self {
+            read,
             frame,
             order: Vec::new(),
             next: 0,
@@ -202,7 +224,8 @@ impl ShardStream {
                 }
                 self.next = 0;
             }
-            let (rows, skipped) = read(&self.shards[self.order[self.next]], enc, self.frame)?;
+            let (rows, skipped) =
+                (self.read)(&self.shards[self.order[self.next]], enc, self.frame)?;
             self.next += 1;
             self.buffer.extend(rows);
             self.skipped.extend(skipped);
@@ -217,7 +240,7 @@ impl ShardStream {
     }
 
     /// The next row; `enc` decides which captions can be trained on.
-    pub fn next_row(&mut self, enc: &TextEncoder) -> Result<(String, [f32; POSE_DIM]), TrainError> {
+    pub fn next_row(&mut self, enc: &TextEncoder) -> Result<R, TrainError> {
         self.refill(enc)?;
         if self.buffer.is_empty() {
             return Err(TrainError::Data {

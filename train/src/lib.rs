@@ -13,6 +13,8 @@
 pub mod data;
 pub mod diffusion;
 pub mod error;
+pub mod motion_sampler;
+pub mod motion_trainer;
 pub mod params;
 pub mod rng;
 pub mod run_files;

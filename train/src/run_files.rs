@@ -31,11 +31,11 @@ pub struct Checkpoint {
 /// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
 /// pointing at it, then the older folders go and the run's top-level copies are refreshed. A
 /// kill at any point leaves a `checkpoint.json` whose folder is complete.
-pub(crate) fn write_checkpoint(
+pub(crate) fn write_checkpoint<M: burn::module::Module>(
     run: &Path,
     ck: &Checkpoint,
-    model: &crate::unet::PoseUNet,
-    ema: &crate::unet::PoseUNet,
+    model: &M,
+    ema: &M,
     save_optimizer: impl FnOnce(&Path) -> Result<(), TrainError>,
 ) -> Result<(), TrainError> {
     let dir = run.join(&ck.dir);

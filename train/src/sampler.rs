@@ -90,6 +90,35 @@ impl Default for SampleConfig {
     }
 }
 
+/// The text encoder a run was trained with: from `text_dir` when given (refused if it is
+/// another encoder), else from the folder `text_encoder.json` names.
+pub(crate) fn load_encoder(
+    run: &Path,
+    text_dir: Option<&Path>,
+    device: &Device,
+) -> Result<TextEncoder, TrainError> {
+    let record: TextEncoderRecord = read_json(&run.join("text_encoder.json"))?;
+    let text_dir = text_dir.unwrap_or(&record.dir);
+    if !text_dir.join("config.json").is_file() {
+        return Err(TrainError::Config(format!(
+            "the text encoder of {} is not in {} (moved? pass its folder)",
+            run.display(),
+            text_dir.display()
+        )));
+    }
+    let encoder = TextEncoder::load(text_dir, device)?;
+    record.check(&TextEncoderRecord::of(text_dir, &encoder)?, run)?;
+    Ok(encoder)
+}
+
+/// A run's normalisation (its frame checked) and diffusion schedule.
+pub(crate) fn run_settings(run: &Path) -> Result<(Normalization, Schedule), TrainError> {
+    let train: TrainConfig = read_json(&run.join("train.json"))?;
+    let norm: Normalization = read_json(&run.join("normalization.json"))?;
+    norm.frame()?;
+    Ok((norm, Schedule::cosine(train.diffusion_steps)))
+}
+
 /// A trained run, loaded for sampling.
 pub struct Run {
     model: PoseUNet,
@@ -103,31 +132,24 @@ impl Run {
     /// and the text encoder it was trained with: from `text_dir` when given (refused if it is
     /// another encoder), else from the folder `text_encoder.json` names.
     pub fn load(run: &Path, text_dir: Option<&Path>, device: &Device) -> Result<Self, TrainError> {
-        let record: TextEncoderRecord = read_json(&run.join("text_encoder.json"))?;
-        let text_dir = text_dir.unwrap_or(&record.dir);
-        if !text_dir.join("config.json").is_file() {
+        if crate::motion_trainer::is_motion_run(run) {
             return Err(TrainError::Config(format!(
-                "the text encoder of {} is not in {} (moved? pass its folder)",
-                run.display(),
-                text_dir.display()
+                "{} is a stage-2 (motion) run: sample it with `tpp sample motion`",
+                run.display()
             )));
         }
         let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
-        let train: TrainConfig = read_json(&run.join("train.json"))?;
-        let norm: Normalization = read_json(&run.join("normalization.json"))?;
-        norm.frame()?;
+        let (norm, schedule) = run_settings(run)?;
         let model = params::load(
             cfg.init(device).map_err(TrainError::Config)?,
             &run.join("ema.safetensors"),
             device,
         )?;
-        let encoder = TextEncoder::load(text_dir, device)?;
-        record.check(&TextEncoderRecord::of(text_dir, &encoder)?, run)?;
         Ok(Self {
             model,
             norm,
-            schedule: Schedule::cosine(train.diffusion_steps),
-            encoder,
+            schedule,
+            encoder: load_encoder(run, text_dir, device)?,
         })
     }
 
@@ -173,58 +195,73 @@ impl Run {
         rng: &mut Rng,
         device: &Device,
     ) -> Result<Vec<f32>, TrainError> {
-        let seq = timesteps(cfg.steps, self.schedule.steps);
-        let steps = seq.len();
-        let respaced = respaced(&self.schedule, &seq);
         let n = texts.len();
         let cond = self.encoder.encode(texts, false, device)?;
         let null = self.encoder.encode(&vec![""; n], false, device)?;
         // The text's keys and values do not change between steps: projected once.
-        let cond_kv = self
-            .model
-            .text_context(cond.tokens.clone(), cond.mask.clone());
-        let null_kv = self
-            .model
-            .text_context(null.tokens.clone(), null.mask.clone());
-        let mut normal = |k: usize| -> Tensor<2> {
-            let v: Vec<f32> = (0..k).map(|_| rng.normal()).collect();
-            Tensor::from_data(TensorData::new(v, [k / POSE_DIM, POSE_DIM]), device)
-        };
-        let mut x = normal(n * POSE_DIM);
-        for (i, &s) in seq.iter().enumerate() {
+        let cond_kv = self.model.text_context(cond.tokens, cond.mask);
+        let null_kv = self.model.text_context(null.tokens, null.mask);
+        denoise(&self.schedule, cfg, n, rng, device, |x, s| {
             let t = vec![s; n];
-            let out_c = self
-                .model
-                .forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone());
-            let out_u = self
-                .model
-                .forward_with(x.clone(), &t, &null_kv, null.pooled.clone());
-            let v = guide(
-                out_u.clone().slice([0..n, 0..POSE_DIM]),
-                out_c.clone().slice([0..n, 0..POSE_DIM]),
-                cfg.guidance,
-            );
-            x = match cfg.sampler {
-                Sampler::Ddim => {
-                    let prev = seq.get(i + 1).copied();
-                    self.schedule.ddim_step(x, v, &t, prev)
-                }
-                Sampler::Ddpm => {
-                    // The variance output interpolates β'/β̃' of the respaced schedule.
-                    let raw = out_c.slice([0..n, POSE_DIM..2 * POSE_DIM]);
-                    let k = vec![steps - 1 - i; n];
-                    let noise = normal(n * POSE_DIM);
-                    let x0 = self.schedule.x0_from_v(x.clone(), v, &t);
-                    // The respaced step works on ε-free quantities: posterior from x̂₀ and x_t.
-                    respaced.ddpm_step_from_x0(x0, x, raw, &k, noise)
-                }
-            };
-        }
-        x.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .map_err(|_| TrainError::Backend("read the samples back as f32".into()))
+            (
+                self.model
+                    .forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone()),
+                self.model
+                    .forward_with(x, &t, &null_kv, null.pooled.clone()),
+            )
+        })
     }
+}
+
+/// The denoising loop of every sampler: `rows` rows of pose channels from noise, where
+/// `predict(x, s)` gives the model's conditional and unconditional outputs at step `s`;
+/// guided v, then a DDIM step or a DDPM step with the learned variances of the respaced
+/// schedule. Returns the rows, normalised.
+pub(crate) fn denoise(
+    schedule: &Schedule,
+    cfg: &SampleConfig,
+    rows: usize,
+    rng: &mut Rng,
+    device: &Device,
+    predict: impl Fn(Tensor<2>, usize) -> (Tensor<2>, Tensor<2>),
+) -> Result<Vec<f32>, TrainError> {
+    let seq = timesteps(cfg.steps, schedule.steps);
+    let steps = seq.len();
+    let respaced = respaced(schedule, &seq);
+    let n = rows;
+    let mut normal = |k: usize| -> Tensor<2> {
+        let v: Vec<f32> = (0..k).map(|_| rng.normal()).collect();
+        Tensor::from_data(TensorData::new(v, [k / POSE_DIM, POSE_DIM]), device)
+    };
+    let mut x = normal(n * POSE_DIM);
+    for (i, &s) in seq.iter().enumerate() {
+        let t = vec![s; n];
+        let (out_c, out_u) = predict(x.clone(), s);
+        let v = guide(
+            out_u.slice([0..n, 0..POSE_DIM]),
+            out_c.clone().slice([0..n, 0..POSE_DIM]),
+            cfg.guidance,
+        );
+        x = match cfg.sampler {
+            Sampler::Ddim => {
+                let prev = seq.get(i + 1).copied();
+                schedule.ddim_step(x, v, &t, prev)
+            }
+            Sampler::Ddpm => {
+                // The variance output interpolates β'/β̃' of the respaced schedule.
+                let raw = out_c.slice([0..n, POSE_DIM..2 * POSE_DIM]);
+                let k = vec![steps - 1 - i; n];
+                let noise = normal(n * POSE_DIM);
+                let x0 = schedule.x0_from_v(x.clone(), v, &t);
+                // The respaced step works on ε-free quantities: posterior from x̂₀ and x_t.
+                respaced.ddpm_step_from_x0(x0, x, raw, &k, noise)
+            }
+        };
+    }
+    x.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|_| TrainError::Backend("read the samples back as f32".into()))
 }
 
 /// `steps` evenly spaced timesteps of a `t_total`-step schedule, from T−1 down to 0.

@@ -202,14 +202,22 @@ pub struct TrainSummary {
 }
 
 /// Text embeddings per caption, kept on the host.
-struct TextCache {
+pub(crate) struct TextCache {
     map: HashMap<String, (usize, Vec<f32>, Vec<f32>)>,
     limit: usize,
 }
 
 impl TextCache {
+    /// A cache of at most `limit` captions.
+    pub(crate) fn new(limit: usize) -> Self {
+        Self {
+            map: HashMap::new(),
+            limit,
+        }
+    }
+
     /// The batch's text: token embeddings padded to the longest caption, mask, pooled.
-    fn batch(
+    pub(crate) fn batch(
         &mut self,
         enc: &TextEncoder,
         captions: &[String],
@@ -278,16 +286,37 @@ impl TextCache {
 }
 
 /// What a run carries from step to step (and what a checkpoint restores).
-struct RunState {
-    norm: Normalization,
-    model: PoseUNet,
-    ema: PoseUNet,
-    optim: ModuleOptimizer,
-    rng: Rng,
+pub(crate) struct RunState<M = PoseUNet> {
+    pub(crate) norm: Normalization,
+    pub(crate) model: M,
+    pub(crate) ema: M,
+    pub(crate) optim: ModuleOptimizer,
+    pub(crate) rng: Rng,
     /// The step this invocation started from.
-    start: usize,
+    pub(crate) start: usize,
     /// Steps skipped for a non-finite loss, so far.
-    skipped: usize,
+    pub(crate) skipped: usize,
+}
+
+/// The AdamW of every run: decoupled weight decay, clipping by the global gradient norm.
+pub(crate) fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
+    AdamWConfig::new()
+        .with_weight_decay(cfg.weight_decay)
+        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
+        .init()
+}
+
+/// Loads the optimiser state saved in checkpoint folder `dir`.
+pub(crate) fn load_optimizer(
+    optim: ModuleOptimizer,
+    dir: &Path,
+) -> Result<ModuleOptimizer, TrainError> {
+    let opt_path = dir.join("optimizer.bin");
+    optim.load(&opt_path).map_err(|e| TrainError::Optimizer {
+        op: "load",
+        path: opt_path.clone(),
+        detail: e.to_string(),
+    })
 }
 
 /// Checks the data and the settings, before anything slow (the text encoder) is loaded.
@@ -302,7 +331,7 @@ fn check_inputs(shards: &[PathBuf], cfg: &TrainConfig, run: &Path) -> Result<(),
 }
 
 /// Checks that the text encoder gives the width the model expects.
-fn check_encoder(
+pub(crate) fn check_encoder(
     model_cfg: &PoseUNetConfig,
     encoder: &TextEncoder,
     text_dir: &Path,
@@ -337,10 +366,7 @@ fn open_run(
     } else {
         write_json(&text_path, &text_record)?;
     }
-    let optim = AdamWConfig::new()
-        .with_weight_decay(cfg.weight_decay)
-        .with_grad_clipping(Some(GradientClippingConfig::Norm(cfg.grad_clip)))
-        .init();
+    let optim = optimizer(cfg);
     let ckpt_path = run.join("checkpoint.json");
     let norm_path = run.join("normalization.json");
     if !ckpt_path.exists() {
@@ -375,12 +401,7 @@ fn open_run(
     let dir = run.join(&ck.dir);
     let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
     let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
-    let opt_path = dir.join("optimizer.bin");
-    let optim = optim.load(&opt_path).map_err(|e| TrainError::Optimizer {
-        op: "load",
-        path: opt_path.clone(),
-        detail: e.to_string(),
-    })?;
+    let optim = load_optimizer(optim, &dir)?;
     Ok(RunState {
         norm: read_json::<Normalization>(&norm_path)?,
         model,
@@ -455,7 +476,7 @@ fn step(
 }
 
 /// The metrics log: means over the steps since the last line.
-struct Metrics {
+pub(crate) struct Metrics {
     path: PathBuf,
     file: std::fs::File,
     window: Vec<(f64, f64, f64)>,
@@ -520,7 +541,7 @@ impl Metrics {
 }
 
 /// Writes the checkpoint of step `done`.
-fn checkpoint(run: &Path, st: &RunState, done: usize) -> Result<(), TrainError> {
+fn checkpoint<M: Module>(run: &Path, st: &RunState<M>, done: usize) -> Result<(), TrainError> {
     let ck = Checkpoint {
         step: done,
         rng: st.rng,
@@ -551,7 +572,7 @@ pub fn train(
     check_inputs(&shards, cfg, run)?;
     let encoder = TextEncoder::load(text_dir, device)?;
     check_encoder(model_cfg, &encoder, text_dir)?;
-    let mut st = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
+    let st = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
     // The data order replays from the seed, so a resumed run draws the batches it would have.
     let mut stream = ShardStream::new(
@@ -560,40 +581,63 @@ pub fn train(
         Rng(cfg.seed ^ 0x5EED),
         st.norm.frame()?,
     );
-    let mut cache = TextCache {
-        map: HashMap::new(),
-        limit: cfg.text_cache,
-    };
+    let mut cache = TextCache::new(cfg.text_cache);
     for _ in 0..st.start * cfg.batch_size {
         stream.next_row(&encoder)?;
     }
-    let mut skipped_rows = SkippedLog::open(&run.join("skipped_rows.jsonl"))?;
+    let skipped_rows = SkippedLog::open(&run.join("skipped_rows.jsonl"))?;
+    let advance = |st: &mut Option<RunState>, done: usize| {
+        let mut s = st.take().expect("state is put back after every step");
+        let (poses, captions) = draw_batch(&mut stream, &encoder, &mut s, cfg)?;
+        let text = cache.batch(&encoder, &captions, device)?;
+        let (next, terms) = step(s, &schedule, cfg, (poses, text), cfg.lr_at(done), device);
+        *st = Some(next);
+        Ok((terms, std::mem::take(&mut stream.skipped)))
+    };
+    drive(run, cfg, st, skipped_rows, advance, on_log)
+}
+
+/// What one step of [`drive`] did: its loss terms (`None`: skipped for a non-finite loss) and
+/// the rows its batch left out.
+pub(crate) type Advanced = (Option<(f64, f64, f64)>, Vec<crate::data::SkippedRow>);
+
+/// The loop every training run shares: from `st.start` to `cfg.steps`, `advance` takes one
+/// step (drawing its batch); this records skipped rows and steps, writes metrics lines (seen by
+/// `on_log`, which may stop the run) and checkpoints, and returns the summary.
+pub(crate) fn drive<M: Module>(
+    run: &Path,
+    cfg: &TrainConfig,
+    st: RunState<M>,
+    mut skipped_rows: SkippedLog,
+    mut advance: impl FnMut(&mut Option<RunState<M>>, usize) -> Result<Advanced, TrainError>,
+    on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
+) -> Result<TrainSummary, TrainError> {
     let mut metrics = Metrics::open(run, st.start)?;
     let mut done = st.start;
+    let mut slot = Some(st);
     while done < cfg.steps {
-        let (poses, captions) = draw_batch(&mut stream, &encoder, &mut st, cfg)?;
-        skipped_rows.record(std::mem::take(&mut stream.skipped))?;
-        let text = cache.batch(&encoder, &captions, device)?;
         let lr = cfg.lr_at(done);
-        let (next, terms) = step(st, &schedule, cfg, (poses, text), lr, device);
-        st = next;
+        let (terms, skipped) = advance(&mut slot, done)?;
+        skipped_rows.record(skipped)?;
+        let st = slot.as_mut().expect("advance puts the state back");
         match terms {
             Some(terms) => metrics.window.push(terms),
             None => st.skipped += 1,
         }
         done += 1;
         let mut stop = false;
-        if done % cfg.log_every.max(1) == 0 || done == cfg.steps {
+        if done.is_multiple_of(cfg.log_every.max(1)) || done == cfg.steps {
             let log = metrics.line(done, lr, cfg.batch_size, st.skipped)?;
             stop = on_log(&log).is_break();
         }
-        if stop || done % cfg.checkpoint_every.max(1) == 0 || done == cfg.steps {
-            checkpoint(run, &st, done)?;
+        if stop || done.is_multiple_of(cfg.checkpoint_every.max(1)) || done == cfg.steps {
+            checkpoint(run, st, done)?;
         }
         if stop {
             break;
         }
     }
+    let st = slot.expect("state");
     Ok(TrainSummary {
         steps: done,
         resumed_at: st.start,

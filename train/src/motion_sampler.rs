@@ -1,0 +1,141 @@
+//! Sampling motions from a stage-2 run: every frame of a motion denoised at once (not one
+//! after another), with stage 1's guidance and samplers ([`crate::sampler::denoise`]). Returns
+//! frames in the run's body frame, de-normalised; writing files is the caller's.
+
+use std::path::Path;
+
+use burn::prelude::*;
+use pose::{POSE_DIM, Pose};
+
+use crate::data::Normalization;
+use crate::diffusion::Schedule;
+use crate::error::TrainError;
+use crate::motion_trainer::{build, is_motion_run};
+use crate::params;
+use crate::rng::Rng;
+use crate::run_files::read_json;
+use crate::sampler::{SampleConfig, denoise, load_encoder, run_settings};
+use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
+use crate::text::TextEncoder;
+
+/// A trained stage-2 run, loaded for sampling.
+pub struct MotionRun {
+    model: MotionUNet,
+    cfg: MotionUNetConfig,
+    norm: Normalization,
+    schedule: Schedule,
+    encoder: TextEncoder,
+}
+
+impl MotionRun {
+    /// Motions denoised at once.
+    pub const BATCH: usize = 16;
+
+    /// Loads a stage-2 run's config, settings and EMA weights, and its text encoder (from
+    /// `text_dir` when given, refused if it is another).
+    pub fn load(run: &Path, text_dir: Option<&Path>, device: &Device) -> Result<Self, TrainError> {
+        if !is_motion_run(run) {
+            return Err(TrainError::Config(format!(
+                "{} is not a stage-2 run (no motion.json){}",
+                run.display(),
+                if run.join("config.json").is_file() {
+                    ": a stage-1 run samples poses (`tpp sample pose`); `tpp train motion --init` it for motions"
+                } else {
+                    ""
+                }
+            )));
+        }
+        let cfg: MotionUNetConfig = read_json(&run.join("config.json"))?;
+        cfg.validate().map_err(TrainError::Config)?;
+        let (norm, schedule) = run_settings(run)?;
+        let model = params::load(build(&cfg, device)?, &run.join("ema.safetensors"), device)?;
+        Ok(Self {
+            model,
+            cfg,
+            norm,
+            schedule,
+            encoder: load_encoder(run, text_dir, device)?,
+        })
+    }
+
+    /// The longest motion the model takes.
+    pub fn max_frames(&self) -> usize {
+        self.cfg.max_frames
+    }
+
+    /// The body frame the run trained in, which its samples are in.
+    pub fn frame(&self) -> pose::frame::Frame {
+        self.norm.frame().unwrap_or(pose::frame::Frame::Training)
+    }
+
+    /// `cfg.num` motions of `frames` frames for each prompt: `[prompts × num][frames]`.
+    pub fn sample(
+        &self,
+        prompts: &[&str],
+        frames: usize,
+        cfg: &SampleConfig,
+        device: &Device,
+    ) -> Result<Vec<Vec<Pose>>, TrainError> {
+        cfg.validate(prompts.len())?;
+        if frames == 0 || frames > self.cfg.max_frames {
+            return Err(TrainError::Sampling(format!(
+                "frames = {frames}: must be in 1..={} (the model's max_frames)",
+                self.cfg.max_frames
+            )));
+        }
+        let poses = prompts.len().saturating_mul(cfg.num).saturating_mul(frames);
+        if poses > SampleConfig::MAX_POSES {
+            return Err(TrainError::Sampling(format!(
+                "{} prompt(s) × num {} × {frames} frames = {poses} poses, more than the {} one run writes",
+                prompts.len(),
+                cfg.num,
+                SampleConfig::MAX_POSES
+            )));
+        }
+        // Checked per prompt, so that an error names the prompt, not its n-th copy.
+        self.encoder.tokenize_content(prompts)?;
+        let texts: Vec<&str> = prompts
+            .iter()
+            .flat_map(|p| std::iter::repeat_n(*p, cfg.num))
+            .collect();
+        let mut rng = Rng(cfg.seed);
+        let mut out = Vec::with_capacity(texts.len());
+        for batch in texts.chunks(Self::BATCH) {
+            let data = self.sample_batch(batch, frames, cfg, &mut rng, device)?;
+            let data = self.norm.invert(&data);
+            for m in data.chunks_exact(frames * POSE_DIM) {
+                out.push(
+                    m.chunks_exact(POSE_DIM)
+                        .map(|c| std::array::from_fn::<f32, POSE_DIM, _>(|k| c[k]))
+                        .collect(),
+                );
+            }
+        }
+        Ok(out)
+    }
+
+    fn sample_batch(
+        &self,
+        texts: &[&str],
+        frames: usize,
+        cfg: &SampleConfig,
+        rng: &mut Rng,
+        device: &Device,
+    ) -> Result<Vec<f32>, TrainError> {
+        let b = texts.len();
+        let cond = self.encoder.encode(texts, false, device)?;
+        let null = self.encoder.encode(&vec![""; b], false, device)?;
+        let cond_kv = self.model.text_context(cond.tokens, cond.mask);
+        let null_kv = self.model.text_context(null.tokens, null.mask);
+        let mask = FrameMask::new(&vec![frames; b], frames, device);
+        denoise(&self.schedule, cfg, b * frames, rng, device, |x, s| {
+            let t = vec![s; b];
+            (
+                self.model
+                    .forward(x.clone(), &mask, &t, &cond_kv, cond.pooled.clone()),
+                self.model
+                    .forward(x, &mask, &t, &null_kv, null.pooled.clone()),
+            )
+        })
+    }
+}

@@ -1,0 +1,633 @@
+//! Stage-2 training: the stage-1 run's EMA weights inside a [`MotionUNet`] (temporal layers
+//! fresh, so that it starts as stage 1 on every frame), fine-tuned on motion shards
+//! (text-conditional: one of an example's captions at random each time, dropped to the null
+//! text at `cond_drop`) and, in the same batches, on an unconditional motion set such as
+//! GTA-Human (always the null text). Each example is a random window of at most
+//! [`MotionTrainConfig::frames`] frames; a batch is padded to its longest window and padded
+//! frames are masked (see [`crate::temporal`]) and left out of the loss, which is stage 1's
+//! hybrid loss over every real frame. All frames are denoised at once.
+//!
+//! Everything else is stage 1's: AdamW with warm-up and cosine decay, EMA, NaN steps skipped
+//! and counted, checkpoints with optimiser state from which a resumed run ends bit-identical
+//! (the data order replays from the seed), the metrics log, skipped rows with their reasons.
+//!
+//! Run folder, beside stage 1's files: `config.json` is a [`MotionUNetConfig`], `motion.json`
+//! the [`MotionRunRecord`] (the stage-1 run it started from, with the sha256 of its weights, the
+//! window length and the unconditional share). Normalisation: the stage-1 run's mean and std
+//! for the rotation channels (the network's input space stays the one it was trained on); the
+//! translation channels' own, from the motions (stage 1's are image-space camera
+//! translations, which say nothing about a walk's metres).
+
+use std::path::{Path, PathBuf};
+
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use pose::frame::Frame;
+use pose::{POSE_DIM, Pose, TRANSLATION};
+use serde::{Deserialize, Serialize};
+
+use crate::data::{Normalization, ShardRows, ShardStream, SkippedRow};
+use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
+use crate::error::{TrainError, io};
+use crate::params;
+use crate::rng::Rng;
+use crate::run_files::{Checkpoint, SkippedLog, TextEncoderRecord, read_json, write_json};
+use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
+use crate::text::{TextBatch, TextEncoder};
+use crate::trainer::{
+    Advanced, RunState, StepLog, TextCache, TrainConfig, TrainSummary, check_encoder, drive,
+    load_optimizer, optimizer,
+};
+use crate::unet::PoseUNetConfig;
+
+/// Stage-2 settings beside [`TrainConfig`]; recorded in `motion.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionTrainConfig {
+    /// The longest window of an example (frames at 20 fps).
+    pub frames: usize,
+    /// Share of each batch drawn from the unconditional set, when there is one.
+    pub unconditional_share: f64,
+}
+
+impl MotionTrainConfig {
+    /// HumanML3D's `max_motion_length` (9.8 s at 20 fps): its longest clips fit whole.
+    pub const FRAMES: usize = 196;
+    /// A quarter of each batch unconditional: enough to keep the model's unconditional branch
+    /// (which guidance subtracts) trained on the larger motion variety, while three quarters
+    /// of the gradient stays text-conditional.
+    pub const UNCONDITIONAL_SHARE: f64 = 0.25;
+
+    /// Checks the settings against the model's limit.
+    pub fn validate(&self, max_frames: usize) -> Result<(), TrainError> {
+        if self.frames == 0 || self.frames > max_frames {
+            return Err(TrainError::Config(format!(
+                "frames = {}: must be in 1..={max_frames} (the model's max_frames)",
+                self.frames
+            )));
+        }
+        if !(0.0..1.0).contains(&self.unconditional_share) {
+            return Err(TrainError::Config(format!(
+                "unconditional_share = {}: must be in [0, 1)",
+                self.unconditional_share
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl Default for MotionTrainConfig {
+    fn default() -> Self {
+        Self {
+            frames: Self::FRAMES,
+            unconditional_share: Self::UNCONDITIONAL_SHARE,
+        }
+    }
+}
+
+/// `motion.json` of a stage-2 run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MotionRunRecord {
+    /// The stage-1 run the weights came from.
+    pub init: PathBuf,
+    /// sha256 of its `ema.safetensors` when this run started.
+    pub init_ema_sha256: String,
+    /// The stage-2 settings.
+    pub config: MotionTrainConfig,
+    /// Whether an unconditional set was given.
+    pub unconditional: bool,
+}
+
+/// Whether `dir` is a stage-2 run (it has `motion.json`).
+pub fn is_motion_run(dir: &Path) -> bool {
+    dir.join("motion.json").is_file()
+}
+
+/// What stage 2 trains on.
+#[derive(Debug, Clone)]
+pub struct MotionData {
+    /// Text-conditional motion shards (`tpp motion import`).
+    pub shards: Vec<PathBuf>,
+    /// Unconditional motion shards (e.g. GTA-Human), possibly none.
+    pub unconditional: Vec<PathBuf>,
+}
+
+/// A motion example as training uses it.
+#[derive(Debug, Clone)]
+pub struct MotionRow {
+    /// The captions that have tokens (none: the null text).
+    pub captions: Vec<String>,
+    /// The frames, in the run's frame.
+    pub frames: Vec<Pose>,
+}
+
+fn read_with(
+    path: &Path,
+    enc: &TextEncoder,
+    frame: Frame,
+    conditional: bool,
+) -> Result<ShardRows<MotionRow>, TrainError> {
+    let records = dataset::motion::read_motion_shard(path).map_err(|e| TrainError::Data {
+        path: path.to_path_buf(),
+        detail: e.to_string(),
+    })?;
+    let (mut rows, mut skipped) = (Vec::with_capacity(records.len()), Vec::new());
+    for (i, r) in records.into_iter().enumerate() {
+        let mut skip = |reason: &str| {
+            skipped.push(SkippedRow {
+                shard: path.to_path_buf(),
+                row: i,
+                key: r.key.clone(),
+                reason: reason.into(),
+            })
+        };
+        if r.pose.is_empty() {
+            skip("empty_motion");
+            continue;
+        }
+        if r.pose.iter().flatten().any(|v| !v.is_finite()) {
+            skip("non_finite_pose");
+            continue;
+        }
+        let captions: Vec<String> = if conditional && !r.captions.is_empty() {
+            let refs: Vec<&str> = r.captions.iter().map(String::as_str).collect();
+            let counts = enc.content_tokens(&refs)?;
+            let kept: Vec<String> = r
+                .captions
+                .iter()
+                .zip(counts)
+                .filter(|(_, n)| *n > 0)
+                .map(|(c, _)| c.clone())
+                .collect();
+            if kept.is_empty() {
+                skip("caption_without_tokens");
+                continue;
+            }
+            kept
+        } else {
+            Vec::new()
+        };
+        let frames = r
+            .pose
+            .iter()
+            .map(|p| pose::frame::convert(p, Frame::Training, frame))
+            .collect();
+        rows.push(MotionRow { captions, frames });
+    }
+    Ok((rows, skipped))
+}
+
+/// The conditional reader: captions without tokens are dropped, an example with captions but
+/// none usable is skipped (`caption_without_tokens`); one without any captions trains with the
+/// null text.
+pub fn read_motions(
+    path: &Path,
+    enc: &TextEncoder,
+    frame: Frame,
+) -> Result<ShardRows<MotionRow>, TrainError> {
+    read_with(path, enc, frame, true)
+}
+
+/// The unconditional reader: captions are ignored.
+pub fn read_unconditional(
+    path: &Path,
+    enc: &TextEncoder,
+    frame: Frame,
+) -> Result<ShardRows<MotionRow>, TrainError> {
+    read_with(path, enc, frame, false)
+}
+
+/// The stage-1 normalisation with the translation channels' mean and std taken over every
+/// frame of the motions (rows the reader skips left out).
+fn motion_normalization(
+    stage1: &Normalization,
+    shards: &[PathBuf],
+    enc: &TextEncoder,
+    frame: Frame,
+) -> Result<Normalization, TrainError> {
+    let (mut sum, mut sq, mut n) = ([0f64; 3], [0f64; 3], 0f64);
+    for s in shards {
+        for row in read_motions(s, enc, frame)?.0 {
+            for p in &row.frames {
+                for k in 0..3 {
+                    let v = p[TRANSLATION.start + k] as f64;
+                    sum[k] += v;
+                    sq[k] += v * v;
+                }
+                n += 1.0;
+            }
+        }
+    }
+    if n == 0.0 {
+        return Err(TrainError::Data {
+            path: shards.first().cloned().unwrap_or_default(),
+            detail: "the motion shards hold no trainable example (see skipped_rows.jsonl)".into(),
+        });
+    }
+    let mut norm = stage1.clone();
+    for k in 0..3 {
+        let mean = sum[k] / n;
+        let sd = (sq[k] / n - mean * mean).max(0.0).sqrt();
+        norm.mean[TRANSLATION.start + k] = mean as f32;
+        norm.std[TRANSLATION.start + k] = if sd < 1e-6 { 1.0 } else { sd as f32 };
+    }
+    norm.frame = frame.name().into();
+    Ok(norm)
+}
+
+/// The files of a stage-1 run that stage 2 starts from, checked to be there.
+fn check_init(init: &Path) -> Result<(), TrainError> {
+    if !init.is_dir() {
+        return Err(TrainError::Config(format!(
+            "--init {}: no such run folder (a `tpp train pose` output)",
+            init.display()
+        )));
+    }
+    if is_motion_run(init) {
+        return Err(TrainError::Config(format!(
+            "--init {} is a stage-2 (motion) run; stage 2 starts from a stage-1 `tpp train pose` run",
+            init.display()
+        )));
+    }
+    for f in [
+        "config.json",
+        "normalization.json",
+        "text_encoder.json",
+        "checkpoint.json",
+        "ema.safetensors",
+    ] {
+        if !init.join(f).is_file() {
+            return Err(TrainError::Config(format!(
+                "--init {} is not a complete stage-1 run: it has no {f} (did its training write a checkpoint?)",
+                init.display()
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Checks everything that can be checked before the run folder is touched.
+fn check_inputs(
+    data: &MotionData,
+    init: &Path,
+    cfg: &TrainConfig,
+    mcfg: &MotionTrainConfig,
+) -> Result<(), TrainError> {
+    cfg.validate()?;
+    mcfg.validate(MotionUNetConfig::MAX_FRAMES)?;
+    if data.shards.is_empty() {
+        return Err(TrainError::Config("no motion shards to train on".into()));
+    }
+    for s in data.shards.iter().chain(&data.unconditional) {
+        if !dataset::motion::is_motion_shard(s) {
+            return Err(TrainError::Data {
+                path: s.clone(),
+                detail: "not a motion shard (no tpp motion schema; pose shards train stage 1, with `tpp train pose`)".into(),
+            });
+        }
+    }
+    check_init(init)
+}
+
+/// Opens (fresh or resumed) a stage-2 run.
+#[allow(clippy::too_many_arguments)]
+fn open_run(
+    run: &Path,
+    init: &Path,
+    data: &MotionData,
+    cfg: &TrainConfig,
+    mcfg: &MotionTrainConfig,
+    encoder: &TextEncoder,
+    text_dir: &Path,
+    device: &Device,
+) -> Result<(RunState<MotionUNet>, MotionUNetConfig), TrainError> {
+    let spatial_cfg: PoseUNetConfig = read_json(&init.join("config.json"))?;
+    let model_cfg = MotionUNetConfig::of(spatial_cfg);
+    model_cfg.validate().map_err(TrainError::Config)?;
+    check_encoder(&model_cfg.spatial, encoder, text_dir)?;
+    let init_text: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
+    let text_record = TextEncoderRecord::of(text_dir, encoder)?;
+    init_text.check(&text_record, init)?;
+    let record = MotionRunRecord {
+        init: std::path::absolute(init).unwrap_or_else(|_| init.to_path_buf()),
+        init_ema_sha256: dataset::hash_file(&init.join("ema.safetensors"))?.1,
+        config: mcfg.clone(),
+        unconditional: !data.unconditional.is_empty(),
+    };
+    let ckpt_path = run.join("checkpoint.json");
+    if !ckpt_path.exists() {
+        let stage1: Normalization = read_json(&init.join("normalization.json"))?;
+        let frame = stage1.frame()?;
+        let norm = motion_normalization(&stage1, &data.shards, encoder, frame)?;
+        std::fs::create_dir_all(run).map_err(io("create", run))?;
+        write_json(&run.join("text_encoder.json"), &text_record)?;
+        write_json(&run.join("normalization.json"), &norm)?;
+        write_json(&run.join("config.json"), &model_cfg)?;
+        write_json(&run.join("train.json"), cfg)?;
+        write_json(&run.join("motion.json"), &record)?;
+        let spatial = params::load(
+            model_cfg.spatial.init(device).map_err(TrainError::Config)?,
+            &init.join("ema.safetensors"),
+            device,
+        )?;
+        device.seed(cfg.seed);
+        let model = params::name_ids(
+            MotionUNet::new(spatial, &model_cfg, device).map_err(TrainError::Config)?,
+        );
+        return Ok((
+            RunState {
+                norm,
+                ema: model.clone(),
+                model,
+                optim: optimizer(cfg),
+                rng: Rng(cfg.seed),
+                start: 0,
+                skipped: 0,
+            },
+            model_cfg,
+        ));
+    }
+    let saved: MotionUNetConfig = read_json(&run.join("config.json"))?;
+    let saved_record: MotionRunRecord = read_json(&run.join("motion.json"))?;
+    read_json::<TextEncoderRecord>(&run.join("text_encoder.json"))?.check(&text_record, run)?;
+    if saved != model_cfg || saved_record.config != record.config {
+        return Err(TrainError::Config(format!(
+            "{} was started with another model or stage-2 config (see its config.json and motion.json); use another --out",
+            run.display()
+        )));
+    }
+    if saved_record.unconditional != record.unconditional {
+        return Err(TrainError::Config(format!(
+            "{} was started {} an unconditional set; resume it the same way",
+            run.display(),
+            if saved_record.unconditional {
+                "with"
+            } else {
+                "without"
+            }
+        )));
+    }
+    let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
+    let net = build(&saved, device)?;
+    let dir = run.join(&ck.dir);
+    let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
+    let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
+    Ok((
+        RunState {
+            norm: read_json(&run.join("normalization.json"))?,
+            model,
+            ema,
+            optim: load_optimizer(optimizer(cfg), &dir)?,
+            rng: ck.rng,
+            start: ck.step,
+            skipped: ck.skipped,
+        },
+        saved,
+    ))
+}
+
+/// A motion U-Net of `cfg`'s architecture (weights to be loaded).
+pub(crate) fn build(cfg: &MotionUNetConfig, device: &Device) -> Result<MotionUNet, TrainError> {
+    let spatial = cfg.spatial.init(device).map_err(TrainError::Config)?;
+    Ok(params::name_ids(
+        MotionUNet::new(spatial, cfg, device).map_err(TrainError::Config)?,
+    ))
+}
+
+/// A batch of normalised motion windows, padded to the longest.
+struct MotionBatch {
+    /// `[B·F·135]`, padded frames 0.
+    x: Vec<f32>,
+    /// Real frames per motion.
+    lengths: Vec<usize>,
+    /// F.
+    frames: usize,
+    /// One caption per motion ("" = the null text).
+    captions: Vec<String>,
+}
+
+/// The data side of a run: the streams and the generator of every data choice (which set, which
+/// window, which caption, whether it is dropped). Not checkpointed: a resumed run replays it
+/// from the seed, as it does the streams.
+struct Draw {
+    cond: ShardStream<MotionRow>,
+    uncond: Option<ShardStream<MotionRow>>,
+    rng: Rng,
+}
+
+impl Draw {
+    fn batch(
+        &mut self,
+        enc: &TextEncoder,
+        norm: &Normalization,
+        cfg: &TrainConfig,
+        mcfg: &MotionTrainConfig,
+    ) -> Result<MotionBatch, TrainError> {
+        let mut windows: Vec<Vec<Pose>> = Vec::with_capacity(cfg.batch_size);
+        let mut captions = Vec::with_capacity(cfg.batch_size);
+        for _ in 0..cfg.batch_size {
+            let take_uncond =
+                self.uncond.is_some() && self.rng.uniform() < mcfg.unconditional_share;
+            let row = match (&mut self.uncond, take_uncond) {
+                (Some(u), true) => u.next_row(enc)?,
+                _ => self.cond.next_row(enc)?,
+            };
+            let caption = if row.captions.is_empty() {
+                String::new()
+            } else {
+                let c = row.captions[self.rng.below(row.captions.len())].clone();
+                if self.rng.uniform() < cfg.cond_drop {
+                    String::new()
+                } else {
+                    c
+                }
+            };
+            let n = row.frames.len();
+            let len = n.min(mcfg.frames);
+            let start = self.rng.below(n - len + 1);
+            windows.push(row.frames[start..start + len].to_vec());
+            captions.push(caption);
+        }
+        let frames = windows.iter().map(Vec::len).max().unwrap_or(1);
+        let mut x = vec![0f32; cfg.batch_size * frames * POSE_DIM];
+        for (b, w) in windows.iter().enumerate() {
+            for (f, p) in w.iter().enumerate() {
+                let at = (b * frames + f) * POSE_DIM;
+                x[at..at + POSE_DIM].copy_from_slice(&norm.apply(p));
+            }
+        }
+        Ok(MotionBatch {
+            x,
+            lengths: windows.iter().map(Vec::len).collect(),
+            frames,
+            captions,
+        })
+    }
+}
+
+/// One optimiser step on a motion batch; `None` when the loss is not finite (no update).
+fn step(
+    mut st: RunState<MotionUNet>,
+    schedule: &Schedule,
+    cfg: &TrainConfig,
+    batch: MotionBatch,
+    text: TextBatch,
+    lr: f64,
+    device: &Device,
+) -> (RunState<MotionUNet>, Option<(f64, f64, f64)>) {
+    let (b, f) = (batch.lengths.len(), batch.frames);
+    let t: Vec<usize> = (0..b).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
+    let noise: Vec<f32> = (0..b * f * POSE_DIM).map(|_| st.rng.normal()).collect();
+    let t_rows: Vec<usize> = t.iter().flat_map(|&s| std::iter::repeat_n(s, f)).collect();
+    let x0 = Tensor::<2>::from_data(TensorData::new(batch.x, [b * f, POSE_DIM]), device);
+    let noise = Tensor::<2>::from_data(TensorData::new(noise, [b * f, POSE_DIM]), device);
+    let mask = FrameMask::new(&batch.lengths, f, device);
+    let xt = schedule.q_sample(x0.clone(), &t_rows, noise.clone());
+    let ctx = st.model.text_context(text.tokens, text.mask);
+    let out = st.model.forward(xt.clone(), &mask, &t, &ctx, text.pooled);
+    // The loss sees real frames only.
+    let real = FrameMask::real_rows(&batch.lengths, f);
+    let real_t: Vec<usize> = real.iter().map(|&r| t_rows[r as usize]).collect();
+    let n = real.len();
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(real, [n]), device);
+    let pick = |x: Tensor<2>| x.select(0, idx.clone());
+    let vb_weight = cfg
+        .vb_weight
+        .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
+    let terms = hybrid_loss(
+        schedule,
+        pick(out),
+        pick(x0),
+        pick(xt),
+        pick(noise),
+        &real_t,
+        vb_weight,
+    );
+    let loss = terms.loss.clone().into_scalar::<f32>() as f64;
+    if !loss.is_finite() {
+        return (st, None);
+    }
+    let grads = burn::optim::GradientsParams::from_grads(terms.loss.backward(), &st.model);
+    st.model = st.optim.step(lr, st.model, grads);
+    st.ema = params::ema_update(st.ema, &st.model, cfg.ema_decay);
+    let terms = (
+        loss,
+        terms.mse.into_scalar::<f32>() as f64,
+        terms.vb.into_scalar::<f32>() as f64,
+    );
+    (st, Some(terms))
+}
+
+/// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on
+/// `data`. The text encoder is the stage-1 run's (from `text_dir` when given: refused if it is
+/// another). `on_log` sees every metrics line and may stop the run after a checkpoint.
+#[allow(clippy::too_many_arguments)]
+pub fn train_motion(
+    data: &MotionData,
+    init: &Path,
+    run: &Path,
+    cfg: &TrainConfig,
+    mcfg: &MotionTrainConfig,
+    text_dir: Option<&Path>,
+    device: &Device,
+    on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
+) -> Result<TrainSummary, TrainError> {
+    check_inputs(data, init, cfg, mcfg)?;
+    let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
+    let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
+    if !text_dir.join("config.json").is_file() {
+        return Err(TrainError::Config(format!(
+            "the text encoder of {} is not in {} (moved? pass its folder)",
+            init.display(),
+            text_dir.display()
+        )));
+    }
+    let encoder = TextEncoder::load(&text_dir, device)?;
+    let (st, model_cfg) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
+    mcfg.validate(model_cfg.max_frames)?;
+    let frame = st.norm.frame()?;
+    let schedule = Schedule::cosine(cfg.diffusion_steps);
+    let stream = |shards: &[PathBuf], salt: u64, read| {
+        ShardStream::with_reader(
+            shards.to_vec(),
+            cfg.shuffle_buffer,
+            Rng(cfg.seed ^ salt),
+            frame,
+            read,
+        )
+    };
+    let mut draw = Draw {
+        cond: stream(&data.shards, 0x5EED, read_motions),
+        uncond: (!data.unconditional.is_empty())
+            .then(|| stream(&data.unconditional, 0x0C0D, read_unconditional)),
+        rng: Rng(cfg.seed ^ 0xD8A3),
+    };
+    for _ in 0..st.start {
+        draw.batch(&encoder, &st.norm, cfg, mcfg)?;
+    }
+    // Rows skipped while replaying were recorded by the run that drew them first.
+    draw.cond.skipped.clear();
+    if let Some(u) = &mut draw.uncond {
+        u.skipped.clear();
+    }
+    let mut cache = TextCache::new(cfg.text_cache);
+    let skipped_rows = SkippedLog::open(&run.join("skipped_rows.jsonl"))?;
+    let advance =
+        |slot: &mut Option<RunState<MotionUNet>>, done: usize| -> Result<Advanced, TrainError> {
+            let st = slot.take().expect("state is put back after every step");
+            let batch = draw.batch(&encoder, &st.norm, cfg, mcfg)?;
+            let text = cache.batch(&encoder, &batch.captions, device)?;
+            let (next, terms) = step(st, &schedule, cfg, batch, text, cfg.lr_at(done), device);
+            *slot = Some(next);
+            let mut skipped = std::mem::take(&mut draw.cond.skipped);
+            if let Some(u) = &mut draw.uncond {
+                skipped.append(&mut u.skipped);
+            }
+            Ok((terms, skipped))
+        };
+    drive(run, cfg, st, skipped_rows, advance, on_log)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_and_shares_outside_their_range_are_refused_by_name() {
+        let ok = MotionTrainConfig::default();
+        assert!(ok.validate(1024).is_ok());
+        for (c, want) in [
+            (
+                MotionTrainConfig {
+                    frames: 0,
+                    ..ok.clone()
+                },
+                "frames = 0",
+            ),
+            (
+                MotionTrainConfig {
+                    frames: 2000,
+                    ..ok.clone()
+                },
+                "frames = 2000",
+            ),
+            (
+                MotionTrainConfig {
+                    unconditional_share: 1.0,
+                    ..ok.clone()
+                },
+                "unconditional_share = 1",
+            ),
+            (
+                MotionTrainConfig {
+                    unconditional_share: f64::NAN,
+                    ..ok.clone()
+                },
+                "unconditional_share = NaN",
+            ),
+        ] {
+            let e = c.validate(1024).expect_err(want).to_string();
+            assert!(e.contains(want), "{want}: {e}");
+        }
+    }
+}
