@@ -1,6 +1,6 @@
 //! NumPy `.npz` files. Writing, by hand: an uncompressed zip archive (stored entries with
 //! CRC-32) of `.npy` version 1.0 arrays, which `numpy.load` reads without `allow_pickle`; only
-//! what `tpp sample` writes (little-endian float32 and int64 arrays, fixed-width unicode
+//! what `tpp sample` writes (little-endian float32, float64 and int64 arrays, fixed-width unicode
 //! strings). Reading ([`read`]): any `np.savez` or `np.savez_compressed` file (stored or
 //! deflated entries, zip64 included, through the `zip` crate) of numeric, bool and
 //! fixed-width string arrays, as AMASS and GTA-Human ship them; object (pickled) arrays are
@@ -17,6 +17,13 @@ pub enum Array<'a> {
         shape: &'a [usize],
         /// Values.
         data: &'a [f32],
+    },
+    /// `<f8`, row-major.
+    F64 {
+        /// Shape.
+        shape: &'a [usize],
+        /// Values.
+        data: &'a [f64],
     },
     /// `<i8`, row-major.
     I64 {
@@ -54,6 +61,11 @@ pub fn npy(a: &Array) -> Vec<u8> {
     let (descr, shape, body): (String, String, Vec<u8>) = match a {
         Array::F32 { shape, data } => (
             "<f4".into(),
+            shape_text(shape),
+            data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ),
+        Array::F64 { shape, data } => (
+            "<f8".into(),
             shape_text(shape),
             data.iter().flat_map(|v| v.to_le_bytes()).collect(),
         ),

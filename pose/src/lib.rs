@@ -2,12 +2,14 @@
 //! root and body joints 1–21 (SMPL joint order), then the translation x, y, z — with named
 //! ranges for its parts, the rotation maths ([`rotation`]), the SMPL skeleton ([`skeleton`]:
 //! parents, neutral rest offsets, forward kinematics) and the body frames ([`frame`]: the
-//! training frame, each source's conversion into it, mirroring, motion normalisation).
+//! training frame, each source's conversion into it, mirroring, motion normalisation) and the
+//! BVH text of a motion ([`bvh`]).
 //!
 //! `pose` has no dependencies and does no I/O: plain functions over arrays. It knows nothing of
 //! models, files or tensors; the crates that read or write poses (`pose_lift`, `dataset`,
 //! `train`, `report`) take the layout from here instead of spelling out indices.
 
+pub mod bvh;
 pub mod frame;
 pub mod rotation;
 pub mod skeleton;
