@@ -13,6 +13,7 @@ mod merge;
 mod motion;
 mod progress;
 mod sample;
+mod sample_motion;
 mod stderr;
 mod train;
 
@@ -75,7 +76,9 @@ fn main() -> ExitCode {
         Command::Merge(args) => merge::run(args),
         Command::Motion(motion::MotionCommand::Import(args)) => motion::import(args),
         Command::Train(train::TrainCommand::Pose(args)) => train::train_pose(args),
+        Command::Train(train::TrainCommand::Motion(args)) => train::train_motion(args),
         Command::Sample(sample::SampleCommand::Pose(args)) => sample::sample_pose(args),
+        Command::Sample(sample::SampleCommand::Motion(args)) => sample_motion::sample_motion(args),
         Command::Inspect(args) => match inspect::run(args) {
             Ok(0) => Ok(()),
             Ok(code) => return ExitCode::from(code),

@@ -1,4 +1,4 @@
-//! `tpp sample pose`: poses from a trained stage-1 run ([`train::sampler::Run`]), written as an
+//! `tpp sample pose` (and the dispatch of `tpp sample motion`, in [`crate::sample_motion`]): poses from a trained stage-1 run ([`train::sampler::Run`]), written as an
 //! `.npz` in the shard layout and in the layout SMPL tools read, and optionally drawn as stick
 //! figures. The sampling itself is the train crate's; this module converts and writes.
 
@@ -19,6 +19,8 @@ use crate::exit::UserError;
 pub enum SampleCommand {
     /// Stage 1: poses for text prompts, as .npz (and stick figures with --png).
     Pose(SamplePoseArgs),
+    /// Stage 2: motions for text prompts, as AMASS .npz (and BVH, GIF, filmstrip PNG).
+    Motion(crate::sample_motion::SampleMotionArgs),
 }
 
 /// `tpp sample pose` arguments.
@@ -71,6 +73,15 @@ pub enum SamplerArg {
     Ddim,
 }
 
+impl From<SamplerArg> for train::sampler::Sampler {
+    fn from(s: SamplerArg) -> Self {
+        match s {
+            SamplerArg::Ddpm => train::sampler::Sampler::Ddpm,
+            SamplerArg::Ddim => train::sampler::Sampler::Ddim,
+        }
+    }
+}
+
 /// Runs `tpp sample pose`.
 pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
     let req = SampleRequest {
@@ -84,10 +95,7 @@ pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
             steps: a.steps,
             seed: a.seed,
             num: a.num,
-            sampler: match a.sampler {
-                SamplerArg::Ddpm => train::sampler::Sampler::Ddpm,
-                SamplerArg::Ddim => train::sampler::Sampler::Ddim,
-            },
+            sampler: a.sampler.into(),
         },
     };
     let s = run(&req)?;
@@ -148,7 +156,8 @@ pub struct SampleSummary {
     pub frame: &'static str,
 }
 
-fn check_writable(path: &Path, what: &str) -> Result<()> {
+/// Refuses an output path whose folder does not exist, naming the flag.
+pub(crate) fn check_writable(path: &Path, what: &str) -> Result<()> {
     let parent = dataset::folder_of(path);
     if !parent.is_dir() {
         return Err(UserError(format!(

@@ -1,6 +1,7 @@
-//! `tpp train pose`: the command-line side of stage-1 training — presets, the TOML config, the
-//! default text encoder, the device, a progress bar, Ctrl-C, `loss.png` — around
-//! [`train::trainer::train`].
+//! `tpp train pose` and `tpp train motion`: the command-line side of stage-1 and stage-2
+//! training — presets, the TOML config, the default text encoder, the device, a progress bar,
+//! Ctrl-C, `loss.png` — around [`train::trainer::train`] and
+//! [`train::motion_trainer::train_motion`].
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -18,6 +19,265 @@ use crate::exit::{Interrupted, UserError};
 pub enum TrainCommand {
     /// Stage 1: the text-to-pose diffusion U-Net (resumes when --out holds a checkpoint).
     Pose(TrainPoseArgs),
+    /// Stage 2: temporal layers on a stage-1 run, fine-tuned on motion shards (resumes when
+    /// --out holds a checkpoint).
+    Motion(TrainMotionArgs),
+}
+
+/// `tpp train motion` arguments.
+#[derive(Args, Debug)]
+pub struct TrainMotionArgs {
+    /// Text-conditional motion data: a `tpp motion import` output or a motion shard (repeat for
+    /// several).
+    #[arg(long = "data", required = true)]
+    data: Vec<PathBuf>,
+    /// The stage-1 run (`tpp train pose --out`) whose EMA weights, config, normalisation and
+    /// text encoder stage 2 starts from.
+    #[arg(long)]
+    init: PathBuf,
+    /// The run folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Unconditional motion data (e.g. GTA-Human imported as motions; always trained with the
+    /// null text); repeat for several.
+    #[arg(long)]
+    unconditional: Vec<PathBuf>,
+    /// Share of each batch drawn from --unconditional.
+    #[arg(long, default_value_t = train::motion_trainer::MotionTrainConfig::UNCONDITIONAL_SHARE)]
+    unconditional_share: f64,
+    /// The longest window of an example, in frames at 20 fps (HumanML3D's 196 by default).
+    #[arg(long, default_value_t = train::motion_trainer::MotionTrainConfig::FRAMES)]
+    frames: usize,
+    /// Training settings (TOML; keys as in `train.json`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Optimiser steps (overrides the config).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Motions per step (overrides the config) [default: 32].
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate (overrides the config).
+    #[arg(long)]
+    lr: Option<f64>,
+    /// Text encoder folder [default: the stage-1 run's]; refused if it is another encoder.
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No progress bar.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+/// Motions per step when neither the config nor a flag says: stage 2's batches hold up to
+/// 196 frames each.
+pub const MOTION_BATCH: usize = 32;
+
+/// The shards of motion data (an import folder or a motion shard), sizes checked against the
+/// manifest (and sha256 when a run starts).
+fn motion_shards(paths: &[PathBuf], fresh: bool, flag: &str) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in paths {
+        if !p.exists() {
+            return Err(
+                UserError(format!("{flag} {}: no such file or folder", p.display())).into(),
+            );
+        }
+        if !report::motions::is_motions(p) {
+            return Err(UserError(format!(
+                "{flag} {} is not motion data (a `tpp motion import` output or a motion shard){}",
+                p.display(),
+                if dataset::resolve(p).is_ok() {
+                    "; it holds pose shards, which train stage 1 (`tpp train pose`)"
+                } else {
+                    ""
+                }
+            ))
+            .into());
+        }
+        let m =
+            report::motions::open_motions(p).map_err(|e| UserError(dataset::error_chain(&e)))?;
+        for (path, info) in m.shards {
+            if let Some(info) = &info {
+                let len = std::fs::metadata(&path)
+                    .map_err(|e| UserError(format!("shard {}: {e}", path.display())))?
+                    .len();
+                if len != info.bytes || (fresh && dataset::check_file(&path, info).is_err()) {
+                    return Err(UserError(format!(
+                        "shard {} differs from what {} records: the data was changed after it was written (check it with `tpp inspect {} --verify`)",
+                        path.display(),
+                        p.display(),
+                        p.display()
+                    ))
+                    .into());
+                }
+            }
+            out.push(path);
+        }
+    }
+    if out.is_empty() && !paths.is_empty() {
+        return Err(UserError(format!("{flag}: the motion data holds no shards")).into());
+    }
+    Ok(out)
+}
+
+/// The training settings: the TOML file when given, else the defaults (`batch` when neither
+/// it nor a flag sets the batch size), then the flags.
+fn training_config(
+    path: Option<&Path>,
+    steps: Option<usize>,
+    batch_size: Option<usize>,
+    default_batch: usize,
+) -> Result<TrainConfig> {
+    let mut cfg = match path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| UserError(format!("cannot read {}: {e}", p.display())))?;
+            let cfg = toml::from_str::<TrainConfig>(&text)
+                .map_err(|e| UserError(format!("invalid training config {}: {e}", p.display())))?;
+            let sets_batch =
+                toml::from_str::<toml::Table>(&text).is_ok_and(|t| t.contains_key("batch_size"));
+            TrainConfig {
+                batch_size: if sets_batch {
+                    cfg.batch_size
+                } else {
+                    default_batch
+                },
+                ..cfg
+            }
+        }
+        None => TrainConfig {
+            batch_size: default_batch,
+            ..TrainConfig::default()
+        },
+    };
+    if let Some(s) = steps {
+        cfg.steps = s;
+    }
+    if let Some(b) = batch_size {
+        cfg.batch_size = b;
+    }
+    Ok(cfg)
+}
+
+/// Runs `tpp train motion`.
+pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
+    let fresh = !a.out.join("checkpoint.json").exists();
+    let data = train::motion_trainer::MotionData {
+        shards: motion_shards(&a.data, fresh, "--data")?,
+        unconditional: motion_shards(&a.unconditional, fresh, "--unconditional")?,
+    };
+    let mut cfg = training_config(a.config.as_deref(), a.steps, a.batch_size, MOTION_BATCH)?;
+    if let Some(lr) = a.lr {
+        cfg.lr = lr;
+    }
+    let mcfg = train::motion_trainer::MotionTrainConfig {
+        frames: a.frames,
+        unconditional_share: a.unconditional_share,
+    };
+    let base = device()?;
+    let device = base.clone().autodiff();
+    let (summary, interrupted) = with_progress(!a.quiet, cfg.steps, |on_log| {
+        train::motion_trainer::train_motion(
+            &data,
+            &a.init,
+            &a.out,
+            &cfg,
+            &mcfg,
+            a.text_encoder.as_deref(),
+            &device,
+            on_log,
+        )
+    })?;
+    let loss_png = plot_losses(&a.out)?;
+    let report = MotionTrainReport {
+        summary,
+        device: describe(&base),
+        init: a.init.clone(),
+        loss_png,
+        interrupted,
+        frames: a.frames,
+        batch_size: cfg.batch_size,
+    };
+    if !a.quiet {
+        print_summary(&report.summary, &report.device, &a.out);
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    if interrupted {
+        return Err(Interrupted.into());
+    }
+    Ok(())
+}
+
+/// What `tpp train motion` reports (`--json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MotionTrainReport {
+    /// The training loop's summary.
+    #[serde(flatten)]
+    pub summary: TrainSummary,
+    /// The burn device it ran on.
+    pub device: String,
+    /// The stage-1 run it started from.
+    pub init: PathBuf,
+    /// The loss curve, when there was anything to plot.
+    pub loss_png: Option<PathBuf>,
+    /// Stopped by Ctrl-C / SIGINT / SIGTERM (after writing a checkpoint).
+    pub interrupted: bool,
+    /// The longest window, frames.
+    pub frames: usize,
+    /// Motions per step.
+    pub batch_size: usize,
+}
+
+/// The one-line summary on stderr.
+fn print_summary(s: &TrainSummary, device: &str, out: &Path) {
+    eprintln!(
+        "tpp: trained to step {} (started at {}) on {device}, {} step(s) and {} row(s) skipped; loss {} → {}; run in {}",
+        s.steps,
+        s.resumed_at,
+        s.skipped,
+        s.rows_skipped,
+        s.first_loss.map_or("-".into(), |l| format!("{l:.4}")),
+        s.last_loss.map_or("-".into(), |l| format!("{l:.4}")),
+        out.display()
+    );
+}
+
+/// Runs a training loop under a progress bar of `steps` steps and the interrupt flag: the
+/// loop's `on_log` moves the bar and stops the run at Ctrl-C / SIGTERM. Returns the summary
+/// and whether it was interrupted.
+fn with_progress(
+    progress: bool,
+    steps: usize,
+    train: impl FnOnce(
+        &mut dyn FnMut(&StepLog) -> ControlFlow<()>,
+    ) -> Result<TrainSummary, train::TrainError>,
+) -> Result<(TrainSummary, bool)> {
+    let pb = crate::progress::bar(
+        progress,
+        steps as u64,
+        "{spinner} [{elapsed_precise}] {wide_bar} step {pos}/{len} · ETA {eta} · {msg}",
+    );
+    let interrupted = interrupt_flag();
+    let mut on_log = |l: &StepLog| {
+        pb.set_position(l.step as u64);
+        pb.set_message(format!(
+            "loss {:.4} · {:.0} samples/s · skipped {}",
+            l.loss, l.samples_per_s, l.skipped
+        ));
+        if interrupted.load(Ordering::SeqCst) {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    };
+    let s = train(&mut on_log)?;
+    pb.finish_and_clear();
+    Ok((s, interrupted.load(Ordering::SeqCst)))
 }
 
 /// `tpp train pose` arguments.
@@ -67,21 +327,7 @@ pub fn train_pose(a: &TrainPoseArgs) -> Result<()> {
     };
     let s = run(&req)?;
     if !a.quiet {
-        eprintln!(
-            "tpp: trained to step {} (started at {}) on {}, {} step(s) and {} row(s) skipped; loss {} → {}; run in {}",
-            s.summary.steps,
-            s.summary.resumed_at,
-            s.device,
-            s.summary.skipped,
-            s.summary.rows_skipped,
-            s.summary
-                .first_loss
-                .map_or("-".into(), |l| format!("{l:.4}")),
-            s.summary
-                .last_loss
-                .map_or("-".into(), |l| format!("{l:.4}")),
-            a.out.display()
-        );
+        print_summary(&s.summary, &s.device, &a.out);
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
@@ -230,21 +476,12 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     }
     let fresh = !req.out.join("checkpoint.json").exists();
     let shards = check_shards(&req.data, &d, fresh)?;
-    let mut cfg = match &req.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| UserError(format!("cannot read {}: {e}", p.display())))?;
-            toml::from_str::<TrainConfig>(&text)
-                .map_err(|e| UserError(format!("invalid training config {}: {e}", p.display())))?
-        }
-        None => TrainConfig::default(),
-    };
-    if let Some(s) = req.steps {
-        cfg.steps = s;
-    }
-    if let Some(b) = req.batch_size {
-        cfg.batch_size = b;
-    }
+    let cfg = training_config(
+        req.config.as_deref(),
+        req.steps,
+        req.batch_size,
+        TrainConfig::default().batch_size,
+    )?;
     let text = match &req.text_encoder {
         Some(p) => p.clone(),
         None => default_text_encoder().ok_or_else(|| {
@@ -254,31 +491,14 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     let text_dim = train::text::TextEncoder::width_of(&text)
         .map_err(|e| UserError(dataset::error_chain(&e)))?;
     let model = req.preset.config(text_dim);
-    let pb = crate::progress::bar(
-        req.progress,
-        cfg.steps as u64,
-        "{spinner} [{elapsed_precise}] {wide_bar} step {pos}/{len} · ETA {eta} · {msg}",
-    );
     let base = device()?;
     let device = base.clone().autodiff();
-    let interrupted = interrupt_flag();
-    let mut on_log = |l: &StepLog| {
-        pb.set_position(l.step as u64);
-        pb.set_message(format!(
-            "loss {:.4} · {:.0} samples/s · skipped {}",
-            l.loss, l.samples_per_s, l.skipped
-        ));
-        if interrupted.load(Ordering::SeqCst) {
-            ControlFlow::Break(())
-        } else {
-            ControlFlow::Continue(())
-        }
-    };
-    let s = train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, &mut on_log)?;
-    pb.finish_and_clear();
+    let (s, interrupted) = with_progress(req.progress, cfg.steps, |on_log| {
+        train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, on_log)
+    })?;
     let loss_png = plot_losses(&req.out)?;
     Ok(TrainReport {
-        interrupted: interrupted.load(Ordering::SeqCst),
+        interrupted,
         summary: s,
         device: describe(&base),
         text_encoder: text,

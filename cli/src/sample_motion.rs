@@ -1,0 +1,350 @@
+//! `tpp sample motion`: motions from a stage-2 run ([`train::motion_sampler::MotionRun`]),
+//! written as `.npz` files in the AMASS layout (so that AMASS tools and body-model libraries
+//! load them unchanged), and optionally as BVH, an animated GIF and a filmstrip PNG. The
+//! sampling is the train crate's; this module converts and writes.
+//!
+//! One file per sample: AMASS readers take `poses` as one `[T, 156]` sequence per file. With a
+//! single sample the paths are used as given; with several, sample `i` (prompt-major: prompt 0's
+//! `--num` samples first) goes to `STEM-iii.EXT` beside each given path.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+use dataset::npz::{self, Array};
+use pose::frame::Frame;
+use pose::{BODY_AXIS_ANGLE, POSE_DIM, Pose};
+use serde::Serialize;
+use train::motion_sampler::MotionRun;
+use train::sampler::SampleConfig;
+
+use crate::exit::UserError;
+use crate::sample::{SamplerArg, check_writable};
+
+/// The rate of every stage-2 motion (HumanML3D's).
+pub const FPS: f64 = 20.0;
+
+/// `tpp sample motion` arguments.
+#[derive(Args, Debug)]
+pub struct SampleMotionArgs {
+    /// A `tpp train motion` run folder.
+    #[arg(long)]
+    run: PathBuf,
+    /// A text prompt (repeat for several).
+    #[arg(long = "prompt", required = true)]
+    prompts: Vec<String>,
+    /// Frames per motion, at 20 fps (e.g. 120 = 6 s; at most the model's max_frames).
+    #[arg(long)]
+    frames: usize,
+    /// The .npz to write, AMASS layout: poses [N,156] float64 (root + 21 body joints as
+    /// axis-angle, hands 0), trans [N,3], betas [16] (0), gender "neutral", mocap_framerate 20,
+    /// all in AMASS's z-up frame; plus pose6d [N,135] (training frame), prompt and settings.
+    /// Several samples: STEM-000.npz, STEM-001.npz, …
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write BVH (SMPL hierarchy of 22 joints, y up, 1/20 s per frame; Blender imports it).
+    #[arg(long)]
+    bvh: Option<PathBuf>,
+    /// Also write an animated GIF of the stick figure (front and side).
+    #[arg(long)]
+    gif: Option<PathBuf>,
+    /// Also write a filmstrip PNG of the stick figure (front over side).
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// Samples per prompt.
+    #[arg(long, default_value_t = 1)]
+    num: usize,
+    /// Classifier-free guidance scale w (1 = conditional only).
+    #[arg(long, default_value_t = 3.0)]
+    guidance: f64,
+    /// Denoising steps (evenly spaced over the run's T).
+    #[arg(long, default_value_t = 50)]
+    steps: usize,
+    /// ddpm: ancestral with the learned variances; ddim: deterministic.
+    #[arg(long, value_enum, default_value = "ddpm")]
+    sampler: SamplerArg,
+    /// Seed of the noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Text encoder folder [default: the one recorded in RUN/text_encoder.json].
+    #[arg(long)]
+    text_encoder: Option<PathBuf>,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No messages.
+    #[arg(short, long)]
+    quiet: bool,
+}
+
+/// What was written for one sample.
+#[derive(Debug, Clone, Serialize)]
+pub struct MotionFiles {
+    /// The prompt.
+    pub prompt: String,
+    /// The `.npz`.
+    pub npz: PathBuf,
+    /// The BVH, if asked.
+    pub bvh: Option<PathBuf>,
+    /// The GIF, if asked.
+    pub gif: Option<PathBuf>,
+    /// The filmstrip, if asked.
+    pub png: Option<PathBuf>,
+    /// Frames whose rotations do not decode (NaN rows in `poses`).
+    pub undecodable_frames: usize,
+}
+
+/// What `tpp sample motion` did (`--json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct MotionSampleSummary {
+    /// One entry per sample, prompt-major.
+    pub samples: Vec<MotionFiles>,
+    /// Frames per motion.
+    pub frames: usize,
+    /// Frames per second.
+    pub fps: f64,
+    /// The settings used.
+    pub settings: SampleConfig,
+    /// Wall time of the sampling (model load excluded).
+    pub seconds: f64,
+    /// `seconds` per motion.
+    pub seconds_per_motion: f64,
+}
+
+/// Path of sample `i` of `total` for a given path: itself when there is one sample.
+fn numbered(path: &Path, i: usize, total: usize) -> PathBuf {
+    if total == 1 {
+        return path.to_path_buf();
+    }
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy())
+        .unwrap_or_default();
+    let name = match path.extension() {
+        Some(e) => format!("{stem}-{i:03}.{}", e.to_string_lossy()),
+        None => format!("{stem}-{i:03}"),
+    };
+    path.with_file_name(name)
+}
+
+/// Runs `tpp sample motion`.
+pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
+    for (p, flag) in [
+        (Some(&a.out), "--out"),
+        (a.bvh.as_ref(), "--bvh"),
+        (a.gif.as_ref(), "--gif"),
+        (a.png.as_ref(), "--png"),
+    ] {
+        if let Some(p) = p {
+            check_writable(p, flag)?;
+        }
+    }
+    if a.prompts.iter().any(|p| p.trim().is_empty()) {
+        return Err(UserError(
+            "--prompt is empty (an unconditional sample is --guidance 0 with any prompt)".into(),
+        )
+        .into());
+    }
+    let cfg = SampleConfig {
+        guidance: a.guidance,
+        steps: a.steps,
+        seed: a.seed,
+        num: a.num,
+        sampler: a.sampler.into(),
+    };
+    let device = crate::train::device()?;
+    let run = MotionRun::load(&a.run, a.text_encoder.as_deref(), &device)?;
+    let prompts: Vec<&str> = a.prompts.iter().map(String::as_str).collect();
+    let clock = Instant::now();
+    let motions = run.sample(&prompts, a.frames, &cfg, &device)?;
+    let seconds = clock.elapsed().as_secs_f64();
+    let total = motions.len();
+    let mut samples = Vec::with_capacity(total);
+    for (i, m) in motions.iter().enumerate() {
+        let prompt = prompts[i / cfg.num];
+        let npz_path = numbered(&a.out, i, total);
+        let settings = serde_json::to_string(&serde_json::json!({
+            "run": std::path::absolute(&a.run).unwrap_or_else(|_| a.run.clone()),
+            "sample": cfg,
+            "index": i,
+            "frames": a.frames,
+            "fps": FPS,
+            "frame_of_poses": Frame::AmassZUp.name(),
+            "frame_of_pose6d": run.frame().name(),
+        }))
+        .context("serialising the settings")?;
+        let undecodable = write_amass(&npz_path, m, run.frame(), prompt, &settings)?;
+        let training: Vec<Pose> = m
+            .iter()
+            .map(|p| pose::frame::convert(p, run.frame(), Frame::Training))
+            .collect();
+        let bvh = match &a.bvh {
+            Some(p) => {
+                let p = numbered(p, i, total);
+                let text = pose::bvh::bvh(&training, FPS as f32).map_err(|f| {
+                    anyhow::anyhow!("sample {i} ({prompt}): frame {f} has a rotation that does not decode; no BVH")
+                })?;
+                dataset::write_atomically(&p, text.as_bytes())
+                    .with_context(|| format!("writing {}", p.display()))?;
+                Some(p)
+            }
+            None => None,
+        };
+        let gif = match &a.gif {
+            Some(p) => {
+                let p = numbered(p, i, total);
+                let bytes = report::draw::animation(prompt, &training, FPS as f32)
+                    .context("drawing the animation")?;
+                dataset::write_atomically(&p, &bytes)
+                    .with_context(|| format!("writing {}", p.display()))?;
+                Some(p)
+            }
+            None => None,
+        };
+        let png = match &a.png {
+            Some(p) => {
+                let p = numbered(p, i, total);
+                let (img, _) = report::draw::filmstrip(prompt, &training, FPS as f32)
+                    .context("drawing the filmstrip")?;
+                let bytes = report::draw::png(&img).context("encoding the PNG")?;
+                dataset::write_atomically(&p, &bytes)
+                    .with_context(|| format!("writing {}", p.display()))?;
+                Some(p)
+            }
+            None => None,
+        };
+        samples.push(MotionFiles {
+            prompt: prompt.to_string(),
+            npz: npz_path,
+            bvh,
+            gif,
+            png,
+            undecodable_frames: undecodable,
+        });
+    }
+    let bad: usize = samples.iter().map(|s| s.undecodable_frames).sum();
+    if bad > 0 {
+        eprintln!(
+            "tpp: warning: {bad} frame(s) have a rotation that does not decode; their rows of `poses` are NaN"
+        );
+    }
+    let summary = MotionSampleSummary {
+        frames: a.frames,
+        fps: FPS,
+        settings: cfg,
+        seconds,
+        seconds_per_motion: seconds / total.max(1) as f64,
+        samples,
+    };
+    if !a.quiet {
+        eprintln!(
+            "tpp: {total} motion(s) of {} frames in {seconds:.2} s ({:.2} s per motion) → {}{}",
+            a.frames,
+            summary.seconds_per_motion,
+            numbered(&a.out, 0, total).display(),
+            if total > 1 { " …" } else { "" }
+        );
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(())
+}
+
+/// Writes one motion as an AMASS `.npz`; returns the frames that do not decode.
+fn write_amass(
+    path: &Path,
+    frames: &[Pose],
+    frame: Frame,
+    prompt: &str,
+    settings: &str,
+) -> Result<usize> {
+    let n = frames.len();
+    let mut poses = vec![0f64; n * 156];
+    let mut trans = vec![0f64; n * 3];
+    let mut undecodable = 0;
+    for (f, p) in frames.iter().enumerate() {
+        let z_up = pose::frame::convert(p, frame, Frame::AmassZUp);
+        let row = &mut poses[f * 156..(f + 1) * 156];
+        match pose::to_smpl_axis_angle(&z_up) {
+            Some((root, body, t)) => {
+                for (o, v) in row.iter_mut().zip(root.iter().chain(body.iter())) {
+                    *o = *v as f64;
+                }
+                for k in 0..3 {
+                    trans[f * 3 + k] = t[k] as f64;
+                }
+            }
+            None => {
+                undecodable += 1;
+                row[..3 + BODY_AXIS_ANGLE].fill(f64::NAN);
+                for k in 0..3 {
+                    trans[f * 3 + k] = z_up[pose::TRANSLATION.start + k] as f64;
+                }
+            }
+        }
+    }
+    let pose6d: Vec<f32> = frames.iter().flatten().copied().collect();
+    let strs = |s: &str| vec![s.to_string()];
+    let (gender, prompt, settings) = (strs("neutral"), strs(prompt), strs(settings));
+    let scalar = |data| Array::Str { data, scalar: true };
+    npz::write(
+        path,
+        &[
+            (
+                "poses",
+                Array::F64 {
+                    shape: &[n, 156],
+                    data: &poses,
+                },
+            ),
+            (
+                "trans",
+                Array::F64 {
+                    shape: &[n, 3],
+                    data: &trans,
+                },
+            ),
+            (
+                "betas",
+                Array::F64 {
+                    shape: &[16],
+                    data: &[0.0; 16],
+                },
+            ),
+            ("gender", scalar(&gender)),
+            (
+                "mocap_framerate",
+                Array::F64 {
+                    shape: &[],
+                    data: &[FPS],
+                },
+            ),
+            (
+                "pose6d",
+                Array::F32 {
+                    shape: &[n, POSE_DIM],
+                    data: &pose6d,
+                },
+            ),
+            ("prompt", scalar(&prompt)),
+            ("settings", scalar(&settings)),
+        ],
+    )
+    .with_context(|| format!("writing {}", path.display()))?;
+    Ok(undecodable)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn several_samples_are_numbered_beside_the_given_path() {
+        let p = Path::new("out/walk.npz");
+        assert_eq!(numbered(p, 0, 1), PathBuf::from("out/walk.npz"));
+        assert_eq!(numbered(p, 2, 3), PathBuf::from("out/walk-002.npz"));
+        assert_eq!(numbered(Path::new("a/b"), 1, 2), PathBuf::from("a/b-001"));
+    }
+}

@@ -1,0 +1,399 @@
+//! `tpp train motion` and `tpp sample motion` through the binary: a stage-1 run on a demo
+//! build, motion data from `tpp motion import` of the generated AMASS + HumanML3D + GTA-Human
+//! tree, a stage-2 run on it (with an unconditional set), its loss curve and checkpoint, and
+//! samples written as AMASS `.npz`, BVH, GIF and filmstrip PNG, checked by an independent
+//! NumPy/SciPy/Pillow reader (`tests/oracle/motion_sample.py`): the `.npz` in AMASS's layout
+//! and frame, the BVH's forward kinematics equal to tpp's to 1e-4. Bad input is named and
+//! writes nothing.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+use common::*;
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8 path")
+}
+
+/// A demo build, a stage-1 run on it, and imported motion data, shared by the tests.
+struct Setup {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    stage1: PathBuf,
+    motions: PathBuf,
+}
+
+fn setup() -> &'static Setup {
+    static SETUP: OnceLock<Setup> = OnceLock::new();
+    SETUP.get_or_init(|| {
+        let f = Fixture::new();
+        let mut names = Vec::new();
+        for i in 0..4 {
+            let mut m = canvas(640, 480, GREY);
+            person(&mut m, 100 + 40 * i, 60, 220 + 40 * i, 420);
+            let n = format!("p{i}.png");
+            f.image(&n, &m);
+            names.push(n);
+        }
+        let rows: Vec<Vec<&[u8]>> = names
+            .iter()
+            .map(|n| vec![n.as_bytes(), b"a person walks"])
+            .collect();
+        f.csv("image,caption", &rows);
+        expect_code(&f.build(&[]), 0);
+        let dir = tempfile::tempdir().expect("tmp");
+        let root = dir.path().to_path_buf();
+        let stage1 = root.join("stage1");
+        expect_code(
+            &tpp(&[
+                "train",
+                "pose",
+                "--data",
+                s(&f.out()),
+                "--out",
+                s(&stage1),
+                "--steps",
+                "3",
+                "--batch-size",
+                "4",
+                "--json",
+                "-q",
+            ]),
+            0,
+        );
+        let tree = root.join("tree");
+        let py = |script: &str, args: &[&Path]| {
+            let o = Command::new(python())
+                .arg(common::root().join(script))
+                .args(args)
+                .output_bounded()
+                .expect("python");
+            assert!(
+                o.status.success(),
+                "{script}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        py("scripts/make_motion_fixture.py", &[&tree]);
+        py(
+            "scripts/gta_to_npz.py",
+            &[&tree.join("gta/annotations"), &tree.join("gta/npz")],
+        );
+        let motions = root.join("motions");
+        expect_code(
+            &tpp(&[
+                "motion",
+                "import",
+                "--amass",
+                s(&tree.join("amass")),
+                "--humanml3d",
+                s(&tree.join("humanml3d")),
+                "--gta",
+                s(&tree.join("gta/npz")),
+                "--out",
+                s(&motions),
+                "--json",
+                "-q",
+            ]),
+            0,
+        );
+        // The build's fixture folder lives as long as the process (the stage-1 run records it).
+        std::mem::forget(f);
+        Setup {
+            _dir: dir,
+            root,
+            stage1,
+            motions,
+        }
+    })
+}
+
+/// `tpp train motion` on the imported data into `run`, plus `extra`.
+fn train_motion(run: &Path, extra: &[&str]) -> std::process::Output {
+    let st = setup();
+    let mut args = vec![
+        "train",
+        "motion",
+        "--data",
+        s(&st.motions),
+        "--init",
+        s(&st.stage1),
+        "--out",
+        s(run),
+        "--frames",
+        "16",
+        "--batch-size",
+        "2",
+        "--json",
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    tpp(&args)
+}
+
+fn first_shard(dir: &Path) -> PathBuf {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir.join("shards"))
+        .expect("shards")
+        .map(|e| e.expect("entry").path())
+        .collect();
+    v.sort();
+    v.remove(0)
+}
+
+#[test]
+fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
+    let st = setup();
+    let run = st.root.join("run");
+    let gta = first_shard(&st.motions);
+    let j = expect_code(
+        &train_motion(&run, &["--steps", "3", "--unconditional", s(&gta)]),
+        0,
+    );
+    assert_eq!(j["steps"], 3);
+    assert_eq!(j["frames"], 16);
+    assert_eq!(j["batch_size"], 2);
+    assert_eq!(j["interrupted"], false);
+    for f in [
+        "config.json",
+        "train.json",
+        "motion.json",
+        "normalization.json",
+        "text_encoder.json",
+        "checkpoint.json",
+        "ema.safetensors",
+        "model.safetensors",
+        "metrics.jsonl",
+        "loss.png",
+    ] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    let motion: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("motion.json")).expect("read"))
+            .expect("json");
+    assert_eq!(motion["config"]["frames"], 16);
+    assert_eq!(motion["unconditional"], true);
+    // Resuming the finished run with more steps continues from its checkpoint.
+    let j = expect_code(
+        &train_motion(&run, &["--steps", "4", "--unconditional", s(&gta)]),
+        0,
+    );
+    assert_eq!(
+        (j["resumed_at"].as_u64(), j["steps"].as_u64()),
+        (Some(3), Some(4))
+    );
+
+    let out = st.root.join("walk.npz");
+    let (bvh, gif, png) = (
+        st.root.join("walk.bvh"),
+        st.root.join("walk.gif"),
+        st.root.join("walk.png"),
+    );
+    let j = expect_code(
+        &tpp(&[
+            "sample",
+            "motion",
+            "--run",
+            s(&run),
+            "--prompt",
+            "a person walks",
+            "--frames",
+            "12",
+            "--steps",
+            "3",
+            "--out",
+            s(&out),
+            "--bvh",
+            s(&bvh),
+            "--gif",
+            s(&gif),
+            "--png",
+            s(&png),
+            "--json",
+            "-q",
+        ]),
+        0,
+    );
+    assert_eq!(j["samples"].as_array().expect("samples").len(), 1);
+    assert_eq!(j["fps"], 20.0);
+    let o = Command::new(python())
+        .arg(common::root().join("tests/oracle/motion_sample.py"))
+        .args([&out, &bvh, &gif])
+        .output_bounded()
+        .expect("python");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&o.stdout).expect("json");
+    for k in [
+        "poses",
+        "trans",
+        "betas",
+        "gender",
+        "mocap_framerate",
+        "pose6d",
+        "prompt",
+        "settings",
+    ] {
+        assert!(
+            r["keys"].as_array().expect("keys").iter().any(|v| v == k),
+            "{k} missing"
+        );
+    }
+    assert_eq!(r["shapes"]["poses"], serde_json::json!([12, 156]));
+    assert_eq!(r["shapes"]["trans"], serde_json::json!([12, 3]));
+    assert_eq!(r["shapes"]["betas"], serde_json::json!([16]));
+    assert_eq!(r["shapes"]["mocap_framerate"], serde_json::json!([]));
+    assert_eq!(r["dtypes"]["poses"], "float64");
+    assert_eq!(r["gender"], "neutral");
+    assert_eq!(r["mocap_framerate"], 20.0);
+    assert_eq!(r["hands_abs_max"], 0.0);
+    let err = |k: &str| r[k].as_f64().expect("number");
+    assert!(
+        err("rotation_max_err") < 1e-4,
+        "poses vs pose6d: {}",
+        r["rotation_max_err"]
+    );
+    assert!(
+        err("trans_max_err") < 1e-5,
+        "trans vs pose6d: {}",
+        r["trans_max_err"]
+    );
+    // The BVH's forward kinematics against tpp's of the same frames.
+    assert_eq!(r["bvh"]["frames"], 12);
+    assert!((r["bvh"]["frame_time"].as_f64().expect("t") - 0.05).abs() < 1e-9);
+    let npz = dataset::npz::read(&out, 1 << 30).expect("npz");
+    let pose6d = npz["pose6d"].to_f64().expect("pose6d");
+    let mut worst = 0f64;
+    for f in 0..12 {
+        let p: pose::Pose = std::array::from_fn(|k| pose6d[f * 135 + k] as f32);
+        let fk = pose::skeleton::forward_kinematics(&p).expect("decodes");
+        for (jn, name) in pose::skeleton::NAMES.iter().enumerate() {
+            let b = &r["bvh_positions"][name][f];
+            for k in 0..3 {
+                worst = worst.max((b[k].as_f64().expect("x") - fk[jn][k] as f64).abs());
+            }
+        }
+    }
+    assert!(
+        worst < 1e-4,
+        "BVH forward kinematics differs from tpp's by {worst} m"
+    );
+    assert_eq!(r["gif"]["frames"], 12);
+    assert_eq!(r["gif"]["durations_ms"], serde_json::json!([50]));
+    let m = opencv::imgcodecs::imread(s(&png), opencv::imgcodecs::IMREAD_COLOR).expect("imread");
+    use opencv::prelude::*;
+    assert!(m.cols() > 0 && m.rows() > 0, "the filmstrip decodes");
+
+    // Two prompts × two samples: numbered files, prompt-major.
+    let many = st.root.join("many.npz");
+    let j = expect_code(
+        &tpp(&[
+            "sample",
+            "motion",
+            "--run",
+            s(&run),
+            "--prompt",
+            "a person walks",
+            "--prompt",
+            "a person waves",
+            "--num",
+            "2",
+            "--frames",
+            "8",
+            "--steps",
+            "2",
+            "--sampler",
+            "ddim",
+            "--out",
+            s(&many),
+            "--json",
+            "-q",
+        ]),
+        0,
+    );
+    let samples = j["samples"].as_array().expect("samples");
+    assert_eq!(samples.len(), 4);
+    assert_eq!(samples[2]["prompt"], "a person waves");
+    for i in 0..4 {
+        assert!(st.root.join(format!("many-{i:03}.npz")).is_file());
+    }
+}
+
+#[test]
+fn bad_input_is_named_and_writes_nothing() {
+    let st = setup();
+    let run = st.root.join("never");
+    let refused = |out: std::process::Output, want: &str| {
+        assert_eq!(
+            out.status.code(),
+            Some(1),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let e = String::from_utf8_lossy(&out.stderr);
+        assert!(e.contains(want), "wanted {want:?} in: {e}");
+        assert_plain(&e);
+        assert!(!run.exists(), "a refused run wrote {}", run.display());
+    };
+    let train = |data: &Path, init: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            "motion",
+            "--data",
+            s(data),
+            "--init",
+            s(init),
+            "--out",
+            s(&run),
+            "--steps",
+            "1",
+            "-q",
+        ];
+        args.extend_from_slice(extra);
+        tpp(&args)
+    };
+    refused(
+        train(&st.motions, &st.root.join("nowhere"), &[]),
+        "no such run folder",
+    );
+    let incomplete = st.root.join("incomplete");
+    std::fs::create_dir_all(&incomplete).expect("mkdir");
+    std::fs::copy(
+        st.stage1.join("config.json"),
+        incomplete.join("config.json"),
+    )
+    .expect("copy");
+    refused(
+        train(&st.motions, &incomplete, &[]),
+        "not a complete stage-1 run",
+    );
+    // A run folder (or pose data) is not motion data.
+    refused(train(&st.stage1, &st.stage1, &[]), "is not motion data");
+    refused(
+        train(&st.motions, &st.stage1, &["--frames", "0"]),
+        "frames = 0",
+    );
+    refused(
+        train(&st.motions, &st.stage1, &["--frames", "100000"]),
+        "frames = 100000",
+    );
+    // A stage-1 run is not a motion run to sample, and a prompt without tokens is named.
+    let out = st.root.join("never.npz");
+    let o = tpp(&[
+        "sample",
+        "motion",
+        "--run",
+        s(&st.stage1),
+        "--prompt",
+        "a person walks",
+        "--frames",
+        "8",
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("is not a stage-2 run"));
+    assert!(!out.exists());
+}
