@@ -1,0 +1,494 @@
+//! Stage 2 end to end on CPU, on generated motions whose caption decides them ("waves the left
+//! hand", "walks forward", "turns around"): a short stage-1 run on their frames, then the
+//! motion U-Net built on its weights computes exactly stage 1 on every frame; fine-tuned on the
+//! motions (with an unconditional set beside them), its loss falls well below where it started
+//! and most guided samples are nearest their own prompt's motion; a stopped run resumed from
+//! its checkpoint ends bit-identical to an unbroken one; bad input is refused before anything
+//! is written.
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+mod common;
+
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use dataset::motion::MotionRecord;
+use pose::Pose;
+use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
+use pose::skeleton::rest_pose;
+use train::motion_sampler::MotionRun;
+use train::motion_trainer::{MotionData, MotionTrainConfig, train_motion};
+use train::sampler::{SampleConfig, Sampler};
+use train::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
+use train::trainer::{StepLog, TrainConfig, TrainSummary, train};
+use train::unet::PoseUNetConfig;
+
+/// The backend's random generator is process-wide: tests that seed it take turns.
+static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+const FRAMES: usize = 24;
+const PROMPTS: [&str; 3] = ["waves the left hand", "walks forward", "turns around"];
+
+fn minilm() -> PathBuf {
+    train::text::installed_minilm().expect("scripts/setup.sh installs all-MiniLM-L6-v2")
+}
+
+/// The rest pose with joints rotated (axis-angle per joint), at `trans`.
+fn posed(rot: &[(usize, [f32; 3])], trans: [f32; 3]) -> Pose {
+    let mut p = rest_pose();
+    for (j, aa) in rot {
+        p[6 * j..6 * j + 6].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix(*aa)));
+    }
+    p[132..135].copy_from_slice(&trans);
+    p
+}
+
+/// Motion `k` of [`PROMPTS`] (and 3: a squat, for the unconditional set), 20 fps, y up,
+/// facing +z, starting at x = z = 0.
+fn motion(k: usize) -> Vec<Pose> {
+    (0..FRAMES)
+        .map(|f| {
+            let t = f as f32 / 20.0;
+            let u = f as f32 / (FRAMES - 1) as f32;
+            let w = 2.0 * std::f32::consts::PI * t;
+            match k {
+                0 => posed(
+                    &[
+                        (16, [0.0, 0.0, -1.3]),
+                        (18, [0.0, 1.2 * (1.5 * w).sin(), 0.0]),
+                    ],
+                    [0.0, 0.9, 0.0],
+                ),
+                1 => posed(
+                    &[
+                        (1, [0.6 * w.sin(), 0.0, 0.0]),
+                        (2, [-0.6 * w.sin(), 0.0, 0.0]),
+                        (4, [0.4 * (1.0 + w.cos()), 0.0, 0.0]),
+                        (5, [0.4 * (1.0 - w.cos()), 0.0, 0.0]),
+                    ],
+                    [0.0, 0.9, 1.3 * t],
+                ),
+                2 => posed(
+                    &[(0, [0.0, std::f32::consts::PI * u, 0.0])],
+                    [0.0, 0.9, 0.0],
+                ),
+                _ => posed(
+                    &[(4, [1.4 * u, 0.0, 0.0]), (5, [1.4 * u, 0.0, 0.0])],
+                    [0.0, 0.9 - 0.4 * u, 0.0],
+                ),
+            }
+        })
+        .collect()
+}
+
+fn record(key: String, frames: Vec<Pose>, captions: Vec<String>) -> MotionRecord {
+    MotionRecord {
+        key,
+        split: "train".into(),
+        source: "generated".into(),
+        start_frame: 0,
+        end_frame: frames.len() as i32,
+        mirrored: false,
+        fps: 20.0,
+        betas: [0.0; 10],
+        tokens: captions.iter().map(|_| String::new()).collect(),
+        captions,
+        pose: frames,
+    }
+}
+
+fn write_motions(path: &Path, rows: &[MotionRecord]) -> PathBuf {
+    let bytes = dataset::motion::encode_motion_shard(rows, 1, &[]).expect("encode");
+    std::fs::write(path, bytes).expect("write shard");
+    path.to_path_buf()
+}
+
+/// The generated data: the conditional shard (10 of each prompt's motion; "waves" also
+/// captioned "a person waves with the left hand", so that one caption is drawn of several),
+/// an unconditional shard of squats, and stage 1's pose shards (every frame, its caption).
+struct Data {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    motions: PathBuf,
+    unconditional: PathBuf,
+    stage1: PathBuf,
+    pose_shard: PathBuf,
+}
+
+fn data() -> &'static Data {
+    static DATA: OnceLock<Data> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tmp");
+        let root = dir.path().to_path_buf();
+        let rows: Vec<MotionRecord> = (0..30)
+            .map(|i| {
+                let k = i % 3;
+                let mut caps = vec![PROMPTS[k].to_string()];
+                if k == 0 {
+                    caps.push("a person waves with the left hand".into());
+                }
+                record(format!("m{i}"), motion(k), caps)
+            })
+            .collect();
+        let motions = write_motions(&root.join("motions.parquet"), &rows);
+        let squats: Vec<MotionRecord> = (0..6)
+            .map(|i| record(format!("gta{i}"), motion(3), vec![]))
+            .collect();
+        let unconditional = write_motions(&root.join("gta.parquet"), &squats);
+        let poses = (0..3 * FRAMES * 4).map(|i| {
+            let k = i % 3;
+            (PROMPTS[k].to_string(), motion(k)[(i / 3) % FRAMES])
+        });
+        // In the training frame, as the motions are (unmarked shards are the camera frame).
+        let frame = vec![(
+            dataset::FRAME_KEY.to_string(),
+            pose::frame::Frame::Training.name().to_string(),
+        )];
+        let shards = common::shards_with(&root.join("poses"), poses, 100, frame);
+        let pose_shard = shards[0].clone();
+        let stage1 = root.join("stage1");
+        let cfg = TrainConfig {
+            steps: 200,
+            batch_size: 32,
+            lr: 5e-3,
+            warmup: 20,
+            ema_decay: 0.95,
+            log_every: 50,
+            checkpoint_every: 200,
+            shuffle_buffer: 300,
+            ..TrainConfig::default()
+        };
+        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+        train(
+            shards,
+            &stage1,
+            &small(),
+            &cfg,
+            &minilm(),
+            &Device::flex().autodiff(),
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .expect("stage 1 trains");
+        Data {
+            _dir: dir,
+            root,
+            motions,
+            unconditional,
+            stage1,
+            pose_shard,
+        }
+    })
+}
+
+fn small() -> PoseUNetConfig {
+    PoseUNetConfig::new(vec![64, 128])
+        .with_blocks_per_level(1)
+        .with_heads(4)
+        .with_groups(2)
+        .with_text_dim(384)
+}
+
+fn stage2_cfg(steps: usize) -> TrainConfig {
+    TrainConfig {
+        steps,
+        batch_size: 8,
+        lr: 2e-3,
+        warmup: 20,
+        ema_decay: 0.95,
+        log_every: 25,
+        checkpoint_every: 100,
+        shuffle_buffer: 30,
+        ..TrainConfig::default()
+    }
+}
+
+fn motion_cfg() -> MotionTrainConfig {
+    MotionTrainConfig {
+        frames: FRAMES,
+        unconditional_share: 0.25,
+    }
+}
+
+fn stage2(
+    run: &Path,
+    cfg: &TrainConfig,
+    stop_at: Option<usize>,
+) -> Result<(TrainSummary, Vec<StepLog>), train::TrainError> {
+    let d = data();
+    let mut logs = Vec::new();
+    let s = train_motion(
+        &MotionData {
+            shards: vec![d.motions.clone()],
+            unconditional: vec![d.unconditional.clone()],
+        },
+        &d.stage1,
+        run,
+        cfg,
+        &motion_cfg(),
+        None,
+        &Device::flex().autodiff(),
+        &mut |l| {
+            logs.push(l.clone());
+            if stop_at.is_some_and(|s| l.step >= s) {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        },
+    )?;
+    Ok((s, logs))
+}
+
+/// The hybrid loss of a motion model on a fixed batch: [`PROMPTS`]' motions, each at steps
+/// 100, 300, 500, 700 and 900 with fixed noise, normalised as `run` is; the run's EMA when
+/// `trained`, else the model it started from (the stage-1 EMA with fresh temporal layers).
+fn eval_loss(stage1: &Path, run: &Path, trained: bool) -> f64 {
+    let device = Device::flex();
+    let spatial_cfg: PoseUNetConfig =
+        serde_json::from_str(&std::fs::read_to_string(stage1.join("config.json")).expect("config"))
+            .expect("json");
+    let spatial = train::params::load(
+        spatial_cfg.init(&device).expect("valid"),
+        &stage1.join("ema.safetensors"),
+        &device,
+    )
+    .expect("stage-1 weights");
+    let net = MotionUNet::new(spatial, &MotionUNetConfig::of(spatial_cfg), &device).expect("valid");
+    let net = if trained {
+        train::params::load(net, &run.join("ema.safetensors"), &device).expect("weights")
+    } else {
+        net
+    };
+    let norm: train::data::Normalization = serde_json::from_str(
+        &std::fs::read_to_string(run.join("normalization.json")).expect("norm"),
+    )
+    .expect("json");
+    let steps = [100usize, 300, 500, 700, 900];
+    let (b, f) = (3 * steps.len(), FRAMES);
+    let mut x = Vec::with_capacity(b * f * 135);
+    let mut prompts = Vec::new();
+    let mut t = Vec::new();
+    for (k, p) in PROMPTS.iter().enumerate() {
+        for &s in &steps {
+            for frame in motion(k) {
+                x.extend_from_slice(&norm.apply(&frame));
+            }
+            prompts.push(*p);
+            t.push(s);
+        }
+    }
+    let mut rng = train::rng::Rng(99);
+    let noise: Vec<f32> = (0..b * f * 135).map(|_| rng.normal()).collect();
+    let x0 = Tensor::<2>::from_data(TensorData::new(x, [b * f, 135]), &device);
+    let noise = Tensor::<2>::from_data(TensorData::new(noise, [b * f, 135]), &device);
+    let t_rows: Vec<usize> = t.iter().flat_map(|&s| [s; FRAMES]).collect();
+    let schedule = train::diffusion::Schedule::cosine(1000);
+    let xt = schedule.q_sample(x0.clone(), &t_rows, noise.clone());
+    let enc = train::text::TextEncoder::load(&minilm(), &device).expect("encoder");
+    let text = enc.encode(&prompts, false, &device).expect("encodes");
+    let ctx = net.text_context(text.tokens, text.mask);
+    let out = net.forward(
+        xt.clone(),
+        &FrameMask::new(&vec![f; b], f, &device),
+        &t,
+        &ctx,
+        text.pooled,
+    );
+    let terms = train::diffusion::hybrid_loss(&schedule, out, x0, xt, noise, &t_rows, 1.0);
+    terms.loss.into_scalar::<f32>() as f64
+}
+
+fn mean_frame_dist(a: &[Pose], b: &[Pose]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| {
+            x.iter()
+                .zip(y)
+                .map(|(p, q)| (p - q) * (p - q))
+                .sum::<f32>()
+                .sqrt()
+        })
+        .sum::<f32>()
+        / a.len() as f32
+}
+
+#[test]
+fn on_real_stage_1_weights_the_motion_model_starts_as_stage_1_on_every_frame() {
+    let d = data();
+    let device = Device::flex();
+    let spatial = train::params::load(
+        small().init(&device).expect("valid"),
+        &d.stage1.join("ema.safetensors"),
+        &device,
+    )
+    .expect("stage-1 weights");
+    let net =
+        MotionUNet::new(spatial.clone(), &MotionUNetConfig::of(small()), &device).expect("valid");
+    let enc = train::text::TextEncoder::load(&minilm(), &device).expect("encoder");
+    let text = enc.encode(&PROMPTS[..2], false, &device).expect("encodes");
+    let (b, f) = (2, FRAMES);
+    let x = Tensor::<2>::random(
+        [b * f, 135],
+        burn::tensor::Distribution::Normal(0.0, 1.0),
+        &device,
+    );
+    let ctx = net.text_context(text.tokens.clone(), text.mask.clone());
+    let got = net.forward(
+        x.clone(),
+        &FrameMask::new(&[f, f], f, &device),
+        &[40, 700],
+        &ctx,
+        text.pooled.clone(),
+    );
+    let idx: Vec<i64> = (0..b * f).map(|i| (i / f) as i64).collect();
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [b * f]), &device);
+    let t: Vec<usize> = (0..b * f).map(|i| if i < f { 40 } else { 700 }).collect();
+    let want = spatial.forward_with(x, &t, &ctx.select(&idx), text.pooled.select(0, idx));
+    let scale = want.clone().abs().max().into_scalar::<f32>();
+    let diff = (got - want).abs().max().into_scalar::<f32>();
+    assert!(scale > 1e-2, "stage 1's output is trivial ({scale})");
+    assert!(
+        diff < 1e-5,
+        "differs from stage 1 by {diff} (values up to {scale})"
+    );
+}
+
+#[test]
+fn captions_that_decide_motions_are_learned() {
+    let d = data();
+    let run = d.root.join("learn");
+    let (summary, logs) = {
+        let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+        stage2(&run, &stage2_cfg(300), None).expect("trains")
+    };
+    let (first, last) = (
+        summary.first_loss.expect("logged"),
+        summary.last_loss.expect("logged"),
+    );
+    assert!(last < first, "loss {first} → {last}: {logs:?}");
+    // The loss on a fixed evaluation batch (every prompt's motion at five noise levels, fixed
+    // noise): the stage-1 start against the fine-tuned EMA.
+    let (start, end) = (
+        eval_loss(&d.stage1, &run, false),
+        eval_loss(&d.stage1, &run, true),
+    );
+    eprintln!("evaluation loss: {start:.4} at the start, {end:.4} after fine-tuning");
+    // Measured: 0.440 → 0.371. Fixed noise and steps: any fall is the training's.
+    assert!(end < 0.9 * start, "evaluation loss {start} → {end}");
+    assert_eq!((summary.skipped, summary.rows_skipped), (0, 0));
+    let device = Device::flex();
+    let r = MotionRun::load(&run, None, &device).expect("loads");
+    let sc = SampleConfig {
+        guidance: 3.0,
+        steps: 25,
+        seed: 3,
+        num: 3,
+        sampler: Sampler::Ddim,
+    };
+    let samples = r.sample(&PROMPTS, FRAMES, &sc, &device).expect("samples");
+    assert_eq!(samples.len(), 9);
+    let targets: Vec<Vec<Pose>> = (0..3).map(motion).collect();
+    let mut right = 0;
+    let mut report = Vec::new();
+    for (i, s) in samples.iter().enumerate() {
+        assert_eq!(s.len(), FRAMES);
+        let dist: Vec<f32> = targets.iter().map(|t| mean_frame_dist(s, t)).collect();
+        let nearest = (0..3)
+            .min_by(|a, b| dist[*a].total_cmp(&dist[*b]))
+            .expect("3");
+        right += usize::from(nearest == i / 3);
+        report.push((PROMPTS[i / 3], dist));
+    }
+    // "Most": at least 7 of 9, by the mean per-frame L2 distance over the 135 channels.
+    assert!(right >= 7, "{right}/9 nearest their own prompt: {report:?}");
+}
+
+#[test]
+fn a_stopped_motion_run_resumed_from_its_checkpoint_ends_bit_identical() {
+    let d = data();
+    let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
+    let cfg = TrainConfig {
+        checkpoint_every: 1000,
+        ..stage2_cfg(40)
+    };
+    let whole = d.root.join("whole");
+    stage2(&whole, &cfg, None).expect("trains");
+    let parts = d.root.join("parts");
+    let (s, _) = stage2(&parts, &cfg, Some(25)).expect("trains");
+    assert_eq!(s.steps, 25, "stopped at the metrics line of step 25");
+    let (s, _) = stage2(&parts, &cfg, None).expect("resumes");
+    assert_eq!((s.resumed_at, s.steps), (25, 40));
+    for f in ["model.safetensors", "ema.safetensors"] {
+        assert_eq!(
+            std::fs::read(whole.join(f)).expect("read"),
+            std::fs::read(parts.join(f)).expect("read"),
+            "{f} differs"
+        );
+    }
+}
+
+#[test]
+fn bad_input_is_refused_before_anything_is_written() {
+    let d = data();
+    let run = d.root.join("never");
+    let go = |data: MotionData, init: &Path, mcfg: MotionTrainConfig| {
+        train_motion(
+            &data,
+            init,
+            &run,
+            &stage2_cfg(5),
+            &mcfg,
+            None,
+            &Device::flex().autodiff(),
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .map(|_| ())
+        .expect_err("refused")
+        .to_string()
+    };
+    let motions = || MotionData {
+        shards: vec![d.motions.clone()],
+        unconditional: vec![],
+    };
+    let pose_shard = d.pose_shard.clone();
+    let e = go(
+        MotionData {
+            shards: vec![pose_shard.clone()],
+            unconditional: vec![],
+        },
+        &d.stage1,
+        motion_cfg(),
+    );
+    assert!(
+        e.contains("not a motion shard") && e.contains(&pose_shard.display().to_string()),
+        "{e}"
+    );
+    let e = go(motions(), &d.root.join("nowhere"), motion_cfg());
+    assert!(e.contains("no such run folder"), "{e}");
+    let incomplete = d.root.join("incomplete");
+    std::fs::create_dir_all(&incomplete).expect("mkdir");
+    std::fs::copy(d.stage1.join("config.json"), incomplete.join("config.json")).expect("copy");
+    let e = go(motions(), &incomplete, motion_cfg());
+    assert!(e.contains("not a complete stage-1 run"), "{e}");
+    let e = go(
+        motions(),
+        &d.stage1,
+        MotionTrainConfig {
+            frames: 0,
+            ..motion_cfg()
+        },
+    );
+    assert!(e.contains("frames = 0"), "{e}");
+    let e = go(
+        motions(),
+        &d.stage1,
+        MotionTrainConfig {
+            frames: 5000,
+            ..motion_cfg()
+        },
+    );
+    assert!(e.contains("frames = 5000"), "{e}");
+    assert!(!run.exists(), "a refused run wrote {}", run.display());
+}
