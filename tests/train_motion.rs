@@ -397,3 +397,107 @@ fn bad_input_is_named_and_writes_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("is not a stage-2 run"));
     assert!(!out.exists());
 }
+
+/// Metrics lines a run has logged so far.
+fn logged(run: &Path) -> usize {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_killed_motion_run_resumes_bit_identical_and_sigterm_stops_it_at_a_checkpoint() {
+    let st = setup();
+    let toml = st.root.join("motion.toml");
+    std::fs::write(&toml, "steps = 12\ncheckpoint_every = 3\nlog_every = 1\n").expect("write");
+    let reference = st.root.join("reference");
+    expect_code(&train_motion(&reference, &["--config", s(&toml)]), 0);
+    let killed_run = st.root.join("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args([
+            "train",
+            "motion",
+            "--data",
+            s(&st.motions),
+            "--init",
+            s(&st.stage1),
+        ])
+        .args([
+            "--out",
+            s(&killed_run),
+            "--frames",
+            "16",
+            "--batch-size",
+            "2",
+            "-q",
+        ])
+        .args(["--config", s(&toml)])
+        .spawn()
+        .expect("spawn");
+    assert!(
+        kill_when(&mut child, || logged(&killed_run) >= 5),
+        "finished before step 5"
+    );
+    let j = expect_code(&train_motion(&killed_run, &["--config", s(&toml)]), 0);
+    assert_eq!(j["steps"], 12);
+    assert!(j["resumed_at"].as_u64().expect("step") >= 3);
+    for f in ["model.safetensors", "ema.safetensors"] {
+        assert!(
+            std::fs::read(killed_run.join(f)).expect("resumed")
+                == std::fs::read(reference.join(f)).expect("reference"),
+            "{f} differs from the unbroken run"
+        );
+    }
+
+    let long = st.root.join("long.toml");
+    std::fs::write(
+        &long,
+        "steps = 100000\ncheckpoint_every = 100000\nlog_every = 1\n",
+    )
+    .expect("write");
+    let run = st.root.join("termed");
+    let child = Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args([
+            "train",
+            "motion",
+            "--data",
+            s(&st.motions),
+            "--init",
+            s(&st.stage1),
+        ])
+        .args([
+            "--out",
+            s(&run),
+            "--frames",
+            "16",
+            "--batch-size",
+            "2",
+            "-q",
+            "--json",
+        ])
+        .args(["--config", s(&long)])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    wait_until("two metrics lines", || logged(&run) >= 2);
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(status.success());
+    let out = collect_bounded(child);
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("summary");
+    assert_eq!(summary["interrupted"], true);
+    let ck: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("checkpoint.json")).expect("a checkpoint"),
+    )
+    .expect("json");
+    assert_eq!(ck["step"], summary["steps"]);
+}

@@ -1,7 +1,7 @@
 //! Stage 2 end to end on CPU, on generated motions whose caption decides them ("waves the left
 //! hand", "walks forward", "turns around"): a short stage-1 run on their frames, then the
 //! motion U-Net built on its weights computes exactly stage 1 on every frame; fine-tuned on the
-//! motions (with an unconditional set beside them), its loss falls well below where it started
+//! motions (with an unconditional set beside them), its loss on a fixed evaluation batch falls
 //! and most guided samples are nearest their own prompt's motion; a stopped run resumed from
 //! its checkpoint ends bit-identical to an unbroken one; bad input is refused before anything
 //! is written.
