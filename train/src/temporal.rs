@@ -85,17 +85,19 @@ impl MotionUNetConfig {
     }
 
     /// Multiply-accumulates of one forward pass for one motion of `frames` frames with `tokens`
-    /// text tokens: the stage-1 network on every frame, each temporal convolution (3·C² per
-    /// frame), each temporal attention (four C² projections per frame, F² scores and sums).
+    /// text tokens: the stage-1 network's per-query work on every frame and its per-sample work
+    /// once ([`PoseUNetConfig::forward_macs_split`]), each temporal convolution (3·C² per frame),
+    /// each temporal attention (four C² projections per frame, F² scores and sums).
     pub fn forward_macs(&self, frames: usize, tokens: usize, sites: &Sites) -> u64 {
         let f = frames as u64;
+        let (per_frame, per_sample) = self.spatial.forward_macs_split(tokens);
         let conv: u64 = sites.convs.iter().map(|&c| 3 * (c * c) as u64).sum();
         let attn: u64 = sites
             .attns
             .iter()
             .map(|&c| 4 * (c * c) as u64 + 2 * f * c as u64)
             .sum();
-        f * (self.spatial.forward_macs(tokens) + conv + attn)
+        per_sample + f * (per_frame + conv + attn)
     }
 }
 
@@ -569,6 +571,47 @@ mod tests {
         );
         let d0 = max_diff(alone.slice([0..1, 0..270]), other.slice([0..1, 0..270]));
         assert!(d0 > 1e-4, "frame 0 ignores frame 4 ({d0})");
+    }
+
+    /// The temporal part of the MAC count against the built layers' weights (each weight
+    /// matrix once per frame), the rest against stage 1's split (per frame + once per motion).
+    #[test]
+    fn forward_macs_count_the_temporal_weights_once_per_frame() {
+        struct Count {
+            path: Vec<String>,
+            weights: u64,
+        }
+        impl ModuleVisitor for Count {
+            fn enter_module(&mut self, name: &str, _: &str) {
+                self.path.push(name.into());
+            }
+            fn exit_module(&mut self, _: &str, _: &str) {
+                self.path.pop();
+            }
+            fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+                let top = self.path.first().map(String::as_str);
+                if D >= 2 && top != Some("spatial") {
+                    self.weights += p.val().dims().iter().map(|&d| d as u64).product::<u64>();
+                }
+            }
+        }
+        let device = Device::flex();
+        let cfg = MotionUNetConfig::of(small());
+        let net =
+            MotionUNet::new(small().init(&device).expect("valid"), &cfg, &device).expect("valid");
+        let sites = Sites::of(&net.spatial, &cfg.spatial, &device);
+        let mut c = Count {
+            path: Vec::new(),
+            weights: 0,
+        };
+        net.visit(&mut c);
+        let (frames, tokens) = (10u64, 7usize);
+        let (q, s) = cfg.spatial.forward_macs_split(tokens);
+        let scores: u64 = sites.attns.iter().map(|&ch| 2 * frames * ch as u64).sum();
+        assert_eq!(
+            cfg.forward_macs(frames as usize, tokens, &sites),
+            s + frames * (q + c.weights) + frames * scores
+        );
     }
 
     #[test]

@@ -84,31 +84,54 @@ impl PoseUNetConfig {
     /// weighted sum over tokens. Norms, activations and biases are left out, as is usual for
     /// model FLOPs; one MAC is 2 FLOPs, and a training step costs about 3× the forward pass.
     pub fn forward_macs(&self, tokens: usize) -> u64 {
+        let (per_query, per_sample) = self.forward_macs_split(tokens);
+        per_query + per_sample
+    }
+
+    /// [`PoseUNetConfig::forward_macs`] in two parts: what runs once per query (per pose, or
+    /// per frame of a motion: the 1×1 convolutions, the query and output projections, the
+    /// scores and sums) and what runs once per sample whatever its frames (the timestep and
+    /// pooled-text embeddings with each block's scale-shift projection, and the text's keys and
+    /// values).
+    pub fn forward_macs_split(&self, tokens: usize) -> (u64, u64) {
         let (temb, w0) = (self.time_dim() as u64, self.widths[0] as u64);
         let (l, td) = (tokens as u64, self.text_dim as u64);
-        let res = |cin: u64, cout: u64| {
-            cin * cout + temb * 2 * cout + cout * cout + if cin != cout { cin * cout } else { 0 }
+        let (mut q, mut s) = (
+            self.pose_dim as u64 * w0,
+            w0 * temb + temb * temb + td * temb,
+        );
+        let mut res = |cin: u64, cout: u64| {
+            q += cin * cout + cout * cout + if cin != cout { cin * cout } else { 0 };
+            s += temb * 2 * cout;
         };
-        // q and out projections on the one query; k and v on every token; scores and sum.
-        let attn = |ch: u64| 2 * ch * ch + 2 * l * td * ch + 2 * l * ch;
-        let mut macs = w0 * temb + temb * temb + td * temb + self.pose_dim as u64 * w0;
+        let mut attn_ch = Vec::new();
         let (mut ch, mut skips) = (w0, Vec::new());
         for &w in &self.widths {
             for _ in 0..self.blocks_per_level {
-                macs += res(ch, w as u64) + attn(w as u64);
+                res(ch, w as u64);
+                attn_ch.push(w as u64);
                 ch = w as u64;
                 skips.push(ch);
             }
         }
-        macs += 2 * res(ch, ch) + attn(ch);
+        res(ch, ch);
+        res(ch, ch);
+        attn_ch.push(ch);
         for &w in self.widths.iter().rev() {
             for _ in 0..self.blocks_per_level {
                 let skip = skips.pop().unwrap_or(ch);
-                macs += res(ch + skip, w as u64) + attn(w as u64);
+                res(ch + skip, w as u64);
+                attn_ch.push(w as u64);
                 ch = w as u64;
             }
         }
-        macs + ch * self.out_dim() as u64
+        q += ch * self.out_dim() as u64;
+        // q and out projections and the scores and sum per query; k and v on every token.
+        for c in attn_ch {
+            q += 2 * c * c + 2 * l * c;
+            s += 2 * l * td * c;
+        }
+        (q, s)
     }
 
     /// Checks the sizes fit together.
