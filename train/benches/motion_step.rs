@@ -12,6 +12,8 @@
 
 #[path = "../tests/common/mod.rs"]
 mod common;
+#[path = "shared/cpu.rs"]
+mod cpu;
 
 use std::ops::ControlFlow;
 use std::time::Instant;
@@ -34,42 +36,6 @@ fn env(name: &str, default: usize) -> usize {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
-}
-
-/// The nominal FP32 peak: cores × clock × 32 FLOP/cycle (as in the stage-1 bench).
-fn nominal_peak() -> f64 {
-    if let Some(g) = std::env::var("TPP_PEAK_GFLOPS")
-        .ok()
-        .and_then(|v| v.parse::<f64>().ok())
-    {
-        return g * 1e9;
-    }
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let mhz = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines()
-                .find(|l| l.starts_with("cpu MHz"))
-                .and_then(|l| l.split(':').nth(1))
-                .and_then(|v| v.trim().parse::<f64>().ok())
-        })
-        .unwrap_or(2000.0);
-    cores as f64 * mhz * 1e6 * 32.0
-}
-
-fn matmul_rate(device: &Device) -> f64 {
-    let n = 1024;
-    let dist = burn::tensor::Distribution::Normal(0.0, 1.0);
-    let a = Tensor::<2>::random([n, n], dist, device);
-    let b = Tensor::<2>::random([n, n], dist, device);
-    let _ = a.clone().matmul(b.clone()).sum().into_scalar::<f32>();
-    let mut best = f64::MAX;
-    for _ in 0..3 {
-        let t = Instant::now();
-        let _ = a.clone().matmul(b.clone()).sum().into_scalar::<f32>();
-        best = best.min(t.elapsed().as_secs_f64());
-    }
-    2.0 * (n * n * n) as f64 / best
 }
 
 /// 64 motions of 196 frames near the rest pose, moving a little each frame.
@@ -121,8 +87,8 @@ fn main() {
         (0..256).map(|_| (CAPTION.to_string(), pose::skeleton::rest_pose())),
         256,
     );
-    let peak = nominal_peak();
-    let gemm = matmul_rate(&device);
+    let (peak, _) = cpu::nominal_peak();
+    let gemm = cpu::matmul_rate(&device);
     println!(
         "stage-2 training on this CPU (burn flex), batch {BATCH} motions, {tokens} tokens × 384; nominal peak {:.0} GFLOP/s, measured 1024³ matmul {:.1} GFLOP/s",
         peak / 1e9,

@@ -36,7 +36,7 @@ use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::text::{TextBatch, TextEncoder};
 use crate::trainer::{
     Advanced, RunState, StepLog, TextCache, TrainConfig, TrainSummary, check_encoder, drive,
-    load_optimizer, optimizer,
+    load_optimizer, optimizer, update,
 };
 use crate::unet::PoseUNetConfig;
 
@@ -503,19 +503,7 @@ fn step(
         &real_t,
         vb_weight,
     );
-    let loss = terms.loss.clone().into_scalar::<f32>() as f64;
-    if !loss.is_finite() {
-        return (st, None);
-    }
-    let grads = burn::optim::GradientsParams::from_grads(terms.loss.backward(), &st.model);
-    st.model = st.optim.step(lr, st.model, grads);
-    st.ema = params::ema_update(st.ema, &st.model, cfg.ema_decay);
-    let terms = (
-        loss,
-        terms.mse.into_scalar::<f32>() as f64,
-        terms.vb.into_scalar::<f32>() as f64,
-    );
-    (st, Some(terms))
+    update(st, terms, lr, cfg)
 }
 
 /// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on

@@ -460,6 +460,17 @@ fn step(
         .vb_weight
         .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
     let terms = hybrid_loss(schedule, out, x0, xt, noise, &t, vb_weight);
+    update(st, terms, lr, cfg)
+}
+
+/// The update of a step from its loss: `None` (and nothing changed) when the loss is not
+/// finite, else AdamW on the gradients, the EMA, and the loss, v MSE and bound term.
+pub(crate) fn update<M: Module>(
+    mut st: RunState<M>,
+    terms: crate::diffusion::LossTerms,
+    lr: f64,
+    cfg: &TrainConfig,
+) -> (RunState<M>, Option<(f64, f64, f64)>) {
     let loss = terms.loss.clone().into_scalar::<f32>() as f64;
     if !loss.is_finite() {
         return (st, None);
