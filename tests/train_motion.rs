@@ -395,6 +395,21 @@ fn bad_input_is_named_and_writes_nothing() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("is not a stage-2 run"));
+    let o = tpp(&[
+        "sample",
+        "motion",
+        "--run",
+        s(&st.stage1),
+        "--prompt",
+        "  ",
+        "--frames",
+        "8",
+        "--out",
+        s(&out),
+        "-q",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--prompt is empty"));
     assert!(!out.exists());
 }
 

@@ -138,6 +138,7 @@ impl Run {
                 run.display()
             )));
         }
+        let encoder = load_encoder(run, text_dir, device)?;
         let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
         let (norm, schedule) = run_settings(run)?;
         let model = params::load(
@@ -149,7 +150,7 @@ impl Run {
             model,
             norm,
             schedule,
-            encoder: load_encoder(run, text_dir, device)?,
+            encoder,
         })
     }
 
