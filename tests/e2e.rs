@@ -651,3 +651,50 @@ fn a_build_with_the_demo_models_cannot_be_mistaken_for_a_real_one() {
     let s = expect_code(&o, 0);
     assert_eq!(s["demo_models"], false);
 }
+
+/// The dominant-person rule on generated images: a person with a small second figure (2.5 % of
+/// the person's box area: a spectator) is kept, one with a figure of 13 % is not, and with
+/// `--min-other-area 0` (every detection counts) the spectator image is turned down too — so
+/// the small figure is detected at all.
+#[test]
+fn a_small_second_figure_does_not_reject_the_person_and_a_large_one_does() {
+    let f = Fixture::new();
+    let draw = |name: &str, w: i32, h: i32| {
+        let mut m = canvas(640, 480, GREY);
+        person(&mut m, 100, 40, 260, 440); // 160 × 400 = 64 000 px²
+        fill(&mut m, 460, 100, 460 + w, 100 + h, RED);
+        f.image(name, &m);
+    };
+    draw("spectator.png", 40, 40); // 1 600 px²: 2.5 %
+    draw("companion.png", 80, 104); // 8 320 px²: 13 %
+    f.csv(
+        "image,caption",
+        &[
+            vec![b"spectator.png", b"a footballer"],
+            vec![b"companion.png", b"two people"],
+        ],
+    );
+    expect_code(&f.build(&[]), 0);
+    let kept: Vec<String> = read_shards(&f.out()).into_iter().map(|r| r.image).collect();
+    assert_eq!(kept, vec!["spectator.png".to_string()]);
+    let rejected = read_rejected(&f.out());
+    assert_eq!(rejected.len(), 1);
+    assert_eq!(rejected[0].reason, Reason::MultiplePersons);
+    assert!(
+        rejected[0]
+            .detail
+            .contains("of the person's box area (largest 1"),
+        "{}",
+        rejected[0].detail
+    );
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(f.out().join("manifest.json")).expect("manifest"),
+    )
+    .expect("json");
+    let recorded = manifest.to_string();
+    assert!(recorded.contains("\"min_other_area\":0.1"), "{recorded}");
+    // Every detection counting: the spectator is detected, and now rejects its image.
+    expect_code(&f.build(&["--overwrite", "--min-other-area", "0"]), 0);
+    assert!(read_shards(&f.out()).is_empty());
+    assert_eq!(read_rejected(&f.out()).len(), 2);
+}

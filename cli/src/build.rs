@@ -60,9 +60,14 @@ pub struct BuildArgs {
     /// Minimum person score.
     #[arg(long, default_value_t = FilterConfig::PERSON_SCORE)]
     person_score: f32,
-    /// A second detection at this score makes a crowd.
+    /// A second detection at this score makes a crowd, if its box is large enough
+    /// (--min-other-area).
     #[arg(long, default_value_t = FilterConfig::CROWD_SCORE)]
     crowd_score: f32,
+    /// A second detection counts only with at least this share of the person's box area (0:
+    /// every one counts, the rule of builds made before this flag).
+    #[arg(long, default_value_t = FilterConfig::MIN_OTHER_AREA)]
+    min_other_area: f32,
     /// NMS IoU threshold.
     #[arg(long, default_value_t = FilterConfig::NMS_IOU)]
     nms_iou: f32,
@@ -154,6 +159,7 @@ impl BuildArgs {
             filter: FilterConfig {
                 person_score: self.person_score,
                 crowd_score: self.crowd_score,
+                min_other_area: self.min_other_area,
                 nms_iou: self.nms_iou,
                 min_box_side: self.min_box_side,
                 keypoint_score: self.keypoint_score,

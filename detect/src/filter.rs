@@ -1,4 +1,8 @@
-//! The single-person filter: exactly one confident, large enough, visible enough person.
+//! The single-person filter: exactly one confident, large enough, visible enough person — the
+//! largest confident detection — and no other detection that matters next to it: one counts
+//! when it reaches the crowd score *and* its box covers at least `min_other_area` of the
+//! person's box area (a footballer in front of blurred spectators, each 2–3 % of the player's
+//! area, is kept; two people of equal size are not).
 
 use serde::{Deserialize, Serialize};
 
@@ -10,8 +14,14 @@ use crate::Detection;
 pub struct FilterConfig {
     /// A detection at or above this score is a person.
     pub person_score: f32,
-    /// A second detection at or above this score makes the image a crowd.
+    /// A second detection at or above this score makes the image a crowd (if it is large
+    /// enough: `min_other_area`).
     pub crowd_score: f32,
+    /// A second detection counts only if its box area is at least this share of the person's
+    /// box area (0: every one counts, as before this setting existed; builds recorded without
+    /// it read as 0).
+    #[serde(default)]
+    pub min_other_area: f32,
     /// IoU above which NMS drops the lower-scoring box.
     pub nms_iou: f32,
     /// The person box's shorter side must be at least this many pixels (original image).
@@ -27,6 +37,10 @@ impl FilterConfig {
     pub const PERSON_SCORE: f32 = 0.5;
     /// Default crowd score.
     pub const CROWD_SCORE: f32 = 0.3;
+    /// Default share of the person's box area from which another detection counts: a tenth.
+    /// Someone that size next to the person (a third of their height at the same build) is in
+    /// the scene; background figures in sports and street photos are a few percent.
+    pub const MIN_OTHER_AREA: f32 = 0.1;
     /// Default NMS IoU.
     pub const NMS_IOU: f32 = 0.6;
     /// Default minimum box side in pixels.
@@ -48,6 +62,7 @@ impl FilterConfig {
             ("crowd_score", self.crowd_score),
             ("nms_iou", self.nms_iou),
             ("keypoint_score", self.keypoint_score),
+            ("min_other_area", self.min_other_area),
         ] {
             if !(0.0..=1.0).contains(&v) {
                 return Err(format!("{name} = {v} is outside [0, 1]"));
@@ -72,6 +87,7 @@ impl Default for FilterConfig {
         Self {
             person_score: Self::PERSON_SCORE,
             crowd_score: Self::CROWD_SCORE,
+            min_other_area: Self::MIN_OTHER_AREA,
             nms_iou: Self::NMS_IOU,
             min_box_side: Self::MIN_BOX_SIDE,
             keypoint_score: Self::KEYPOINT_SCORE,
@@ -85,7 +101,8 @@ impl Default for FilterConfig {
 pub enum Rejection {
     /// No detection at the person score.
     NoPerson,
-    /// More than one person, or one person and a crowd-score detection.
+    /// Another detection at the crowd score whose box is at least `min_other_area` of the
+    /// person's.
     MultiplePersons,
     /// The person's box is too small.
     PersonTooSmall,
@@ -102,25 +119,47 @@ pub enum Verdict {
     Reject(Rejection, String),
 }
 
-/// Decides on one image's detections (after NMS, sorted by descending score).
+fn area(d: &Detection) -> f32 {
+    let (w, h) = d.size();
+    w.max(0.0) * h.max(0.0)
+}
+
+/// Decides on one image's detections (after NMS, sorted by descending score). The person is
+/// the largest detection at the person score (the first, on equal areas).
 pub fn judge(dets: &[Detection], cfg: &FilterConfig) -> Verdict {
-    let persons = dets.iter().filter(|d| d.score >= cfg.person_score).count();
-    let Some(best) = dets.iter().find(|d| d.score >= cfg.person_score) else {
+    let mut best: Option<&Detection> = None;
+    for d in dets.iter().filter(|d| d.score >= cfg.person_score) {
+        if best.is_none_or(|b| area(d) > area(b)) {
+            best = Some(d);
+        }
+    }
+    let Some(best) = best else {
         let top = dets.first().map_or("no detection".to_string(), |d| {
             format!("best score {:.3}", d.score)
         });
         return Verdict::Reject(Rejection::NoPerson, format!("{top} < {}", cfg.person_score));
     };
-    let others = dets
+    let main = area(best).max(f32::MIN_POSITIVE);
+    let shares: Vec<f32> = dets
         .iter()
         .filter(|d| !std::ptr::eq(*d, best) && d.score >= cfg.crowd_score)
-        .count();
-    if persons > 1 || others > 0 {
+        .map(|d| area(d) / main)
+        .collect();
+    let counted: Vec<f32> = shares
+        .iter()
+        .copied()
+        .filter(|&s| s >= cfg.min_other_area)
+        .collect();
+    if let Some(largest) = counted.iter().copied().reduce(f32::max) {
         return Verdict::Reject(
             Rejection::MultiplePersons,
             format!(
-                "{persons} detections >= {}, {} other(s) >= {}",
-                cfg.person_score, others, cfg.crowd_score
+                "{} other detection(s) >= {} with at least {:.0}% of the person's box area (largest {:.0}%), {} smaller ignored",
+                counted.len(),
+                cfg.crowd_score,
+                100.0 * cfg.min_other_area,
+                100.0 * largest,
+                shares.len() - counted.len()
             ),
         );
     }
@@ -165,7 +204,11 @@ mod tests {
     }
 
     fn check(dets: &[Detection], want: Option<Rejection>) {
-        let got = judge(dets, &FilterConfig::default());
+        check_with(dets, &FilterConfig::default(), want);
+    }
+
+    fn check_with(dets: &[Detection], cfg: &FilterConfig, want: Option<Rejection>) {
+        let got = judge(dets, cfg);
         match (got, want) {
             (Verdict::Accept(_), None) => {}
             (Verdict::Reject(r, _), Some(w)) if r == w => {}
@@ -195,6 +238,58 @@ mod tests {
         check(&[det([0.0, 0.0, 64.0, 200.0], 0.9, 17)], None);
         check(&[det(big, 0.9, 7)], Some(Rejection::TooFewKeypoints));
         check(&[det(big, 0.9, 8)], None);
+    }
+
+    #[test]
+    fn a_small_second_detection_does_not_count_and_a_large_one_does() {
+        let person = [0.0, 0.0, 100.0, 200.0]; // 20 000 px²
+        let spectator = [300.0, 0.0, 320.0, 25.0]; // 500 px²: 2.5 %
+        let at_share = [300.0, 0.0, 340.0, 50.0]; // 2 000 px²: exactly 10 %
+        let just_under = [300.0, 0.0, 339.0, 50.0]; // 1 950 px²: 9.75 %
+        check(&[det(person, 0.9, 17), det(spectator, 0.95, 17)], None);
+        check(&[det(person, 0.9, 17), det(just_under, 0.6, 17)], None);
+        check(
+            &[det(person, 0.9, 17), det(at_share, 0.6, 17)],
+            Some(Rejection::MultiplePersons),
+        );
+        // The person is the largest confident detection, not the most confident.
+        match judge(
+            &[det(spectator, 0.99, 17), det(person, 0.7, 17)],
+            &FilterConfig::default(),
+        ) {
+            Verdict::Accept(d) => assert_eq!(d.bbox, person),
+            v => panic!("{v:?}"),
+        }
+        // The measure is in the detail.
+        match judge(
+            &[
+                det(person, 0.9, 17),
+                det(at_share, 0.6, 17),
+                det(spectator, 0.4, 17),
+            ],
+            &FilterConfig::default(),
+        ) {
+            Verdict::Reject(_, detail) => assert_eq!(
+                detail,
+                "1 other detection(s) >= 0.3 with at least 10% of the person's box area (largest 10%), 1 smaller ignored"
+            ),
+            v => panic!("{v:?}"),
+        }
+        // 0 restores the rule of builds recorded before the setting: every detection counts.
+        let old = FilterConfig {
+            min_other_area: 0.0,
+            ..FilterConfig::default()
+        };
+        check_with(
+            &[det(person, 0.9, 17), det(spectator, 0.95, 17)],
+            &old,
+            Some(Rejection::MultiplePersons),
+        );
+        let recorded: FilterConfig = serde_json::from_str(
+            r#"{"person_score":0.5,"crowd_score":0.3,"nms_iou":0.6,"min_box_side":64.0,"keypoint_score":0.3,"min_keypoints":8}"#,
+        )
+        .expect("an old manifest's filter");
+        assert_eq!(recorded.min_other_area, 0.0);
     }
 
     #[test]
