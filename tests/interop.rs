@@ -1,6 +1,8 @@
 //! tpp's shards through the tools people filter them with — DuckDB (`COPY … TO`), polars and a
 //! pandas round trip (`tests/oracle/interop_write.py`) — and back: each rewritten file passes
-//! `tpp inspect --verify` and trains with `tpp train pose`, no row skipped. (Hugging Face
+//! `tpp inspect --verify` and trains with `tpp train pose`, no row skipped; and datasets as
+//! people keep them — a plain folder of `.parquet` files, a glob, several `--data` — with the
+//! run's `data.json` naming exactly the files, and a resume with another set refused. (Hugging Face
 //! `datasets` is not tested: it pulls in fsspec, huggingface-hub, aiohttp, multiprocess and
 //! more, too heavy for the project's environment.)
 
@@ -15,8 +17,8 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
 
-#[test]
-fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
+/// A demo build of four people.
+fn built() -> Fixture {
     let f = Fixture::new();
     let mut names = Vec::new();
     for i in 0..4 {
@@ -32,6 +34,12 @@ fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
         .collect();
     f.csv("image,caption", &rows);
     expect_code(&f.build(&[]), 0);
+    f
+}
+
+#[test]
+fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
+    let f = built();
     let dir = tempfile::tempdir().expect("tmp");
     let o = Command::new(python())
         .arg(common::root().join("tests/oracle/interop_write.py"))
@@ -82,4 +90,109 @@ fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
         let summary = expect_code(&tpp(&["inspect", s(&file), "--json"]), 0);
         assert_eq!(summary["rows"].as_u64(), Some(want), "{name}: {summary}");
     }
+}
+
+#[test]
+fn plain_folders_globs_and_several_data_train_and_a_changed_set_is_refused_on_resume() {
+    let f = built();
+    let dir = tempfile::tempdir().expect("tmp");
+    // A plain folder of Parquet files (no manifest), as copied out of a build.
+    let plain = dir.path().join("plain");
+    std::fs::create_dir_all(&plain).expect("mkdir");
+    let src = f.out().join("shards/shard-00000.parquet");
+    std::fs::copy(&src, plain.join("a.parquet")).expect("copy");
+    std::fs::write(plain.join("notes.txt"), "not data").expect("write");
+    let summary = expect_code(&tpp(&["inspect", s(&plain), "--json"]), 0);
+    assert_eq!(summary["rows"], 4, "{summary}");
+    let pattern = format!("{}/shards/*.parquet", f.out().display());
+    let summary = expect_code(&tpp(&["inspect", &pattern, "--json"]), 0);
+    assert_eq!(summary["rows"], 4, "{summary}");
+    let e = tpp(&[
+        "inspect",
+        &format!("{}/nothing-*.parquet", f.out().display()),
+    ]);
+    assert_eq!(e.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&e.stderr).contains("matches no file"));
+
+    // Several --data mixed: a plain folder and a glob of a copy of the same rows.
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(&other).expect("mkdir");
+    std::fs::copy(&src, other.join("b.parquet")).expect("copy");
+    let glob = format!("{}/*.parquet", other.display());
+    let run = dir.path().join("run");
+    let train = |extra: &[&str], data: &[&str]| {
+        let mut args = vec![
+            "train",
+            "pose",
+            "--out",
+            s(&run),
+            "--batch-size",
+            "2",
+            "--json",
+            "-q",
+        ];
+        for d in data {
+            args.extend(["--data", d]);
+        }
+        args.extend_from_slice(extra);
+        tpp(&args)
+    };
+    let j = expect_code(&train(&["--steps", "2"], &[s(&plain), &glob]), 0);
+    assert_eq!(j["steps"], 2);
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
+            .expect("json");
+    let files = record["files"].as_array().expect("files");
+    let names: Vec<String> = files
+        .iter()
+        .map(|f| {
+            f["path"]
+                .as_str()
+                .expect("path")
+                .rsplit('/')
+                .next()
+                .unwrap_or("")
+                .to_string()
+        })
+        .collect();
+    assert_eq!(names, vec!["a.parquet", "b.parquet"]);
+    let (_, want) = dataset::hash_file(&src).expect("hash");
+    assert!(
+        files.iter().all(|f| f["sha256"] == want.as_str()),
+        "{record}"
+    );
+    // Resumed with the same set: fine. With a file missing, or one added: refused by name.
+    expect_code(&train(&["--steps", "3"], &[s(&plain), &glob]), 0);
+    let out = train(&["--steps", "4"], &[s(&plain)]);
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        e.contains("another set of files") && e.contains("b.parquet"),
+        "{e}"
+    );
+    std::fs::copy(&src, other.join("c.parquet")).expect("copy");
+    let out = train(&["--steps", "4"], &[s(&plain), &glob]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("c.parquet"));
+    // The same file twice is refused.
+    let twice = dir.path().join("twice");
+    let out = tpp(&[
+        "train",
+        "pose",
+        "--data",
+        s(&plain),
+        "--data",
+        &format!("{}/a.parquet", plain.display()),
+        "--out",
+        s(&twice),
+        "-q",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is given twice"));
+    assert!(!twice.exists());
 }

@@ -283,9 +283,10 @@ fn with_progress(
 /// `tpp train pose` arguments.
 #[derive(Args, Debug)]
 pub struct TrainPoseArgs {
-    /// A `tpp build` output, a `tpp merge` dataset, or one shard.
-    #[arg(long)]
-    data: PathBuf,
+    /// A `tpp build` output, a `tpp merge` dataset, one shard, a folder of .parquet files, or a
+    /// glob pattern ('shards/*.parquet', quoted); repeat to train on several.
+    #[arg(long = "data", required = true)]
+    data: Vec<PathBuf>,
     /// The run folder (config, weights, EMA, checkpoint, metrics).
     #[arg(long)]
     out: PathBuf,
@@ -407,8 +408,8 @@ pub fn default_text_encoder() -> Option<PathBuf> {
 /// What `tpp train pose` was asked.
 #[derive(Debug, Clone)]
 pub struct TrainRequest {
-    /// Dataset path (build output, merged dataset or a shard).
-    pub data: PathBuf,
+    /// Dataset paths (build outputs, merged datasets, shards, folders of .parquet files, globs).
+    pub data: Vec<PathBuf>,
     /// Run folder.
     pub out: PathBuf,
     /// TOML training config.
@@ -467,15 +468,30 @@ fn check_shards(data: &Path, d: &dataset::Dataset, fresh: bool) -> Result<Vec<Pa
 
 /// Runs (or resumes) a training run.
 pub fn run(req: &TrainRequest) -> Result<TrainReport> {
-    let d = dataset::resolve(&req.data).map_err(|e| UserError(dataset::error_chain(&e)))?;
-    if d.demo_models() && req.progress {
-        eprintln!(
-            "tpp: WARNING: {} was built with the synthetic demo models (they detect red regions, not people): this trains on a pipeline test, not on a dataset",
-            req.data.display()
-        );
-    }
     let fresh = !req.out.join("checkpoint.json").exists();
-    let shards = check_shards(&req.data, &d, fresh)?;
+    let mut shards: Vec<PathBuf> = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    let mut demo_models = false;
+    for data in &req.data {
+        let d = dataset::resolve(data).map_err(|e| UserError(dataset::error_chain(&e)))?;
+        if d.demo_models() && req.progress {
+            eprintln!(
+                "tpp: WARNING: {} was built with the synthetic demo models (they detect red regions, not people): this trains on a pipeline test, not on a dataset",
+                data.display()
+            );
+        }
+        demo_models |= d.demo_models();
+        for s in check_shards(data, &d, fresh)? {
+            if !seen.insert(std::fs::canonicalize(&s).unwrap_or_else(|_| s.clone())) {
+                return Err(UserError(format!(
+                    "{} is given twice (by more than one --data): each file trains once per epoch",
+                    s.display()
+                ))
+                .into());
+            }
+            shards.push(s);
+        }
+    }
     let cfg = training_config(
         req.config.as_deref(),
         req.steps,
@@ -503,7 +519,7 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
         device: describe(&base),
         text_encoder: text,
         loss_png,
-        demo_models: d.demo_models(),
+        demo_models,
     })
 }
 

@@ -69,6 +69,9 @@ pub enum Dataset {
     Build(PathBuf, Box<BuildManifest>),
     /// A merged dataset folder.
     Merged(PathBuf, Box<DatasetManifest>),
+    /// Parquet files as people keep them: a plain folder of `.parquet` files (no manifest), or
+    /// a glob pattern; what was given, and the files in name order.
+    Files(PathBuf, Vec<PathBuf>),
 }
 
 impl Dataset {
@@ -76,6 +79,7 @@ impl Dataset {
     pub fn shards(&self) -> Vec<(PathBuf, Option<FileInfo>)> {
         match self {
             Dataset::Shard(p) => vec![(p.clone(), None)],
+            Dataset::Files(_, files) => files.iter().map(|p| (p.clone(), None)).collect(),
             Dataset::Build(dir, m) => m
                 .shards
                 .iter()
@@ -92,7 +96,7 @@ impl Dataset {
     /// The rejected-rows files with their manifest entries.
     pub fn rejected(&self) -> Vec<(PathBuf, FileInfo)> {
         match self {
-            Dataset::Shard(_) => vec![],
+            Dataset::Shard(_) | Dataset::Files(..) => vec![],
             Dataset::Build(dir, m) => vec![(dir.join(&m.rejected.path), m.rejected.clone())],
             Dataset::Merged(dir, m) => m
                 .rejected
@@ -113,20 +117,37 @@ impl Dataset {
                 .any(|m| models[m]["manifest"]["synthetic"] == true)
         };
         match self {
-            Dataset::Shard(_) => false,
+            Dataset::Shard(_) | Dataset::Files(..) => false,
             Dataset::Build(_, m) => m.demo_models || synthetic(&m.models),
             Dataset::Merged(_, m) => synthetic(&m.models),
         }
     }
 }
 
-/// Opens a shard, a build folder (`manifest.json`) or a merged dataset (`dataset.json`).
+/// Whether a path is meant as a glob pattern.
+fn is_pattern(path: &Path) -> bool {
+    path.to_string_lossy().contains(['*', '?', '['])
+}
+
+/// Opens a shard, a build folder (`manifest.json`), a merged dataset (`dataset.json`), a plain
+/// folder of `.parquet` files, or a glob pattern of files (`shards/*.parquet`).
 pub fn resolve(path: &Path) -> Result<Dataset, Error> {
-    if std::fs::symlink_metadata(path).is_err() {
-        return Err(Error::Invalid {
-            path: path.to_path_buf(),
-            detail: "no such file or folder".into(),
-        });
+    let invalid = |detail: String| Error::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    };
+    if std::fs::symlink_metadata(path).is_err() && is_pattern(path) {
+        let pattern = path.to_string_lossy();
+        let mut files: Vec<PathBuf> = glob::glob(&pattern)
+            .map_err(|e| invalid(format!("not a valid glob pattern ({e})")))?
+            .filter_map(Result::ok)
+            .filter(|p| p.is_file())
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(invalid("the pattern matches no file".into()));
+        }
+        return Ok(Dataset::Files(path.to_path_buf(), files));
     }
     if path.is_file() {
         return Ok(Dataset::Shard(path.to_path_buf()));
@@ -143,9 +164,18 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
             Box::new(read_manifest(path)?),
         ));
     }
-    Err(Error::Invalid {
-        path: path.to_path_buf(),
-        detail: "not a shard, a build output (manifest.json) or a merged dataset (dataset.json)"
-            .into(),
-    })
+    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+        .map_err(|e| invalid(format!("cannot list the folder ({e})")))?
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "parquet"))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(invalid(
+            "not a shard, a build output (manifest.json), a merged dataset (dataset.json) or a folder of .parquet files"
+                .into(),
+        ));
+    }
+    Ok(Dataset::Files(path.to_path_buf(), files))
 }

@@ -46,7 +46,7 @@ pub fn images_dir(d: &Dataset, flag: Option<&Path>) -> Result<PathBuf> {
     }
     let from = match d {
         Dataset::Build(_, m) => m.inputs["images"].as_str().map(PathBuf::from),
-        Dataset::Merged(..) | Dataset::Shard(_) => None,
+        Dataset::Merged(..) | Dataset::Shard(_) | Dataset::Files(..) => None,
     };
     from.ok_or_else(|| {
         Error::User("this dataset does not record its images folder: pass --images DIR".into())

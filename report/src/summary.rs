@@ -14,6 +14,7 @@ fn kind(d: &Dataset) -> &'static str {
         Dataset::Shard(_) => "shard",
         Dataset::Build(..) => "build",
         Dataset::Merged(..) => "merged",
+        Dataset::Files(..) => "files",
     }
 }
 
@@ -93,6 +94,12 @@ pub fn summary(d: &Dataset) -> Result<serde_json::Value> {
             serde_json::to_value(&m.counts).unwrap_or_default(),
             m.models.clone(),
             m.config.clone(),
+        ),
+        // Files from other tools: no manifest, provenance unknown.
+        Dataset::Files(..) => (
+            serde_json::Value::Null,
+            serde_json::Value::Null,
+            serde_json::Value::Null,
         ),
     };
     let acceptance = match (counts["accepted"].as_u64(), counts["rows_read"].as_u64()) {

@@ -295,7 +295,7 @@ pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
     let counts = match d {
         Dataset::Build(dir, m) => Some((dir.join("manifest.json"), &m.counts)),
         Dataset::Merged(dir, m) => Some((dir.join("dataset.json"), &m.counts)),
-        Dataset::Shard(_) => None,
+        Dataset::Shard(_) | Dataset::Files(..) => None,
     };
     if let Some((file, c)) = counts {
         let mut bad = |message: String| {

@@ -315,6 +315,15 @@ fn open_run(
         unconditional: !data.unconditional.is_empty(),
     };
     let ckpt_path = run.join("checkpoint.json");
+    let all: Vec<PathBuf> = data
+        .shards
+        .iter()
+        .chain(&data.unconditional)
+        .cloned()
+        .collect();
+    if ckpt_path.exists() {
+        crate::run_files::DataRecord::check_or_write(run, &all)?;
+    }
     if !ckpt_path.exists() {
         let stage1: Normalization = read_json(&init.join("normalization.json"))?;
         let frame = stage1.frame()?;
@@ -325,6 +334,7 @@ fn open_run(
         write_json(&run.join("config.json"), &model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
         write_json(&run.join("motion.json"), &record)?;
+        crate::run_files::DataRecord::check_or_write(run, &all)?;
         let spatial = params::load(
             model_cfg.spatial.init(device).map_err(TrainError::Config)?,
             &init.join("ema.safetensors"),

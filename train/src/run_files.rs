@@ -197,3 +197,98 @@ pub(crate) fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), TrainEr
 pub(crate) fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, TrainError> {
     Ok(dataset::read_json(path, "run file")?)
 }
+
+/// One file a run trains on; a line of `data.json`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DataFile {
+    /// The file, as given (absolute).
+    pub path: PathBuf,
+    /// Its size.
+    pub bytes: u64,
+    /// Its sha256 when the run started.
+    pub sha256: String,
+}
+
+/// Exactly which files a run trains on; `data.json`, written when the run starts. A resumed
+/// run must be given the same set (paths and sizes: hashing every shard again at each resume
+/// would cost minutes at paper scale), or it is refused with the difference named.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DataRecord {
+    /// The files, in the order training reads them.
+    pub files: Vec<DataFile>,
+}
+
+impl DataRecord {
+    fn sizes(shards: &[PathBuf]) -> Result<Vec<(PathBuf, u64)>, TrainError> {
+        shards
+            .iter()
+            .map(|p| {
+                let abs = std::path::absolute(p).unwrap_or_else(|_| p.clone());
+                let len = std::fs::metadata(p).map_err(io("read", p))?.len();
+                Ok((abs, len))
+            })
+            .collect()
+    }
+
+    /// Writes `data.json` for a new run, or checks a resumed run's files against it (a run from
+    /// before `data.json` existed gets one now).
+    pub(crate) fn check_or_write(run: &Path, shards: &[PathBuf]) -> Result<(), TrainError> {
+        let path = run.join("data.json");
+        let now = Self::sizes(shards)?;
+        if !path.exists() {
+            let files = now
+                .into_iter()
+                .map(|(p, bytes)| {
+                    Ok(DataFile {
+                        sha256: dataset::hash_file(&p)?.1,
+                        path: p,
+                        bytes,
+                    })
+                })
+                .collect::<Result<_, TrainError>>()?;
+            return write_json(&path, &DataRecord { files });
+        }
+        let was: DataRecord = read_json(&path)?;
+        let before: HashSet<(&Path, u64)> = was
+            .files
+            .iter()
+            .map(|f| (f.path.as_path(), f.bytes))
+            .collect();
+        let after: HashSet<(&Path, u64)> = now.iter().map(|(p, b)| (p.as_path(), *b)).collect();
+        if before == after {
+            return Ok(());
+        }
+        let list = |v: Vec<&(&Path, u64)>| {
+            let mut names: Vec<String> = v
+                .iter()
+                .map(|(p, b)| format!("{} ({b} B)", p.display()))
+                .collect();
+            names.sort();
+            let more = names.len().saturating_sub(5);
+            names.truncate(5);
+            if more > 0 {
+                names.push(format!("and {more} more"));
+            }
+            names.join(", ")
+        };
+        let gone = list(before.difference(&after).collect());
+        let new = list(after.difference(&before).collect());
+        Err(TrainError::Config(format!(
+            "{} was trained on another set of files (see its data.json): {}{}; resume it with the same data, or use another --out",
+            run.display(),
+            if gone.is_empty() {
+                String::new()
+            } else {
+                format!("no longer given or changed: {gone}")
+            },
+            if new.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    "{}new or changed: {new}",
+                    if gone.is_empty() { "" } else { "; " }
+                )
+            },
+        )))
+    }
+}

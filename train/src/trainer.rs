@@ -366,6 +366,7 @@ fn open_run(
     } else {
         write_json(&text_path, &text_record)?;
     }
+    crate::run_files::DataRecord::check_or_write(run, shards)?;
     let optim = optimizer(cfg);
     let ckpt_path = run.join("checkpoint.json");
     let norm_path = run.join("normalization.json");
