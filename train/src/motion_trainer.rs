@@ -13,10 +13,12 @@
 //!
 //! Run folder, beside stage 1's files: `config.json` is a [`MotionUNetConfig`], `motion.json`
 //! the [`MotionRunRecord`] (the stage-1 run it started from, with the sha256 of its weights, the
-//! window length and the unconditional share). Normalisation: the stage-1 run's mean and std
-//! for the rotation channels (the network's input space stays the one it was trained on); the
-//! translation channels' own, from the motions (stage 1's are image-space camera
-//! translations, which say nothing about a walk's metres).
+//! window length and the unconditional share). Normalisation: the stage-1 run's means for the
+//! rotation channels (the network's input space stays the one it was trained on), each std
+//! widened to the motions' RMS distance from that mean where it is larger; the translation
+//! channels' own, from the
+//! motions (stage 1's are image-space camera translations, which say nothing about a walk's
+//! metres).
 
 use std::path::{Path, PathBuf};
 
@@ -197,22 +199,25 @@ pub fn read_unconditional(
     read_with(path, enc, frame, false)
 }
 
-/// The stage-1 normalisation with the translation channels' mean and std taken over every
-/// frame of the motions (rows the reader skips left out).
+/// The stage-1 normalisation adapted to the motions: the translation channels' mean and std
+/// taken over every frame of the motions; each rotation channel keeps the stage-1 mean, and its
+/// std widens to the motions' RMS distance from that mean where that is larger, so that a
+/// channel the stage-1 poses barely varied, or where they sat elsewhere (a small or synthetic
+/// pose set), does not blow the motions' values up: they stay within a few units. Rows the
+/// reader skips are left out.
 fn motion_normalization(
     stage1: &Normalization,
     shards: &[PathBuf],
     enc: &TextEncoder,
     frame: Frame,
 ) -> Result<Normalization, TrainError> {
-    let (mut sum, mut sq, mut n) = ([0f64; 3], [0f64; 3], 0f64);
+    let (mut sum, mut sq, mut n) = (vec![0f64; POSE_DIM], vec![0f64; POSE_DIM], 0f64);
     for s in shards {
         for row in read_motions(s, enc, frame)?.0 {
             for p in &row.frames {
-                for k in 0..3 {
-                    let v = p[TRANSLATION.start + k] as f64;
-                    sum[k] += v;
-                    sq[k] += v * v;
+                for (k, &v) in p.iter().enumerate() {
+                    sum[k] += v as f64;
+                    sq[k] += v as f64 * v as f64;
                 }
                 n += 1.0;
             }
@@ -225,11 +230,21 @@ fn motion_normalization(
         });
     }
     let mut norm = stage1.clone();
-    for k in 0..3 {
+    for k in 0..POSE_DIM {
         let mean = sum[k] / n;
         let sd = (sq[k] / n - mean * mean).max(0.0).sqrt();
-        norm.mean[TRANSLATION.start + k] = mean as f32;
-        norm.std[TRANSLATION.start + k] = if sd < 1e-6 { 1.0 } else { sd as f32 };
+        if TRANSLATION.contains(&k) {
+            norm.mean[k] = mean as f32;
+            norm.std[k] = if sd < 1e-6 { 1.0 } else { sd as f32 };
+        } else {
+            // The motions' RMS distance from the stage-1 mean: their own spread and how far
+            // their mean sits from stage 1's.
+            let shift = mean - norm.mean[k] as f64;
+            let rms = (sd * sd + shift * shift).sqrt();
+            if rms > norm.std[k] as f64 {
+                norm.std[k] = rms as f32;
+            }
+        }
     }
     norm.frame = frame.name().into();
     Ok(norm)
