@@ -196,3 +196,115 @@ fn plain_folders_globs_and_several_data_train_and_a_changed_set_is_refused_on_re
     assert!(String::from_utf8_lossy(&out.stderr).contains("is given twice"));
     assert!(!twice.exists());
 }
+
+/// A motion shard written by pyarrow with other types than tpp writes (lists of lists of
+/// float64, large lists and large strings, int64 and float64 scalars, columns reordered, an
+/// extra column, no tpp metadata), 3 examples, the second with a frame one value short.
+const MOTION_WRITE: &str = r#"
+import sys
+import numpy as np, pyarrow as pa, pyarrow.parquet as pq
+rest = np.zeros(135); rest[[0, 4]] = 1.0
+for j in range(22): rest[6 * j] = 1.0; rest[6 * j + 4] = 1.0
+def frames(n, k):
+    out = []
+    for f in range(n):
+        p = rest.copy(); p[134] = 0.05 * f; p[133] = 0.9 + 0.01 * k
+        out.append(p.tolist())
+    return out
+pose = [frames(12, 0), frames(12, 1), frames(12, 2)]
+pose[1][5] = pose[1][5][:134]
+t = pa.table({
+    "extra": pa.array(["x", "y", "z"]),
+    "pose": pa.array(pose, type=pa.large_list(pa.list_(pa.float64()))),
+    "key": pa.array(["a", "b", "c"], type=pa.large_string()),
+    "captions": pa.array([["a person walks"]] * 3, type=pa.large_list(pa.large_string())),
+    "tokens": pa.array([["a/DET person/NOUN walk/VERB"]] * 3, type=pa.list_(pa.string())),
+    "split": ["train"] * 3, "source": ["mine.npz"] * 3,
+    "start_frame": pa.array([0] * 3, type=pa.int64()), "end_frame": pa.array([12] * 3, type=pa.int64()),
+    "mirrored": [False] * 3, "fps": pa.array([20.0] * 3, type=pa.float64()),
+    "frames": pa.array([12] * 3, type=pa.int64()),
+    "betas": pa.array([[0.0] * 10] * 3, type=pa.list_(pa.float32())),
+})
+pq.write_table(t, sys.argv[1])
+pq.write_table(t.take([0, 2]), sys.argv[2])
+"#;
+
+#[test]
+fn a_motion_shard_written_by_pyarrow_is_read_by_meaning_and_its_bad_row_named_not_fatal() {
+    let f = built();
+    let dir = tempfile::tempdir().expect("tmp");
+    let (bad, good) = (
+        dir.path().join("mine.parquet"),
+        dir.path().join("good.parquet"),
+    );
+    let o = Command::new(python())
+        .arg("-c")
+        .arg(MOTION_WRITE)
+        .args([&bad, &good])
+        .output_bounded()
+        .expect("python");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v = expect_code(&tpp(&["inspect", s(&good), "--verify", "--json"]), 0);
+    assert_eq!(v["problems"].as_array().map(Vec::len), Some(0), "{v}");
+    let out = tpp(&["inspect", s(&bad), "--verify", "--json"]);
+    expect_code(&out, 3);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("the report");
+    let problems = v["problems"].as_array().expect("problems");
+    assert_eq!(problems.len(), 1, "{v}");
+    assert_eq!(problems[0]["row"], 1);
+    assert_eq!(problems[0]["key"], "b");
+    assert!(
+        problems[0]["message"]
+            .as_str()
+            .expect("message")
+            .contains("`pose` frame 5 has 134 values"),
+        "{v}"
+    );
+    // Training leaves the bad example out and records it.
+    let stage1 = dir.path().join("stage1");
+    expect_code(
+        &tpp(&[
+            "train",
+            "pose",
+            "--data",
+            s(&f.out()),
+            "--out",
+            s(&stage1),
+            "--steps",
+            "1",
+            "--batch-size",
+            "2",
+            "--json",
+            "-q",
+        ]),
+        0,
+    );
+    let run = dir.path().join("motion-run");
+    let j = expect_code(
+        &tpp(&[
+            "train",
+            "motion",
+            "--data",
+            s(&bad),
+            "--init",
+            s(&stage1),
+            "--out",
+            s(&run),
+            "--steps",
+            "2",
+            "--frames",
+            "8",
+            "--batch-size",
+            "2",
+            "--json",
+            "-q",
+        ]),
+        0,
+    );
+    assert_eq!(j["rows_skipped"], 1, "{j}");
+    let skipped = std::fs::read_to_string(run.join("skipped_rows.jsonl")).expect("skipped");
+    assert!(
+        skipped.contains("\"key\":\"b\"") && skipped.contains("malformed_row"),
+        "{skipped}"
+    );
+}

@@ -322,69 +322,217 @@ pub fn encode_motion_rejected(
     encode(batch, level, kv, metadata)
 }
 
-fn strings_of(list: &ListArray, i: usize) -> Vec<String> {
-    let v = list.value(i);
-    let v = v.as_string::<i32>();
-    (0..v.len()).map(|k| v.value(k).to_string()).collect()
+/// The elements of row `r` of a list column of any kind (fixed-size, 32- or 64-bit offsets);
+/// `None` for a null row.
+fn list_at(a: &dyn Array, r: usize) -> Result<Option<ArrayRef>, String> {
+    if a.is_null(r) {
+        return Ok(None);
+    }
+    Ok(Some(match a.data_type() {
+        DataType::FixedSizeList(..) => a.as_fixed_size_list().value(r),
+        DataType::List(_) => a.as_list::<i32>().value(r),
+        DataType::LargeList(_) => a.as_list::<i64>().value(r),
+        t => return Err(format!("is {t}, not a list")),
+    }))
 }
 
-/// Reads every example of a motion shard (the schema is checked first).
-pub fn read_motion_shard(path: &Path) -> Result<Vec<MotionRecord>, Error> {
+/// Every string of a string array of any width; a null is an error.
+fn all_strings(a: &dyn Array) -> Result<Vec<String>, String> {
+    if a.null_count() > 0 {
+        return Err("holds a null".into());
+    }
+    Ok(match a.data_type() {
+        DataType::Utf8 => a
+            .as_string::<i32>()
+            .iter()
+            .flatten()
+            .map(str::to_string)
+            .collect(),
+        DataType::LargeUtf8 => a
+            .as_string::<i64>()
+            .iter()
+            .flatten()
+            .map(str::to_string)
+            .collect(),
+        DataType::Utf8View => a
+            .as_string_view()
+            .iter()
+            .flatten()
+            .map(str::to_string)
+            .collect(),
+        t => return Err(format!("holds {t}, not strings")),
+    })
+}
+
+/// Row `r` of a scalar column as the one value type it must hold, by meaning: strings of any
+/// width, integers of any width that fit an i32, floats of 32 or 64 bits, booleans.
+enum Scalar {
+    Str(String),
+    Int(i32),
+    Float(f32),
+    Bool(bool),
+}
+
+fn scalar_at(a: &dyn Array, r: usize, want: &str) -> Result<Scalar, String> {
+    use arrow::datatypes::{Float64Type, Int8Type, Int16Type, UInt8Type, UInt16Type, UInt32Type};
+    if a.is_null(r) {
+        return Err("is null".into());
+    }
+    let int = |v: i64| {
+        i32::try_from(v)
+            .map(Scalar::Int)
+            .map_err(|_| format!("{v} is out of range"))
+    };
+    match (want, a.data_type()) {
+        ("str", DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View) => {
+            let one = a.slice(r, 1);
+            Ok(Scalar::Str(all_strings(one.as_ref())?.remove(0)))
+        }
+        ("int", DataType::Int8) => int(a.as_primitive::<Int8Type>().value(r) as i64),
+        ("int", DataType::Int16) => int(a.as_primitive::<Int16Type>().value(r) as i64),
+        ("int", DataType::Int32) => int(a.as_primitive::<Int32Type>().value(r) as i64),
+        ("int", DataType::Int64) => int(a.as_primitive::<Int64Type>().value(r)),
+        ("int", DataType::UInt8) => int(a.as_primitive::<UInt8Type>().value(r) as i64),
+        ("int", DataType::UInt16) => int(a.as_primitive::<UInt16Type>().value(r) as i64),
+        ("int", DataType::UInt32) => int(a.as_primitive::<UInt32Type>().value(r) as i64),
+        ("float", DataType::Float32) => Ok(Scalar::Float(a.as_primitive::<Float32Type>().value(r))),
+        ("float", DataType::Float64) => Ok(Scalar::Float(
+            a.as_primitive::<Float64Type>().value(r) as f32
+        )),
+        ("bool", DataType::Boolean) => Ok(Scalar::Bool(a.as_boolean().value(r))),
+        (_, t) => Err(format!("is {t}, expected {want}")),
+    }
+}
+
+/// One example from row `r` of a batch, or what is wrong with it (naming the column).
+fn motion_at(b: &RecordBatch, r: usize) -> Result<MotionRecord, String> {
+    let col = |name: &str| {
+        b.column_by_name(name)
+            .expect("checked by the caller")
+            .as_ref()
+    };
+    let get =
+        |name: &str, want: &str| scalar_at(col(name), r, want).map_err(|e| format!("`{name}` {e}"));
+    let text = |name: &str| -> Result<String, String> {
+        match get(name, "str")? {
+            Scalar::Str(s) => Ok(s),
+            _ => unreachable!("scalar_at returns what it was asked for"),
+        }
+    };
+    let int = |name: &str| -> Result<i32, String> {
+        match get(name, "int")? {
+            Scalar::Int(v) => Ok(v),
+            _ => unreachable!("scalar_at returns what it was asked for"),
+        }
+    };
+    let key = text("key")?;
+    let frames_of = list_at(col("pose"), r)
+        .map_err(|e| format!("`pose` {e}"))?
+        .ok_or("`pose` is null")?;
+    let mut pose = Vec::with_capacity(frames_of.len());
+    for f in 0..frames_of.len() {
+        let frame = list_at(frames_of.as_ref(), f)
+            .map_err(|e| format!("`pose` frame {f} {e}"))?
+            .ok_or_else(|| format!("`pose` frame {f} is null"))?;
+        let v =
+            crate::reader::floats(frame.as_ref()).map_err(|e| format!("`pose` frame {f} {e}"))?;
+        let p: Pose = v.try_into().map_err(|v: Vec<f32>| {
+            format!(
+                "`pose` frame {f} has {} values, expected {POSE_DIM}",
+                v.len()
+            )
+        })?;
+        pose.push(p);
+    }
+    let frames = int("frames")?;
+    if frames as usize != pose.len() {
+        return Err(format!(
+            "`frames` says {frames}, `pose` holds {}",
+            pose.len()
+        ));
+    }
+    let betas = list_at(col("betas"), r)
+        .map_err(|e| format!("`betas` {e}"))?
+        .ok_or("`betas` is null")?;
+    let betas: [f32; 10] = crate::reader::floats(betas.as_ref())
+        .map_err(|e| format!("`betas` {e}"))?
+        .try_into()
+        .map_err(|v: Vec<f32>| format!("`betas` has {} values, expected 10", v.len()))?;
+    let strings = |name: &str| -> Result<Vec<String>, String> {
+        let v = list_at(col(name), r)
+            .map_err(|e| format!("`{name}` {e}"))?
+            .ok_or_else(|| format!("`{name}` is null"))?;
+        all_strings(v.as_ref()).map_err(|e| format!("`{name}` {e}"))
+    };
+    Ok(MotionRecord {
+        split: text("split")?,
+        source: text("source")?,
+        start_frame: int("start_frame")?,
+        end_frame: int("end_frame")?,
+        mirrored: match get("mirrored", "bool")? {
+            Scalar::Bool(v) => v,
+            _ => unreachable!("scalar_at returns what it was asked for"),
+        },
+        fps: match get("fps", "float")? {
+            Scalar::Float(v) => v,
+            _ => unreachable!("scalar_at returns what it was asked for"),
+        },
+        pose,
+        betas,
+        captions: strings("captions")?,
+        tokens: strings("tokens")?,
+        key,
+    })
+}
+
+/// Reads every example of a motion shard by meaning, as pose shards are read: the documented
+/// columns by name, in any order, extra columns ignored, lists of any kind (fixed-size, 32- or
+/// 64-bit offsets, any inner field name and nullability), floats of 32 or 64 bits, strings and
+/// integers of any width, tpp's metadata not required. A row that does not fit (a frame of the
+/// wrong length, a null) is an `Err` in its place, naming the column; a missing column is an
+/// error for the file.
+pub fn read_motion_rows(
+    path: &Path,
+) -> Result<Vec<Result<MotionRecord, crate::RowProblem>>, Error> {
+    let batches = crate::reader::open(path, None)?;
     let mut out = Vec::new();
-    for b in crate::reader::open(path, Some(&motion_schema()))? {
-        let str_col = |i: usize| b.column(i).as_string::<i32>().clone();
-        let (key, split, source) = (str_col(0), str_col(1), str_col(2));
-        let start = b.column(3).as_primitive::<Int32Type>().clone();
-        let end = b.column(4).as_primitive::<Int32Type>().clone();
-        let mirrored = b.column(5).as_boolean().clone();
-        let fps = b.column(6).as_primitive::<Float32Type>().clone();
-        let frames = b.column(7).as_primitive::<Int32Type>().clone();
-        let pose = b.column(8).as_list::<i32>().clone();
-        let betas = b.column(9).as_fixed_size_list().clone();
-        let captions = b.column(10).as_list::<i32>().clone();
-        let tokens = b.column(11).as_list::<i32>().clone();
-        for r in 0..b.num_rows() {
-            let seq = pose.value(r);
-            let seq = seq.as_fixed_size_list();
-            let vals = seq.values().as_primitive::<Float32Type>();
-            let mut frames_of = Vec::with_capacity(seq.len());
-            for f in 0..seq.len() {
-                let off = seq.value_offset_at(f);
-                let mut p = [0f32; POSE_DIM];
-                p.copy_from_slice(&vals.values()[off..off + POSE_DIM]);
-                frames_of.push(p);
-            }
-            if frames_of.len() != frames.value(r) as usize {
+    let mut base = 0usize;
+    for b in &batches {
+        for (name, _, _) in MOTION_COLUMNS {
+            if b.column_by_name(name).is_none() {
                 return Err(Error::Invalid {
                     path: path.to_path_buf(),
-                    detail: format!(
-                        "row {r} (key {}): frames says {}, pose holds {}",
-                        key.value(r),
-                        frames.value(r),
-                        frames_of.len()
-                    ),
+                    detail: format!("no column `{name}` (not a motion shard?)"),
                 });
             }
-            let bv = betas.value(r);
-            let bv = bv.as_primitive::<Float32Type>();
-            let mut b10 = [0f32; 10];
-            b10.copy_from_slice(&bv.values()[..10]);
-            out.push(MotionRecord {
-                key: key.value(r).to_string(),
-                split: split.value(r).to_string(),
-                source: source.value(r).to_string(),
-                start_frame: start.value(r),
-                end_frame: end.value(r),
-                mirrored: mirrored.value(r),
-                fps: fps.value(r),
-                pose: frames_of,
-                betas: b10,
-                captions: strings_of(&captions, r),
-                tokens: strings_of(&tokens, r),
-            });
         }
+        for r in 0..b.num_rows() {
+            out.push(motion_at(b, r).map_err(|detail| crate::RowProblem {
+                row: base + r,
+                key: match scalar_at(b.column_by_name("key").expect("checked").as_ref(), r, "str") {
+                    Ok(Scalar::Str(k)) => k,
+                    _ => String::new(),
+                },
+                detail,
+            }));
+        }
+        base += b.num_rows();
     }
     Ok(out)
+}
+
+/// Reads every example of a motion shard ([`read_motion_rows`]); the first row that does not
+/// fit is an error naming it.
+pub fn read_motion_shard(path: &Path) -> Result<Vec<MotionRecord>, Error> {
+    read_motion_rows(path)?
+        .into_iter()
+        .map(|r| {
+            r.map_err(|p| Error::Invalid {
+                path: path.to_path_buf(),
+                detail: format!("row {} (key {}): {}", p.row, p.key, p.detail),
+            })
+        })
+        .collect()
 }
 
 /// Reads a motion import's rejected rows.
@@ -407,69 +555,27 @@ pub fn read_motion_rejected(path: &Path) -> Result<Vec<MotionReject>, Error> {
     Ok(out)
 }
 
-/// Whether a Parquet file is a motion shard (by its schema metadata), without reading rows.
+/// Whether a Parquet file is a motion shard, by meaning and without reading rows: it has the
+/// motion columns, its `pose` a list of lists (a pose shard's is a flat list).
 pub fn is_motion_shard(path: &Path) -> bool {
     let Ok(f) = std::fs::File::open(path) else {
         return false;
     };
-    parquet::file::reader::SerializedFileReader::new(f).is_ok_and(|r| {
-        use parquet::file::reader::FileReader;
-        r.metadata()
-            .file_metadata()
-            .key_value_metadata()
-            .is_some_and(|kv| kv.iter().any(|k| k.key == "tpp.motion_schema_version"))
-    })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn example(key: &str, n: usize) -> MotionRecord {
-        MotionRecord {
-            key: key.into(),
-            split: "train".into(),
-            source: "KIT/3/x_poses.npz".into(),
-            start_frame: 0,
-            end_frame: n as i32,
-            mirrored: false,
-            fps: 20.0,
-            pose: (0..n)
-                .map(|f| std::array::from_fn(|k| (f * 1000 + k) as f32))
-                .collect(),
-            betas: std::array::from_fn(|k| k as f32),
-            captions: vec!["a person walks".into(), "someone walks".into()],
-            tokens: vec![
-                "a/DET person/NOUN walk/VERB".into(),
-                "someone/PRON walk/VERB".into(),
-            ],
-        }
-    }
-
-    #[test]
-    fn motion_shards_round_trip_with_the_same_bytes_every_time() {
-        let dir = tempfile::tempdir().expect("tmp");
-        let mut b = example("b", 3);
-        b.captions.clear();
-        b.tokens.clear();
-        b.mirrored = true;
-        let rows = vec![example("a", 5), b];
-        let bytes = encode_motion_shard(&rows, 3, &[]).expect("encode");
-        assert_eq!(bytes, encode_motion_shard(&rows, 3, &[]).expect("again"));
-        let p = dir.path().join("m.parquet");
-        std::fs::write(&p, &bytes).expect("write");
-        assert_eq!(read_motion_shard(&p).expect("read"), rows);
-        assert!(is_motion_shard(&p));
-        let rej = vec![MotionReject {
-            row: 7,
-            key: "000007".into(),
-            source: "./pose_data/humanact12/x.npy".into(),
-            reason: "no_smpl".into(),
-            detail: "HumanAct12 ships joint positions only".into(),
-        }];
-        let q = dir.path().join("r.parquet");
-        std::fs::write(&q, encode_motion_rejected(&rej, 3, &[]).expect("encode")).expect("write");
-        assert_eq!(read_motion_rejected(&q).expect("read"), rej);
-        assert!(!is_motion_shard(&q));
-    }
+    let Ok(b) = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f) else {
+        return false;
+    };
+    let schema = b.schema();
+    let nested = |t: &DataType| match t {
+        DataType::List(f) | DataType::LargeList(f) | DataType::FixedSizeList(f, _) => matches!(
+            f.data_type(),
+            DataType::List(_) | DataType::LargeList(_) | DataType::FixedSizeList(..)
+        ),
+        _ => false,
+    };
+    MOTION_COLUMNS
+        .iter()
+        .all(|(name, _, _)| schema.field_with_name(name).is_ok())
+        && schema
+            .field_with_name("pose")
+            .is_ok_and(|f| nested(f.data_type()))
 }

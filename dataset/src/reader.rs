@@ -79,7 +79,7 @@ enum Col<'a> {
     List(Box<dyn Fn(usize) -> Result<Vec<f32>, String> + 'a>),
 }
 
-fn floats(a: &dyn Array) -> Result<Vec<f32>, String> {
+pub(crate) fn floats(a: &dyn Array) -> Result<Vec<f32>, String> {
     use arrow::datatypes::{DataType, Float64Type};
     if a.null_count() > 0 {
         return Err("holds a null".into());

@@ -205,22 +205,41 @@ pub fn verify_motions(m: &Motions) -> Result<(u64, Vec<Problem>)> {
             problems.push(file_problem(path, dataset::error_chain(&e)));
             continue;
         }
-        let rows = match read_motion_shard(path) {
+        let rows = match dataset::motion::read_motion_rows(path) {
             Ok(r) => r,
             Err(e) => {
                 problems.push(file_problem(path, dataset::error_chain(&e)));
                 continue;
             }
         };
+        // Rows that do not fit the schema are named; the others are checked.
+        let total = rows.len();
+        let rows: Vec<(usize, MotionRecord)> = rows
+            .into_iter()
+            .enumerate()
+            .filter_map(|(i, r)| match r {
+                Ok(r) => Some((i, r)),
+                Err(p) => {
+                    examples += 1;
+                    problems.push(Problem {
+                        file: path.clone(),
+                        row: Some(i),
+                        key: Some(p.key),
+                        message: p.detail,
+                    });
+                    None
+                }
+            })
+            .collect();
         if let Some(info) = info
-            && rows.len() as u64 != info.rows
+            && total as u64 != info.rows
         {
             problems.push(file_problem(
                 path,
-                format!("{} examples, the manifest says {}", rows.len(), info.rows),
+                format!("{total} examples, the manifest says {}", info.rows),
             ));
         }
-        for (i, r) in rows.iter().enumerate() {
+        for (i, r) in rows.iter().map(|(i, r)| (*i, r)) {
             examples += 1;
             check_example(path, i, r, &mut problems);
             if !seen.insert(r.key.clone()) {

@@ -129,12 +129,25 @@ fn read_with(
     frame: Frame,
     conditional: bool,
 ) -> Result<ShardRows<MotionRow>, TrainError> {
-    let records = dataset::motion::read_motion_shard(path).map_err(|e| TrainError::Data {
+    let records = dataset::motion::read_motion_rows(path).map_err(|e| TrainError::Data {
         path: path.to_path_buf(),
         detail: e.to_string(),
     })?;
     let (mut rows, mut skipped) = (Vec::with_capacity(records.len()), Vec::new());
     for (i, r) in records.into_iter().enumerate() {
+        // A row that does not fit the schema (a frame of the wrong length, a null) is left out.
+        let r = match r {
+            Ok(r) => r,
+            Err(p) => {
+                skipped.push(SkippedRow {
+                    shard: path.to_path_buf(),
+                    row: i,
+                    key: p.key,
+                    reason: "malformed_row".into(),
+                });
+                continue;
+            }
+        };
         let mut skip = |reason: &str| {
             skipped.push(SkippedRow {
                 shard: path.to_path_buf(),
