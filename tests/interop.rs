@@ -17,29 +17,9 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
 
-/// A demo build of four people.
-fn built() -> Fixture {
-    let f = Fixture::new();
-    let mut names = Vec::new();
-    for i in 0..4 {
-        let mut m = canvas(640, 480, GREY);
-        person(&mut m, 100 + 40 * i, 60, 220 + 40 * i, 420);
-        let n = format!("p{i}.png");
-        f.image(&n, &m);
-        names.push(n);
-    }
-    let rows: Vec<Vec<&[u8]>> = names
-        .iter()
-        .map(|n| vec![n.as_bytes(), b"a person stands"])
-        .collect();
-    f.csv("image,caption", &rows);
-    expect_code(&f.build(&[]), 0);
-    f
-}
-
 #[test]
 fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
-    let f = built();
+    let f = four_people("a person stands");
     let dir = tempfile::tempdir().expect("tmp");
     let o = Command::new(python())
         .arg(common::root().join("tests/oracle/interop_write.py"))
@@ -94,7 +74,7 @@ fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
 
 #[test]
 fn plain_folders_globs_and_several_data_train_and_a_changed_set_is_refused_on_resume() {
-    let f = built();
+    let f = four_people("a person stands");
     let dir = tempfile::tempdir().expect("tmp");
     // A plain folder of Parquet files (no manifest), as copied out of a build.
     let plain = dir.path().join("plain");
@@ -231,7 +211,7 @@ pq.write_table(t.take([0, 2]), sys.argv[2])
 
 #[test]
 fn a_motion_shard_written_by_pyarrow_is_read_by_meaning_and_its_bad_row_named_not_fatal() {
-    let f = built();
+    let f = four_people("a person stands");
     let dir = tempfile::tempdir().expect("tmp");
     let (bad, good) = (
         dir.path().join("mine.parquet"),

@@ -12,22 +12,7 @@ use opencv::prelude::*;
 use report::draw::{CurveLayout, SheetLayout, colors, viewed_joints};
 
 fn built() -> Fixture {
-    let f = Fixture::new();
-    let mut names = Vec::new();
-    for i in 0..4 {
-        let mut m = canvas(640, 480, GREY);
-        person(&mut m, 100 + 40 * i, 60, 220 + 40 * i, 420);
-        let n = format!("p{i}.png");
-        f.image(&n, &m);
-        names.push(n);
-    }
-    let rows: Vec<Vec<&[u8]>> = names
-        .iter()
-        .map(|n| vec![n.as_bytes(), b"a person stands"])
-        .collect();
-    f.csv("image,caption", &rows);
-    expect_code(&f.build(&[]), 0);
-    f
+    four_people("a person stands")
 }
 
 fn s(p: &Path) -> &str {

@@ -29,21 +29,7 @@ struct Setup {
 fn setup() -> &'static Setup {
     static SETUP: OnceLock<Setup> = OnceLock::new();
     SETUP.get_or_init(|| {
-        let f = Fixture::new();
-        let mut names = Vec::new();
-        for i in 0..4 {
-            let mut m = canvas(640, 480, GREY);
-            person(&mut m, 100 + 40 * i, 60, 220 + 40 * i, 420);
-            let n = format!("p{i}.png");
-            f.image(&n, &m);
-            names.push(n);
-        }
-        let rows: Vec<Vec<&[u8]>> = names
-            .iter()
-            .map(|n| vec![n.as_bytes(), b"a person walks"])
-            .collect();
-        f.csv("image,caption", &rows);
-        expect_code(&f.build(&[]), 0);
+        let f = four_people("a person walks");
         let dir = tempfile::tempdir().expect("tmp");
         let root = dir.path().to_path_buf();
         let stage1 = root.join("stage1");

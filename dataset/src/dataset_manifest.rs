@@ -149,6 +149,9 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
         }
         return Ok(Dataset::Files(path.to_path_buf(), files));
     }
+    if std::fs::symlink_metadata(path).is_err() {
+        return Err(invalid("no such file or folder".into()));
+    }
     if path.is_file() {
         return Ok(Dataset::Shard(path.to_path_buf()));
     }

@@ -399,3 +399,24 @@ pub fn rewrite_shard(src: &Path, dir: &Path) -> (PathBuf, PathBuf) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     (fixed, loose)
 }
+
+/// A demo build of four people side by side (`p0.png` … `p3.png`), each captioned `caption`.
+#[allow(dead_code)] // not every test file builds one
+pub fn four_people(caption: &str) -> Fixture {
+    let f = Fixture::new();
+    let mut names = Vec::new();
+    for i in 0..4 {
+        let mut m = canvas(640, 480, GREY);
+        person(&mut m, 100 + 40 * i, 60, 220 + 40 * i, 420);
+        let n = format!("p{i}.png");
+        f.image(&n, &m);
+        names.push(n);
+    }
+    let rows: Vec<Vec<&[u8]>> = names
+        .iter()
+        .map(|n| vec![n.as_bytes(), caption.as_bytes()])
+        .collect();
+    f.csv("image,caption", &rows);
+    expect_code(&f.build(&[]), 0);
+    f
+}

@@ -350,7 +350,7 @@ fn open_run(
         .cloned()
         .collect();
     if ckpt_path.exists() {
-        crate::run_files::DataRecord::check_or_write(run, &all)?;
+        crate::run_files::DataRecord::check(run, &all)?;
     }
     if !ckpt_path.exists() {
         let stage1: Normalization = read_json(&init.join("normalization.json"))?;
@@ -362,7 +362,7 @@ fn open_run(
         write_json(&run.join("config.json"), &model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
         write_json(&run.join("motion.json"), &record)?;
-        crate::run_files::DataRecord::check_or_write(run, &all)?;
+        crate::run_files::DataRecord::write(run, &all)?;
         let spatial = params::load(
             model_cfg.spatial.init(device).map_err(TrainError::Config)?,
             &init.join("ema.safetensors"),

@@ -230,24 +230,29 @@ impl DataRecord {
             .collect()
     }
 
-    /// Writes `data.json` for a new run, or checks a resumed run's files against it (a run from
-    /// before `data.json` existed gets one now).
-    pub(crate) fn check_or_write(run: &Path, shards: &[PathBuf]) -> Result<(), TrainError> {
-        let path = run.join("data.json");
-        let now = Self::sizes(shards)?;
-        if !path.exists() {
-            let files = now
-                .into_iter()
-                .map(|(p, bytes)| {
-                    Ok(DataFile {
-                        sha256: dataset::hash_file(&p)?.1,
-                        path: p,
-                        bytes,
-                    })
+    /// Writes `data.json` of a run that starts now (replacing one a failed start left).
+    pub(crate) fn write(run: &Path, shards: &[PathBuf]) -> Result<(), TrainError> {
+        let files = Self::sizes(shards)?
+            .into_iter()
+            .map(|(p, bytes)| {
+                Ok(DataFile {
+                    sha256: dataset::hash_file(&p)?.1,
+                    path: p,
+                    bytes,
                 })
-                .collect::<Result<_, TrainError>>()?;
-            return write_json(&path, &DataRecord { files });
+            })
+            .collect::<Result<_, TrainError>>()?;
+        write_json(&run.join("data.json"), &DataRecord { files })
+    }
+
+    /// Checks a resumed run's files against its `data.json` (a run from before `data.json`
+    /// existed gets one now).
+    pub(crate) fn check(run: &Path, shards: &[PathBuf]) -> Result<(), TrainError> {
+        let path = run.join("data.json");
+        if !path.exists() {
+            return Self::write(run, shards);
         }
+        let now = Self::sizes(shards)?;
         let was: DataRecord = read_json(&path)?;
         let before: HashSet<(&Path, u64)> = was
             .files

@@ -366,7 +366,6 @@ fn open_run(
     } else {
         write_json(&text_path, &text_record)?;
     }
-    crate::run_files::DataRecord::check_or_write(run, shards)?;
     let optim = optimizer(cfg);
     let ckpt_path = run.join("checkpoint.json");
     let norm_path = run.join("normalization.json");
@@ -376,6 +375,7 @@ fn open_run(
         write_json(&norm_path, &norm)?;
         write_json(&run.join("config.json"), model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
+        crate::run_files::DataRecord::write(run, shards)?;
         // The initial weights come from the seed too.
         device.seed(cfg.seed);
         let model = params::name_ids(model_cfg.init(device).map_err(TrainError::Config)?);
@@ -390,6 +390,7 @@ fn open_run(
             skipped: 0,
         });
     }
+    crate::run_files::DataRecord::check(run, shards)?;
     let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
     let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
     if &saved != model_cfg {
