@@ -350,6 +350,12 @@ fn open_run(
         .cloned()
         .collect();
     if ckpt_path.exists() {
+        if !is_motion_run(run) {
+            return Err(TrainError::Config(format!(
+                "{} is a stage-1 run (it has a checkpoint but no motion.json): use another --out",
+                run.display()
+            )));
+        }
         crate::run_files::DataRecord::check(run, &all)?;
     }
     if !ckpt_path.exists() {

@@ -390,6 +390,12 @@ fn open_run(
             skipped: 0,
         });
     }
+    if crate::motion_trainer::is_motion_run(run) {
+        return Err(TrainError::Config(format!(
+            "{} is a stage-2 (motion) run: resume it with `tpp train motion`, or use another --out",
+            run.display()
+        )));
+    }
     crate::run_files::DataRecord::check(run, shards)?;
     let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
     let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;

@@ -427,6 +427,24 @@ fn a_stopped_motion_run_resumed_from_its_checkpoint_ends_bit_identical() {
             "{f} differs"
         );
     }
+    // A stage-2 run is not resumed as a stage-1 run.
+    let e = train(
+        vec![d.pose_shard.clone()],
+        &whole,
+        &small(),
+        &TrainConfig {
+            steps: 2,
+            batch_size: 4,
+            ..TrainConfig::default()
+        },
+        &minilm(),
+        &Device::flex().autodiff(),
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .map(|_| ())
+    .expect_err("refused")
+    .to_string();
+    assert!(e.contains("is a stage-2 (motion) run"), "{e}");
 }
 
 #[test]
@@ -491,4 +509,19 @@ fn bad_input_is_refused_before_anything_is_written() {
     );
     assert!(e.contains("frames = 5000"), "{e}");
     assert!(!run.exists(), "a refused run wrote {}", run.display());
+    // A stage-1 run folder as --out is not resumed as a motion run, nor the other way round.
+    let e = train_motion(
+        &motions(),
+        &d.stage1,
+        &d.stage1,
+        &stage2_cfg(5),
+        &motion_cfg(),
+        None,
+        &Device::flex().autodiff(),
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .map(|_| ())
+    .expect_err("refused")
+    .to_string();
+    assert!(e.contains("is a stage-1 run"), "{e}");
 }
