@@ -282,6 +282,50 @@ fn a_motion_shard_written_by_pyarrow_is_read_by_meaning_and_its_bad_row_named_no
         0,
     );
     assert_eq!(j["rows_skipped"], 1, "{j}");
+    // The same files as a glob, and a folder holding a pose shard beside them is refused by name.
+    let glob_run = dir.path().join("motion-glob");
+    let pattern = format!("{}/*.parquet", dir.path().display());
+    let j = expect_code(
+        &tpp(&[
+            "train",
+            "motion",
+            "--data",
+            &pattern,
+            "--init",
+            s(&stage1),
+            "--out",
+            s(&glob_run),
+            "--steps",
+            "1",
+            "--frames",
+            "8",
+            "--batch-size",
+            "2",
+            "--json",
+            "-q",
+        ]),
+        0,
+    );
+    assert_eq!(j["steps"], 1);
+    std::fs::copy(
+        f.out().join("shards/shard-00000.parquet"),
+        dir.path().join("pose.parquet"),
+    )
+    .expect("copy");
+    let out = tpp(&[
+        "train",
+        "motion",
+        "--data",
+        s(dir.path()),
+        "--init",
+        s(&stage1),
+        "--out",
+        s(&dir.path().join("never")),
+        "-q",
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("pose.parquet is not a motion shard"), "{e}");
     let skipped = std::fs::read_to_string(run.join("skipped_rows.jsonl")).expect("skipped");
     assert!(
         skipped.contains("\"key\":\"b\"") && skipped.contains("malformed_row"),

@@ -27,8 +27,8 @@ pub enum TrainCommand {
 /// `tpp train motion` arguments.
 #[derive(Args, Debug)]
 pub struct TrainMotionArgs {
-    /// Text-conditional motion data: a `tpp motion import` output or a motion shard (repeat for
-    /// several).
+    /// Text-conditional motion data: a `tpp motion import` output, a motion shard, a folder of
+    /// motion shards or a glob (repeat for several).
     #[arg(long = "data", required = true)]
     data: Vec<PathBuf>,
     /// The stage-1 run (`tpp train pose --out`) whose EMA weights, config, normalisation and
@@ -80,6 +80,19 @@ pub const MOTION_BATCH: usize = 32;
 fn motion_shards(paths: &[PathBuf], fresh: bool, flag: &str) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in paths {
+        // A plain folder of Parquet files or a glob: motion shards without a manifest.
+        if let Ok(dataset::Dataset::Files(_, files)) = dataset::resolve(p) {
+            if let Some(bad) = files.iter().find(|f| !dataset::motion::is_motion_shard(f)) {
+                return Err(UserError(format!(
+                    "{flag} {}: {} is not a motion shard (no motion columns)",
+                    p.display(),
+                    bad.display()
+                ))
+                .into());
+            }
+            out.extend(files);
+            continue;
+        }
         if !p.exists() {
             return Err(
                 UserError(format!("{flag} {}: no such file or folder", p.display())).into(),
