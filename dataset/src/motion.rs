@@ -524,15 +524,7 @@ pub fn read_motion_rows(
 /// Reads every example of a motion shard ([`read_motion_rows`]); the first row that does not
 /// fit is an error naming it.
 pub fn read_motion_shard(path: &Path) -> Result<Vec<MotionRecord>, Error> {
-    read_motion_rows(path)?
-        .into_iter()
-        .map(|r| {
-            r.map_err(|p| Error::Invalid {
-                path: path.to_path_buf(),
-                detail: format!("row {} (key {}): {}", p.row, p.key, p.detail),
-            })
-        })
-        .collect()
+    crate::reader::all_rows(path, read_motion_rows(path)?)
 }
 
 /// Reads a motion import's rejected rows.

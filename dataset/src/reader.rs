@@ -293,10 +293,10 @@ fn row_of(
     })
 }
 
-/// Reads every row of a shard; the first row that cannot be read is an error naming it.
-pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
-    read_shard_rows(path)?
-        .into_iter()
+/// Every row of `rows` (read from `path`), or the first that cannot be read as an error naming
+/// it: the strict readers over the by-meaning ones.
+pub(crate) fn all_rows<T>(path: &Path, rows: Vec<Result<T, RowProblem>>) -> Result<Vec<T>, Error> {
+    rows.into_iter()
         .map(|r| {
             r.map_err(|p| Error::Invalid {
                 path: path.to_path_buf(),
@@ -304,6 +304,11 @@ pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
             })
         })
         .collect()
+}
+
+/// Reads every row of a shard; the first row that cannot be read is an error naming it.
+pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
+    all_rows(path, read_shard_rows(path)?)
 }
 
 /// Reads every row of a rejected-rows file.

@@ -333,9 +333,7 @@ fn open_run(
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
     model_cfg.validate().map_err(TrainError::Config)?;
     check_encoder(&model_cfg.spatial, encoder, text_dir)?;
-    let init_text: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
     let text_record = TextEncoderRecord::of(text_dir, encoder)?;
-    init_text.check(&text_record, init)?;
     let record = MotionRunRecord {
         init: std::path::absolute(init).unwrap_or_else(|_| init.to_path_buf()),
         init_ema_sha256: dataset::hash_file(&init.join("ema.safetensors"))?.1,
@@ -567,14 +565,8 @@ pub fn train_motion(
     check_inputs(data, init, cfg, mcfg)?;
     let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
     let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
-    if !text_dir.join("config.json").is_file() {
-        return Err(TrainError::Config(format!(
-            "the text encoder of {} is not in {} (moved? pass its folder)",
-            init.display(),
-            text_dir.display()
-        )));
-    }
-    let encoder = TextEncoder::load(&text_dir, device)?;
+    // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
+    let encoder = crate::sampler::load_encoder(init, Some(&text_dir), device)?;
     let (st, model_cfg) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
     mcfg.validate(model_cfg.max_frames)?;
     let frame = st.norm.frame()?;
