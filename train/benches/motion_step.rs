@@ -123,6 +123,7 @@ fn main() {
             &cfg1,
             &text,
             &device.clone().autodiff(),
+            &train::collective::World::single(),
             &mut |_| ControlFlow::Continue(()),
         )
         .expect("stage 1");
@@ -158,6 +159,7 @@ fn main() {
                 },
                 Some(&text),
                 &device.clone().autodiff(),
+                &train::collective::World::single(),
                 &mut |l| {
                     windows.push(l.samples_per_s);
                     ControlFlow::Continue(())

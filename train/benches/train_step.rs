@@ -117,6 +117,7 @@ fn main() {
             &cfg,
             &text,
             &device.clone().autodiff(),
+            &train::collective::World::single(),
             &mut |l| {
                 windows.push(l.samples_per_s);
                 ControlFlow::Continue(())

@@ -16,6 +16,9 @@ pub enum TrainError {
     /// The settings do not fit together or with the data.
     #[error("invalid training config: {0}")]
     Config(String),
+    /// The processes of a data-parallel run do not fit together (launcher, build, settings).
+    #[error("data-parallel run: {0}")]
+    Parallel(String),
     /// A sampling setting is out of range.
     #[error("invalid sampling setting: {0}")]
     Sampling(String),
@@ -79,7 +82,10 @@ impl TrainError {
     /// what it should be) rather than a failure while running (a full disk, a backend error).
     pub fn is_user(&self) -> bool {
         match self {
-            TrainError::Data { .. } | TrainError::Config(_) | TrainError::Sampling(_) => true,
+            TrainError::Data { .. }
+            | TrainError::Config(_)
+            | TrainError::Parallel(_)
+            | TrainError::Sampling(_) => true,
             TrainError::Backend(_) => false,
             TrainError::Text(e) => e.is_user(),
             TrainError::Params(e) => e.is_user(),

@@ -28,6 +28,7 @@ use pose::frame::Frame;
 use pose::{POSE_DIM, Pose, TRANSLATION};
 use serde::{Deserialize, Serialize};
 
+use crate::collective::World;
 use crate::data::{Normalization, ShardRows, ShardStream, SkippedRow};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::{TrainError, io};
@@ -37,8 +38,8 @@ use crate::run_files::{Checkpoint, SkippedLog, TextEncoderRecord, read_json, wri
 use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::text::{TextBatch, TextEncoder};
 use crate::trainer::{
-    Advanced, RunState, StepLog, TextCache, TrainConfig, TrainSummary, check_encoder, drive,
-    load_optimizer, optimizer, update,
+    Advanced, RunState, StepEnv, StepLog, TextCache, TrainConfig, TrainSummary, agree,
+    check_encoder, check_resumed_config, drive, load_optimizer, optimizer, share_state, update,
 };
 use crate::unet::PoseUNetConfig;
 
@@ -106,7 +107,7 @@ pub fn is_motion_run(dir: &Path) -> bool {
 }
 
 /// What stage 2 trains on.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize)]
 pub struct MotionData {
     /// Text-conditional motion shards (`tpp motion import`).
     pub shards: Vec<PathBuf>,
@@ -355,6 +356,7 @@ fn open_run(
             )));
         }
         crate::run_files::DataRecord::check(run, &all)?;
+        check_resumed_config(run, cfg)?;
     }
     if !ckpt_path.exists() {
         let stage1: Normalization = read_json(&init.join("normalization.json"))?;
@@ -507,19 +509,36 @@ impl Draw {
     }
 }
 
-/// One optimiser step on a motion batch; `None` when the loss is not finite (no update).
+impl MotionBatch {
+    /// The motions `part` of the batch (a rank's share), padded as the whole batch is.
+    fn share(self, part: std::ops::Range<usize>) -> MotionBatch {
+        let per = self.frames * POSE_DIM;
+        MotionBatch {
+            x: self.x[part.start * per..part.end * per].to_vec(),
+            lengths: self.lengths[part.clone()].to_vec(),
+            frames: self.frames,
+            captions: self.captions[part].to_vec(),
+        }
+    }
+}
+
+/// One optimiser step on this rank's share (`env.part`) of a motion batch; `None` when the
+/// loss is not finite (no update). Timesteps and noise are drawn for the whole global batch
+/// and sliced, as in stage 1.
 fn step(
     mut st: RunState<MotionUNet>,
-    schedule: &Schedule,
-    cfg: &TrainConfig,
+    env: &StepEnv<'_>,
     batch: MotionBatch,
     text: TextBatch,
     lr: f64,
-    device: &Device,
 ) -> (RunState<MotionUNet>, Option<(f64, f64, f64)>) {
-    let (b, f) = (batch.lengths.len(), batch.frames);
-    let t: Vec<usize> = (0..b).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
-    let noise: Vec<f32> = (0..b * f * POSE_DIM).map(|_| st.rng.normal()).collect();
+    let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
+    let (b, f, g) = (batch.lengths.len(), batch.frames, cfg.batch_size);
+    let t: Vec<usize> = (0..g).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
+    let noise: Vec<f32> = (0..g * f * POSE_DIM).map(|_| st.rng.normal()).collect();
+    let part = env.part.clone();
+    let t = t[part.clone()].to_vec();
+    let noise = noise[part.start * f * POSE_DIM..part.end * f * POSE_DIM].to_vec();
     let t_rows: Vec<usize> = t.iter().flat_map(|&s| std::iter::repeat_n(s, f)).collect();
     let x0 = Tensor::<2>::from_data(TensorData::new(batch.x, [b * f, POSE_DIM]), device);
     let noise = Tensor::<2>::from_data(TensorData::new(noise, [b * f, POSE_DIM]), device);
@@ -545,7 +564,7 @@ fn step(
         &real_t,
         vb_weight,
     );
-    update(st, terms, lr, cfg)
+    update(st, terms, lr, env, n)
 }
 
 /// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on
@@ -560,14 +579,22 @@ pub fn train_motion(
     mcfg: &MotionTrainConfig,
     text_dir: Option<&Path>,
     device: &Device,
+    world: &World,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
     check_inputs(data, init, cfg, mcfg)?;
+    cfg.check_world(world)?;
+    agree(world, &(cfg, mcfg, data, init, text_dir))?;
     let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
     let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
     // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
     let encoder = crate::sampler::load_encoder(init, Some(&text_dir), device)?;
-    let (st, model_cfg) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
+    let model_cfg = MotionUNetConfig::of(read_json(&init.join("config.json"))?);
+    let root = match world.is_root() {
+        true => Some(open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?.0),
+        false => None,
+    };
+    let st = share_state(world, root, cfg, || build(&model_cfg, device))?;
     mcfg.validate(model_cfg.max_frames)?;
     let frame = st.norm.frame()?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
@@ -595,21 +622,25 @@ pub fn train_motion(
         u.skipped.clear();
     }
     let mut cache = TextCache::new(cfg.text_cache);
-    let skipped_rows = SkippedLog::open(&run.join("skipped_rows.jsonl"))?;
+    let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
+    let env = StepEnv::new(&schedule, cfg, device, world);
     let advance =
         |slot: &mut Option<RunState<MotionUNet>>, done: usize| -> Result<Advanced, TrainError> {
             let st = slot.take().expect("state is put back after every step");
-            let batch = draw.batch(&encoder, &st.norm, cfg, mcfg)?;
+            // The whole global batch on every rank, then this rank's share of it.
+            let batch = draw
+                .batch(&encoder, &st.norm, cfg, mcfg)?
+                .share(env.part.clone());
             let text = cache.batch(&encoder, &batch.captions, device)?;
-            let (next, terms) = step(st, &schedule, cfg, batch, text, cfg.lr_at(done), device);
+            let (next, terms) = step(st, &env, batch, text, cfg.lr_at(done));
             *slot = Some(next);
             let mut skipped = std::mem::take(&mut draw.cond.skipped);
             if let Some(u) = &mut draw.uncond {
                 skipped.append(&mut u.skipped);
             }
-            Ok((terms, skipped))
+            Ok((terms, skipped, env.sync.take()))
         };
-    drive(run, cfg, st, skipped_rows, advance, on_log)
+    drive(run, cfg, st, skipped_rows, world, advance, on_log)
 }
 
 #[cfg(test)]

@@ -26,6 +26,13 @@ pub struct Checkpoint {
     pub skipped: usize,
     /// The folder (relative to the run) holding this step's weights, EMA and optimiser state.
     pub dir: PathBuf,
+    /// Processes that trained up to this step (1 for checkpoints written before the field).
+    #[serde(default = "one")]
+    pub world_size: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
@@ -142,7 +149,8 @@ impl TextEncoderRecord {
 pub(crate) struct SkippedLog {
     path: PathBuf,
     seen: HashSet<(PathBuf, usize)>,
-    file: std::fs::File,
+    /// `None` on the ranks of a data-parallel run other than 0 (rank 0 records the rows).
+    file: Option<std::fs::File>,
 }
 
 impl SkippedLog {
@@ -165,8 +173,29 @@ impl SkippedLog {
         Ok(Self {
             path: path.to_path_buf(),
             seen,
-            file,
+            file: Some(file),
         })
+    }
+
+    /// A log that counts rows but writes nothing (ranks other than 0).
+    pub(crate) fn counting(path: &Path) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            seen: HashSet::new(),
+            file: None,
+        }
+    }
+
+    /// [`SkippedLog::open`] on rank 0, [`SkippedLog::counting`] elsewhere.
+    pub(crate) fn for_rank(
+        path: &Path,
+        world: &crate::collective::World,
+    ) -> Result<Self, TrainError> {
+        if world.is_root() {
+            Self::open(path)
+        } else {
+            Ok(Self::counting(path))
+        }
     }
 
     /// Distinct rows recorded so far.
@@ -176,12 +205,14 @@ impl SkippedLog {
 
     pub(crate) fn record(&mut self, rows: Vec<SkippedRow>) -> Result<(), TrainError> {
         for r in rows {
-            if self.seen.insert((r.shard.clone(), r.row)) {
+            if self.seen.insert((r.shard.clone(), r.row))
+                && let Some(file) = &mut self.file
+            {
                 let line = serde_json::to_string(&r).map_err(|source| TrainError::Serialize {
                     path: self.path.clone(),
                     source,
                 })?;
-                writeln!(self.file, "{line}").map_err(io("append to", &self.path))?;
+                writeln!(file, "{line}").map_err(io("append to", &self.path))?;
             }
         }
         Ok(())

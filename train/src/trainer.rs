@@ -25,10 +25,12 @@ use burn::tensor::TensorData;
 use pose::POSE_DIM;
 use serde::{Deserialize, Serialize};
 
+use crate::collective::World;
 use crate::data::{Normalization, ShardStream};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::{TrainError, io};
 use crate::params;
+use crate::replicas::{self, Share, SyncTime};
 use crate::rng::Rng;
 use crate::run_files::{
     Checkpoint, SkippedLog, TextEncoderRecord, read_json, truncate_metrics, write_checkpoint,
@@ -154,6 +156,49 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// Settings a resumed run may change: how long it runs and how often it writes.
+    pub const RESUMABLE: [&'static str; 4] =
+        ["steps", "checkpoint_every", "log_every", "text_cache"];
+
+    /// The settings (by name, with both values) in which `self` differs from `saved`, other
+    /// than the [`TrainConfig::RESUMABLE`] ones: the batch, the seed and the rest fix the data
+    /// order and the optimisation, which a resumed run replays.
+    pub fn resume_differences(&self, saved: &TrainConfig) -> Vec<String> {
+        let map = |c: &TrainConfig| match serde_json::to_value(c) {
+            Ok(serde_json::Value::Object(m)) => m,
+            _ => serde_json::Map::new(),
+        };
+        let (now, then) = (map(self), map(saved));
+        now.iter()
+            .filter(|(k, _)| !Self::RESUMABLE.contains(&k.as_str()))
+            .filter_map(|(k, v)| {
+                let old = then.get(k).unwrap_or(&serde_json::Value::Null);
+                (old != v).then(|| format!("{k} = {v} (the run has {old})"))
+            })
+            .collect()
+    }
+
+    /// Checks that the (global) batch splits evenly over the world's ranks.
+    pub fn check_world(&self, world: &World) -> Result<(), TrainError> {
+        if !self.batch_size.is_multiple_of(world.size()) {
+            return Err(TrainError::Parallel(format!(
+                "batch_size = {} (the global batch) does not split evenly over {} processes: \
+                 give a multiple of {}",
+                self.batch_size,
+                world.size(),
+                world.size()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The rows of each global batch that `world`'s rank trains on: a contiguous, disjoint
+    /// share of `batch_size / size` rows.
+    pub fn share(&self, world: &World) -> std::ops::Range<usize> {
+        let b = self.batch_size / world.size().max(1);
+        world.rank() * b..(world.rank() + 1) * b
+    }
+
     /// The learning rate at `step`: linear warm-up, then cosine decay to 0.
     pub fn lr_at(&self, step: usize) -> f64 {
         if step < self.warmup {
@@ -182,6 +227,13 @@ pub struct StepLog {
     pub samples_per_s: f64,
     /// Steps skipped so far for a non-finite loss.
     pub skipped: usize,
+    /// Data-parallel runs: mean milliseconds per step of the gradient exchange (to the host,
+    /// all-reduce, back), and of the MPI all-reduce alone; 0 for one process.
+    #[serde(default)]
+    pub sync_ms: f64,
+    /// See `sync_ms`.
+    #[serde(default)]
+    pub allreduce_ms: f64,
 }
 
 /// What a training run did.
@@ -199,6 +251,11 @@ pub struct TrainSummary {
     pub first_loss: Option<f64>,
     /// Mean loss of the last logged window.
     pub last_loss: Option<f64>,
+    /// Processes that trained (data-parallel ranks; 1 for one process).
+    pub world_size: usize,
+    /// Checkpoints at which a rank's weights had drifted from rank 0's and were reset to them
+    /// (0 in a healthy run: every rank applies the same update to the same weights).
+    pub replica_resyncs: usize,
 }
 
 /// Text embeddings per caption, kept on the host.
@@ -397,6 +454,7 @@ fn open_run(
         )));
     }
     crate::run_files::DataRecord::check(run, shards)?;
+    check_resumed_config(run, cfg)?;
     let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
     let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
     if &saved != model_cfg {
@@ -419,6 +477,141 @@ fn open_run(
         start: ck.step,
         skipped: ck.skipped,
     })
+}
+
+/// Refuses to resume `run` with settings that would change what it replays (see
+/// [`TrainConfig::resume_differences`]), naming each; the others are recorded in `train.json`.
+pub(crate) fn check_resumed_config(run: &Path, cfg: &TrainConfig) -> Result<(), TrainError> {
+    let path = run.join("train.json");
+    let saved: TrainConfig = read_json(&path)?;
+    let diff = cfg.resume_differences(&saved);
+    if !diff.is_empty() {
+        return Err(TrainError::Config(format!(
+            "{} was started with other settings, which a resumed run cannot change: {} (only {} \
+             may change; use another --out for the others)",
+            run.display(),
+            diff.join(", "),
+            TrainConfig::RESUMABLE.join(", ")
+        )));
+    }
+    if &saved != cfg {
+        write_json(&path, cfg)?;
+    }
+    Ok(())
+}
+
+/// Checks that every rank was started with the same settings (`what`, as JSON), naming the
+/// ranks that were not: they would train different models under one run folder.
+pub(crate) fn agree<T: Serialize>(world: &World, what: &T) -> Result<(), TrainError> {
+    if !world.is_parallel() {
+        return Ok(());
+    }
+    let bytes = serde_json::to_vec(what).unwrap_or_default();
+    let differ = world.differing_from_root(&bytes);
+    if !differ.is_empty() {
+        let ranks: Vec<String> = differ.iter().map(usize::to_string).collect();
+        return Err(TrainError::Parallel(format!(
+            "rank(s) {} were started with other settings than rank 0 (training config, model, \
+             data or text encoder): every rank must run the same command",
+            ranks.join(", ")
+        )));
+    }
+    Ok(())
+}
+
+/// Gives every rank rank 0's run state (`root`, `Some` on rank 0 only): its normalisation,
+/// generator and counters, its optimiser state and its weights. The other ranks build the
+/// model with `build`, then take rank 0's weights (equal seeds are not enough: burn
+/// initialises parameters lazily). In one process this is `root`.
+pub(crate) fn share_state<M: Module>(
+    world: &World,
+    root: Option<RunState<M>>,
+    cfg: &TrainConfig,
+    build: impl FnOnce() -> Result<M, TrainError>,
+) -> Result<RunState<M>, TrainError> {
+    #[derive(Serialize, Deserialize)]
+    struct Header {
+        norm: Normalization,
+        rng: Rng,
+        start: usize,
+        skipped: usize,
+    }
+    let failed = |what: &str, e: &dyn std::fmt::Display| {
+        TrainError::Parallel(format!("sharing rank 0's {what}: {e}"))
+    };
+    if !world.is_parallel() {
+        return root.ok_or_else(|| failed("state", &"rank 0 has none"));
+    }
+    let (header, optim) = match &root {
+        Some(st) => {
+            let h = Header {
+                norm: st.norm.clone(),
+                rng: st.rng,
+                start: st.start,
+                skipped: st.skipped,
+            };
+            let h = serde_json::to_vec(&h).map_err(|e| failed("run state", &e))?;
+            let o = st
+                .optim
+                .into_bytes()
+                .map_err(|e| failed("optimiser state", &format!("{e:?}")))?;
+            (h, o.to_vec())
+        }
+        None => (Vec::new(), Vec::new()),
+    };
+    let header: Header = serde_json::from_slice(&world.broadcast_bytes(header))
+        .map_err(|e| failed("run state", &e))?;
+    let optim = world.broadcast_bytes(optim);
+    let (model, ema, optim) = match root {
+        Some(st) => (st.model, st.ema, st.optim),
+        None => {
+            let m = build()?;
+            let o = optimizer(cfg)
+                .from_bytes(burn::tensor::Bytes::from_bytes_vec(optim))
+                .map_err(|e| failed("optimiser state", &format!("{e:?}")))?;
+            (m.clone(), m, o)
+        }
+    };
+    Ok(RunState {
+        norm: header.norm,
+        model: replicas::broadcast(world, model),
+        ema,
+        optim,
+        rng: header.rng,
+        start: header.start,
+        skipped: header.skipped,
+    })
+}
+
+/// What a step needs besides the state and the batch.
+pub(crate) struct StepEnv<'a> {
+    pub(crate) schedule: &'a Schedule,
+    pub(crate) cfg: &'a TrainConfig,
+    pub(crate) device: &'a Device,
+    pub(crate) world: &'a World,
+    /// The rows of the global batch this rank trains on ([`TrainConfig::share`]).
+    pub(crate) part: std::ops::Range<usize>,
+    /// The last step's gradient exchange (data-parallel runs).
+    pub(crate) sync: std::cell::Cell<SyncTime>,
+}
+
+impl<'a> StepEnv<'a> {
+    /// The environment of `world`'s rank.
+    pub(crate) fn new(
+        schedule: &'a Schedule,
+        cfg: &'a TrainConfig,
+        device: &'a Device,
+        world: &'a World,
+    ) -> Self {
+        StepEnv {
+            schedule,
+            cfg,
+            device,
+            world,
+            part: cfg.share(world),
+            sync: Default::default(),
+        }
+    }
 }
 
 /// One batch: normalised poses `[b × 135]` and captions (dropped to the null text at
@@ -446,18 +639,24 @@ fn draw_batch(
 
 /// One optimiser step on a batch; `None` when the loss is not finite (no update: a poisoned
 /// step changes nothing), else the loss, v MSE and bound term.
+/// `batch` holds this rank's share (`env.part`) of the global batch; the timesteps and noise
+/// are drawn for the whole global batch (so every rank's generator stays alike, and a world of
+/// any size trains on what one process would) and sliced.
 fn step(
     mut st: RunState,
-    schedule: &Schedule,
-    cfg: &TrainConfig,
+    env: &StepEnv<'_>,
     batch: (Vec<f32>, TextBatch),
     lr: f64,
-    device: &Device,
 ) -> (RunState, Option<(f64, f64, f64)>) {
+    let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
     let (poses, text) = batch;
-    let b = cfg.batch_size;
-    let t: Vec<usize> = (0..b).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
-    let noise: Vec<f32> = (0..b * POSE_DIM).map(|_| st.rng.normal()).collect();
+    let g = cfg.batch_size;
+    let t: Vec<usize> = (0..g).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
+    let noise: Vec<f32> = (0..g * POSE_DIM).map(|_| st.rng.normal()).collect();
+    let part = env.part.clone();
+    let b = part.len();
+    let t = t[part.clone()].to_vec();
+    let noise = noise[part.start * POSE_DIM..part.end * POSE_DIM].to_vec();
     let x0 = Tensor::<2>::from_data(TensorData::new(poses, [b, POSE_DIM]), device);
     let noise = Tensor::<2>::from_data(TensorData::new(noise, [b, POSE_DIM]), device);
     let xt = schedule.q_sample(x0.clone(), &t, noise.clone());
@@ -468,18 +667,52 @@ fn step(
         .vb_weight
         .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
     let terms = hybrid_loss(schedule, out, x0, xt, noise, &t, vb_weight);
-    update(st, terms, lr, cfg)
+    update(st, terms, lr, env, b)
 }
 
 /// The update of a step from its loss: `None` (and nothing changed) when the loss is not
-/// finite, else AdamW on the gradients, the EMA, and the loss, v MSE and bound term.
+/// finite, else AdamW on the gradients, the EMA, and the loss, v MSE and bound term. In a
+/// data-parallel world the gradients and terms are first averaged over the ranks, each
+/// weighted by the `rows` its loss is a mean over; a non-finite loss on any rank skips the
+/// step on all of them.
 pub(crate) fn update<M: Module>(
     mut st: RunState<M>,
     terms: crate::diffusion::LossTerms,
     lr: f64,
-    cfg: &TrainConfig,
+    env: &StepEnv<'_>,
+    rows: usize,
 ) -> (RunState<M>, Option<(f64, f64, f64)>) {
+    let cfg = env.cfg;
     let loss = terms.loss.clone().into_scalar::<f32>() as f64;
+    if env.world.is_parallel() {
+        let local = if loss.is_finite() {
+            let share = Share {
+                rows: rows as f64,
+                terms: (
+                    loss,
+                    terms.mse.into_scalar::<f32>() as f64,
+                    terms.vb.into_scalar::<f32>() as f64,
+                ),
+            };
+            Some((
+                GradientsParams::from_grads(terms.loss.backward(), &st.model),
+                share,
+            ))
+        } else {
+            None
+        };
+        let (reduced, time) = replicas::all_reduce(env.world, &st.model, local);
+        env.sync.set(time);
+        let Some((grads, terms)) = reduced else {
+            return (st, None);
+        };
+        st.model = st.optim.step(lr, st.model, grads);
+        // Only rank 0 writes the EMA; the others need not keep it.
+        if env.world.is_root() {
+            st.ema = params::ema_update(st.ema, &st.model, cfg.ema_decay);
+        }
+        return (st, Some(terms));
+    }
     if !loss.is_finite() {
         return (st, None);
     }
@@ -497,27 +730,36 @@ pub(crate) fn update<M: Module>(
 /// The metrics log: means over the steps since the last line.
 pub(crate) struct Metrics {
     path: PathBuf,
-    file: std::fs::File,
+    /// `None` on ranks other than 0, which count but do not write.
+    file: Option<std::fs::File>,
     window: Vec<(f64, f64, f64)>,
+    /// Every step's gradient exchange since the last line.
+    sync: Vec<SyncTime>,
     first_loss: Option<f64>,
     last_loss: Option<f64>,
     clock: Instant,
 }
 
 impl Metrics {
-    /// Opens `metrics.jsonl`, cut back to step `start`.
-    fn open(run: &Path, start: usize) -> Result<Self, TrainError> {
+    /// Opens `metrics.jsonl`, cut back to step `start` (when `write`).
+    fn open(run: &Path, start: usize, write: bool) -> Result<Self, TrainError> {
         let path = run.join("metrics.jsonl");
-        truncate_metrics(&path, start)?;
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(io("open", &path))?;
+        let file = if write {
+            truncate_metrics(&path, start)?;
+            let f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&path)
+                .map_err(io("open", &path))?;
+            Some(f)
+        } else {
+            None
+        };
         Ok(Self {
             path,
             file,
             window: Vec::new(),
+            sync: Vec::new(),
             first_loss: None,
             last_loss: None,
             clock: Instant::now(),
@@ -534,6 +776,10 @@ impl Metrics {
     ) -> Result<StepLog, TrainError> {
         let n = self.window.len().max(1) as f64;
         let mean = |k: usize| self.window.iter().map(|w| [w.0, w.1, w.2][k]).sum::<f64>() / n;
+        let steps = self.sync.len().max(1) as f64;
+        let ms = |f: fn(&SyncTime) -> std::time::Duration| {
+            self.sync.iter().map(|t| f(t).as_secs_f64()).sum::<f64>() * 1e3 / steps
+        };
         let log = StepLog {
             step: done,
             loss: mean(0),
@@ -543,6 +789,8 @@ impl Metrics {
             samples_per_s: (self.window.len().max(1) * batch) as f64
                 / self.clock.elapsed().as_secs_f64().max(1e-9),
             skipped,
+            sync_ms: ms(|t| t.total),
+            allreduce_ms: ms(|t| t.mpi),
         };
         if !self.window.is_empty() {
             self.first_loss.get_or_insert(log.loss);
@@ -552,20 +800,29 @@ impl Metrics {
             path: self.path.clone(),
             source,
         })?;
-        writeln!(self.file, "{text}").map_err(io("append to", &self.path))?;
+        if let Some(file) = &mut self.file {
+            writeln!(file, "{text}").map_err(io("append to", &self.path))?;
+        }
         self.window.clear();
+        self.sync.clear();
         self.clock = Instant::now();
         Ok(log)
     }
 }
 
-/// Writes the checkpoint of step `done`.
-fn checkpoint<M: Module>(run: &Path, st: &RunState<M>, done: usize) -> Result<(), TrainError> {
+/// Writes the checkpoint of step `done`, trained by `world_size` processes.
+fn checkpoint<M: Module>(
+    run: &Path,
+    st: &RunState<M>,
+    done: usize,
+    world_size: usize,
+) -> Result<(), TrainError> {
     let ck = Checkpoint {
         step: done,
         rng: st.rng,
         skipped: st.skipped,
         dir: PathBuf::from(format!("checkpoints/step-{done:08}")),
+        world_size,
     };
     write_checkpoint(run, &ck, &st.model, &st.ema, |p| {
         st.optim.save(p).map_err(|e| TrainError::Optimizer {
@@ -579,6 +836,12 @@ fn checkpoint<M: Module>(run: &Path, st: &RunState<M>, done: usize) -> Result<()
 /// Trains (or resumes) a run in `run` on `shards` with the text encoder in `text_dir`.
 /// `on_log` sees every metrics line (for a progress bar); returning `Break` stops the run after
 /// a checkpoint (e.g. on Ctrl-C), and the next call resumes it.
+///
+/// In a data-parallel `world` every rank calls this with the same arguments; `cfg.batch_size`
+/// is the global batch. Only rank 0 reads or writes `run`; a stop on any rank stops all of
+/// them at the same step. An error on one rank leaves the others waiting in a collective: the
+/// caller ends the job ([`World::abort`]).
+#[allow(clippy::too_many_arguments)]
 pub fn train(
     shards: Vec<PathBuf>,
     run: &Path,
@@ -586,12 +849,25 @@ pub fn train(
     cfg: &TrainConfig,
     text_dir: &Path,
     device: &Device,
+    world: &World,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
     check_inputs(&shards, cfg, run)?;
+    cfg.check_world(world)?;
+    agree(world, &(cfg, model_cfg, &shards, text_dir))?;
     let encoder = TextEncoder::load(text_dir, device)?;
     check_encoder(model_cfg, &encoder, text_dir)?;
-    let st = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
+    let root = match world.is_root() {
+        true => Some(open_run(
+            run, &shards, model_cfg, cfg, &encoder, text_dir, device,
+        )?),
+        false => None,
+    };
+    let st = share_state(world, root, cfg, || {
+        Ok(params::name_ids(
+            model_cfg.init(device).map_err(TrainError::Config)?,
+        ))
+    })?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
     // The data order replays from the seed, so a resumed run draws the batches it would have.
     let mut stream = ShardStream::new(
@@ -604,39 +880,55 @@ pub fn train(
     for _ in 0..st.start * cfg.batch_size {
         stream.next_row(&encoder)?;
     }
-    let skipped_rows = SkippedLog::open(&run.join("skipped_rows.jsonl"))?;
+    let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
+    let env = StepEnv::new(&schedule, cfg, device, world);
     let advance = |st: &mut Option<RunState>, done: usize| {
         let mut s = st.take().expect("state is put back after every step");
+        // Every rank draws the whole global batch (the same rows, in the same order) and
+        // keeps its share.
         let (poses, captions) = draw_batch(&mut stream, &encoder, &mut s, cfg)?;
-        let text = cache.batch(&encoder, &captions, device)?;
-        let (next, terms) = step(s, &schedule, cfg, (poses, text), cfg.lr_at(done), device);
+        let p = env.part.clone();
+        let poses = poses[p.start * POSE_DIM..p.end * POSE_DIM].to_vec();
+        let text = cache.batch(&encoder, &captions[p], device)?;
+        let (next, terms) = step(s, &env, (poses, text), cfg.lr_at(done));
         *st = Some(next);
-        Ok((terms, std::mem::take(&mut stream.skipped)))
+        Ok((terms, std::mem::take(&mut stream.skipped), env.sync.take()))
     };
-    drive(run, cfg, st, skipped_rows, advance, on_log)
+    drive(run, cfg, st, skipped_rows, world, advance, on_log)
 }
 
-/// What one step of [`drive`] did: its loss terms (`None`: skipped for a non-finite loss) and
-/// the rows its batch left out.
-pub(crate) type Advanced = (Option<(f64, f64, f64)>, Vec<crate::data::SkippedRow>);
+/// What one step of [`drive`] did: its loss terms (`None`: skipped for a non-finite loss), the
+/// rows its batch left out, and its gradient exchange's time.
+pub(crate) type Advanced = (
+    Option<(f64, f64, f64)>,
+    Vec<crate::data::SkippedRow>,
+    SyncTime,
+);
 
 /// The loop every training run shares: from `st.start` to `cfg.steps`, `advance` takes one
 /// step (drawing its batch); this records skipped rows and steps, writes metrics lines (seen by
 /// `on_log`, which may stop the run) and checkpoints, and returns the summary.
+///
+/// In a data-parallel world every rank runs it in step: the ranks vote on stopping at each
+/// metrics line, check at each checkpoint that their weights still equal rank 0's (resetting
+/// any that drifted), and rank 0 alone writes.
 pub(crate) fn drive<M: Module>(
     run: &Path,
     cfg: &TrainConfig,
     st: RunState<M>,
     mut skipped_rows: SkippedLog,
+    world: &World,
     mut advance: impl FnMut(&mut Option<RunState<M>>, usize) -> Result<Advanced, TrainError>,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
-    let mut metrics = Metrics::open(run, st.start)?;
+    let mut metrics = Metrics::open(run, st.start, world.is_root())?;
+    let mut resyncs = 0;
     let mut done = st.start;
     let mut slot = Some(st);
     while done < cfg.steps {
         let lr = cfg.lr_at(done);
-        let (terms, skipped) = advance(&mut slot, done)?;
+        let (terms, skipped, sync) = advance(&mut slot, done)?;
+        metrics.sync.push(sync);
         skipped_rows.record(skipped)?;
         let st = slot.as_mut().expect("advance puts the state back");
         match terms {
@@ -647,10 +939,17 @@ pub(crate) fn drive<M: Module>(
         let mut stop = false;
         if done.is_multiple_of(cfg.log_every.max(1)) || done == cfg.steps {
             let log = metrics.line(done, lr, cfg.batch_size, st.skipped)?;
-            stop = on_log(&log).is_break();
+            // A stop on any rank (a signal reaches one task first) stops all of them here.
+            stop = world.any(on_log(&log).is_break());
         }
         if stop || done.is_multiple_of(cfg.checkpoint_every.max(1)) || done == cfg.steps {
-            checkpoint(run, st, done)?;
+            if !replicas::drifted(world, &st.model).is_empty() {
+                st.model = replicas::broadcast(world, st.model.clone());
+                resyncs += 1;
+            }
+            if world.is_root() {
+                checkpoint(run, st, done, world.size())?;
+            }
         }
         if stop {
             break;
@@ -664,6 +963,8 @@ pub(crate) fn drive<M: Module>(
         rows_skipped: skipped_rows.len(),
         first_loss: metrics.first_loss,
         last_loss: metrics.last_loss,
+        world_size: world.size(),
+        replica_resyncs: resyncs,
     })
 }
 
@@ -705,9 +1006,11 @@ mod tests {
         };
         let before = params::collect(&st.model);
         let schedule = Schedule::cosine(cfg.diffusion_steps);
+        let world = World::single();
+        let env = StepEnv::new(&schedule, &cfg, &device, &world);
         let mut poisoned = vec![0.1f32; 4 * POSE_DIM];
         poisoned[7] = f32::NAN;
-        let (st, terms) = step(st, &schedule, &cfg, (poisoned, text()), 1e-3, &device);
+        let (st, terms) = step(st, &env, (poisoned, text()), 1e-3);
         assert!(terms.is_none(), "a NaN pose gives a non-finite loss");
         assert_eq!(
             params::collect(&st.model),
@@ -720,14 +1023,7 @@ mod tests {
             "the skipped step changed the EMA"
         );
         // A finite batch does move the weights (so the comparison above can fail).
-        let (st, terms) = step(
-            st,
-            &schedule,
-            &cfg,
-            (vec![0.1; 4 * POSE_DIM], text()),
-            1e-3,
-            &device,
-        );
+        let (st, terms) = step(st, &env, (vec![0.1; 4 * POSE_DIM], text()), 1e-3);
         assert!(terms.is_some());
         assert_ne!(params::collect(&st.model), before);
     }

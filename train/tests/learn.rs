@@ -56,6 +56,7 @@ fn train_logged(
         cfg,
         &minilm(),
         &Device::flex().autodiff(),
+        &train::collective::World::single(),
         &mut |l| {
             logs.push(l.clone());
             ControlFlow::Continue(())
@@ -195,6 +196,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         &cfg,
         &minilm(),
         &device,
+        &train::collective::World::single(),
         &mut |_| ControlFlow::Continue(()),
     )
     .expect("unbroken");
@@ -214,6 +216,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         &cfg,
         &minilm(),
         &device,
+        &train::collective::World::single(),
         &mut stop_at_4,
     )
     .expect("first half");
@@ -225,6 +228,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         &cfg,
         &minilm(),
         &device,
+        &train::collective::World::single(),
         &mut |_| ControlFlow::Continue(()),
     )
     .expect("resumed");

@@ -168,6 +168,7 @@ fn data() -> &'static Data {
             &cfg,
             &minilm(),
             &Device::flex().autodiff(),
+            &train::collective::World::single(),
             &mut |_| ControlFlow::Continue(()),
         )
         .expect("stage 1 trains");
@@ -229,6 +230,7 @@ fn stage2(
         &motion_cfg(),
         None,
         &Device::flex().autodiff(),
+        &train::collective::World::single(),
         &mut |l| {
             logs.push(l.clone());
             if stop_at.is_some_and(|s| l.step >= s) {
@@ -439,6 +441,7 @@ fn a_stopped_motion_run_resumed_from_its_checkpoint_ends_bit_identical() {
         },
         &minilm(),
         &Device::flex().autodiff(),
+        &train::collective::World::single(),
         &mut |_| ControlFlow::Continue(()),
     )
     .map(|_| ())
@@ -460,6 +463,7 @@ fn bad_input_is_refused_before_anything_is_written() {
             &mcfg,
             None,
             &Device::flex().autodiff(),
+            &train::collective::World::single(),
             &mut |_| ControlFlow::Continue(()),
         )
         .map(|_| ())
@@ -518,6 +522,7 @@ fn bad_input_is_refused_before_anything_is_written() {
         &motion_cfg(),
         None,
         &Device::flex().autodiff(),
+        &train::collective::World::single(),
         &mut |_| ControlFlow::Continue(()),
     )
     .map(|_| ())

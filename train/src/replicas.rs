@@ -1,0 +1,223 @@
+//! Keeping the replicas of a data-parallel run equal: parameters broadcast from rank 0 (burn
+//! initialises parameters lazily, so equal seeds do not give equal replicas), gradients and
+//! loss terms flattened into one buffer and summed over the ranks once per step, and a
+//! fingerprint of the weights to check that the ranks still agree.
+//!
+//! What it does not do: decide when to reduce (the trainers do) or move bytes between
+//! processes ([`crate::collective`] does).
+
+use burn::module::{ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use burn::tensor::TensorData;
+
+use crate::collective::World;
+
+/// The loss terms of one rank's share of a step: (loss, v MSE, bound term), each a mean over
+/// `rows` rows.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Share {
+    /// Rows the means are over (the rank's weight in the global mean).
+    pub(crate) rows: f64,
+    /// (loss, v MSE, bound term).
+    pub(crate) terms: (f64, f64, f64),
+}
+
+/// Where one step's gradient exchange spent its time.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct SyncTime {
+    /// The whole exchange: gradients to the host, the all-reduce, back to the device.
+    pub(crate) total: std::time::Duration,
+    /// The MPI all-reduce alone.
+    pub(crate) mpi: std::time::Duration,
+}
+
+/// The global batch's gradients and (loss, v MSE, bound term), or `None` for a skipped step.
+pub(crate) type Reduced = Option<(GradientsParams, (f64, f64, f64))>;
+
+/// Every trainable parameter in visit order: id, shape.
+fn layout<M: Module>(m: &M) -> Vec<(ParamId, Vec<usize>)> {
+    struct Layout(Vec<(ParamId, Vec<usize>)>);
+    impl ModuleVisitor for Layout {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if param.val().is_require_grad() {
+                self.0.push((param.id, param.val().dims().to_vec()));
+            }
+        }
+    }
+    let mut l = Layout(Vec::new());
+    m.visit(&mut l);
+    l.0
+}
+
+/// Takes `grads` out by parameter into one flat buffer (zeros, and a 0 flag, where this rank
+/// has none), in the model's visit order so that every rank lays it out alike.
+struct Flatten<'a> {
+    grads: &'a mut GradientsParams,
+    values: Vec<f32>,
+    present: Vec<f32>,
+    device: Option<Device>,
+}
+
+impl ModuleVisitor for Flatten<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !param.val().is_require_grad() {
+            return;
+        }
+        let n: usize = param.val().dims().iter().product();
+        match self.grads.remove::<D>(param.id) {
+            Some(g) => {
+                self.device.get_or_insert_with(|| g.device());
+                let v = g
+                    .into_data()
+                    .convert::<f32>()
+                    .try_into_vec::<f32>()
+                    .unwrap_or_else(|_| vec![0.0; n]);
+                self.values.extend_from_slice(&v);
+                self.present.push(1.0);
+            }
+            None => {
+                self.values.extend(std::iter::repeat_n(0.0, n));
+                self.present.push(0.0);
+            }
+        }
+    }
+}
+
+/// Sums the ranks' gradients and loss terms, weighted by their rows, into the gradients and
+/// terms of the global batch (the mean over all its rows, as one process would have had).
+/// `local` is `None` when this rank's loss was not finite; the step is then skipped on every
+/// rank (returns `None`), as it would be in one process.
+pub(crate) fn all_reduce<M: Module>(
+    world: &World,
+    model: &M,
+    local: Option<(GradientsParams, Share)>,
+) -> (Reduced, SyncTime) {
+    let clock = std::time::Instant::now();
+    let mut time = SyncTime::default();
+    let out = reduce(world, model, local, &mut time.mpi);
+    time.total = clock.elapsed();
+    (out, time)
+}
+
+fn reduce<M: Module>(
+    world: &World,
+    model: &M,
+    local: Option<(GradientsParams, Share)>,
+    mpi_time: &mut std::time::Duration,
+) -> Reduced {
+    let params = layout(model);
+    let (mut grads, share) = match local {
+        Some((g, s)) => (g, Some(s)),
+        None => (GradientsParams::new(), None),
+    };
+    let mut f = Flatten {
+        grads: &mut grads,
+        values: Vec::new(),
+        present: Vec::with_capacity(params.len()),
+        device: None,
+    };
+    model.visit(&mut f);
+    let w = share.map_or(0.0, |s| s.rows);
+    // Each rank's gradient is the mean over its rows: weight it by them, divide by the total.
+    for v in &mut f.values {
+        *v *= w as f32;
+    }
+    let n_values = f.values.len();
+    let (loss, mse, vb) = share.map_or((f64::NAN, 0.0, 0.0), |s| s.terms);
+    let mut bucket = f.values;
+    bucket.extend_from_slice(&f.present);
+    bucket.extend_from_slice(&[
+        w as f32,
+        (loss * w) as f32,
+        (mse * w) as f32,
+        (vb * w) as f32,
+    ]);
+    let clock = std::time::Instant::now();
+    world.sum(&mut bucket);
+    *mpi_time = clock.elapsed();
+    let tail = &bucket[bucket.len() - 4..];
+    let total = tail[0] as f64;
+    let terms = (
+        tail[1] as f64 / total,
+        tail[2] as f64 / total,
+        tail[3] as f64 / total,
+    );
+    if !(terms.0.is_finite() && total > 0.0) {
+        return None;
+    }
+    // Every rank had gradients (the loss was finite on all of them), so this is `Some`.
+    let device = f.device?;
+    let mut out = GradientsParams::new();
+    let mut at = 0;
+    for (i, (id, shape)) in params.iter().enumerate() {
+        let n: usize = shape.iter().product();
+        if bucket[n_values + i] > 0.0 {
+            let v: Vec<f32> = bucket[at..at + n]
+                .iter()
+                .map(|g| (*g as f64 / total) as f32)
+                .collect();
+            register(&mut out, *id, v, shape, &device);
+        }
+        at += n;
+    }
+    Some((out, terms))
+}
+
+/// Registers a flat gradient under `id` with its rank (burn keys gradients by rank too).
+fn register(out: &mut GradientsParams, id: ParamId, v: Vec<f32>, shape: &[usize], d: &Device) {
+    let data = TensorData::new(v, shape.to_vec());
+    match shape.len() {
+        1 => out.register::<1>(id, Tensor::from_data(data, d)),
+        2 => out.register::<2>(id, Tensor::from_data(data, d)),
+        3 => out.register::<3>(id, Tensor::from_data(data, d)),
+        4 => out.register::<4>(id, Tensor::from_data(data, d)),
+        r => unreachable!("a parameter of rank {r}: the U-Nets have none above 4"),
+    }
+}
+
+/// Every float parameter of `m` replaced by rank 0's (ids and trainability kept).
+pub(crate) fn broadcast<M: Module>(world: &World, m: M) -> M {
+    if !world.is_parallel() {
+        return m;
+    }
+    struct Bcast<'a>(&'a World);
+    impl ModuleMapper for Bcast<'_> {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let t = param.val();
+            let (shape, device, grad) = (t.dims(), t.device(), t.is_require_grad());
+            let mut v = t
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap_or_default();
+            self.0.broadcast(&mut v);
+            let t = Tensor::<D>::from_data(TensorData::new(v, shape), &device);
+            let t = if grad { t.require_grad() } else { t };
+            Param::initialized(param.id, t)
+        }
+    }
+    m.map(&mut Bcast(world))
+}
+
+/// FNV-1a over the bits of every float parameter, in visit order: equal replicas, equal
+/// fingerprints.
+pub(crate) fn fingerprint<M: Module>(m: &M) -> u64 {
+    crate::params::collect(m)
+        .iter()
+        .flat_map(|(_, _, v)| v.iter())
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
+            x.to_bits()
+                .to_le_bytes()
+                .iter()
+                .fold(h, |h, b| (h ^ *b as u64).wrapping_mul(0x0100_0000_01b3))
+        })
+}
+
+/// The ranks whose weights differ from rank 0's.
+pub(crate) fn drifted<M: Module>(world: &World, m: &M) -> Vec<usize> {
+    if !world.is_parallel() {
+        return Vec::new();
+    }
+    world.differing_from_root(&fingerprint(m).to_le_bytes())
+}
