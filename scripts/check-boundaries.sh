@@ -37,10 +37,10 @@ forbid dataset normal 1000 "dataset knows nothing of ONNX, images or models" \
   ort opencv runtime detect pose_lift burn train
 forbid train normal,dev 1000 "train reads shards only; it links neither ONNX Runtime nor OpenCV" \
   ort opencv runtime detect pose_lift pipeline report
-forbid pipeline normal 1000 "the build library has no CLI, progress bars or training" \
-  burn train clap indicatif report
-forbid report normal 1000 "inspection knows nothing of ONNX or training" \
-  ort runtime burn train pipeline clap indicatif
+forbid pipeline normal 1000 "the build library has no CLI, progress bars, training or MPI" \
+  burn train clap indicatif report mpi
+forbid report normal 1000 "inspection knows nothing of ONNX, training or MPI" \
+  ort runtime burn train pipeline clap indicatif mpi
 forbid motion normal 1000 "motion import reads motion files only: no images, ONNX, training or CLI" \
   ort opencv runtime detect pose_lift pipeline burn train clap indicatif
 forbid detect normal 1 "detect reaches ONNX Runtime only through runtime" ort ndarray

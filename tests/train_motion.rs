@@ -10,7 +10,6 @@ mod common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
 
 use common::*;
 
@@ -18,88 +17,9 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
 
-/// A demo build, a stage-1 run on it, and imported motion data, shared by the tests.
-struct Setup {
-    _dir: tempfile::TempDir,
-    root: PathBuf,
-    stage1: PathBuf,
-    motions: PathBuf,
-}
-
-fn setup() -> &'static Setup {
-    static SETUP: OnceLock<Setup> = OnceLock::new();
-    SETUP.get_or_init(|| {
-        let f = four_people("a person walks");
-        let dir = tempfile::tempdir().expect("tmp");
-        let root = dir.path().to_path_buf();
-        let stage1 = root.join("stage1");
-        expect_code(
-            &tpp(&[
-                "train",
-                "pose",
-                "--data",
-                s(&f.out()),
-                "--out",
-                s(&stage1),
-                "--steps",
-                "3",
-                "--batch-size",
-                "4",
-                "--json",
-                "-q",
-            ]),
-            0,
-        );
-        let tree = root.join("tree");
-        let py = |script: &str, args: &[&Path]| {
-            let o = Command::new(python())
-                .arg(common::root().join(script))
-                .args(args)
-                .output_bounded()
-                .expect("python");
-            assert!(
-                o.status.success(),
-                "{script}: {}",
-                String::from_utf8_lossy(&o.stderr)
-            );
-        };
-        py("scripts/make_motion_fixture.py", &[&tree]);
-        py(
-            "scripts/gta_to_npz.py",
-            &[&tree.join("gta/annotations"), &tree.join("gta/npz")],
-        );
-        let motions = root.join("motions");
-        expect_code(
-            &tpp(&[
-                "motion",
-                "import",
-                "--amass",
-                s(&tree.join("amass")),
-                "--humanml3d",
-                s(&tree.join("humanml3d")),
-                "--gta",
-                s(&tree.join("gta/npz")),
-                "--out",
-                s(&motions),
-                "--json",
-                "-q",
-            ]),
-            0,
-        );
-        // The build's fixture folder lives as long as the process (the stage-1 run records it).
-        std::mem::forget(f);
-        Setup {
-            _dir: dir,
-            root,
-            stage1,
-            motions,
-        }
-    })
-}
-
 /// `tpp train motion` on the imported data into `run`, plus `extra`.
 fn train_motion(run: &Path, extra: &[&str]) -> std::process::Output {
-    let st = setup();
+    let st = motion_setup();
     let mut args = vec![
         "train",
         "motion",
@@ -131,7 +51,7 @@ fn first_shard(dir: &Path) -> PathBuf {
 
 #[test]
 fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
-    let st = setup();
+    let st = motion_setup();
     let run = st.root.join("run");
     let gta = first_shard(&st.motions);
     let j = expect_code(
@@ -308,7 +228,7 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
 
 #[test]
 fn bad_input_is_named_and_writes_nothing() {
-    let st = setup();
+    let st = motion_setup();
     let run = st.root.join("never");
     let refused = |out: std::process::Output, want: &str| {
         assert_eq!(
@@ -408,7 +328,7 @@ fn logged(run: &Path) -> usize {
 
 #[test]
 fn a_killed_motion_run_resumes_bit_identical_and_sigterm_stops_it_at_a_checkpoint() {
-    let st = setup();
+    let st = motion_setup();
     let toml = st.root.join("motion.toml");
     std::fs::write(&toml, "steps = 12\ncheckpoint_every = 3\nlog_every = 1\n").expect("write");
     let reference = st.root.join("reference");

@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
+use train::collective::World;
 use train::trainer::{StepLog, TrainConfig, TrainSummary};
 use train::unet::PoseUNetConfig;
 
@@ -54,9 +55,13 @@ pub struct TrainMotionArgs {
     /// Optimiser steps (overrides the config).
     #[arg(long)]
     steps: Option<usize>,
-    /// Motions per step (overrides the config) [default: 32].
+    /// Motions per step, over all ranks of a data-parallel run (overrides the config)
+    /// [default: 32].
     #[arg(long)]
     batch_size: Option<usize>,
+    /// Motions per step on each rank (a data-parallel run's global batch is this × ranks).
+    #[arg(long, conflicts_with = "batch_size")]
+    batch_per_rank: Option<usize>,
     /// Peak learning rate (overrides the config).
     #[arg(long)]
     lr: Option<f64>,
@@ -175,14 +180,21 @@ fn training_config(
     Ok(cfg)
 }
 
-/// Runs `tpp train motion`.
+/// Runs `tpp train motion` (on every rank of a data-parallel job).
 pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
+    let world = launch_world()?;
+    ranked(&world, || motion_on(a, &world))
+}
+
+fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
+    let quiet = a.quiet || !world.is_root();
     let fresh = !a.out.join("checkpoint.json").exists();
     let data = train::motion_trainer::MotionData {
         shards: motion_shards(&a.data, fresh, "--data")?,
         unconditional: motion_shards(&a.unconditional, fresh, "--unconditional")?,
     };
-    let mut cfg = training_config(a.config.as_deref(), a.steps, a.batch_size, MOTION_BATCH)?;
+    let batch = global_batch(a.batch_size, a.batch_per_rank, world);
+    let mut cfg = training_config(a.config.as_deref(), a.steps, batch, MOTION_BATCH)?;
     if let Some(lr) = a.lr {
         cfg.lr = lr;
     }
@@ -190,9 +202,9 @@ pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
         frames: a.frames,
         unconditional_share: a.unconditional_share,
     };
-    let base = device()?;
+    let base = device_for(world)?;
     let device = base.clone().autodiff();
-    let (summary, interrupted) = with_progress(!a.quiet, cfg.steps, |on_log| {
+    let (summary, interrupted) = with_progress(!quiet, cfg.steps, |on_log| {
         train::motion_trainer::train_motion(
             &data,
             &a.init,
@@ -201,9 +213,13 @@ pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
             &mcfg,
             a.text_encoder.as_deref(),
             &device,
+            world,
             on_log,
         )
     })?;
+    if !world.is_root() {
+        return finish_rank(interrupted);
+    }
     let loss_png = plot_losses(&a.out)?;
     let report = MotionTrainReport {
         summary,
@@ -246,10 +262,64 @@ pub struct MotionTrainReport {
     pub batch_size: usize,
 }
 
+/// The world this process trains in (one process, or the ranks of the MPI job that
+/// launched it).
+fn launch_world() -> Result<World> {
+    World::from_launcher().map_err(|e| UserError(dataset::error_chain(&e)).into())
+}
+
+/// The global batch from `--batch-size` or `--batch-per-rank` (× the ranks), when either is
+/// given.
+fn global_batch(batch: Option<usize>, per_rank: Option<usize>, world: &World) -> Option<usize> {
+    batch.or(per_rank.map(|b| b * world.size()))
+}
+
+/// Runs one rank's share of a data-parallel command. An error on one rank ends the whole job
+/// (MPI_Abort, with the error and the rank on stderr) instead of leaving the others waiting in
+/// a collective; an interrupt is not an error here (every rank stops at the same checkpoint
+/// and exits 130). In one process this is `f`.
+fn ranked(world: &World, f: impl FnOnce() -> Result<()>) -> Result<()> {
+    let result = f();
+    match result {
+        Err(e) if world.is_parallel() && crate::exit::code_of(&e) != crate::exit::INTERRUPTED => {
+            eprintln!("tpp: {}: error: {}", world.describe(), chain(&e));
+            world.abort(i32::from(crate::exit::code_of(&e)))
+        }
+        r => r,
+    }
+}
+
+/// An error and its causes on one line.
+fn chain(e: &anyhow::Error) -> String {
+    e.chain()
+        .map(ToString::to_string)
+        .collect::<Vec<_>>()
+        .join(": ")
+}
+
+/// How a rank other than 0 ends: rank 0 plots, reports and prints.
+fn finish_rank(interrupted: bool) -> Result<()> {
+    if interrupted {
+        return Err(Interrupted.into());
+    }
+    Ok(())
+}
+
 /// The one-line summary on stderr.
 fn print_summary(s: &TrainSummary, device: &str, out: &Path) {
+    let on = if s.world_size > 1 {
+        format!("{} processes on {device} each", s.world_size)
+    } else {
+        device.to_string()
+    };
+    if s.replica_resyncs > 0 {
+        eprintln!(
+            "tpp: WARNING: at {} checkpoint(s) a rank's weights had drifted from rank 0's and were reset to them (ranks on different hardware or libraries?)",
+            s.replica_resyncs
+        );
+    }
     eprintln!(
-        "tpp: trained to step {} (started at {}) on {device}, {} step(s) and {} row(s) skipped; loss {} → {}; run in {}",
+        "tpp: trained to step {} (started at {}) on {on}, {} step(s) and {} row(s) skipped; loss {} → {}; run in {}",
         s.steps,
         s.resumed_at,
         s.skipped,
@@ -278,8 +348,13 @@ fn with_progress(
     let interrupted = interrupt_flag();
     let mut on_log = |l: &StepLog| {
         pb.set_position(l.step as u64);
+        let sync = if l.sync_ms > 0.0 {
+            format!(" · gradient sync {:.0} ms/step", l.sync_ms)
+        } else {
+            String::new()
+        };
         pb.set_message(format!(
-            "loss {:.4} · {:.0} samples/s · skipped {}",
+            "loss {:.4} · {:.0} samples/s · skipped {}{sync}",
             l.loss, l.samples_per_s, l.skipped
         ));
         if interrupted.load(Ordering::SeqCst) {
@@ -290,7 +365,9 @@ fn with_progress(
     };
     let s = train(&mut on_log)?;
     pb.finish_and_clear();
-    Ok((s, interrupted.load(Ordering::SeqCst)))
+    // Stopped early: by a signal here, or (data-parallel) by one that reached another rank.
+    let stopped = interrupted.load(Ordering::SeqCst) || s.steps < steps;
+    Ok((s, stopped))
 }
 
 /// `tpp train pose` arguments.
@@ -312,9 +389,12 @@ pub struct TrainPoseArgs {
     /// Optimiser steps (overrides the config).
     #[arg(long)]
     steps: Option<usize>,
-    /// Poses per step (overrides the config).
+    /// Poses per step, over all ranks of a data-parallel run (overrides the config).
     #[arg(long)]
     batch_size: Option<usize>,
+    /// Poses per step on each rank (a data-parallel run's global batch is this × ranks).
+    #[arg(long, conflicts_with = "batch_size")]
+    batch_per_rank: Option<usize>,
     /// Text encoder folder (config.json, model.safetensors, tokenizer.json) [default: the
     /// all-MiniLM-L6-v2 that scripts/setup.sh installs].
     #[arg(long)]
@@ -327,19 +407,26 @@ pub struct TrainPoseArgs {
     quiet: bool,
 }
 
-/// Runs `tpp train pose`.
+/// Runs `tpp train pose` (on every rank of a data-parallel job).
 pub fn train_pose(a: &TrainPoseArgs) -> Result<()> {
+    let world = launch_world()?;
+    ranked(&world, || pose_on(a, &world))
+}
+
+fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
     let req = TrainRequest {
         data: a.data.clone(),
         out: a.out.clone(),
         config: a.config.clone(),
         preset: a.preset,
         steps: a.steps,
-        batch_size: a.batch_size,
+        batch_size: global_batch(a.batch_size, a.batch_per_rank, world),
         text_encoder: a.text_encoder.clone(),
-        progress: !a.quiet,
+        progress: !a.quiet && world.is_root(),
     };
-    let s = run(&req)?;
+    let Some(s) = run(&req, world)? else {
+        return Ok(());
+    };
     if !a.quiet {
         print_summary(&s.summary, &s.device, &a.out);
     }
@@ -413,6 +500,20 @@ pub fn describe(d: &burn::prelude::Device) -> String {
     }
 }
 
+/// The device of this rank: [`device`], except that the ranks of a data-parallel run on GPUs
+/// take the GPU of their local rank (one process per GPU).
+pub fn device_for(world: &World) -> Result<burn::prelude::Device> {
+    let d = device()?;
+    #[cfg(feature = "wgpu")]
+    if world.is_parallel() && !matches!(d.as_dispatch(), burn_dispatch::DispatchDevice::Flex(_)) {
+        return Ok(burn::prelude::Device::wgpu(
+            burn::tensor::DeviceKind::DiscreteGpu(world.local_rank()),
+        ));
+    }
+    let _ = world;
+    Ok(d)
+}
+
 /// The all-MiniLM-L6-v2 folder that `scripts/setup.sh` installs.
 pub fn default_text_encoder() -> Option<PathBuf> {
     train::text::installed_minilm()
@@ -479,15 +580,15 @@ fn check_shards(data: &Path, d: &dataset::Dataset, fresh: bool) -> Result<Vec<Pa
     Ok(shards.into_iter().map(|(p, _)| p).collect())
 }
 
-/// Runs (or resumes) a training run.
-pub fn run(req: &TrainRequest) -> Result<TrainReport> {
+/// Runs (or resumes) a training run: the report on rank 0, `None` on the other ranks.
+pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
     let fresh = !req.out.join("checkpoint.json").exists();
     let mut shards: Vec<PathBuf> = Vec::new();
     let mut seen = std::collections::HashSet::new();
     let mut demo_models = false;
     for data in &req.data {
         let d = dataset::resolve(data).map_err(|e| UserError(dataset::error_chain(&e)))?;
-        if d.demo_models() && req.progress {
+        if d.demo_models() && req.progress && world.is_root() {
             eprintln!(
                 "tpp: WARNING: {} was built with the synthetic demo models (they detect red regions, not people): this trains on a pipeline test, not on a dataset",
                 data.display()
@@ -520,20 +621,26 @@ pub fn run(req: &TrainRequest) -> Result<TrainReport> {
     let text_dim = train::text::TextEncoder::width_of(&text)
         .map_err(|e| UserError(dataset::error_chain(&e)))?;
     let model = req.preset.config(text_dim);
-    let base = device()?;
+    let base = device_for(world)?;
     let device = base.clone().autodiff();
     let (s, interrupted) = with_progress(req.progress, cfg.steps, |on_log| {
-        train::trainer::train(shards, &req.out, &model, &cfg, &text, &device, on_log)
+        train::trainer::train(
+            shards, &req.out, &model, &cfg, &text, &device, world, on_log,
+        )
     })?;
+    if !world.is_root() {
+        finish_rank(interrupted)?;
+        return Ok(None);
+    }
     let loss_png = plot_losses(&req.out)?;
-    Ok(TrainReport {
+    Ok(Some(TrainReport {
         interrupted,
         summary: s,
         device: describe(&base),
         text_encoder: text,
         loss_png,
         demo_models,
-    })
+    }))
 }
 
 /// What `tpp train pose` reports (`--json`).

@@ -420,3 +420,87 @@ pub fn four_people(caption: &str) -> Fixture {
     expect_code(&f.build(&[]), 0);
     f
 }
+
+/// A demo build, a stage-1 run on it, and motion data imported from the generated AMASS +
+/// HumanML3D + GTA-Human tree (`tpp motion import`), made once per test binary.
+pub struct MotionSetup {
+    _dir: tempfile::TempDir,
+    pub root: PathBuf,
+    pub stage1: PathBuf,
+    pub motions: PathBuf,
+}
+
+pub fn motion_setup() -> &'static MotionSetup {
+    static SETUP: std::sync::OnceLock<MotionSetup> = std::sync::OnceLock::new();
+    SETUP.get_or_init(|| {
+        let f = four_people("a person walks");
+        let dir = tempfile::tempdir().expect("tmp");
+        let base = dir.path().to_path_buf();
+        let stage1 = base.join("stage1");
+        expect_code(
+            &tpp(&[
+                "train",
+                "pose",
+                "--data",
+                p(&f.out()),
+                "--out",
+                p(&stage1),
+                "--steps",
+                "3",
+                "--batch-size",
+                "4",
+                "--json",
+                "-q",
+            ]),
+            0,
+        );
+        let tree = base.join("tree");
+        let py = |script: &str, args: &[&Path]| {
+            let o = Command::new(python())
+                .arg(root().join(script))
+                .args(args)
+                .output_bounded()
+                .expect("python");
+            assert!(
+                o.status.success(),
+                "{script}: {}",
+                String::from_utf8_lossy(&o.stderr)
+            );
+        };
+        py("scripts/make_motion_fixture.py", &[&tree]);
+        py(
+            "scripts/gta_to_npz.py",
+            &[&tree.join("gta/annotations"), &tree.join("gta/npz")],
+        );
+        let motions = base.join("motions");
+        expect_code(
+            &tpp(&[
+                "motion",
+                "import",
+                "--amass",
+                p(&tree.join("amass")),
+                "--humanml3d",
+                p(&tree.join("humanml3d")),
+                "--gta",
+                p(&tree.join("gta/npz")),
+                "--out",
+                p(&motions),
+                "--json",
+                "-q",
+            ]),
+            0,
+        );
+        // The build's fixture folder lives as long as the process (the stage-1 run records it).
+        std::mem::forget(f);
+        MotionSetup {
+            _dir: dir,
+            root: base,
+            stage1,
+            motions,
+        }
+    })
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().expect("utf8 path")
+}
