@@ -55,7 +55,7 @@ fn child() {
     };
     let device = Device::flex().autodiff();
     let run = PathBuf::from(env("TPP_DDP_RUN"));
-    let code = match train(
+    let trained = train(
         shards,
         &run,
         &model,
@@ -64,14 +64,12 @@ fn child() {
         &device,
         &world,
         &mut |_| ControlFlow::Continue(()),
-    ) {
-        Ok(_) => 0,
-        Err(e) => {
-            eprintln!("{}: {e}", world.describe());
-            world.abort(1)
-        }
-    };
-    std::process::exit(code);
+    );
+    if let Err(e) = trained {
+        eprintln!("{}: {e}", world.describe());
+        world.abort(1)
+    }
+    // Returning drops the world, which finalises MPI (exiting without it is an abnormal end).
 }
 
 /// The steady-state metrics lines of a run (the first step is the warm-up).
@@ -118,7 +116,11 @@ fn main() {
         let mut pose = rest;
         pose[(i * 7) % 132] += 0.01 * (i % 13) as f32;
         (
-            format!("a person slowly raises the left arm then waves number {i}"),
+            // 64 captions, cached after the warm-up step (as in train_step).
+            format!(
+                "a person slowly raises the left arm then waves number {}",
+                i % 64
+            ),
             pose,
         )
     });
@@ -204,8 +206,11 @@ fn project(params: usize, shm_gbs: f64, cpu_step_s: f64) {
     let ring = 2.0 * (ranks - 1.0) / ranks;
     // The ring's slowest hop: the node's NIC (8 ranks' traffic funnels through one link only
     // where the ring leaves the node, once per node in a node-ordered ring) or shared memory.
+    // Open MPI's shared-memory transport on a GPU server (vader with CMA): an assumption;
+    // this VM's (measured, printed) is far lower and is not what a node would give.
+    let node_shm_gbs = 10.0;
     let inter_ms = ring * bytes / (nic_gbs * 1e9) * 1e3;
-    let intra_ms = ring * bytes / (shm_gbs * 1e9) * 1e3;
+    let intra_ms = ring * bytes / (node_shm_gbs * 1e9) * 1e3;
     let allreduce_ms = inter_ms.max(intra_ms);
     let staging_ms = 2.0 * bytes / (pcie_gbs * 1e9) * 1e3;
     println!();
@@ -215,10 +220,10 @@ fn project(params: usize, shm_gbs: f64, cpu_step_s: f64) {
         bytes / 1e6
     );
     println!(
-        "assumed: 100 Gb/s (12.5 GB/s) per node; PCIe {pcie_gbs} GB/s each way; {gpu_tflops} TFLOP/s achieved per GPU (f32, wgpu; not measured: no GPU here)"
+        "assumed: 100 Gb/s (12.5 GB/s) per node; {node_shm_gbs} GB/s shared-memory all-reduce per rank inside a node; PCIe {pcie_gbs} GB/s each way; {gpu_tflops} TFLOP/s achieved per GPU (f32, wgpu; not measured: no GPU here); the exchange does not overlap the backward pass"
     );
     println!(
-        "measured here: shared-memory all-reduce {shm_gbs:.2} GB/s per rank; base step on 2 CPU cores {cpu_step_s:.2} s at batch {BATCH}"
+        "measured here (2-core VM, not used above): shared-memory all-reduce {shm_gbs:.2} GB/s per rank; base step {cpu_step_s:.2} s at batch {BATCH}"
     );
     println!(
         "ring all-reduce: max(NIC {inter_ms:.1} ms, shared memory {intra_ms:.1} ms) = {allreduce_ms:.1} ms; host staging (GPU→host→GPU) {staging_ms:.1} ms"
