@@ -15,6 +15,11 @@ ways a test can predict:
   normalised crop) map linearly to axis-angle for the root and 23 SMPL body joints, turned into
   rotation matrices inside the graph (Rodrigues); betas and a weak-perspective camera also come
   from the features.
+* detector-yolo11n-cost.onnx: the same detector with the compute of YOLO11n-pose beside it
+  (a stride-32 convolutional backbone, 2.7M weights and 8.6 GFLOPs at 640x640, fixed batch
+  1 as many real exports are), whose output enters the scores times 0: the detections are the
+  demo detector's, the time is a real detector's, so benchmarks time real inference without
+  real weights.
 * lifter_aa.onnx (smplx, axis-angle): the same features give one `pose` tensor [B, 66] of
   axis-angle (root + 21 body joints).
 
@@ -77,7 +82,23 @@ class G:
         return m
 
 
-def detector_model():
+# The YOLO11n-pose-cost backbone: (in, out, stride) 3x3 convolutions with ReLU.
+HEAVY_LAYERS = ([(3, 16, 2), (16, 32, 2)] + [(32, 32, 1)] * 2 + [(32, 64, 2)] + [(64, 64, 1)] * 6
+                + [(64, 128, 2)] + [(128, 128, 1)] * 6 + [(128, 256, 2)] + [(256, 256, 1)] * 2)
+
+
+def heavy_cost(size=640):
+    """(weights, multiply-accumulates) of the backbone at size x size."""
+    params = macs = 0
+    hw = size
+    for cin, cout, stride in HEAVY_LAYERS:
+        hw //= stride
+        params += cin * cout * 9 + cout
+        macs += hw * hw * cout * cin * 9
+    return params, macs
+
+
+def detector_model(heavy=False):
     g = G()
     size, cell, stride = 640, 4, 32
     ncell, nanc = size // cell, size // stride  # 160, 20
@@ -133,6 +154,15 @@ def detector_model():
     anc_red = g.op("Reshape", g.op("AveragePool", red, kernel_shape=[stride, stride], strides=[stride, stride]),
                    i64([0, nanc * nanc]))
     score = g.op("Mul", anc_red, occ_a)
+    if heavy:
+        rng = np.random.default_rng(SEED + 11)
+        t = x
+        for cin, cout, stride in HEAVY_LAYERS:
+            wt = rng.normal(0.0, np.sqrt(2.0 / (9 * cin)), size=(cout, cin, 3, 3)).astype(np.float32)
+            t = g.op("Relu", g.op("Conv", t, g.const(wt), g.const(np.zeros(cout, np.float32)),
+                                  kernel_shape=[3, 3], pads=[1, 1, 1, 1], strides=[stride, stride]))
+        pooled = g.op("Reshape", g.op("ReduceMean", t, i64([1, 2, 3]), keepdims=1), i64([0, 1]))
+        score = g.op("Add", score, g.op("Mul", pooled, g.const(0.0)))
     w = g.op("Sub", x2, x1)
     h = g.op("Sub", y2, y1)
     cx = g.op("Mul", g.op("Add", x1, x2), g.const(0.5))
@@ -154,9 +184,10 @@ def detector_model():
     kp = g.op("Reshape", g.op("Concat", g.op("Unsqueeze", kx, i64([2])), g.op("Unsqueeze", ky, i64([2])),
                                  g.op("Unsqueeze", ks, i64([2])), axis=2), i64([0, 51, nanc * nanc]))
     g.op("Concat", un(cx), un(cy), un(w), un(h), un(score), kp, axis=1, out="output0")
-    inp = [helper.make_tensor_value_info("images", TensorProto.FLOAT, ["batch", 3, size, size])]
-    out = [helper.make_tensor_value_info("output0", TensorProto.FLOAT, ["batch", 56, nanc * nanc])]
-    return g.model(inp, out, "tpp-demo-yolo-pose")
+    batch = 1 if heavy else "batch"
+    inp = [helper.make_tensor_value_info("images", TensorProto.FLOAT, [batch, 3, size, size])]
+    out = [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [batch, 56, nanc * nanc])]
+    return g.model(inp, out, "tpp-demo-yolo-pose" + ("-yolo11n-cost" if heavy else ""))
 
 
 def lifter_weights(n_joints):
@@ -292,7 +323,9 @@ def main():
     ap.add_argument("--example", default=None, help="also write the example images and captions here")
     args = ap.parse_args()
     os.makedirs(args.models, exist_ok=True)
-    for name, model in (("detector.onnx", detector_model()), ("lifter.onnx", lifter_model("rotmat")),
+    for name, model in (("detector.onnx", detector_model()),
+                        ("detector-yolo11n-cost.onnx", detector_model(heavy=True)),
+                        ("lifter.onnx", lifter_model("rotmat")),
                         ("lifter_aa.onnx", lifter_model("axis-angle")),
                         ("lifter_nan.onnx", lifter_model("rotmat", poison=True))):
         path = os.path.join(args.models, name)

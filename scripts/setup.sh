@@ -6,7 +6,13 @@
 # the fixture generators and the tests use (onnx, numpy, pyarrow, scipy, pillow, tokenizers), and
 # the all-MiniLM-L6-v2 text encoder (weights + tokenizer) that training uses by default.
 # Idempotent: a second run checks and returns quickly.
+#
+# `scripts/setup.sh --gpu` installs ONNX Runtime's GPU build (onnxruntime-gpu, the same version:
+# the CUDA execution provider for `tpp build --device cuda`; it needs the NVIDIA driver, CUDA 12
+# and cuDNN 9 on the node) in place of the CPU wheel.
 set -euo pipefail
+gpu=0
+[ "${1:-}" = "--gpu" ] && gpu=1
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.cache/venv"
 
@@ -27,11 +33,21 @@ if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi
 stamp="$venv/.tpp-requirements"
-wanted="$(cat "$root/scripts/requirements.txt" "$root/scripts/requirements-nodeps.txt")"
+wanted="$(cat "$root/scripts/requirements.txt" "$root/scripts/requirements-nodeps.txt") gpu=$gpu"
 if [ "$wanted" != "$(cat "$stamp" 2>/dev/null)" ]; then
   echo "setup: installing Python packages into $venv" >&2
-  "$venv/bin/pip" install -q --disable-pip-version-check -r "$root/scripts/requirements.txt"
-  "$venv/bin/pip" install -q --disable-pip-version-check --no-deps -r "$root/scripts/requirements-nodeps.txt"
+  pip=("$venv/bin/pip" -q --disable-pip-version-check)
+  ort_version="$(sed -n 's/^onnxruntime==//p' "$root/scripts/requirements.txt")"
+  # One ONNX Runtime at a time: both wheels ship onnxruntime/capi/libonnxruntime.so.
+  if [ "$gpu" = 1 ]; then
+    "${pip[@]}" uninstall -y onnxruntime >/dev/null 2>&1 || true
+    grep -v '^onnxruntime==' "$root/scripts/requirements.txt" | "${pip[@]}" install -r /dev/stdin
+    "${pip[@]}" install "onnxruntime-gpu==$ort_version"
+  else
+    "${pip[@]}" uninstall -y onnxruntime-gpu >/dev/null 2>&1 || true
+    "${pip[@]}" install -r "$root/scripts/requirements.txt"
+  fi
+  "${pip[@]}" install --no-deps -r "$root/scripts/requirements-nodeps.txt"
   printf '%s' "$wanted" > "$stamp"
 fi
 # The synthetic demo models (a few KB each, deterministic) that the default manifests point at.

@@ -698,3 +698,142 @@ fn a_small_second_figure_does_not_reject_the_person_and_a_large_one_does() {
     assert!(read_shards(&f.out()).is_empty());
     assert_eq!(read_rejected(&f.out()).len(), 2);
 }
+
+#[test]
+fn jpegs_decode_at_the_scale_the_models_need_with_full_resolution_coordinates() {
+    let f = Fixture::new();
+    let jpeg = |m: &opencv::core::Mat| {
+        let mut buf = opencv::core::Vector::<u8>::new();
+        opencv::imgcodecs::imencode(".jpg", m, &mut buf, &opencv::core::Vector::new())
+            .expect("encode");
+        buf.as_slice().to_vec()
+    };
+    // 1280 × 960: the 640 letterbox halves it, so it decodes at 1/2. A tall person's crop
+    // (1.2 × 800 px) still has the lifter's 224 px there; a small one's (1.2 × 170 px) does
+    // not, and is cut from a second, full decode.
+    let mut tall = canvas(1280, 960, GREY);
+    person(&mut tall, 400, 100, 700, 900);
+    f.raw("tall.jpg", &jpeg(&tall));
+    let mut small = canvas(1280, 960, GREY);
+    person(&mut small, 600, 400, 690, 570);
+    f.raw("small.jpg", &jpeg(&small));
+    // Stored landscape, shown portrait (EXIF orientation 6), decoded reduced and rotated.
+    f.raw("rotated.jpg", &jpeg_with_orientation(&tall, 6));
+    // 2600 × 1950 decodes at 1/4.
+    let mut large = canvas(2600, 1950, GREY);
+    person(&mut large, 900, 300, 1500, 1800);
+    f.raw("large.jpg", &jpeg(&large));
+    // A PNG is never decoded reduced.
+    f.image("tall.png", &tall);
+    let names = [
+        "tall.jpg",
+        "small.jpg",
+        "rotated.jpg",
+        "large.jpg",
+        "tall.png",
+    ];
+    let rows: Vec<Vec<&[u8]>> = names
+        .iter()
+        .map(|n| vec![n.as_bytes(), b"a person"])
+        .collect();
+    f.csv("image,caption", &rows);
+    let reduced = f.path("reduced");
+    let full = f.path("full");
+    for (out, extra) in [
+        (&reduced, vec!["--json"]),
+        (&full, vec!["--json", "--decode", "full"]),
+    ] {
+        let mut cmd = f.command(out, &extra);
+        let s = expect_code(&cmd.output_bounded().expect("build"), 0);
+        assert_eq!(s["accepted"], names.len() as u64, "{s}");
+        let manifest: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.join("manifest.json")).expect("manifest"),
+        )
+        .expect("json");
+        let want = if extra.len() == 1 { "reduced" } else { "full" };
+        assert_eq!(
+            manifest["config"]["decode"], want,
+            "the manifest records the policy: {}",
+            manifest["config"]
+        );
+    }
+    let by_image =
+        |out: &std::path::Path| -> std::collections::BTreeMap<String, dataset::PoseRecord> {
+            read_shards(out)
+                .into_iter()
+                .map(|r| (r.image.clone(), r))
+                .collect()
+        };
+    let (r, fu) = (by_image(&reduced), by_image(&full));
+    for name in names {
+        let (a, b) = (&r[name], &fu[name]);
+        // Full-resolution sizes and coordinates whatever the decode.
+        assert_eq!((a.width, a.height), (b.width, b.height), "{name}");
+        let s = match name {
+            "large.jpg" => 4.0,
+            n if n.ends_with(".jpg") => 2.0,
+            _ => 1.0,
+        };
+        // The demo detector finds the red box to its 32-px anchor cell in the letterbox,
+        // which is s full-resolution pixels per letterbox pixel at both decodes; the two
+        // decodes' pixels differ by JPEG rounding: boxes agree to about one reduced pixel.
+        for (x, y) in a.bbox.iter().zip(&b.bbox) {
+            assert!(
+                (x - y).abs() <= 2.0 * s,
+                "{name}: {:?} vs {:?}",
+                a.bbox,
+                b.bbox
+            );
+        }
+        for (x, y) in a.keypoints.iter().zip(&b.keypoints) {
+            assert!((x - y).abs() <= 2.0 * s + 0.05, "{name}: keypoints");
+        }
+        // The crop's pixels differ (cut from a reduced decode, or not): the demo lifter, which
+        // regresses from colour statistics, moves by 0.004–0.05 here (measured); a crop cut
+        // at the wrong place would move it by far more.
+        for (x, y) in a.pose.iter().zip(&b.pose) {
+            assert!((x - y).abs() < 0.1, "{name}: pose {x} vs {y}");
+        }
+        if name == "tall.png" || name == "small.jpg" {
+            // A PNG decodes fully under either policy; the small person's crop comes from a
+            // second, full decode: the very pixels of a full build.
+            assert_eq!(a.pose, b.pose, "{name}");
+        }
+    }
+    assert_eq!(
+        (r["rotated.jpg"].width, r["rotated.jpg"].height),
+        (960, 1280)
+    );
+    assert_eq!((r["large.jpg"].width, r["large.jpg"].height), (2600, 1950));
+    // Resuming with the other policy is refused by name.
+    let mut cmd = f.command(&reduced, &["--decode", "full"]);
+    let out = cmd.output_bounded().expect("build");
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("decode"), "{err}");
+}
+
+#[test]
+fn device_cuda_without_a_gpu_stops_before_any_image_is_read() {
+    let f = Fixture::new();
+    let mut m = canvas(640, 480, GREY);
+    person(&mut m, 100, 100, 300, 400);
+    f.image("p.png", &m);
+    f.csv("image,caption", &[vec![b"p.png", b"a person"]]);
+    // This machine's ONNX Runtime is the CPU wheel: no CUDA provider.
+    let out = f.build(&["--device", "cuda"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no CUDA execution provider") && err.contains("onnxruntime-gpu"),
+        "{err}"
+    );
+    assert!(
+        !f.out().exists(),
+        "a build that cannot start wrote {}",
+        f.out().display()
+    );
+    let out = f.build(&["--device", "gpu"]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected cpu, cuda or cuda:N"));
+}

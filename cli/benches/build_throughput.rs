@@ -1,8 +1,15 @@
-//! Throughput of `tpp build` on photo-sized JPEGs, next to the inference-only time of the same
-//! models on the same inputs, so the pipeline's own overhead (reading, decoding, letterboxing,
-//! cropping, writing) is visible.
+//! Throughput of `tpp build` on photo-sized JPEGs (1280×960), in one run beside:
+//! - the inference-only time of the same models on the same, already prepared, inputs (so the
+//!   pipeline's own overhead is visible), and
+//! - a plain one-process Python pipeline (`scripts/bench_python_pipeline.py`: Pillow,
+//!   onnxruntime, pyarrow) on the same images and models,
 //!
-//! `cargo bench -p cli --bench build_throughput` (env: `TPP_BENCH_IMAGES`, default 240;
+//! with the demo models and with the demo detector that has YOLO11n-pose's compute (fixed
+//! batch 1), `--decode reduced` (the default) and `--decode full`; then the single-thread CPU
+//! cost of each stage (header, decode at each scale, letterbox, crop) and a projection to
+//! 35M images on one GPU node.
+//!
+//! `cargo bench -p cli --bench build_throughput` (env: `TPP_BENCH_IMAGES`, default 200;
 //! `TPP_BENCH_BATCH`, default 16; `TPP_BENCH_THREADS`, default all cores). Not a test: it
 //! asserts nothing about speed, it prints figures.
 
@@ -10,10 +17,6 @@ use std::path::Path;
 use std::time::Instant;
 
 /// The synthetic demo models (benchmarks time the pipeline, not a model).
-const DEMO_DETECTOR: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../manifests/demo/detector.toml"
-);
 const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
 
 use opencv::core::{self as cv, Mat, Vector};
@@ -94,42 +97,18 @@ fn make_corpus(dir: &Path, n: usize) -> (u64, String) {
     (bytes, dir.join("captions.csv").display().to_string())
 }
 
-fn main() {
-    let n = env_usize("TPP_BENCH_IMAGES", 240);
-    let batch = env_usize("TPP_BENCH_BATCH", 16);
-    let threads = env_usize(
-        "TPP_BENCH_THREADS",
-        std::thread::available_parallelism().map_or(1, |n| n.get()),
-    );
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let det_manifest = root.join("manifests/demo/detector.toml");
-    let lift_manifest = root.join("manifests/demo/lifter.toml");
-    let work = tempfile::tempdir().expect("tmp");
-    let t = Instant::now();
-    let (bytes, captions) = make_corpus(work.path(), n);
-    eprintln!(
-        "bench: corpus of {n} JPEGs 1280x960 ({:.1} MB) written in {:.1} s",
-        bytes as f64 / 1e6,
-        t.elapsed().as_secs_f64()
-    );
-
-    // 1. The whole pipeline, as a user runs it.
-    let out = work.path().join("out");
+fn tpp_build(work: &Path, captions: &str, det: &Path, out: &str, extra: &[&str]) -> (f64, u64) {
     let t = Instant::now();
     let res = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
         .args(["build", "--images"])
-        .arg(work.path().join("images"))
-        .args(["--detector", DEMO_DETECTOR, "--lifter", DEMO_LIFTER])
-        .args(["--captions", &captions, "--out"])
-        .arg(&out)
-        .args([
-            "-q",
-            "--json",
-            "--batch-size",
-            &batch.to_string(),
-            "--threads",
-            &threads.to_string(),
-        ])
+        .arg(work.join("images"))
+        .arg("--detector")
+        .arg(det)
+        .args(["--lifter", DEMO_LIFTER])
+        .args(["--captions", captions, "--out"])
+        .arg(work.join(out))
+        .args(["-q", "--json"])
+        .args(extra)
         .output()
         .expect("run tpp");
     let wall = t.elapsed().as_secs_f64();
@@ -139,43 +118,57 @@ fn main() {
         String::from_utf8_lossy(&res.stderr)
     );
     let summary: serde_json::Value = serde_json::from_slice(&res.stdout).expect("summary");
+    (wall, summary["accepted"].as_u64().unwrap_or(0))
+}
 
-    // 2. Inference only: the same models on the same images, decoded and prepared beforehand.
+fn python_pipeline(root: &Path, work: &Path, captions: &str, det_onnx: &Path) -> (f64, u64) {
+    let py = root.join(".cache/venv/bin/python");
+    let res = std::process::Command::new(py)
+        .arg(root.join("scripts/bench_python_pipeline.py"))
+        .arg(work.join("images"))
+        .arg(captions)
+        .arg(det_onnx)
+        .arg(root.join("manifests/demo/lifter.onnx"))
+        .arg(work.join("python.parquet"))
+        .output()
+        .expect("run the Python pipeline (scripts/setup.sh installs its packages)");
+    assert!(
+        res.status.success(),
+        "python pipeline failed: {}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let j: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json");
+    (
+        j["seconds"].as_f64().unwrap_or(f64::NAN),
+        j["accepted"].as_u64().unwrap_or(0),
+    )
+}
+
+/// Detector + lifter time on inputs decoded and prepared beforehand (full decodes), batch
+/// `batch` (or the model's fixed batch): (detect s, lift s, crops).
+fn inference_only(
+    det_manifest: &Path,
+    images: &[Mat],
+    threads: usize,
+    batch: usize,
+) -> (f64, f64, usize) {
     let lib = pipeline::ortlib::find(None).expect("ONNX Runtime library");
     let env = runtime::init(&lib.path).expect("ort init");
     let opts = runtime::SessionOptions {
         intra_threads: threads,
-        spin: true,
+        spin: false,
+        device: runtime::Device::Cpu,
     };
-    let (mut det, _) =
-        pipeline::models::load_detector(&env, &det_manifest, opts).expect("detector");
+    let (mut det, _) = pipeline::models::load_detector(&env, det_manifest, opts).expect("detector");
     let (mut lifter, _) =
-        pipeline::models::load_lifter(&env, &lift_manifest, opts).expect("lifter");
+        pipeline::models::load_lifter(&env, Path::new(DEMO_LIFTER), opts).expect("lifter");
     let dm = det.manifest().clone();
     let lm = lifter.manifest().clone();
-    let t = Instant::now();
-    let images: Vec<Mat> = (0..n)
-        .map(|i| {
-            pipeline::decode::decode(
-                &work.path().join(format!("images/img-{i:05}.jpg")),
-                u64::MAX,
-            )
-            .expect("decode")
-        })
-        .collect();
-    let decode_s = t.elapsed().as_secs_f64();
-    // Timed apart, one tensor alive at a time as in the pipeline (keeping all 240 would time page faults).
-    let t = Instant::now();
-    for m in &images {
-        std::hint::black_box(detect::Detector::prepare(&dm, m).expect("prep"));
-    }
-    let letterbox_s = t.elapsed().as_secs_f64();
     let prepared: Vec<detect::Prepared> = images
         .iter()
         .map(|m| detect::Detector::prepare(&dm, m).expect("prep"))
         .collect();
     let filter = detect::FilterConfig::default();
-    // Detection first (timed), to know which crops to lift.
     let t = Instant::now();
     let mut verdicts = Vec::new();
     for chunk in prepared.chunks(batch) {
@@ -188,10 +181,9 @@ fn main() {
         }
     }
     let detect_s = t.elapsed().as_secs_f64();
-    let t = Instant::now();
     let crops: Vec<Vec<f32>> = verdicts
         .iter()
-        .zip(&images)
+        .zip(images)
         .filter_map(|(v, m)| match v {
             detect::Verdict::Accept(d) => {
                 Some(pose_lift::Lifter::prepare(&lm, m, d.bbox).expect("crop"))
@@ -199,53 +191,184 @@ fn main() {
             detect::Verdict::Reject(..) => None,
         })
         .collect();
-    let crop_s = t.elapsed().as_secs_f64();
     let t = Instant::now();
     for chunk in crops.chunks(batch) {
         let refs: Vec<&[f32]> = chunk.iter().map(Vec::as_slice).collect();
         lifter.lift(&refs).expect("lift");
     }
-    let lift_s = t.elapsed().as_secs_f64();
-    let infer = detect_s + lift_s;
+    (detect_s, t.elapsed().as_secs_f64(), crops.len())
+}
 
+/// Mean single-thread seconds of `f` over `reps` runs.
+fn time_each(reps: usize, mut f: impl FnMut()) -> f64 {
+    let t = Instant::now();
+    for _ in 0..reps {
+        f();
+    }
+    t.elapsed().as_secs_f64() / reps as f64
+}
+
+fn main() {
+    let n = env_usize("TPP_BENCH_IMAGES", 200);
+    let batch = env_usize("TPP_BENCH_BATCH", 16);
+    let threads = env_usize(
+        "TPP_BENCH_THREADS",
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+    );
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let demo_det = root.join("manifests/demo/detector.toml");
+    let heavy_det = root.join("manifests/demo/detector-yolo11n-cost.toml");
+    let work = tempfile::tempdir().expect("tmp");
+    let (bytes, captions) = make_corpus(work.path(), n);
+    eprintln!(
+        "bench: corpus of {n} JPEGs 1280x960 ({:.1} MB)",
+        bytes as f64 / 1e6
+    );
+    let images: Vec<Mat> = (0..n)
+        .map(|i| {
+            pipeline::decode::decode(
+                &work.path().join(format!("images/img-{i:05}.jpg")),
+                u64::MAX,
+            )
+            .expect("decode")
+        })
+        .collect();
     let per_s = |s: f64| n as f64 / s;
+    let b = batch.to_string();
+    let t = threads.to_string();
+    let common = ["--batch-size", b.as_str(), "--threads", t.as_str()];
     println!(
-        "tpp build throughput ({n} JPEGs 1280x960, batch {batch}, {threads} threads, demo models)"
+        "tpp build on {n} JPEGs 1280x960, batch {batch}, {threads} threads; one run, same images and models"
     );
     println!(
-        "  accepted {} / rejected {} (as the build says: {})",
-        crops.len(),
-        n - crops.len(),
-        summary["accepted"]
+        "{:<44} {:>9} {:>10} {:>9}",
+        "", "seconds", "images/s", "accepted"
+    );
+    let row = |name: &str, s: f64, acc: u64| {
+        println!("{name:<44} {s:>9.2} {:>10.1} {acc:>9}", per_s(s));
+    };
+    for (label, det, det_onnx) in [
+        (
+            "demo models",
+            &demo_det,
+            root.join("manifests/demo/detector.onnx"),
+        ),
+        (
+            "YOLO11n-pose-cost detector (fixed batch 1)",
+            &heavy_det,
+            root.join("manifests/demo/detector-yolo11n-cost.onnx"),
+        ),
+    ] {
+        println!("{label}:");
+        let (reduced, acc_r) = tpp_build(work.path(), &captions, det, "out-r", &common);
+        row(
+            "  tpp build (--decode reduced, the default)",
+            reduced,
+            acc_r,
+        );
+        let mut full_args = common.to_vec();
+        full_args.extend(["--decode", "full"]);
+        let (full, acc_f) = tpp_build(work.path(), &captions, det, "out-f", &full_args);
+        row("  tpp build --decode full", full, acc_f);
+        let (py, acc_p) = python_pipeline(&root, work.path(), &captions, &det_onnx);
+        row("  plain Python (Pillow + onnxruntime + pyarrow)", py, acc_p);
+        let (d, l, crops) = inference_only(det, &images, threads, batch);
+        row("  inference only (detector + lifter)", d + l, crops as u64);
+        println!(
+            "  → tpp build is {:.2}× the Python pipeline ({:.2}× with --decode full); it takes {:.2} of the inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
+            py / reduced,
+            py / full,
+            reduced / (d + l),
+            1e3 * d / n as f64,
+            1e3 * l / crops.max(1) as f64
+        );
+    }
+
+    // Single-thread stage costs.
+    let jpg: Vec<Vec<u8>> = (0..n.min(50))
+        .map(|i| std::fs::read(work.path().join(format!("images/img-{i:05}.jpg"))).expect("read"))
+        .collect();
+    let reps = jpg.len();
+    let mut k = 0;
+    let header = time_each(reps, || {
+        std::hint::black_box(pipeline::decode::stored_size(&jpg[k % reps]).expect("header"));
+        k += 1;
+    });
+    let mut decode_at = Vec::new();
+    for s in pipeline::scale::REDUCTIONS {
+        let mut k = 0;
+        decode_at.push(time_each(reps, || {
+            std::hint::black_box(
+                pipeline::decode::decode_bytes_reduced(&jpg[k % reps], u64::MAX, s).expect("d"),
+            );
+            k += 1;
+        }));
+    }
+    let lib = pipeline::ortlib::find(None).expect("ONNX Runtime library");
+    let env = runtime::init(&lib.path).expect("ort init");
+    let opts = runtime::SessionOptions {
+        intra_threads: 1,
+        spin: false,
+        device: runtime::Device::Cpu,
+    };
+    let (det, _) = pipeline::models::load_detector(&env, &demo_det, opts).expect("detector");
+    let (lifter, _) =
+        pipeline::models::load_lifter(&env, Path::new(DEMO_LIFTER), opts).expect("lifter");
+    let dm = det.manifest().clone();
+    let lm = lifter.manifest().clone();
+    let halves: Vec<Mat> = jpg
+        .iter()
+        .map(|b| pipeline::decode::decode_bytes_reduced(b, u64::MAX, 2).expect("d"))
+        .collect();
+    let mut k = 0;
+    let letterbox_full = time_each(reps, || {
+        std::hint::black_box(detect::Detector::prepare(&dm, &images[k % reps]).expect("p"));
+        k += 1;
+    });
+    let mut k = 0;
+    let letterbox_half = time_each(reps, || {
+        std::hint::black_box(detect::Detector::prepare(&dm, &halves[k % reps]).expect("p"));
+        k += 1;
+    });
+    let bbox = [400.0f32, 100.0, 700.0, 900.0];
+    let mut k = 0;
+    let crop = time_each(reps, || {
+        std::hint::black_box(pose_lift::Lifter::prepare(&lm, &images[k % reps], bbox).expect("c"));
+        k += 1;
+    });
+    println!();
+    println!("single-thread CPU cost per 1280x960 JPEG (ms):");
+    println!(
+        "  header {:.3}; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2}; letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
+        1e3 * header,
+        1e3 * decode_at[0],
+        1e3 * decode_at[1],
+        1e3 * decode_at[2],
+        1e3 * decode_at[3],
+        1e3 * letterbox_full,
+        1e3 * letterbox_half,
+        1e3 * crop
+    );
+
+    // The road to 35M images on one node with 8 GPUs.
+    let cpu_ms = 1e3 * (header + decode_at[1] + letterbox_half) + 1e3 * crop * 0.8;
+    println!();
+    println!("projection: 35M images on one node with 8 GPUs (ONNX Runtime CUDA provider)");
+    println!(
+        "  CPU work per image here, reduced decode path: {cpu_ms:.1} ms (header + 1/2 decode + letterbox + crop for the ~80 % accepted)"
     );
     println!(
-        "  tpp build, whole pipeline (wall, incl. start-up): {wall:>8.2} s  {:>8.1} images/s",
-        per_s(wall)
+        "{:<40} {:>12} {:>11} {:>10} {:>18}",
+        "assumed GPU detector rate", "images/s/GPU", "node img/s", "35M days", "CPU cores to feed"
     );
-    println!(
-        "  inference only (detector + lifter):             {infer:>8.2} s  {:>8.1} images/s",
-        per_s(infer)
-    );
-    println!(
-        "    detector {:.1} ms/image, lifter {:.1} ms/crop",
-        1e3 * detect_s / n as f64,
-        1e3 * lift_s / crops.len().max(1) as f64
-    );
-    println!(
-        "  single-thread stage costs: decode {:.1} ms/image, letterbox {:.1} ms/image, crop {:.2} ms/crop",
-        1e3 * decode_s / n as f64,
-        1e3 * letterbox_s / n as f64,
-        1e3 * crop_s / crops.len().max(1) as f64
-    );
-    let cpu = decode_s + letterbox_s + crop_s;
-    let bound = infer + cpu / threads as f64;
-    println!(
-        "  pipeline overhead over inference: {:.0} %",
-        100.0 * (wall - infer) / infer
-    );
-    println!(
-        "  CPU-bound floor (inference on all cores + {cpu:.2} core-s of decode/letterbox/crop spread over {threads}): \
-         {bound:.2} s; the build reaches {:.0} % of it",
-        100.0 * bound / wall
-    );
+    for (what, per_gpu) in [
+        ("YOLO11n-pose 640, fp16, batch 32", 1000.0),
+        ("YOLO11n-pose 640, fp32, batch 32", 500.0),
+        ("+ HMR 2.0 ViT-H lifter, fp16", 250.0),
+    ] {
+        let node = 8.0 * per_gpu;
+        let days = 35e6 / node / 86_400.0;
+        let cores = node * cpu_ms / 1e3;
+        println!("{what:<40} {per_gpu:>12.0} {node:>11.0} {days:>10.2} {cores:>18.0}");
+    }
 }

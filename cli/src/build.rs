@@ -57,6 +57,16 @@ pub struct BuildArgs {
     /// decoded image; files are read only up to what such an image can need).
     #[arg(long, default_value_t = BuildConfig::MAX_PIXELS as f64 / 1e6)]
     max_megapixels: f64,
+    /// How images are decoded: `reduced` decodes JPEGs at 1/2, 1/4 or 1/8 of their size when
+    /// the models need no more (boxes and keypoints are still in full-resolution pixels);
+    /// `full` decodes every image fully (the rule of builds made before this flag).
+    #[arg(long, value_enum, default_value = "reduced")]
+    decode: DecodeArg,
+    /// Where the models run: `cpu`, or `cuda` / `cuda:N` (ONNX Runtime's CUDA provider, from the
+    /// onnxruntime-gpu wheel: `scripts/setup.sh --gpu`). Without a usable GPU the build stops
+    /// before reading any image, saying what is missing.
+    #[arg(long, default_value = "cpu", value_parser = runtime::Device::parse)]
+    device: runtime::Device,
     /// Minimum person score.
     #[arg(long, default_value_t = FilterConfig::PERSON_SCORE)]
     person_score: f32,
@@ -166,6 +176,10 @@ impl BuildArgs {
                 min_keypoints: self.min_keypoints,
             },
             max_pixels: self.max_pixels(),
+            decode: match self.decode {
+                DecodeArg::Reduced => pipeline::scale::DecodePolicy::Reduced,
+                DecodeArg::Full => pipeline::scale::DecodePolicy::Full,
+            },
             shard: ShardConfig {
                 rows_per_shard: self.shard_rows,
                 zstd_level: self.zstd_level,
@@ -173,6 +187,7 @@ impl BuildArgs {
             batch_size: self.batch_size,
             threads: self.threads,
             ort_lib: self.ort_lib.clone(),
+            device: self.device,
             overwrite: self.overwrite,
             allow_non_empty: self.allow_non_empty,
         })
@@ -242,4 +257,13 @@ pub fn run(args: &BuildArgs) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     }
     Ok(())
+}
+
+/// `--decode`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DecodeArg {
+    /// JPEGs at the smallest scale the models need.
+    Reduced,
+    /// Every image at full resolution.
+    Full,
 }

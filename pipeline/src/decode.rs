@@ -60,21 +60,8 @@ pub fn decode(path: &Path, max_pixels: u64) -> Result<Mat, DecodeProblem> {
 }
 
 /// Reads an image from `r`, never more bytes than its header's size allows, and decodes it.
-pub fn decode_reader(mut r: impl Read, max_pixels: u64) -> Result<Mat, DecodeProblem> {
-    let cannot = |e: std::io::Error| DecodeProblem::Undecodable(format!("cannot read: {e}"));
-    let mut bytes = Vec::new();
-    r.by_ref()
-        .take(HEADER_BYTES)
-        .read_to_end(&mut bytes)
-        .map_err(cannot)?;
-    if bytes.len() as u64 == HEADER_BYTES {
-        let (w, h) = header_size(&bytes)?;
-        let cap = max_file_bytes(w * h, max_pixels);
-        r.take(cap + 1 - HEADER_BYTES.min(cap))
-            .read_to_end(&mut bytes)
-            .map_err(cannot)?;
-    }
-    decode_bytes(&bytes, max_pixels)
+pub fn decode_reader(r: impl Read, max_pixels: u64) -> Result<Mat, DecodeProblem> {
+    decode_bytes(&read_bounded(r, max_pixels)?, max_pixels)
 }
 
 /// The width and height a header declares.
@@ -111,8 +98,59 @@ fn too_large(what: &str, w: u64, h: u64, max_pixels: u64) -> DecodeProblem {
     ))
 }
 
+/// Reads an image's bytes from `r`, never more than its header's size allows (decode them
+/// with [`decode_bytes`] or [`decode_bytes_reduced`]).
+pub fn read_bounded(mut r: impl Read, max_pixels: u64) -> Result<Vec<u8>, DecodeProblem> {
+    let cannot = |e: std::io::Error| DecodeProblem::Undecodable(format!("cannot read: {e}"));
+    let mut bytes = Vec::new();
+    r.by_ref()
+        .take(HEADER_BYTES)
+        .read_to_end(&mut bytes)
+        .map_err(cannot)?;
+    if bytes.len() as u64 == HEADER_BYTES {
+        let (w, h) = header_size(&bytes)?;
+        let cap = max_file_bytes(w * h, max_pixels);
+        r.take(cap + 1 - HEADER_BYTES.min(cap))
+            .read_to_end(&mut bytes)
+            .map_err(cannot)?;
+    }
+    Ok(bytes)
+}
+
+/// Whether `bytes` start like a JPEG (the only format decoded reduced).
+pub fn is_jpeg_bytes(bytes: &[u8]) -> bool {
+    is_jpeg(bytes)
+}
+
+/// The width and height a file's header declares (as stored: before EXIF orientation).
+pub fn stored_size(bytes: &[u8]) -> Result<(u64, u64), DecodeProblem> {
+    header_size(bytes)
+}
+
 /// [`decode_reader`] on bytes already read.
 pub fn decode_bytes(bytes: &[u8], max_pixels: u64) -> Result<Mat, DecodeProblem> {
+    decode_bytes_reduced(bytes, max_pixels, 1)
+}
+
+/// [`decode_bytes`] at `1 / reduction` of the size (1, 2, 4 or 8), in libjpeg's DCT for a
+/// JPEG (`IMREAD_REDUCED_COLOR_*`). Every check is the same as for a full decode, on the full
+/// size the header declares.
+pub fn decode_bytes_reduced(
+    bytes: &[u8],
+    max_pixels: u64,
+    reduction: u32,
+) -> Result<Mat, DecodeProblem> {
+    let flag = match reduction {
+        1 => imgcodecs::IMREAD_COLOR,
+        2 => imgcodecs::IMREAD_REDUCED_COLOR_2,
+        4 => imgcodecs::IMREAD_REDUCED_COLOR_4,
+        8 => imgcodecs::IMREAD_REDUCED_COLOR_8,
+        other => {
+            return Err(DecodeProblem::Undecodable(format!(
+                "no decode at 1/{other} (1, 2, 4 or 8)"
+            )));
+        }
+    };
     if bytes.is_empty() {
         return Err(DecodeProblem::Undecodable("empty file".into()));
     }
@@ -139,7 +177,7 @@ pub fn decode_bytes(bytes: &[u8], max_pixels: u64) -> Result<Mat, DecodeProblem>
     }
     let buf = Mat::from_slice(bytes)
         .map_err(|e| DecodeProblem::Undecodable(format!("OpenCV: {}", e.message)))?;
-    let mat = imgcodecs::imdecode(&buf, imgcodecs::IMREAD_COLOR).map_err(|e| {
+    let mat = imgcodecs::imdecode(&buf, flag).map_err(|e| {
         if e.message.contains("CV_IO_MAX_IMAGE") {
             // OpenCV's own cap, on the size its decoder read: the header reader was fooled.
             DecodeProblem::TooLarge(format!(

@@ -16,6 +16,7 @@ pub mod models;
 pub mod ortlib;
 pub mod partition;
 pub mod paths;
+pub mod scale;
 pub mod state;
 
 use std::path::{Path, PathBuf};

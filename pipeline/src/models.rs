@@ -116,7 +116,9 @@ pub fn load_detector(
                 e,
                 detect::Error::Manifest(_)
                     | detect::Error::Runtime(
-                        runtime::Error::Mismatch { .. } | runtime::Error::Session { .. }
+                        runtime::Error::Mismatch { .. }
+                            | runtime::Error::Session { .. }
+                            | runtime::Error::Device { .. }
                     )
             )
         },
@@ -139,7 +141,9 @@ pub fn load_lifter(
                 e,
                 pose_lift::Error::Manifest(_)
                     | pose_lift::Error::Runtime(
-                        runtime::Error::Mismatch { .. } | runtime::Error::Session { .. }
+                        runtime::Error::Mismatch { .. }
+                            | runtime::Error::Session { .. }
+                            | runtime::Error::Device { .. }
                     )
             )
         },

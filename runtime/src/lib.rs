@@ -40,6 +40,14 @@ pub enum Error {
         #[source]
         source: ort::Error,
     },
+    /// The device asked for cannot run sessions (no CUDA provider in this ONNX Runtime, no GPU).
+    #[error("model `{model}`: {detail}")]
+    Device {
+        /// The model's name (usually its path).
+        model: String,
+        /// What is missing, and what to do.
+        detail: String,
+    },
     /// The model's tensors disagree with its manifest.
     #[error("model `{model}` does not match its manifest: {detail}")]
     Mismatch {
@@ -122,6 +130,40 @@ fn show_model_shape(shape: &[i64]) -> String {
     format!("[{}]", dims.join(", "))
 }
 
+/// Where sessions run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Device {
+    /// ONNX Runtime's CPU provider.
+    #[default]
+    Cpu,
+    /// The CUDA execution provider on GPU `N` (from the onnxruntime-gpu build).
+    Cuda(u32),
+}
+
+impl Device {
+    /// Parses `cpu`, `cuda` (GPU 0) or `cuda:N`.
+    pub fn parse(s: &str) -> Result<Device, String> {
+        match s.trim() {
+            "cpu" => Ok(Device::Cpu),
+            "cuda" => Ok(Device::Cuda(0)),
+            other => other
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(Device::Cuda)
+                .ok_or_else(|| format!("device `{other}`: expected cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl fmt::Display for Device {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Device::Cpu => write!(f, "cpu"),
+            Device::Cuda(n) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
 /// Settings for building a session.
 #[derive(Debug, Clone, Copy)]
 pub struct SessionOptions {
@@ -129,6 +171,8 @@ pub struct SessionOptions {
     pub intra_threads: usize,
     /// Let idle intra-op threads spin (faster alone, slower beside other CPU work).
     pub spin: bool,
+    /// Where the session runs.
+    pub device: Device,
 }
 
 impl Default for SessionOptions {
@@ -136,6 +180,7 @@ impl Default for SessionOptions {
         Self {
             intra_threads: 1,
             spin: false,
+            device: Device::Cpu,
         }
     }
 }
@@ -171,8 +216,38 @@ impl Model {
             model: name.to_string(),
             source,
         };
-        let session = Session::builder(env)
-            .map_err(err)?
+        let builder = Session::builder(env).map_err(err)?;
+        let builder = match opts.device {
+            Device::Cpu => builder,
+            Device::Cuda(n) => {
+                use ort::ep::ExecutionProvider;
+                let missing = |detail: String| Error::Device {
+                    model: name.to_string(),
+                    detail,
+                };
+                if !ort::ep::CUDA::is_available().unwrap_or(false) {
+                    return Err(missing(
+                        "--device cuda: this ONNX Runtime library has no CUDA execution provider \
+                         (it is the CPU build): install the onnxruntime-gpu wheel \
+                         (`scripts/setup.sh --gpu`) or pass its library with --ort-lib"
+                            .into(),
+                    ));
+                }
+                // Fail here, not by falling back to the CPU unnoticed.
+                let cuda = ort::ep::CUDA::default()
+                    .with_device_id(n as i32)
+                    .build()
+                    .error_on_failure();
+                builder.with_execution_providers([cuda]).map_err(|e| {
+                    missing(format!(
+                        "--device cuda:{n}: the CUDA execution provider could not start ({e}): \
+                         is there an NVIDIA GPU {n}, its driver, and the CUDA 12 and cuDNN 9 \
+                         libraries the onnxruntime-gpu wheel needs?"
+                    ))
+                })?
+            }
+        };
+        let session = builder
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| err(e.into()))?
             .with_intra_threads(opts.intra_threads.max(1))

@@ -19,6 +19,9 @@ pub struct OutputSettings {
     pub filter: FilterConfig,
     /// Largest image, in pixels, that is decoded.
     pub max_pixels: u64,
+    /// How images are decoded (builds recorded before the setting: `full`).
+    #[serde(default = "crate::scale::DecodePolicy::recorded_before_the_setting")]
+    pub decode: crate::scale::DecodePolicy,
     /// How shards are cut and encoded.
     pub shard: ShardConfig,
     /// CSV column names.

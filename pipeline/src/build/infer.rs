@@ -6,11 +6,12 @@ use std::sync::mpsc::Receiver;
 use dataset::{PoseRecord, Reason};
 use detect::{Detection, Detector, FilterConfig, Prepared, Rejection, Verdict, judge};
 use opencv::core::Mat;
+use opencv::prelude::MatTraitConst;
 use pose_lift::{Lifter, LifterManifest, SmplParams};
 use rayon::prelude::*;
 
 use super::Progress;
-use super::reader::{Item, reject};
+use super::reader::{Item, Picture, reject};
 use super::sink::Sink;
 use crate::captions::Row;
 use crate::{Error, Result, error_chain};
@@ -23,6 +24,8 @@ pub(super) struct Models<'a> {
     pub lifter: &'a mut Lifter,
     /// The lifter's manifest (for cropping).
     pub lift_manifest: &'a LifterManifest,
+    /// The pixel limit (a crop may decode its image again, larger).
+    pub max_pixels: u64,
 }
 
 /// A lifted pose, or why there is none.
@@ -45,7 +48,7 @@ struct Judged {
 
 /// Runs the detector, the filter and the lifter on the decoded images of a chunk.
 fn judge_chunk(
-    decoded: &[(&Row, &Mat, &Prepared)],
+    decoded: &[(&Row, &Picture, &Prepared)],
     m: &mut Models<'_>,
     filter: &FilterConfig,
     pool: &rayon::ThreadPool,
@@ -58,6 +61,14 @@ fn judge_chunk(
             .detect(&prepared, filter.candidate_score(), filter.nms_iou)
             .map_err(Error::Detect)?
     };
+    // Boxes and keypoints in full-resolution pixels, whatever the decode: the filter's
+    // thresholds and the shards mean the same for every image.
+    let mut dets = dets;
+    for (found, d) in dets.iter_mut().zip(decoded) {
+        for det in found.iter_mut() {
+            crate::scale::to_full(det, d.1.scale);
+        }
+    }
     let verdicts: Vec<Verdict> = dets.iter().map(|d| judge(d, filter)).collect();
     let accepted: Vec<(usize, Detection)> = verdicts
         .iter()
@@ -70,9 +81,7 @@ fn judge_chunk(
     let crops: Vec<std::result::Result<Vec<f32>, String>> = pool.install(|| {
         accepted
             .par_iter()
-            .map(|(i, d)| {
-                Lifter::prepare(m.lift_manifest, decoded[*i].1, d.bbox).map_err(|e| error_chain(&e))
-            })
+            .map(|(i, d)| crop(decoded[*i].1, d.bbox, m.lift_manifest, m.max_pixels))
             .collect()
     });
     let ok_crops: Vec<&[f32]> = crops
@@ -100,6 +109,46 @@ fn judge_chunk(
     Ok(Judged { verdicts, lifted })
 }
 
+/// The lifter's input for the person in full-resolution box `bbox`: cut from the detector's
+/// decode when that still has the lifter's resolution there, else from a decode of the file at
+/// the reduction the crop needs ([`crate::scale::crop_reduction`]).
+fn crop(
+    pic: &Picture,
+    bbox: [f32; 4],
+    lm: &LifterManifest,
+    max_pixels: u64,
+) -> std::result::Result<Vec<f32>, String> {
+    use crate::scale;
+    let prepare = |image: &Mat, s: u32| {
+        Lifter::prepare(lm, image, scale::box_at(bbox, s)).map_err(|e| error_chain(&e))
+    };
+    let need = scale::crop_reduction(bbox, lm.input.crop_scale, lm.input.width, lm.input.height);
+    let Some(bytes) = pic.bytes.as_deref().filter(|_| need < pic.scale) else {
+        return prepare(&pic.image, pic.scale);
+    };
+    let image =
+        crate::decode::decode_bytes_reduced(bytes, max_pixels, need).map_err(|p| match p {
+            crate::decode::DecodeProblem::TooLarge(d)
+            | crate::decode::DecodeProblem::Undecodable(d) => {
+                format!("decoding again at 1/{need} for the crop: {d}")
+            }
+        })?;
+    let expected = (
+        pic.full.0.div_ceil(need as u64),
+        pic.full.1.div_ceil(need as u64),
+    );
+    if (image.cols() as u64, image.rows() as u64) != expected {
+        return Err(format!(
+            "decoding again for the crop gave {}x{}, not {}x{}",
+            image.cols(),
+            image.rows(),
+            expected.0,
+            expected.1
+        ));
+    }
+    prepare(&image, need)
+}
+
 /// Hands one chunk's items to the sink, in order.
 fn write_chunk(items: Vec<Item>, mut judged: Judged, sink: &mut Sink<'_>) -> Result<()> {
     let mut decoded = 0;
@@ -107,7 +156,7 @@ fn write_chunk(items: Vec<Item>, mut judged: Judged, sink: &mut Sink<'_>) -> Res
         match it {
             Item::OtherPart(record) => sink.other_part(record),
             Item::Rejected(r) => sink.reject(r)?,
-            Item::Decoded { row, image, .. } => {
+            Item::Decoded { row, picture, .. } => {
                 let i = decoded;
                 decoded += 1;
                 let record_no = row.record;
@@ -116,7 +165,7 @@ fn write_chunk(items: Vec<Item>, mut judged: Judged, sink: &mut Sink<'_>) -> Res
                         sink.reject(reject(&row, rejection_reason(*why), detail.clone()))?
                     }
                     (Verdict::Accept(d), Some(Ok(p))) => {
-                        sink.accept(record(row, d, p, &image), record_no)?
+                        sink.accept(record(row, d, p, picture.full), record_no)?
                     }
                     (Verdict::Accept(_), Some(Err((reason, detail)))) => {
                         sink.reject(reject(&row, reason, detail))?
@@ -144,14 +193,14 @@ pub(super) fn consume(
     total_records: u64,
 ) -> Result<()> {
     for items in rx {
-        let decoded: Vec<(&Row, &Mat, &Prepared)> = items
+        let decoded: Vec<(&Row, &Picture, &Prepared)> = items
             .iter()
             .filter_map(|it| match it {
                 Item::Decoded {
                     row,
-                    image,
+                    picture,
                     prepared,
-                } => Some((row, image, prepared)),
+                } => Some((row, picture, prepared)),
                 _ => None,
             })
             .collect();
@@ -168,8 +217,7 @@ pub(super) fn consume(
     Ok(())
 }
 
-fn record(row: Row, d: &Detection, p: SmplParams, image: &Mat) -> PoseRecord {
-    use opencv::prelude::MatTraitConst;
+fn record(row: Row, d: &Detection, p: SmplParams, full: (u64, u64)) -> PoseRecord {
     let mut keypoints = [0f32; 51];
     for (k, kp) in d.keypoints.iter().enumerate() {
         keypoints[3 * k..3 * k + 3].copy_from_slice(kp);
@@ -184,7 +232,7 @@ fn record(row: Row, d: &Detection, p: SmplParams, image: &Mat) -> PoseRecord {
         bbox: d.bbox,
         keypoints,
         det_score: d.score,
-        width: image.cols(),
-        height: image.rows(),
+        width: full.0 as i32,
+        height: full.1 as i32,
     }
 }

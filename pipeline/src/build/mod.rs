@@ -57,6 +57,8 @@ pub struct BuildConfig {
     pub filter: FilterConfig,
     /// Largest image, in pixels, that is decoded.
     pub max_pixels: u64,
+    /// How images are decoded (JPEGs reduced to what the models need, or fully).
+    pub decode: crate::scale::DecodePolicy,
     /// How shards are cut and encoded.
     pub shard: ShardConfig,
     /// Which part of the rows to build.
@@ -67,6 +69,9 @@ pub struct BuildConfig {
     pub threads: usize,
     /// ONNX Runtime library, when not found automatically.
     pub ort_lib: Option<PathBuf>,
+    /// Where the models run (CPU, or a GPU through ONNX Runtime's CUDA provider). Not part of
+    /// the fingerprint: a build may resume on another device.
+    pub device: runtime::Device,
     /// Replace an existing output (even one with other settings) instead of resuming it.
     pub overwrite: bool,
     /// Write into a non-empty folder that is not a tpp build (beside its files, none replaced).
@@ -92,6 +97,7 @@ impl BuildConfig {
         OutputSettings {
             filter: self.filter,
             max_pixels: self.max_pixels,
+            decode: self.decode,
             shard: self.shard,
             columns: self.columns.clone(),
         }
@@ -247,6 +253,7 @@ fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
     let opts = SessionOptions {
         intra_threads: threads,
         spin: false,
+        device: cfg.device,
     };
     let (detector, detector_info) = load_detector(&env, &cfg.detector, opts)?;
     let (lifter, lifter_info) = load_lifter(&env, &cfg.lifter, opts)?;
@@ -362,6 +369,7 @@ fn run_threads(
         chunk: cfg.batch_size.max(1),
         max_pixels: cfg.max_pixels,
         detector: &det_manifest,
+        decode: cfg.decode,
         start_record,
     };
     std::thread::scope(|s| -> Result<()> {
@@ -370,6 +378,7 @@ fn run_threads(
             detector: &mut detector,
             lifter: &mut lifter,
             lift_manifest: &lift_manifest,
+            max_pixels: cfg.max_pixels,
         };
         let consumed = infer::consume(
             rx,

@@ -8,12 +8,14 @@ use std::sync::mpsc::SyncSender;
 use dataset::{Part, Reason, RejectRecord};
 use detect::{Detector, DetectorManifest, Prepared};
 use opencv::core::Mat;
+use opencv::prelude::MatTraitConst;
 use rayon::prelude::*;
 
 use crate::Result;
 use crate::captions::{Captions, Row};
-use crate::decode::{DecodeProblem, decode_reader};
+use crate::decode::{self, DecodeProblem};
 use crate::paths::{PathProblem, open_checked, resolve};
+use crate::scale::{self, DecodePolicy};
 
 /// A row after reading, checking and decoding.
 pub(super) enum Item {
@@ -23,13 +25,60 @@ pub(super) enum Item {
     Decoded {
         /// The CSV row.
         row: Row,
-        /// The upright image.
-        image: Mat,
+        /// The decoded image.
+        picture: Picture,
         /// The detector's input.
         prepared: Prepared,
     },
     /// A record (its number) whose key belongs to another part: counted, not processed.
     OtherPart(u64),
+}
+
+/// An image as decoded for the detector ([`crate::scale`]).
+pub(super) struct Picture {
+    /// The upright image, at `1 / scale` of its full size.
+    pub image: Mat,
+    /// The reduction it was decoded at (1, 2, 4 or 8).
+    pub scale: u32,
+    /// The full-resolution size, upright.
+    pub full: (u64, u64),
+    /// The file, kept when decoded reduced: a small person's crop needs a larger decode.
+    pub bytes: Option<Vec<u8>>,
+}
+
+/// Decodes `bytes` for the detector: at the reduction [`scale::detector_reduction`] picks for
+/// a JPEG under [`DecodePolicy::Reduced`], else (or when the reduced decode's orientation
+/// cannot be told) fully.
+pub(super) fn decode_for_detector(
+    bytes: Vec<u8>,
+    max_pixels: u64,
+    det: &DetectorManifest,
+    policy: DecodePolicy,
+) -> std::result::Result<Picture, DecodeProblem> {
+    if policy == DecodePolicy::Reduced && decode::is_jpeg_bytes(&bytes) {
+        let (w, h) = decode::stored_size(&bytes)?;
+        let s = scale::detector_reduction(w, h, det.input.width, det.input.height);
+        if s > 1 {
+            let image = decode::decode_bytes_reduced(&bytes, max_pixels, s)?;
+            let (cols, rows) = (image.cols() as u64, image.rows() as u64);
+            if let Some(full) = scale::oriented_size(w, h, s, cols, rows) {
+                return Ok(Picture {
+                    image,
+                    scale: s,
+                    full,
+                    bytes: Some(bytes),
+                });
+            }
+        }
+    }
+    let image = decode::decode_bytes(&bytes, max_pixels)?;
+    let full = (image.cols() as u64, image.rows() as u64);
+    Ok(Picture {
+        image,
+        scale: 1,
+        full,
+        bytes: None,
+    })
 }
 
 /// A rejected row with its reason.
@@ -74,16 +123,18 @@ fn path_reject(row: &Row, p: PathProblem) -> RejectRecord {
     }
 }
 
-fn decode_row(row: Row, root: &Path, path: &Path, max_pixels: u64, det: &DetectorManifest) -> Item {
-    let file = match open_checked(root, path) {
+fn decode_row(row: Row, path: &Path, plan: &ReadPlan<'_>) -> Item {
+    let file = match open_checked(&plan.root, path) {
         Ok(f) => f,
         Err(p) => return Item::Rejected(path_reject(&row, p)),
     };
-    match decode_reader(file, max_pixels) {
-        Ok(image) => match Detector::prepare(det, &image) {
+    let picture = decode::read_bounded(file, plan.max_pixels)
+        .and_then(|bytes| decode_for_detector(bytes, plan.max_pixels, plan.detector, plan.decode));
+    match picture {
+        Ok(picture) => match Detector::prepare(plan.detector, &picture.image) {
             Ok(prepared) => Item::Decoded {
                 row,
-                image,
+                picture,
                 prepared,
             },
             Err(e) => Item::Rejected(reject(&row, Reason::DecodeError, e.to_string())),
@@ -105,6 +156,8 @@ pub(super) struct ReadPlan<'a> {
     pub max_pixels: u64,
     /// The detector's manifest (for letterboxing).
     pub detector: &'a DetectorManifest,
+    /// How images are decoded.
+    pub decode: DecodePolicy,
     /// Records before this one are covered by the checkpoint: only their keys are replayed.
     pub start_record: u64,
 }
@@ -180,9 +233,7 @@ pub(super) fn produce(
         let items: Vec<Item> = pool.install(|| {
             todo.into_par_iter()
                 .map(|t| match t {
-                    Ok((row, path)) => {
-                        decode_row(row, &plan.root, &path, plan.max_pixels, plan.detector)
-                    }
+                    Ok((row, path)) => decode_row(row, &path, &plan),
                     Err(item) => item,
                 })
                 .collect()
@@ -236,6 +287,7 @@ mod tests {
             chunk: 2,
             max_pixels: 1_000_000,
             detector: &det,
+            decode: DecodePolicy::Reduced,
             start_record: 1,
         };
         let mut c = captions(
@@ -281,6 +333,7 @@ mod tests {
             chunk: 100,
             max_pixels: 1_000_000,
             detector: &det,
+            decode: DecodePolicy::Reduced,
             start_record: 5,
         };
         let mut seen = HashSet::new();
