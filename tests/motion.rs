@@ -19,23 +19,7 @@ impl Tree {
     fn new() -> Self {
         let dir = tempfile::tempdir().expect("tmp");
         let root = dir.path().to_path_buf();
-        let py = |script: &str, args: &[&Path]| {
-            let o = Command::new(python())
-                .arg(common::root().join(script))
-                .args(args)
-                .output_bounded()
-                .expect("python");
-            assert!(
-                o.status.success(),
-                "{script}: {}",
-                String::from_utf8_lossy(&o.stderr)
-            );
-        };
-        py("scripts/make_motion_fixture.py", &[&root]);
-        py(
-            "scripts/gta_to_npz.py",
-            &[&root.join("gta/annotations"), &root.join("gta/npz")],
-        );
+        common::motion_tree(&root);
         Self { _dir: dir, root }
     }
 

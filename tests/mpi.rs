@@ -269,35 +269,39 @@ fn sigterm_to_one_rank_stops_both_after_one_checkpoint() {
     );
 }
 
+/// MPMD `mpirun`: rank 0 runs `tpp` with `rank0`, rank 1 with `rank1`.
+fn mpmd(rank0: &[&str], rank1: &[&str]) -> std::process::Output {
+    let mut c = Command::new("mpirun");
+    c.args(["--allow-run-as-root", "--oversubscribe", "-np", "1"])
+        .arg(env!("CARGO_BIN_EXE_tpp"))
+        .args(rank0)
+        .args([":", "-np", "1"])
+        .arg(env!("CARGO_BIN_EXE_tpp"))
+        .args(rank1);
+    c.output_bounded().expect("mpirun")
+}
+
 #[test]
 fn a_failing_rank_ends_the_job_and_is_named() {
     let f = four_people("a person sits");
     let run = f.path("run");
     let data = f.out();
     let missing = f.path("no-such-data");
-    // MPMD: rank 0 gets good data, rank 1 a path that does not exist.
-    let mut c = Command::new("mpirun");
-    c.args(["--allow-run-as-root", "--oversubscribe", "-np", "1"])
-        .arg(env!("CARGO_BIN_EXE_tpp"))
-        .args(pose_args(&data, &run, &["--steps", "2"]))
-        .args([":", "-np", "1"])
-        .arg(env!("CARGO_BIN_EXE_tpp"))
-        .args(pose_args(&missing, &run, &["--steps", "2"]));
-    let out = c.output_bounded().expect("mpirun");
+    // Rank 0 gets good data, rank 1 a path that does not exist.
+    let out = mpmd(
+        &pose_args(&data, &run, &["--steps", "2"]),
+        &pose_args(&missing, &run, &["--steps", "2"]),
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_ne!(out.status.code(), Some(0), "{err}");
     assert!(err.contains("rank 1 of 2: error"), "{err}");
     assert!(err.contains("no-such-data"), "{err}");
 
     // Ranks given different settings are refused before anything is written.
-    let mut c = Command::new("mpirun");
-    c.args(["--allow-run-as-root", "--oversubscribe", "-np", "1"])
-        .arg(env!("CARGO_BIN_EXE_tpp"))
-        .args(pose_args(&data, &run, &["--steps", "2"]))
-        .args([":", "-np", "1"])
-        .arg(env!("CARGO_BIN_EXE_tpp"))
-        .args(pose_args(&data, &run, &["--steps", "3"]));
-    let out = c.output_bounded().expect("mpirun");
+    let out = mpmd(
+        &pose_args(&data, &run, &["--steps", "2"]),
+        &pose_args(&data, &run, &["--steps", "3"]),
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_ne!(out.status.code(), Some(0), "{err}");
     assert!(

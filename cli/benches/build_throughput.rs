@@ -147,21 +147,20 @@ fn python_pipeline(root: &Path, work: &Path, captions: &str, det_onnx: &Path) ->
 /// Detector + lifter time on inputs decoded and prepared beforehand (full decodes), batch
 /// `batch` (or the model's fixed batch): (detect s, lift s, crops).
 fn inference_only(
+    env: &runtime::Environment,
     det_manifest: &Path,
     images: &[Mat],
     threads: usize,
     batch: usize,
 ) -> (f64, f64, usize) {
-    let lib = pipeline::ortlib::find(None).expect("ONNX Runtime library");
-    let env = runtime::init(&lib.path).expect("ort init");
     let opts = runtime::SessionOptions {
         intra_threads: threads,
         spin: false,
         device: runtime::Device::Cpu,
     };
-    let (mut det, _) = pipeline::models::load_detector(&env, det_manifest, opts).expect("detector");
+    let (mut det, _) = pipeline::models::load_detector(env, det_manifest, opts).expect("detector");
     let (mut lifter, _) =
-        pipeline::models::load_lifter(&env, Path::new(DEMO_LIFTER), opts).expect("lifter");
+        pipeline::models::load_lifter(env, Path::new(DEMO_LIFTER), opts).expect("lifter");
     let dm = det.manifest().clone();
     let lm = lifter.manifest().clone();
     let prepared: Vec<detect::Prepared> = images
@@ -233,6 +232,9 @@ fn main() {
             .expect("decode")
         })
         .collect();
+    // One ONNX Runtime environment per process.
+    let lib = pipeline::ortlib::find(None).expect("ONNX Runtime library");
+    let env = runtime::init(&lib.path).expect("ort init");
     let per_s = |s: f64| n as f64 / s;
     let b = batch.to_string();
     let t = threads.to_string();
@@ -247,7 +249,7 @@ fn main() {
     let row = |name: &str, s: f64, acc: u64| {
         println!("{name:<44} {s:>9.2} {:>10.1} {acc:>9}", per_s(s));
     };
-    for (label, det, det_onnx) in [
+    for (k, (label, det, det_onnx)) in [
         (
             "demo models",
             &demo_det,
@@ -258,9 +260,13 @@ fn main() {
             &heavy_det,
             root.join("manifests/demo/detector-yolo11n-cost.onnx"),
         ),
-    ] {
+    ]
+    .into_iter()
+    .enumerate()
+    {
         println!("{label}:");
-        let (reduced, acc_r) = tpp_build(work.path(), &captions, det, "out-r", &common);
+        let (reduced, acc_r) =
+            tpp_build(work.path(), &captions, det, &format!("out-r{k}"), &common);
         row(
             "  tpp build (--decode reduced, the default)",
             reduced,
@@ -268,11 +274,17 @@ fn main() {
         );
         let mut full_args = common.to_vec();
         full_args.extend(["--decode", "full"]);
-        let (full, acc_f) = tpp_build(work.path(), &captions, det, "out-f", &full_args);
+        let (full, acc_f) = tpp_build(
+            work.path(),
+            &captions,
+            det,
+            &format!("out-f{k}"),
+            &full_args,
+        );
         row("  tpp build --decode full", full, acc_f);
         let (py, acc_p) = python_pipeline(&root, work.path(), &captions, &det_onnx);
         row("  plain Python (Pillow + onnxruntime + pyarrow)", py, acc_p);
-        let (d, l, crops) = inference_only(det, &images, threads, batch);
+        let (d, l, crops) = inference_only(&env, det, &images, threads, batch);
         row("  inference only (detector + lifter)", d + l, crops as u64);
         println!(
             "  → tpp build is {:.2}× the Python pipeline ({:.2}× with --decode full); it takes {:.2} of the inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
@@ -304,8 +316,6 @@ fn main() {
             k += 1;
         }));
     }
-    let lib = pipeline::ortlib::find(None).expect("ONNX Runtime library");
-    let env = runtime::init(&lib.path).expect("ort init");
     let opts = runtime::SessionOptions {
         intra_threads: 1,
         spin: false,
@@ -339,8 +349,8 @@ fn main() {
     println!();
     println!("single-thread CPU cost per 1280x960 JPEG (ms):");
     println!(
-        "  header {:.3}; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2}; letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
-        1e3 * header,
+        "  header {:.1} µs; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2}; letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
+        1e6 * header,
         1e3 * decode_at[0],
         1e3 * decode_at[1],
         1e3 * decode_at[2],

@@ -455,23 +455,7 @@ pub fn motion_setup() -> &'static MotionSetup {
             0,
         );
         let tree = base.join("tree");
-        let py = |script: &str, args: &[&Path]| {
-            let o = Command::new(python())
-                .arg(root().join(script))
-                .args(args)
-                .output_bounded()
-                .expect("python");
-            assert!(
-                o.status.success(),
-                "{script}: {}",
-                String::from_utf8_lossy(&o.stderr)
-            );
-        };
-        py("scripts/make_motion_fixture.py", &[&tree]);
-        py(
-            "scripts/gta_to_npz.py",
-            &[&tree.join("gta/annotations"), &tree.join("gta/npz")],
-        );
+        motion_tree(&tree);
         let motions = base.join("motions");
         expect_code(
             &tpp(&[
@@ -503,4 +487,26 @@ pub fn motion_setup() -> &'static MotionSetup {
 
 fn p(path: &Path) -> &str {
     path.to_str().expect("utf8 path")
+}
+
+/// Writes the generated AMASS + HumanML3D + GTA-Human tree into `dir`
+/// (`scripts/make_motion_fixture.py`, then `scripts/gta_to_npz.py` on its GTA-Human pickles).
+pub fn motion_tree(dir: &Path) {
+    let py = |script: &str, args: &[&Path]| {
+        let o = Command::new(python())
+            .arg(root().join(script))
+            .args(args)
+            .output_bounded()
+            .expect("python");
+        assert!(
+            o.status.success(),
+            "{script}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    py("scripts/make_motion_fixture.py", &[dir]);
+    py(
+        "scripts/gta_to_npz.py",
+        &[&dir.join("gta/annotations"), &dir.join("gta/npz")],
+    );
 }
