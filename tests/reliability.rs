@@ -390,6 +390,7 @@ fn every_bad_number_or_argument_is_refused_at_start_with_exit_1_naming_it() {
         (&["--max-megapixels", "0"], "--max-megapixels"),
         (&["--zstd-level", "100"], "--zstd-level 100"),
         (&["--threads", "100000"], "--threads 100000"),
+        (&["--ort-threads", "100000"], "--ort-threads 100000"),
         (&["--batch-size", "100000"], "--batch-size 100000"),
         (&["--parts", "4"], "--parts is read only with --part auto"),
         (&["--part", "0/2", "--parts", "4"], "--parts is read only"),

@@ -282,14 +282,25 @@ fn main() {
             &full_args,
         );
         row("  tpp build --decode full", full, acc_f);
+        let tuned = [
+            "--batch-size",
+            "1",
+            "--threads",
+            t.as_str(),
+            "--ort-threads",
+            "1",
+        ];
+        let (small, acc_s) = tpp_build(work.path(), &captions, det, &format!("out-s{k}"), &tuned);
+        row("  tpp build --batch-size 1 --ort-threads 1", small, acc_s);
         let (py, acc_p) = python_pipeline(&root, work.path(), &captions, &det_onnx);
         row("  plain Python (Pillow + onnxruntime + pyarrow)", py, acc_p);
         let (d, l, crops) = inference_only(&env, det, &images, threads, batch);
         row("  inference only (detector + lifter)", d + l, crops as u64);
         println!(
-            "  → tpp build is {:.2}× the Python pipeline ({:.2}× with --decode full); it takes {:.2} of the inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
+            "  → tpp build is {:.2}× the Python pipeline ({:.2}× with --decode full, {:.2}× with --batch-size 1 --ort-threads 1); it takes {:.2} of the inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
             py / reduced,
             py / full,
+            py / small,
             reduced / (d + l),
             1e3 * d / n as f64,
             1e3 * l / crops.max(1) as f64

@@ -53,6 +53,10 @@ pub struct BuildArgs {
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
+    /// ONNX Runtime's intra-op threads per model (0 = --threads). 1 suits small models, whose
+    /// intra-op threads would take cores from decoding.
+    #[arg(long, default_value_t = 0)]
+    ort_threads: usize,
     /// Largest image decoded, in megapixels (held by the header, by OpenCV's decoder and on the
     /// decoded image; files are read only up to what such an image can need).
     #[arg(long, default_value_t = BuildConfig::MAX_PIXELS as f64 / 1e6)]
@@ -186,6 +190,7 @@ impl BuildArgs {
             },
             batch_size: self.batch_size,
             threads: self.threads,
+            ort_threads: self.ort_threads,
             ort_lib: self.ort_lib.clone(),
             device: self.device,
             overwrite: self.overwrite,

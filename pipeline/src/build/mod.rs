@@ -67,6 +67,9 @@ pub struct BuildConfig {
     pub batch_size: usize,
     /// Worker threads (decoding, and ONNX Runtime's intra-op pool); 0 = all cores.
     pub threads: usize,
+    /// ONNX Runtime's intra-op threads per model when not `threads` (0). Small models waste
+    /// intra-op threads that decoding could use (see the `ort_tuning` benchmark).
+    pub ort_threads: usize,
     /// ONNX Runtime library, when not found automatically.
     pub ort_lib: Option<PathBuf>,
     /// Where the models run (CPU, or a GPU through ONNX Runtime's CUDA provider). Not part of
@@ -131,6 +134,13 @@ impl BuildConfig {
         }
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let most = cores * Self::THREADS_PER_CORE;
+        if self.ort_threads > most {
+            return Err(Error::User(format!(
+                "--ort-threads {} is more than {most} ({} per core on this machine's {cores})",
+                self.ort_threads,
+                Self::THREADS_PER_CORE
+            )));
+        }
         if self.threads > most {
             return Err(Error::User(format!(
                 "--threads {} is more than {most} ({} per core on this machine's {cores}); \
@@ -251,7 +261,11 @@ fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
         ))
     })?;
     let opts = SessionOptions {
-        intra_threads: threads,
+        intra_threads: if cfg.ort_threads == 0 {
+            threads
+        } else {
+            cfg.ort_threads
+        },
         spin: false,
         device: cfg.device,
     };
