@@ -285,6 +285,16 @@ pub fn ema_update<M: Module>(ema: M, model: &M, decay: f32) -> M {
     })
 }
 
+/// FNV-1a's offset basis: the hash of no bytes.
+pub(crate) const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
+/// FNV-1a of `bytes`, continuing from `h` (parameter ids from names, weight fingerprints).
+pub(crate) fn fnv1a(h: u64, bytes: impl IntoIterator<Item = u8>) -> u64 {
+    bytes
+        .into_iter()
+        .fold(h, |h, b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
 /// Gives every float parameter an id derived from its name (FNV-1a of the path), so that a
 /// run's files are the same bytes whatever the process (burn draws ids at random), and the
 /// optimiser state, keyed by id, follows the names.
@@ -300,10 +310,7 @@ pub fn name_ids<M: Module>(m: M) -> M {
             self.path.pop();
         }
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-            let name = self.path.join(".");
-            let id = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-                (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-            });
+            let id = fnv1a(FNV_OFFSET, self.path.join(".").bytes());
             let t = param.val();
             Param::initialized(burn::module::ParamId::from(id), t)
         }

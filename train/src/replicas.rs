@@ -203,15 +203,10 @@ pub(crate) fn broadcast<M: Module>(world: &World, m: M) -> M {
 /// FNV-1a over the bits of every float parameter, in visit order: equal replicas, equal
 /// fingerprints.
 pub(crate) fn fingerprint<M: Module>(m: &M) -> u64 {
-    crate::params::collect(m)
-        .iter()
-        .flat_map(|(_, _, v)| v.iter())
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, x| {
-            x.to_bits()
-                .to_le_bytes()
-                .iter()
-                .fold(h, |h, b| (h ^ *b as u64).wrapping_mul(0x0100_0000_01b3))
-        })
+    let bits = crate::params::collect(m)
+        .into_iter()
+        .flat_map(|(_, _, v)| v.into_iter().flat_map(|x| x.to_bits().to_le_bytes()));
+    crate::params::fnv1a(crate::params::FNV_OFFSET, bits)
 }
 
 /// The ranks whose weights differ from rank 0's.
