@@ -90,6 +90,26 @@ fn max_diff(a: &Path, b: &Path) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// Run `pair` (two ranks) ended with run `single`'s weights, to 1e-5 on every one, and
+/// logged its losses to 1e-4 (relative).
+fn assert_trained_alike(single: &Path, pair: &Path) {
+    let d = max_diff(
+        &single.join("model.safetensors"),
+        &pair.join("model.safetensors"),
+    );
+    assert!(d < 1e-5, "two ranks differ from one process by {d}");
+    for (a, b) in metrics(single).iter().zip(&metrics(pair)) {
+        let (la, lb) = (
+            a["loss"].as_f64().expect("loss"),
+            b["loss"].as_f64().expect("loss"),
+        );
+        assert!(
+            (la - lb).abs() < 1e-4 * la.abs().max(1.0),
+            "loss {la} vs {lb}"
+        );
+    }
+}
+
 fn metrics(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap_or_default()
@@ -132,28 +152,14 @@ fn two_ranks_train_what_one_process_does_and_resume_exactly() {
             .expect("json");
     assert_eq!(ck["world_size"], 2);
     // Only rank 0 wrote: one metrics line per step, not two.
-    let (m1, m2) = (metrics(&single), metrics(&pair));
+    let m2 = metrics(&pair);
     assert_eq!(m2.len(), 3, "{m2:?}");
 
     // Same rows, timesteps and noise: equal up to float summation order (each rank sums its 4
     // rows, then MPI sums the two ranks), about 1e-7 relative in the gradients. AdamW's step
     // is at most lr = 1e-3 per weight, so a gradient that was not the global mean (a rank
     // training on its own rows) moves weights by up to ~1e-3: the 1e-5 bound tells them apart.
-    let d = max_diff(
-        &single.join("model.safetensors"),
-        &pair.join("model.safetensors"),
-    );
-    assert!(d < 1e-5, "two ranks differ from one process by {d}");
-    for (a, b) in m1.iter().zip(&m2) {
-        let (la, lb) = (
-            a["loss"].as_f64().expect("loss"),
-            b["loss"].as_f64().expect("loss"),
-        );
-        assert!(
-            (la - lb).abs() < 1e-4 * la.abs().max(1.0),
-            "loss {la} vs {lb}"
-        );
-    }
+    assert_trained_alike(&single, &pair);
 
     // Stopped at step 2 and resumed to 4, against an unbroken 4-step two-rank run.
     let unbroken = f.path("unbroken");
@@ -369,19 +375,5 @@ fn two_ranks_train_stage_two_as_one_process_does() {
         (two["world_size"].as_u64(), two["replica_resyncs"].as_u64()),
         (Some(2), Some(0))
     );
-    let d = max_diff(
-        &single.join("model.safetensors"),
-        &pair.join("model.safetensors"),
-    );
-    assert!(d < 1e-5, "two ranks differ from one process by {d}");
-    for (a, b) in metrics(&single).iter().zip(&metrics(&pair)) {
-        let (la, lb) = (
-            a["loss"].as_f64().expect("loss"),
-            b["loss"].as_f64().expect("loss"),
-        );
-        assert!(
-            (la - lb).abs() < 1e-4 * la.abs().max(1.0),
-            "loss {la} vs {lb}"
-        );
-    }
+    assert_trained_alike(&single, &pair);
 }

@@ -314,7 +314,7 @@ fn main() {
     let reps = jpg.len();
     let mut k = 0;
     let header = time_each(reps, || {
-        std::hint::black_box(pipeline::decode::stored_size(&jpg[k % reps]).expect("header"));
+        std::hint::black_box(pipeline::decode::header_size(&jpg[k % reps]).expect("header"));
         k += 1;
     });
     let mut decode_at = Vec::new();

@@ -64,8 +64,8 @@ pub fn decode_reader(r: impl Read, max_pixels: u64) -> Result<Mat, DecodeProblem
     decode_bytes(&read_bounded(r, max_pixels)?, max_pixels)
 }
 
-/// The width and height a header declares.
-fn header_size(bytes: &[u8]) -> Result<(u64, u64), DecodeProblem> {
+/// The width and height a file's header declares (as stored: before EXIF orientation).
+pub fn header_size(bytes: &[u8]) -> Result<(u64, u64), DecodeProblem> {
     if let Some(wh) = bmp_size(bytes) {
         return Ok(wh);
     }
@@ -115,16 +115,6 @@ pub fn read_bounded(mut r: impl Read, max_pixels: u64) -> Result<Vec<u8>, Decode
             .map_err(cannot)?;
     }
     Ok(bytes)
-}
-
-/// Whether `bytes` start like a JPEG (the only format decoded reduced).
-pub fn is_jpeg_bytes(bytes: &[u8]) -> bool {
-    is_jpeg(bytes)
-}
-
-/// The width and height a file's header declares (as stored: before EXIF orientation).
-pub fn stored_size(bytes: &[u8]) -> Result<(u64, u64), DecodeProblem> {
-    header_size(bytes)
 }
 
 /// [`decode_reader`] on bytes already read.
@@ -200,7 +190,8 @@ pub fn decode_bytes_reduced(
     Ok(mat)
 }
 
-fn is_jpeg(b: &[u8]) -> bool {
+/// Whether `b` starts like a JPEG (the only format decoded reduced).
+pub fn is_jpeg(b: &[u8]) -> bool {
     b.starts_with(&[0xFF, 0xD8])
 }
 

@@ -55,8 +55,8 @@ pub(super) fn decode_for_detector(
     det: &DetectorManifest,
     policy: DecodePolicy,
 ) -> std::result::Result<Picture, DecodeProblem> {
-    if policy == DecodePolicy::Reduced && decode::is_jpeg_bytes(&bytes) {
-        let (w, h) = decode::stored_size(&bytes)?;
+    if policy == DecodePolicy::Reduced && decode::is_jpeg(&bytes) {
+        let (w, h) = decode::header_size(&bytes)?;
         let s = scale::detector_reduction(w, h, det.input.width, det.input.height);
         if s > 1 {
             let image = decode::decode_bytes_reduced(&bytes, max_pixels, s)?;
