@@ -475,6 +475,28 @@ fn shards_are_cut_in_csv_order_and_identical_whatever_the_batching() {
         "same inputs must give the same shard bytes"
     );
     assert_eq!(a.rejected.sha256, b.rejected.sha256);
+    assert_eq!(b.run["detector_sessions"], 2, "one session per thread");
+    // Three detector sessions on two workers, runs of 2 images (the last one short): which
+    // session ran an image changes nothing.
+    expect_code(
+        &f.build(&[
+            "--shard-rows",
+            "10",
+            "--batch-size",
+            "2",
+            "--detector-sessions",
+            "3",
+            "--threads",
+            "2",
+            "--overwrite",
+        ]),
+        0,
+    );
+    let c = dataset::read_manifest(&f.out()).expect("manifest");
+    assert_eq!(c.run["detector_sessions"], 3);
+    assert_eq!(c.run["batch_size"], 2);
+    assert_eq!(a.shards, c.shards, "sessions must not change the shards");
+    assert_eq!(a.rejected.sha256, c.rejected.sha256);
 }
 
 #[test]
@@ -836,4 +858,19 @@ fn device_cuda_without_a_gpu_stops_before_any_image_is_read() {
     let out = f.build(&["--device", "gpu"]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("expected cpu, cuda or cuda:N"));
+}
+
+#[test]
+fn the_binary_links_no_opencv_image_codec() {
+    // Decoding is TurboJPEG's and the image crate's: OpenCV's imgcodecs would bring ~120
+    // libraries (GDAL, GDCM, ...) into every start of every command.
+    let out = std::process::Command::new("ldd")
+        .arg(env!("CARGO_BIN_EXE_tpp"))
+        .output()
+        .expect("run ldd");
+    assert!(out.status.success(), "ldd failed");
+    let libs = String::from_utf8_lossy(&out.stdout);
+    assert!(libs.contains("libturbojpeg"), "{libs}");
+    assert!(libs.contains("libopencv_imgproc"), "{libs}");
+    assert!(!libs.contains("libopencv_imgcodecs"), "{libs}");
 }

@@ -47,14 +47,20 @@ pub struct BuildArgs {
     /// Rows per shard.
     #[arg(long, default_value_t = ShardConfig::ROWS_PER_SHARD)]
     shard_rows: usize,
-    /// Images per detector batch.
-    #[arg(long, default_value_t = BuildConfig::BATCH_SIZE)]
+    /// Images per model run, detector and lifter (0 = 1 on the CPU, 16 on a GPU).
+    #[arg(long, default_value_t = 0)]
     batch_size: usize,
+    /// Detector sessions, each with its own copy of the model, run side by side by the
+    /// --threads workers (0 = one per thread on the CPU, at most 8, and one on a GPU). Small
+    /// models run faster as one single-threaded session per core than as one session with many
+    /// threads.
+    #[arg(long, default_value_t = 0)]
+    detector_sessions: usize,
     /// Worker threads (0 = all cores).
     #[arg(long, default_value_t = 0)]
     threads: usize,
-    /// ONNX Runtime's intra-op threads per model (0 = --threads). 1 suits small models, whose
-    /// intra-op threads would take cores from decoding.
+    /// ONNX Runtime's intra-op threads per session (0 = the detector's sessions share
+    /// --threads, and the lifter has them all).
     #[arg(long, default_value_t = 0)]
     ort_threads: usize,
     /// Largest image decoded, in megapixels (held by the header, by OpenCV's decoder and on the
@@ -189,6 +195,7 @@ impl BuildArgs {
                 zstd_level: self.zstd_level,
             },
             batch_size: self.batch_size,
+            detector_sessions: self.detector_sessions,
             threads: self.threads,
             ort_threads: self.ort_threads,
             ort_lib: self.ort_lib.clone(),

@@ -33,17 +33,68 @@ pub enum Error {
         #[source]
         source: opencv::Error,
     },
+    /// A prepared image does not fit the model's input.
+    #[error("cannot write the detector's input: {0}")]
+    Input(String),
 }
 
-/// One image ready for the detector: its input tensor and how to map results back.
-#[derive(Debug, Clone)]
+/// One image ready for the detector: the image scaled to fit the model's input, 8-bit, and how
+/// to map results back. The input tensor itself (normalised, padded) is written only when the
+/// batch runs ([`Prepared::write_input`]): a queued image holds a quarter of the bytes, and no
+/// tensor is copied twice.
+#[derive(Debug)]
 pub struct Prepared {
-    /// `3 × H × W` floats, normalised.
-    pub tensor: Vec<f32>,
+    /// The image resized to `letterbox.resized`, 8-bit BGR.
+    pub resized: Mat,
     /// The letterbox geometry.
     pub letterbox: Letterbox,
     /// Original width and height.
     pub size: (u32, u32),
+}
+
+impl Prepared {
+    /// Writes this image's input tensor (`3 × H × W` floats, normalised, padding included) into
+    /// `dst`, which must hold exactly that many values.
+    pub fn write_input(&self, manifest: &DetectorManifest, dst: &mut [f32]) -> Result<(), Error> {
+        let (width, height) = (self.resized.cols(), self.resized.rows());
+        let err = |source| Error::Letterbox {
+            width,
+            height,
+            source,
+        };
+        let (dw, dh) = (
+            manifest.input.width as usize,
+            manifest.input.height as usize,
+        );
+        let lb = &self.letterbox;
+        let (rw, rh) = (lb.resized.0 as usize, lb.resized.1 as usize);
+        if (width as usize, height as usize) != (rw, rh) || dst.len() != 3 * dw * dh {
+            return Err(Error::Input(format!(
+                "a {width}x{height} image for a {rw}x{rh} letterbox into {} values",
+                dst.len()
+            )));
+        }
+        let norm = manifest.normalize();
+        let inner = runtime::Rect {
+            left: lb.left as usize,
+            top: lb.top as usize,
+            width: rw,
+            height: rh,
+        };
+        runtime::fill_outside(
+            dst,
+            dw,
+            dh,
+            inner,
+            runtime::normalised_level(manifest.input.pad, &norm),
+        );
+        let stride = self.resized.step1(0).map_err(err)?;
+        let bytes = self.resized.data_bytes().map_err(err)?;
+        runtime::pack_chw_into(
+            bytes, rw, rh, stride, &norm, dst, dw, dh, inner.left, inner.top,
+        );
+        Ok(())
+    }
 }
 
 /// A loaded YOLO-pose model.
@@ -51,6 +102,8 @@ pub struct Prepared {
 pub struct Detector {
     model: Model,
     manifest: DetectorManifest,
+    /// The batch input, kept between runs (it is the largest buffer a run needs).
+    input: Vec<f32>,
 }
 
 impl Detector {
@@ -73,7 +126,11 @@ impl Detector {
             &manifest.output.name,
             &Declared(vec![Dim::Any, Dim::Fixed(ROWS as i64), Dim::Any]),
         )?;
-        Ok(Self { model, manifest })
+        Ok(Self {
+            model,
+            manifest,
+            input: Vec::new(),
+        })
     }
 
     /// The manifest the model was checked against.
@@ -81,7 +138,7 @@ impl Detector {
         &self.manifest
     }
 
-    /// Letterboxes a decoded 8-bit BGR image into the model's input tensor.
+    /// Letterboxes a decoded 8-bit BGR image for the model: resizes it to fit the input.
     /// Pure CPU work with no shared state: call it from many threads at once.
     pub fn prepare(manifest: &DetectorManifest, bgr: &Mat) -> Result<Prepared, Error> {
         let (width, height) = (bgr.cols(), bgr.rows());
@@ -103,30 +160,8 @@ impl Detector {
             imgproc::INTER_LINEAR,
         )
         .map_err(err)?;
-        let stride = resized.step1(0).map_err(err)?;
-        let bytes = resized.data_bytes().map_err(err)?;
-        let norm = manifest.normalize();
-        let (dw, dh) = (dw as usize, dh as usize);
-        let pad = runtime::normalised_level(manifest.input.pad, &norm);
-        let mut tensor = Vec::with_capacity(3 * dw * dh);
-        for p in pad {
-            tensor.extend(std::iter::repeat_n(p, dw * dh));
-        }
-        let (rw, rh) = (lb.resized.0 as usize, lb.resized.1 as usize);
-        runtime::pack_chw_into(
-            bytes,
-            rw,
-            rh,
-            stride,
-            &norm,
-            &mut tensor,
-            dw,
-            dh,
-            lb.left as usize,
-            lb.top as usize,
-        );
         Ok(Prepared {
-            tensor,
+            resized,
             letterbox: lb,
             size: (width as u32, height as u32),
         })
@@ -147,20 +182,24 @@ impl Detector {
         let per = 3 * w * h;
         let step = self.model.fixed_batch.unwrap_or(batch.len().max(1));
         let mut out = Vec::with_capacity(batch.len());
-        let mut input = Vec::new();
         for group in batch.chunks(step) {
             let b = self.model.fixed_batch.unwrap_or(group.len());
-            input.clear();
-            input.resize(b * per, 0.0);
-            for (i, p) in group.iter().enumerate() {
-                input[i * per..(i + 1) * per].copy_from_slice(&p.tensor);
+            // Grown once; every value a run reads is written below (a fixed batch's unused
+            // slots are zeroed).
+            if self.input.len() < b * per {
+                self.input.resize(b * per, 0.0);
             }
+            let input = &mut self.input[..b * per];
+            for (i, p) in group.iter().enumerate() {
+                p.write_input(&self.manifest, &mut input[i * per..(i + 1) * per])?;
+            }
+            input[group.len() * per..].fill(0.0);
             let name = self.manifest.output.name.clone();
             let res = runtime::run(
                 &mut self.model,
                 &self.manifest.input.name,
                 [b, 3, h, w],
-                &input,
+                input,
                 &[&name],
             )?;
             let (shape, data) = &res[0];
@@ -258,7 +297,7 @@ mod tests {
         put(2, [100.0, 100.0, 50.0, 50.0, 0.1], (0.0, 0.0, 0.8));
         // 1280x960 original: scale 0.5, top pad 80.
         let p = Prepared {
-            tensor: vec![],
+            resized: Mat::default(),
             letterbox: Letterbox::new(1280, 960, 640, 640),
             size: (1280, 960),
         };
@@ -268,6 +307,57 @@ mod tests {
         assert_eq!(d.score, 0.9);
         assert_eq!(d.bbox, [540.0, 280.0, 740.0, 680.0]);
         assert_eq!((d.keypoints[3][0], d.keypoints[3][1]), (640.0, 440.0));
+    }
+
+    #[test]
+    fn the_input_is_the_resized_image_inside_its_padding() {
+        use crate::manifest::{DetectorFormat, DetectorInput, DetectorOutput};
+        let manifest = DetectorManifest {
+            kind: "detector".into(),
+            format: DetectorFormat::YoloPose,
+            model: "m.onnx".into(),
+            synthetic: false,
+            input: DetectorInput {
+                name: "images".into(),
+                width: 4,
+                height: 4,
+                color: runtime::Color::Rgb,
+                mean: [0.0; 3],
+                std: [1.0 / 255.0; 3],
+                pad: 114,
+            },
+            output: DetectorOutput {
+                name: "output0".into(),
+            },
+        };
+        // An 8x4 BGR image, each pixel (b, g, r) = (10, 20, 30): letterboxed to 4x2, one
+        // padding row above and below.
+        let bgr = Mat::new_rows_cols_with_default(
+            4,
+            8,
+            cv::CV_8UC3,
+            cv::Scalar::new(10.0, 20.0, 30.0, 0.0),
+        )
+        .expect("mat");
+        let p = Detector::prepare(&manifest, &bgr).expect("prepare");
+        assert_eq!((p.resized.cols(), p.resized.rows()), (4, 2));
+        assert_eq!((p.letterbox.left, p.letterbox.top), (0, 1));
+        let mut input = vec![f32::NAN; 3 * 16];
+        p.write_input(&manifest, &mut input).expect("write");
+        // std 1/255 and mean 0 give the 8-bit levels back, in RGB order.
+        for (c, level) in [30.0, 20.0, 10.0].into_iter().enumerate() {
+            let plane = &input[16 * c..16 * (c + 1)];
+            for (i, v) in plane.iter().enumerate() {
+                let want = if (4..12).contains(&i) { level } else { 114.0 };
+                assert!((v - want).abs() < 1e-3, "channel {c} value {i}: {v}");
+            }
+        }
+        // A buffer of the wrong size is refused, not written past.
+        let mut short = vec![0f32; 3 * 15];
+        assert!(matches!(
+            p.write_input(&manifest, &mut short),
+            Err(Error::Input(_))
+        ));
     }
 
     #[test]
@@ -281,7 +371,7 @@ mod tests {
         out[3 * anchors + 1] = 40.0;
         out[4 * anchors + 1] = 0.7;
         let p = Prepared {
-            tensor: vec![],
+            resized: Mat::default(),
             letterbox: Letterbox::new(640, 640, 640, 640),
             size: (640, 640),
         };

@@ -57,31 +57,38 @@ fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8
 }
 
 /// What the two loaders share: read the manifest, read and hash the model it names, build and
-/// check the model, and record where it came from. `is_user` tells a mismatch the user can fix
-/// from a failure of ours, which `wrap` turns into this crate's error.
+/// check `count` sessions of it (from the same bytes), and record where it came from.
+/// `is_user` tells a mismatch the user can fix from a failure of ours, which `wrap` turns into
+/// this crate's error.
 fn load<M, T, E>(
     manifest_path: &Path,
+    count: usize,
     model_of: fn(&M) -> &str,
-    build: impl FnOnce(&str, &[u8], M) -> Result<T, E>,
+    build: impl Fn(&str, &[u8], M) -> Result<T, E>,
     is_user: fn(&E) -> bool,
     wrap: fn(E) -> Error,
-) -> Result<(T, ModelInfo)>
+) -> Result<(Vec<T>, ModelInfo)>
 where
-    M: serde::de::DeserializeOwned + serde::Serialize,
+    M: serde::de::DeserializeOwned + serde::Serialize + Clone,
     E: std::error::Error + Send + Sync + 'static,
 {
     let (m, dir): (M, _) = read_manifest(manifest_path)?;
     let (model_path, bytes, sha256) = read_model(&dir, model_of(&m), manifest_path)?;
     let manifest = dataset::json_value(&m);
-    let model = build(&model_path.display().to_string(), &bytes, m).map_err(|e| {
-        if is_user(&e) {
-            Error::User(error_chain(&e))
-        } else {
-            wrap(e)
-        }
-    })?;
+    let name = model_path.display().to_string();
+    let models = (0..count.max(1))
+        .map(|_| {
+            build(&name, &bytes, m.clone()).map_err(|e| {
+                if is_user(&e) {
+                    Error::User(error_chain(&e))
+                } else {
+                    wrap(e)
+                }
+            })
+        })
+        .collect::<Result<Vec<T>>>()?;
     Ok((
-        model,
+        models,
         ModelInfo {
             manifest_path: manifest_path.to_path_buf(),
             model_path,
@@ -107,8 +114,21 @@ pub fn load_detector(
     manifest_path: &Path,
     opts: SessionOptions,
 ) -> Result<(Detector, ModelInfo)> {
+    let (mut sessions, info) = load_detectors(env, manifest_path, opts, 1)?;
+    Ok((sessions.remove(0), info))
+}
+
+/// Loads `count` sessions of the detector from one read of its file, each checked: sessions
+/// run concurrently, each on its own thread (`tpp build --detector-sessions`).
+pub fn load_detectors(
+    env: &Environment,
+    manifest_path: &Path,
+    opts: SessionOptions,
+    count: usize,
+) -> Result<(Vec<Detector>, ModelInfo)> {
     load(
         manifest_path,
+        count,
         |m: &DetectorManifest| &m.model,
         |name, bytes, m| Detector::new(env, name, bytes, m, opts),
         |e| {
@@ -132,8 +152,9 @@ pub fn load_lifter(
     manifest_path: &Path,
     opts: SessionOptions,
 ) -> Result<(Lifter, ModelInfo)> {
-    load(
+    let (mut sessions, info) = load(
         manifest_path,
+        1,
         |m: &LifterManifest| &m.model,
         |name, bytes, m| Lifter::new(env, name, bytes, m, opts),
         |e| {
@@ -148,5 +169,6 @@ pub fn load_lifter(
             )
         },
         Error::Lift,
-    )
+    )?;
+    Ok((sessions.remove(0), info))
 }

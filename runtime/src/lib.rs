@@ -173,6 +173,9 @@ pub struct SessionOptions {
     pub spin: bool,
     /// Where the session runs.
     pub device: Device,
+    /// ONNX Runtime's CPU memory arena (its default). Without it, memory returns to the system
+    /// between runs, at a cost in time (the `ort_tuning` benchmark measures both).
+    pub arena: bool,
 }
 
 impl Default for SessionOptions {
@@ -181,6 +184,7 @@ impl Default for SessionOptions {
             intra_threads: 1,
             spin: false,
             device: Device::Cpu,
+            arena: true,
         }
     }
 }
@@ -218,6 +222,11 @@ impl Model {
         };
         let builder = Session::builder(env).map_err(err)?;
         let builder = match opts.device {
+            Device::Cpu if !opts.arena => builder
+                .with_execution_providers([ort::ep::CPU::default()
+                    .with_arena_allocator(false)
+                    .build()])
+                .map_err(|e| err(e.into()))?,
             Device::Cpu => builder,
             Device::Cuda(n) => {
                 use ort::ep::ExecutionProvider;
@@ -419,6 +428,40 @@ pub fn pack_chw_into(
     }
 }
 
+/// A rectangle of a canvas, in pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Rect {
+    /// First column.
+    pub left: usize,
+    /// First row.
+    pub top: usize,
+    /// Columns.
+    pub width: usize,
+    /// Rows.
+    pub height: usize,
+}
+
+/// Sets every value of a planar `3 × dst_h × dst_w` canvas outside `inner` to its channel's
+/// `value` (the letterbox padding), and leaves `inner` as it is: only the border is written.
+pub fn fill_outside(dst: &mut [f32], dst_w: usize, dst_h: usize, inner: Rect, value: [f32; 3]) {
+    let plane = dst_w * dst_h;
+    assert!(
+        dst.len() >= 3 * plane
+            && inner.left + inner.width <= dst_w
+            && inner.top + inner.height <= dst_h
+    );
+    for (c, v) in value.iter().enumerate() {
+        let p = &mut dst[c * plane..(c + 1) * plane];
+        p[..inner.top * dst_w].fill(*v);
+        p[(inner.top + inner.height) * dst_w..].fill(*v);
+        for y in inner.top..inner.top + inner.height {
+            let row = &mut p[y * dst_w..(y + 1) * dst_w];
+            row[..inner.left].fill(*v);
+            row[inner.left + inner.width..].fill(*v);
+        }
+    }
+}
+
 /// The normalised value of an 8-bit level in each model channel (for padding).
 pub fn normalised_level(level: u8, norm: &Normalize) -> [f32; 3] {
     std::array::from_fn(|c| (level as f32 / 255.0 - norm.mean[c]) / norm.std[c])
@@ -541,6 +584,38 @@ mod tests {
             ),
             [0.2; 3]
         );
+    }
+
+    #[test]
+    fn fill_outside_writes_the_border_only() {
+        // A 4x3 canvas, inner 2x1 at (1, 1): 10 border values per plane.
+        let mut out = vec![0f32; 3 * 12];
+        let inner = Rect {
+            left: 1,
+            top: 1,
+            width: 2,
+            height: 1,
+        };
+        fill_outside(&mut out, 4, 3, inner, [1.0, 2.0, 3.0]);
+        for c in 0..3 {
+            let plane = &out[c * 12..(c + 1) * 12];
+            let v = (c + 1) as f32;
+            #[rustfmt::skip]
+            let want = [v, v, v, v,
+                        v, 0.0, 0.0, v,
+                        v, v, v, v];
+            assert_eq!(plane, want, "plane {c}");
+        }
+        // An inner rectangle that is the whole canvas leaves it untouched.
+        let mut out = vec![7f32; 3 * 4];
+        let whole = Rect {
+            left: 0,
+            top: 0,
+            width: 2,
+            height: 2,
+        };
+        fill_outside(&mut out, 2, 2, whole, [0.0; 3]);
+        assert!(out.iter().all(|&x| x == 7.0));
     }
 
     #[test]

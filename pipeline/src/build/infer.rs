@@ -1,6 +1,7 @@
 //! The model thread: detect, filter, lift, and hand rows to the sink — chunk by chunk, in CSV
 //! order.
 
+use std::sync::Mutex;
 use std::sync::mpsc::Receiver;
 
 use dataset::{PoseRecord, Reason};
@@ -18,8 +19,11 @@ use crate::{Error, Result, error_chain};
 
 /// The two models and what preparing crops needs.
 pub(super) struct Models<'a> {
-    /// The detector.
-    pub detector: &'a mut Detector,
+    /// The detector's sessions (at least one), one per pool worker at most: worker `i` uses
+    /// session `i % len` (the lock is only contended when there are fewer sessions).
+    pub detectors: &'a [Mutex<Detector>],
+    /// Images per model run.
+    pub batch_size: usize,
     /// The lifter.
     pub lifter: &'a mut Lifter,
     /// The lifter's manifest (for cropping).
@@ -46,67 +50,110 @@ struct Judged {
     lifted: Vec<Option<Lifted>>,
 }
 
+/// One decoded image of a chunk, as the model thread sees it.
+type Decoded<'a> = (&'a Row, &'a Picture, &'a Prepared);
+
+/// A lifter crop, or why cutting it failed.
+type Crop = std::result::Result<Vec<f32>, String>;
+
+/// What a session makes of one image: the verdict, and for an accepted person the crop.
+type Seen = (Verdict, Option<Crop>);
+
 /// Runs the detector, the filter and the lifter on the decoded images of a chunk.
 fn judge_chunk(
-    decoded: &[(&Row, &Picture, &Prepared)],
+    decoded: &[Decoded<'_>],
     m: &mut Models<'_>,
     filter: &FilterConfig,
     pool: &rayon::ThreadPool,
 ) -> Result<Judged> {
-    let prepared: Vec<&Prepared> = decoded.iter().map(|d| d.2).collect();
-    let dets = if prepared.is_empty() {
-        Vec::new()
-    } else {
-        m.detector
-            .detect(&prepared, filter.candidate_score(), filter.nms_iou)
-            .map_err(Error::Detect)?
-    };
-    // Boxes and keypoints in full-resolution pixels, whatever the decode: the filter's
-    // thresholds and the shards mean the same for every image.
-    let mut dets = dets;
-    for (found, d) in dets.iter_mut().zip(decoded) {
-        for det in found.iter_mut() {
-            crate::scale::to_full(det, d.1.scale);
-        }
-    }
-    let verdicts: Vec<Verdict> = dets.iter().map(|d| judge(d, filter)).collect();
-    let accepted: Vec<(usize, Detection)> = verdicts
+    let seen = see_all(decoded, m, filter, pool)?;
+    let ok_crops: Vec<&[f32]> = seen
         .iter()
-        .enumerate()
-        .filter_map(|(i, v)| match v {
-            Verdict::Accept(d) => Some((i, *d)),
-            Verdict::Reject(..) => None,
-        })
+        .filter_map(|(_, c)| c.as_ref()?.as_ref().ok().map(Vec::as_slice))
         .collect();
-    let crops: Vec<std::result::Result<Vec<f32>, String>> = pool.install(|| {
-        accepted
-            .par_iter()
-            .map(|(i, d)| crop(decoded[*i].1, d.bbox, m.lift_manifest, m.max_pixels))
-            .collect()
-    });
-    let ok_crops: Vec<&[f32]> = crops
-        .iter()
-        .filter_map(|c| c.as_ref().ok().map(Vec::as_slice))
-        .collect();
-    let mut poses = if ok_crops.is_empty() {
-        Vec::new()
-    } else {
-        m.lifter.lift(&ok_crops).map_err(Error::Lift)?
+    let mut poses = Vec::with_capacity(ok_crops.len());
+    for group in ok_crops.chunks(m.batch_size.max(1)) {
+        poses.extend(m.lifter.lift(group).map_err(Error::Lift)?);
     }
-    .into_iter();
-    let mut lifted: Vec<Option<Lifted>> = vec![None; decoded.len()];
-    for ((i, _), crop) in accepted.iter().zip(&crops) {
-        lifted[*i] = Some(match crop {
-            Ok(_) => poses
-                .next()
-                .ok_or_else(|| {
-                    Error::Internal("the lifter returned fewer results than crops".into())
-                })?
-                .map_err(|d| (Reason::NonFinitePose, d)),
-            Err(d) => Err((Reason::DecodeError, format!("crop failed: {d}"))),
+    let mut poses = poses.into_iter();
+    let mut verdicts = Vec::with_capacity(seen.len());
+    let mut lifted: Vec<Option<Lifted>> = Vec::with_capacity(seen.len());
+    for (verdict, crop) in seen {
+        verdicts.push(verdict);
+        lifted.push(match crop {
+            None => None,
+            Some(Ok(_)) => Some(
+                poses
+                    .next()
+                    .ok_or_else(|| {
+                        Error::Internal("the lifter returned fewer results than crops".into())
+                    })?
+                    .map_err(|d| (Reason::NonFinitePose, d)),
+            ),
+            Some(Err(d)) => Some(Err((Reason::DecodeError, format!("crop failed: {d}")))),
         });
     }
     Ok(Judged { verdicts, lifted })
+}
+
+/// Detects, judges and crops one run's images (at most `batch`) on one session.
+fn see_group(
+    det: &mut Detector,
+    group: &[Decoded<'_>],
+    lm: &LifterManifest,
+    max_pixels: u64,
+    filter: &FilterConfig,
+) -> Result<Vec<Seen>> {
+    let prepared: Vec<&Prepared> = group.iter().map(|d| d.2).collect();
+    let found = det
+        .detect(&prepared, filter.candidate_score(), filter.nms_iou)
+        .map_err(Error::Detect)?;
+    let mut seen = Vec::with_capacity(group.len());
+    for (mut found, d) in found.into_iter().zip(group) {
+        // Boxes and keypoints in full-resolution pixels, whatever the decode: the filter's
+        // thresholds and the shards mean the same for every image.
+        for det in found.iter_mut() {
+            crate::scale::to_full(det, d.1.scale);
+        }
+        let verdict = judge(&found, filter);
+        let crop = match &verdict {
+            Verdict::Accept(p) => Some(crop(d.1, p.bbox, lm, max_pixels)),
+            Verdict::Reject(..) => None,
+        };
+        seen.push((verdict, crop));
+    }
+    Ok(seen)
+}
+
+/// [`see_group`] over a whole chunk, in order. The chunk is cut into runs of `batch` images
+/// by position; the runs are tasks on the build's one thread pool, beside the decoding, and a
+/// task uses the session of the worker it runs on. So no more threads are busy than the pool
+/// has, and which session saw an image changes nothing (sessions are copies of one model, a
+/// run's images are fixed by position, and a model's images do not interact).
+fn see_all(
+    decoded: &[Decoded<'_>],
+    m: &Models<'_>,
+    filter: &FilterConfig,
+    pool: &rayon::ThreadPool,
+) -> Result<Vec<Seen>> {
+    let sessions = m.detectors;
+    let runs: Vec<Result<Vec<Seen>>> = pool.install(|| {
+        decoded
+            .par_chunks(m.batch_size.max(1))
+            .map(|group| {
+                let i = rayon::current_thread_index().unwrap_or(0) % sessions.len();
+                let mut det = sessions[i]
+                    .lock()
+                    .map_err(|_| Error::Internal("a detector session panicked".into()))?;
+                see_group(&mut det, group, m.lift_manifest, m.max_pixels, filter)
+            })
+            .collect()
+    });
+    let mut all = Vec::with_capacity(decoded.len());
+    for run in runs {
+        all.extend(run?);
+    }
+    Ok(all)
 }
 
 /// The lifter's input for the person in full-resolution box `bbox`: cut from the detector's
@@ -193,7 +240,7 @@ pub(super) fn consume(
     total_records: u64,
 ) -> Result<()> {
     for items in rx {
-        let decoded: Vec<(&Row, &Picture, &Prepared)> = items
+        let decoded: Vec<Decoded<'_>> = items
             .iter()
             .filter_map(|it| match it {
                 Item::Decoded {

@@ -5,10 +5,12 @@
 //! stages → finish (merge the rejected segments, write the manifest last).
 //!
 //! The stages run on two threads: a reader ([`reader`]) streams the CSV, checks each row and
-//! decodes and letterboxes images in parallel (rayon), one chunk of `batch_size` rows at a time;
-//! the model thread ([`infer`]) runs the detector and the lifter on each chunk and hands rows,
-//! in CSV order, to the [`sink`], which writes shards and checkpoints. A bounded channel between
-//! them keeps at most a few chunks in memory, whatever the size of the CSV.
+//! decodes and letterboxes images on the build's thread pool (rayon), one chunk at a time; the
+//! model thread ([`infer`]) runs each chunk's detector runs as tasks on the same pool (each
+//! worker with its own single-threaded session, so no more threads are busy than the pool
+//! has), then the lifter, and hands rows, in CSV order, to the [`sink`], which writes shards
+//! and checkpoints. A bounded channel between them keeps at most a few chunks in memory,
+//! whatever the size of the CSV.
 //!
 //! Every finished shard is a checkpoint ([`crate::state`]): a killed build, run again with the
 //! same command, skips the records its checkpoint covers and produces the same bytes as an
@@ -33,7 +35,7 @@ use runtime::SessionOptions;
 pub use fingerprint::{Fingerprint, ModelFingerprint, OutputSettings};
 
 use crate::captions::{Captions, Columns, Survey};
-use crate::models::{ModelInfo, load_detector, load_lifter};
+use crate::models::{ModelInfo, load_detectors, load_lifter};
 use crate::state::{self, State};
 use crate::{Error, Result, error_chain};
 use output::Plan;
@@ -63,8 +65,14 @@ pub struct BuildConfig {
     pub shard: ShardConfig,
     /// Which part of the rows to build.
     pub part: Part,
-    /// Images per detector batch (and rows per pipeline chunk).
+    /// Images per model run (detector and lifter), 0 = [`Self::batch_for`] the device; a
+    /// pipeline chunk holds [`Self::MIN_RUNS_PER_SESSION`] runs and
+    /// [`Self::MIN_CHUNK_PER_SESSION`] images per detector session, at least.
     pub batch_size: usize,
+    /// Detector sessions, each run by one worker of the build's thread pool at a time
+    /// (0 = [`Self::auto_sessions`]). Small models run best single-threaded, one session per
+    /// core (the `ort_tuning` benchmark).
+    pub detector_sessions: usize,
     /// Worker threads (decoding, and ONNX Runtime's intra-op pool); 0 = all cores.
     pub threads: usize,
     /// ONNX Runtime's intra-op threads per model when not `threads` (0). Small models waste
@@ -82,16 +90,30 @@ pub struct BuildConfig {
 }
 
 impl BuildConfig {
-    /// Default images per batch.
-    pub const BATCH_SIZE: usize = 16;
+    /// Default images per run on the CPU: larger batches only cost time and memory there (the
+    /// `ort_tuning` benchmark: per-core sessions are fastest at batch 1).
+    pub const CPU_BATCH_SIZE: usize = 1;
+    /// Default images per run on a GPU.
+    pub const GPU_BATCH_SIZE: usize = 16;
     /// The largest batch accepted.
     pub const MAX_BATCH_SIZE: usize = 4096;
     /// Threads accepted per core (`--threads` above this is refused).
     pub const THREADS_PER_CORE: usize = 8;
     /// Default pixel limit (100 megapixels).
     pub const MAX_PIXELS: u64 = 100_000_000;
+    /// The most detector sessions chosen automatically (each holds its own copy of the model
+    /// and its own memory arena).
+    pub const MAX_AUTO_SESSIONS: usize = 8;
+    /// The most detector sessions accepted.
+    pub const MAX_SESSIONS: usize = 256;
+    /// Detector runs per session in a pipeline chunk, at least: more than one, so that the
+    /// pool has tasks to balance.
+    pub const MIN_RUNS_PER_SESSION: usize = 2;
+    /// Images per session in a pipeline chunk, at least: a chunk ends with its last run alone
+    /// on one worker, so short runs in long chunks waste the least.
+    pub const MIN_CHUNK_PER_SESSION: usize = 8;
     /// Chunks that may wait between the reader and the models.
-    pub const QUEUE_CHUNKS: usize = 2;
+    pub const QUEUE_CHUNKS: usize = 8;
     /// Rejected rows held in memory before they are checkpointed on their own.
     pub const REJECT_SEGMENT_ROWS: usize = 50_000;
 
@@ -106,6 +128,26 @@ impl BuildConfig {
         }
     }
 
+    /// Images per model run: the setting, or the device's default.
+    pub fn batch_for(&self) -> usize {
+        match (self.batch_size, self.device) {
+            (0, runtime::Device::Cpu) => Self::CPU_BATCH_SIZE,
+            (0, runtime::Device::Cuda(_)) => Self::GPU_BATCH_SIZE,
+            (n, _) => n,
+        }
+    }
+
+    /// Detector sessions for a build with `threads` worker threads: the setting, or on the CPU
+    /// one per thread up to [`Self::MAX_AUTO_SESSIONS`], and one on a GPU (its kernels queue on
+    /// one device anyway; a second session would only hold a second copy in GPU memory).
+    pub fn auto_sessions(&self, threads: usize) -> usize {
+        match (self.detector_sessions, self.device) {
+            (0, runtime::Device::Cpu) => threads.clamp(1, Self::MAX_AUTO_SESSIONS),
+            (0, runtime::Device::Cuda(_)) => 1,
+            (n, _) => n,
+        }
+    }
+
     /// Checks the settings before anything is opened.
     fn validate(&self) -> Result<()> {
         self.filter
@@ -114,7 +156,7 @@ impl BuildConfig {
         if self.shard.rows_per_shard == 0 {
             return Err(Error::User("--shard-rows must be at least 1".into()));
         }
-        if self.batch_size == 0 || self.batch_size > Self::MAX_BATCH_SIZE {
+        if self.batch_size > Self::MAX_BATCH_SIZE {
             return Err(Error::User(format!(
                 "--batch-size {} must be in 1..={}",
                 self.batch_size,
@@ -125,6 +167,13 @@ impl BuildConfig {
             return Err(Error::User(
                 "--max-megapixels must be a positive number".into(),
             ));
+        }
+        if self.detector_sessions > Self::MAX_SESSIONS {
+            return Err(Error::User(format!(
+                "--detector-sessions {} must be at most {}",
+                self.detector_sessions,
+                Self::MAX_SESSIONS
+            )));
         }
         let zstd = self.shard.zstd_level;
         if !(1..=22).contains(&zstd) {
@@ -226,7 +275,8 @@ struct Inputs {
     captions: Captions,
     threads: usize,
     ort_library: PathBuf,
-    detector: Detector,
+    /// One per detector session.
+    detectors: Vec<Detector>,
     detector_info: ModelInfo,
     lifter: Lifter,
     lifter_info: ModelInfo,
@@ -260,23 +310,31 @@ fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
             lib.source
         ))
     })?;
-    let opts = SessionOptions {
-        intra_threads: if cfg.ort_threads == 0 {
-            threads
-        } else {
-            cfg.ort_threads
-        },
+    let sessions = cfg.auto_sessions(threads);
+    // The detector's sessions share the threads; the lifter runs alone, after them.
+    let intra = |share: usize| match cfg.ort_threads {
+        0 => share.max(1),
+        n => n,
+    };
+    let opts = |intra_threads| SessionOptions {
+        intra_threads,
         spin: false,
         device: cfg.device,
+        arena: true,
     };
-    let (detector, detector_info) = load_detector(&env, &cfg.detector, opts)?;
-    let (lifter, lifter_info) = load_lifter(&env, &cfg.lifter, opts)?;
+    let (detectors, detector_info) = load_detectors(
+        &env,
+        &cfg.detector,
+        opts(intra(threads / sessions)),
+        sessions,
+    )?;
+    let (lifter, lifter_info) = load_lifter(&env, &cfg.lifter, opts(intra(threads)))?;
     Ok(Inputs {
         root,
         captions,
         threads,
         ort_library: lib.path,
-        detector,
+        detectors,
         detector_info,
         lifter,
         lifter_info,
@@ -370,17 +428,22 @@ fn run_threads(
     let Inputs {
         root,
         captions,
-        mut detector,
+        detectors,
         mut lifter,
         ..
     } = inputs;
-    let det_manifest = detector.manifest().clone();
+    let det_manifest = detectors[0].manifest().clone();
+    let sessions = detectors.len();
+    let detectors: Vec<std::sync::Mutex<Detector>> =
+        detectors.into_iter().map(std::sync::Mutex::new).collect();
     let lift_manifest = lifter.manifest().clone();
     let (tx, rx) = sync_channel(BuildConfig::QUEUE_CHUNKS);
     let plan = reader::ReadPlan {
         root,
         part: cfg.part,
-        chunk: cfg.batch_size.max(1),
+        chunk: sessions
+            * (cfg.batch_for() * BuildConfig::MIN_RUNS_PER_SESSION)
+                .max(BuildConfig::MIN_CHUNK_PER_SESSION),
         max_pixels: cfg.max_pixels,
         detector: &det_manifest,
         decode: cfg.decode,
@@ -389,7 +452,8 @@ fn run_threads(
     std::thread::scope(|s| -> Result<()> {
         let reader = s.spawn(|| reader::produce(captions, plan, &pool, tx));
         let models = infer::Models {
-            detector: &mut detector,
+            detectors: &detectors,
+            batch_size: cfg.batch_for(),
             lifter: &mut lifter,
             lift_manifest: &lift_manifest,
             max_pixels: cfg.max_pixels,
@@ -417,6 +481,7 @@ struct RunFacts {
     started_unix: u64,
     start_record: u64,
     threads: usize,
+    detector_sessions: usize,
     ort_library: PathBuf,
 }
 
@@ -467,7 +532,9 @@ fn finish(
             "resumed_at_record": facts.start_record,
             "host": host(),
             "threads": facts.threads,
-            "batch_size": cfg.batch_size,
+            "batch_size": cfg.batch_for(),
+            "detector_sessions": facts.detector_sessions,
+            "device": cfg.device.to_string(),
             "ort_library": facts.ort_library,
             "peak_rss_mib": peak,
         }),
@@ -539,6 +606,7 @@ pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<S
         started_unix,
         start_record: resumed.as_ref().map_or(1, |s| s.next_record),
         threads: inputs.threads,
+        detector_sessions: inputs.detectors.len(),
         ort_library: inputs.ort_library.clone(),
     };
     let metadata = file_metadata(cfg, &inputs);
