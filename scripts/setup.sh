@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs everything tpp needs on a fresh Debian 12 machine (run as root, or with sudo available):
-# Debian's OpenCV + clang (for the opencv crate's bindings), Open MPI (data-parallel training,
+# Debian's OpenCV + clang (for the opencv crate's bindings), TurboJPEG (JPEG decoding), Open MPI (data-parallel training,
 # `mpirun -np N tpp train ...`), and a Python virtual environment in
 # .cache/venv with the ONNX Runtime wheel (its shared library is what `tpp` loads), the packages
 # the fixture generators and the tests use (onnx, numpy, pyarrow, scipy, pillow, tokenizers), and
@@ -17,7 +17,7 @@ root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="$root/.cache/venv"
 
 need_apt=()
-for pkg in libopencv-dev clang libclang-dev pkg-config libopenmpi-dev openmpi-bin; do
+for pkg in libopencv-dev clang libclang-dev pkg-config libturbojpeg0-dev libopenmpi-dev openmpi-bin; do
   dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_apt+=("$pkg")
 done
 if [ "${#need_apt[@]}" -gt 0 ]; then

@@ -392,6 +392,10 @@ fn every_bad_number_or_argument_is_refused_at_start_with_exit_1_naming_it() {
         (&["--threads", "100000"], "--threads 100000"),
         (&["--ort-threads", "100000"], "--ort-threads 100000"),
         (&["--batch-size", "100000"], "--batch-size 100000"),
+        (
+            &["--detector-sessions", "100000"],
+            "--detector-sessions 100000",
+        ),
         (&["--parts", "4"], "--parts is read only with --part auto"),
         (&["--part", "0/2", "--parts", "4"], "--parts is read only"),
         (&["--person-score", "nan"], "person_score"),
@@ -465,9 +469,11 @@ fn demo_copy(f: &Fixture, flag: &str, toml: &str) -> std::path::PathBuf {
 }
 
 #[test]
-fn quiet_silences_the_decoder_s_warnings_but_not_errors() {
+fn a_corrupt_jpeg_prints_no_library_noise_and_quiet_prints_nothing_but_errors() {
     let f = Fixture::new();
-    // Decodes (within the limit) with libjpeg's "Corrupt JPEG data" warnings on stderr.
+    // Made libjpeg print "Corrupt JPEG data" warnings when OpenCV decoded it; TurboJPEG keeps
+    // its warnings to itself (and hands such a file to the image crate), so nothing but tpp's
+    // own lines reaches stderr even without -q.
     f.raw("warns.jpg", &misleading_jpeg(600, 400));
     ok_person(&f, "a.png");
     f.csv(
@@ -487,11 +493,9 @@ fn quiet_silences_the_decoder_s_warnings_but_not_errors() {
         .output_bounded()
         .expect("run tpp");
     assert_eq!(loud.status.code(), Some(0), "{}", stderr(&loud));
-    assert!(
-        stderr(&loud).contains("Corrupt JPEG") || stderr(&loud).contains("premature end"),
-        "the fixture must make libjpeg warn, else this test proves nothing: {}",
-        stderr(&loud)
-    );
+    for line in stderr(&loud).lines() {
+        assert!(line.starts_with("tpp:"), "a library printed: {line}");
+    }
     let quiet = build_into(&f, &f.path("quiet"), &[]); // the fixture's command passes -q
     assert_eq!(quiet.status.code(), Some(0));
     assert_eq!(stderr(&quiet), "", "-q printed something");

@@ -47,11 +47,6 @@ pub struct InspectArgs {
 }
 
 impl InspectArgs {
-    /// Whether this run decodes an image.
-    pub fn renders(&self) -> bool {
-        self.render.is_some()
-    }
-
     /// The pixel limit of --render (0 when the flag is not a positive number).
     pub fn max_pixels(&self) -> u64 {
         crate::build::megapixels(self.max_megapixels)

@@ -6,7 +6,6 @@
 //! are documented and decided in one place ([`exit`]).
 
 mod build;
-mod decoder;
 mod exit;
 mod inspect;
 mod merge;
@@ -66,11 +65,6 @@ fn main() -> ExitCode {
             return ExitCode::from(code);
         }
     };
-    match &cli.command {
-        Command::Build(args) => decoder::ensure_cap(args.max_pixels()),
-        Command::Inspect(args) if args.renders() => decoder::ensure_cap(args.max_pixels()),
-        _ => {}
-    }
     let result = match &cli.command {
         Command::Build(args) => build::run(args),
         Command::Merge(args) => merge::run(args),

@@ -1,6 +1,6 @@
-//! Where tpp's own messages go. Under `-q` the libraries' own printing on stderr (OpenCV's
-//! decoder messages, libjpeg's "Corrupt JPEG data" warnings) is silenced by pointing file
-//! descriptor 2 at /dev/null; tpp keeps a copy of the real stderr, and its error messages go
+//! Where tpp's own messages go. Under `-q` the libraries' own printing on stderr (ONNX
+//! Runtime's log, anything a native library prints) is silenced by pointing file descriptor 2
+//! at /dev/null; tpp keeps a copy of the real stderr, and its error messages go
 //! there. Nothing here parses or formats messages.
 
 use std::io::Write;

@@ -1,18 +1,16 @@
 //! Reading and decoding one image, with the pixel limit held three times: by the header size
-//! (before any pixel is decoded), by OpenCV's own cap (which its decoder checks on the size it
-//! is about to allocate, whatever our header reader saw), and on the decoded image. The bytes
-//! read are bounded too, by what an image of the header's size can need. Decoding is OpenCV's
-//! (it applies EXIF orientation), to 8-bit BGR.
-//!
-//! OpenCV reads its cap from `OPENCV_IO_MAX_IMAGE_PIXELS` once, when the library loads: the
-//! `tpp` binary sets it for itself (see `cli`); a program using this crate sets it in its
-//! environment, or relies on the check of the decoded size alone.
+//! (before any pixel is decoded), by the decoder's own reading of the header (before it
+//! allocates, whatever our header reader saw), and on the decoded image. The bytes read are
+//! bounded too, by what an image of the header's size can need. Decoding is to 8-bit BGR,
+//! upright as the EXIF orientation says: JPEGs through TurboJPEG ([`crate::jpeg`], the same
+//! pixels as OpenCV's decoder gave, for less CPU), every other format (and the JPEGs TurboJPEG
+//! declines, such as CMYK) through the `image` crate. No OpenCV codec is used: loading them
+//! pulls in some 120 libraries.
 
 use std::io::Read;
 use std::path::Path;
 
 use opencv::core::Mat;
-use opencv::imgcodecs;
 use opencv::prelude::*;
 
 /// Why an image did not decode.
@@ -25,24 +23,12 @@ pub enum DecodeProblem {
     TooLarge(String),
 }
 
-/// The environment variable OpenCV reads its pixel cap from, when it loads.
-pub const OPENCV_PIXELS_ENV: &str = "OPENCV_IO_MAX_IMAGE_PIXELS";
-/// OpenCV's cap when the variable is not set.
-pub const OPENCV_DEFAULT_PIXELS: u64 = 1 << 30;
 /// Bytes per pixel of the widest uncompressed layout decoded (16-bit RGBA).
 pub const BYTES_PER_PIXEL: u64 = 8;
 /// Bytes a file may hold beyond its pixels (EXIF, ICC profiles, thumbnails).
 pub const METADATA_BYTES: u64 = 16 << 20;
 /// Bytes read before the header is parsed.
 const HEADER_BYTES: u64 = 4 << 20;
-
-/// The pixel cap OpenCV applies in this process (from the environment it started with).
-pub fn opencv_pixel_cap() -> u64 {
-    std::env::var(OPENCV_PIXELS_ENV)
-        .ok()
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or(OPENCV_DEFAULT_PIXELS)
-}
 
 /// The most bytes an image of `pixels` (at most `max_pixels`) may take on disk.
 pub fn max_file_bytes(pixels: u64, max_pixels: u64) -> u64 {
@@ -123,24 +109,18 @@ pub fn decode_bytes(bytes: &[u8], max_pixels: u64) -> Result<Mat, DecodeProblem>
 }
 
 /// [`decode_bytes`] at `1 / reduction` of the size (1, 2, 4 or 8), in libjpeg's DCT for a
-/// JPEG (`IMREAD_REDUCED_COLOR_*`). Every check is the same as for a full decode, on the full
+/// JPEG. Every check is the same as for a full decode, on the full
 /// size the header declares.
 pub fn decode_bytes_reduced(
     bytes: &[u8],
     max_pixels: u64,
     reduction: u32,
 ) -> Result<Mat, DecodeProblem> {
-    let flag = match reduction {
-        1 => imgcodecs::IMREAD_COLOR,
-        2 => imgcodecs::IMREAD_REDUCED_COLOR_2,
-        4 => imgcodecs::IMREAD_REDUCED_COLOR_4,
-        8 => imgcodecs::IMREAD_REDUCED_COLOR_8,
-        other => {
-            return Err(DecodeProblem::Undecodable(format!(
-                "no decode at 1/{other} (1, 2, 4 or 8)"
-            )));
-        }
-    };
+    if !crate::scale::REDUCTIONS.contains(&reduction) {
+        return Err(DecodeProblem::Undecodable(format!(
+            "no decode at 1/{reduction} (1, 2, 4 or 8)"
+        )));
+    }
     if bytes.is_empty() {
         return Err(DecodeProblem::Undecodable("empty file".into()));
     }
@@ -165,29 +145,97 @@ pub fn decode_bytes_reduced(
             "truncated JPEG (no end-of-image marker)".into(),
         ));
     }
-    let buf = Mat::from_slice(bytes)
-        .map_err(|e| DecodeProblem::Undecodable(format!("OpenCV: {}", e.message)))?;
-    let mat = imgcodecs::imdecode(&buf, flag).map_err(|e| {
-        if e.message.contains("CV_IO_MAX_IMAGE") {
-            // OpenCV's own cap, on the size its decoder read: the header reader was fooled.
-            DecodeProblem::TooLarge(format!(
-                "the decoder found more than {:.1} MP (the header reader saw {w}x{h})",
-                opencv_pixel_cap().min(max_pixels) as f64 / 1e6
-            ))
-        } else {
-            DecodeProblem::Undecodable(format!("OpenCV: {}", e.message))
-        }
-    })?;
-    if mat.empty() {
-        return Err(DecodeProblem::Undecodable(
-            "OpenCV could not decode it (corrupt or unsupported)".into(),
-        ));
-    }
+    let fooled = |dw: u64, dh: u64| {
+        // The decoder's own reading of the header: ours was fooled.
+        DecodeProblem::TooLarge(format!(
+            "the decoder found {dw}x{dh} = {:.1} MP, limit {:.1} MP (the header reader saw \
+             {w}x{h})",
+            (dw * dh) as f64 / 1e6,
+            max_pixels as f64 / 1e6
+        ))
+    };
+    let jpeg = if is_jpeg(bytes) {
+        crate::jpeg::decode_bgr(bytes, reduction, max_pixels).map_err(|(dw, dh)| fooled(dw, dh))?
+    } else {
+        None
+    };
+    let mat = match jpeg {
+        Some(mat) => mat,
+        None => decode_other(bytes, max_pixels, reduction, fooled)?,
+    };
     let (dw, dh) = (mat.cols() as u64, mat.rows() as u64);
     if dw * dh > max_pixels {
         return Err(too_large("decoded to", dw, dh, max_pixels));
     }
     Ok(mat)
+}
+
+/// Decodes what TurboJPEG does not (PNG incl. 16-bit and alpha, WebP, BMP, TIFF, and the JPEGs
+/// it declines) with the `image` crate, upright as its EXIF orientation says, to 8-bit BGR:
+/// alpha dropped and 16-bit samples cut to their high byte, as OpenCV's decoders did. The
+/// decoder's own header reading is held to `max_pixels` before it allocates. A reduction above
+/// 1 (only JPEGs are asked for one) resizes the full decode by area to the size libjpeg's
+/// would have.
+fn decode_other(
+    bytes: &[u8],
+    max_pixels: u64,
+    reduction: u32,
+    fooled: impl Fn(u64, u64) -> DecodeProblem,
+) -> Result<Mat, DecodeProblem> {
+    use image::ImageDecoder;
+    let bad = |e: image::ImageError| DecodeProblem::Undecodable(format!("image: {e}"));
+    let cv_bad = |e: opencv::Error| DecodeProblem::Undecodable(format!("OpenCV: {}", e.message));
+    let mut decoder = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DecodeProblem::Undecodable(format!("cannot read: {e}")))?
+        .into_decoder()
+        .map_err(bad)?;
+    let (dw, dh) = decoder.dimensions();
+    let (dw, dh) = (dw as u64, dh as u64);
+    if dw * dh > max_pixels {
+        return Err(fooled(dw, dh));
+    }
+    let orientation = decoder
+        .orientation()
+        .unwrap_or(image::metadata::Orientation::NoTransforms);
+    let mut img = image::DynamicImage::from_decoder(decoder).map_err(bad)?;
+    img.apply_orientation(orientation);
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    let rgb: Vec<u8> = if img.color().bytes_per_pixel() / img.color().channel_count() > 1 {
+        img.to_rgb16()
+            .into_raw()
+            .iter()
+            .map(|v| (v >> 8) as u8)
+            .collect()
+    } else {
+        img.to_rgb8().into_raw()
+    };
+    let mut mat = Mat::new_rows_cols_with_default(
+        height as i32,
+        width as i32,
+        opencv::core::CV_8UC3,
+        opencv::core::Scalar::all(0.0),
+    )
+    .map_err(cv_bad)?;
+    let dst = mat.data_bytes_mut().map_err(cv_bad)?;
+    for (d, s) in dst.chunks_exact_mut(3).zip(rgb.chunks_exact(3)) {
+        d.copy_from_slice(&[s[2], s[1], s[0]]);
+    }
+    if reduction == 1 {
+        return Ok(mat);
+    }
+    let s = reduction as usize;
+    let mut small = Mat::default();
+    opencv::imgproc::resize(
+        &mat,
+        &mut small,
+        opencv::core::Size::new(width.div_ceil(s) as i32, height.div_ceil(s) as i32),
+        0.0,
+        0.0,
+        opencv::imgproc::INTER_AREA,
+    )
+    .map_err(cv_bad)?;
+    Ok(small)
 }
 
 /// Whether `b` starts like a JPEG (the only format decoded reduced).
@@ -205,6 +253,7 @@ fn has_jpeg_end(b: &[u8]) -> bool {
 mod tests {
     use super::*;
     use opencv::core::{self as cv, Vector};
+    use opencv::imgcodecs;
 
     fn encode(ext: &str, mat: &Mat) -> Vec<u8> {
         let mut buf = Vector::<u8>::new();
@@ -241,6 +290,65 @@ mod tests {
         let m = decode_bytes(&encode(".png", &red(20, 10, cv::CV_8UC4, 255.0)), 1 << 30)
             .expect("alpha");
         assert_eq!(m.typ(), cv::CV_8UC3);
+    }
+
+    #[test]
+    fn lossless_formats_decode_to_the_pixels_opencv_gave() {
+        // A gradient with structure in every channel, as 8-bit and 16-bit colour, grey and
+        // with alpha: the `image` path must give what OpenCV's imdecode gives.
+        let (w, h) = (37, 23);
+        let mut c8 =
+            Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, cv::Scalar::all(0.0)).expect("mat");
+        for y in 0..h {
+            for x in 0..w {
+                *c8.at_2d_mut::<cv::Vec3b>(y, x).expect("px") =
+                    cv::Vec3b::from([(7 * x) as u8, (11 * y) as u8, (x * y) as u8]);
+            }
+        }
+        let convert = |typ: i32, scale: f64| {
+            let mut m = Mat::default();
+            c8.convert_to(&mut m, typ, scale, 0.0).expect("convert");
+            m
+        };
+        let mut grey = Mat::default();
+        opencv::imgproc::cvt_color_def(&c8, &mut grey, opencv::imgproc::COLOR_BGR2GRAY)
+            .expect("grey");
+        let mut alpha = Mat::default();
+        opencv::imgproc::cvt_color_def(&c8, &mut alpha, opencv::imgproc::COLOR_BGR2BGRA)
+            .expect("alpha");
+        // 16-bit values whose low byte is not zero (257 * v + 200).
+        let mut c16 = convert(cv::CV_16UC3, 257.0);
+        let offset = c16.clone();
+        cv::add(
+            &offset,
+            &cv::Scalar::all(200.0),
+            &mut c16,
+            &cv::no_array(),
+            -1,
+        )
+        .expect("add");
+        for (ext, m) in [
+            (".png", &c8),
+            (".png", &c16),
+            (".png", &grey),
+            (".png", &alpha),
+            (".bmp", &c8),
+            (".tiff", &c8),
+        ] {
+            let bytes = encode(ext, m);
+            let ours = decode_bytes(&bytes, 1 << 30).expect(ext);
+            let theirs = imgcodecs::imdecode(
+                &Mat::from_slice(&bytes).expect("buf"),
+                imgcodecs::IMREAD_COLOR,
+            )
+            .expect("opencv");
+            assert_eq!(
+                ours.data_bytes().expect("ours"),
+                theirs.data_bytes().expect("theirs"),
+                "{ext} of type {}",
+                m.typ()
+            );
+        }
     }
 
     #[test]

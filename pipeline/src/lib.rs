@@ -11,6 +11,7 @@
 pub mod build;
 pub mod captions;
 pub mod decode;
+pub mod jpeg;
 pub mod merge;
 pub mod models;
 pub mod ortlib;

@@ -1,8 +1,7 @@
 //! What the pictures share: colours, the stick-figure panel ([`View`]) and its drawing, text,
 //! and PNG encoding.
 
-use opencv::core::{Mat, Point, Rect, Scalar, Vector};
-use opencv::imgcodecs;
+use opencv::core::{Mat, Point, Rect, Scalar};
 use opencv::imgproc;
 use opencv::prelude::*;
 use pose::skeleton::{JOINTS, NAMES, PARENTS, forward_kinematics};
@@ -150,9 +149,42 @@ pub(crate) fn text(img: &mut Mat, s: &str, x: i32, y: i32, scale: f64) -> opencv
     )
 }
 
-/// Encodes a picture as PNG bytes.
-pub fn png(img: &Mat) -> opencv::Result<Vec<u8>> {
-    let mut buf = Vector::<u8>::new();
-    imgcodecs::imencode(".png", img, &mut buf, &Vector::new())?;
-    Ok(buf.to_vec())
+/// Why a picture could not be encoded.
+#[derive(Debug, thiserror::Error)]
+pub enum PngError {
+    /// The picture is not 8-bit BGR.
+    #[error("the picture is not 8-bit BGR (OpenCV type {0})")]
+    Type(i32),
+    /// Its pixels could not be read.
+    #[error("reading the picture's pixels")]
+    Read(#[source] opencv::Error),
+    /// The encoder failed.
+    #[error("encoding the PNG")]
+    Encode(#[source] image::ImageError),
+}
+
+/// Encodes a picture (8-bit BGR) as PNG bytes, with the `image` crate: tpp links no image
+/// codec of OpenCV's (loading them costs every command a tenth of a second).
+pub fn png(img: &Mat) -> Result<Vec<u8>, PngError> {
+    if img.typ() != opencv::core::CV_8UC3 {
+        return Err(PngError::Type(img.typ()));
+    }
+    let (w, h) = (img.cols() as u32, img.rows() as u32);
+    let mut rgb = Vec::with_capacity(3 * (w * h) as usize);
+    for y in 0..img.rows() {
+        let row = img.row(y).map_err(PngError::Read)?;
+        for px in row.data_bytes().map_err(PngError::Read)?.chunks_exact(3) {
+            rgb.extend_from_slice(&[px[2], px[1], px[0]]);
+        }
+    }
+    let mut out = Vec::new();
+    image::ImageEncoder::write_image(
+        image::codecs::png::PngEncoder::new(&mut out),
+        &rgb,
+        w,
+        h,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(PngError::Encode)?;
+    Ok(out)
 }

@@ -15,7 +15,7 @@ pub mod render;
 pub mod sheet;
 
 pub use animation::{AnimationError, AnimationLayout, animation};
-pub use canvas::{View, colors, png, root_relative_joints, viewed_joints};
+pub use canvas::{PngError, View, colors, png, root_relative_joints, viewed_joints};
 pub use curve::{Curve, CurveLayout, loss_curve};
 pub use filmstrip::{FilmstripLayout, filmstrip};
 pub use plot::{Panel, PlotData, PlotLayout, plot};
