@@ -9,9 +9,12 @@
 //! cost of each stage (header, decode at each scale, letterbox, crop) and a projection to
 //! 35M images on one GPU node.
 //!
+//! The build and Python figures are whole processes (start, model loading, the CSV's hash and
+//! the manifest included, for both); the Python loop's own timer is printed beside them.
+//!
 //! `cargo bench -p cli --bench build_throughput` (env: `TPP_BENCH_IMAGES`, default 200;
-//! `TPP_BENCH_BATCH`, default 16; `TPP_BENCH_THREADS`, default all cores). Not a test: it
-//! asserts nothing about speed, it prints figures.
+//! `TPP_BENCH_BATCH`, default tpp's CPU default; `TPP_BENCH_THREADS`, default all cores). Not a
+//! test: it asserts nothing about speed, it prints figures.
 
 use std::path::Path;
 use std::time::Instant;
@@ -19,65 +22,18 @@ use std::time::Instant;
 /// The synthetic demo models (benchmarks time the pipeline, not a model).
 const DEMO_LIFTER: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../manifests/demo/lifter.toml");
 
-use opencv::core::{self as cv, Mat, Vector};
-use opencv::{imgcodecs, imgproc};
+use opencv::core::{Mat, Vector};
+use opencv::imgcodecs;
+
+#[path = "shared/frame.rs"]
+mod frame;
+use frame::frame;
 
 fn env_usize(name: &str, default: usize) -> usize {
     std::env::var(name)
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
-}
-
-/// A photo-like 1280×960 frame: smooth colour noise, a gradient, and (mostly) one red person.
-fn frame(i: usize) -> Mat {
-    let (w, h) = (1280, 960);
-    let mut noise =
-        Mat::new_rows_cols_with_default(h / 8, w / 8, cv::CV_8UC3, cv::Scalar::all(0.0))
-            .expect("mat");
-    cv::set_rng_seed(i as i32 + 1).expect("seed");
-    cv::randu(
-        &mut noise,
-        &cv::Scalar::all(40.0),
-        &cv::Scalar::new(150.0, 200.0, 140.0, 0.0),
-    )
-    .expect("randu");
-    let mut img = Mat::default();
-    imgproc::resize(
-        &noise,
-        &mut img,
-        cv::Size::new(w, h),
-        0.0,
-        0.0,
-        imgproc::INTER_CUBIC,
-    )
-    .expect("resize");
-    let mut fine =
-        Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, cv::Scalar::all(0.0)).expect("mat");
-    cv::randu(&mut fine, &cv::Scalar::all(0.0), &cv::Scalar::all(24.0)).expect("randu");
-    let mut sum = Mat::default();
-    cv::add(&img, &fine, &mut sum, &cv::no_array(), -1).expect("add");
-    let people = match i % 10 {
-        0 => 0,
-        1 => 2,
-        _ => 1,
-    };
-    for p in 0..people {
-        let x = 150 + (i * 37 % 500) as i32 + 560 * p;
-        let y = 120 + (i * 53 % 300) as i32;
-        let (pw, ph) = (140 + (i % 5) as i32 * 20, 360 + (i % 7) as i32 * 30);
-        let rect = cv::Rect::new(x.min(w - pw - 1), y.min(h - ph - 1), pw, ph);
-        imgproc::rectangle(
-            &mut sum,
-            rect,
-            cv::Scalar::new(30.0, 10.0, 230.0, 0.0),
-            -1,
-            imgproc::LINE_8,
-            0,
-        )
-        .expect("draw");
-    }
-    sum
 }
 
 fn make_corpus(dir: &Path, n: usize) -> (u64, String) {
@@ -121,8 +77,12 @@ fn tpp_build(work: &Path, captions: &str, det: &Path, out: &str, extra: &[&str])
     (wall, summary["accepted"].as_u64().unwrap_or(0))
 }
 
-fn python_pipeline(root: &Path, work: &Path, captions: &str, det_onnx: &Path) -> (f64, u64) {
+/// The Python pipeline on the corpus: (seconds of its own loop, seconds of the whole process,
+/// accepted). The loop excludes the interpreter's start, imports and model loading; tpp's
+/// figures are whole processes, so the process time is the like-for-like one.
+fn python_pipeline(root: &Path, work: &Path, captions: &str, det_onnx: &Path) -> (f64, f64, u64) {
     let py = root.join(".cache/venv/bin/python");
+    let t = Instant::now();
     let res = std::process::Command::new(py)
         .arg(root.join("scripts/bench_python_pipeline.py"))
         .arg(work.join("images"))
@@ -132,6 +92,7 @@ fn python_pipeline(root: &Path, work: &Path, captions: &str, det_onnx: &Path) ->
         .arg(work.join("python.parquet"))
         .output()
         .expect("run the Python pipeline (scripts/setup.sh installs its packages)");
+    let process = t.elapsed().as_secs_f64();
     assert!(
         res.status.success(),
         "python pipeline failed: {}",
@@ -140,45 +101,67 @@ fn python_pipeline(root: &Path, work: &Path, captions: &str, det_onnx: &Path) ->
     let j: serde_json::Value = serde_json::from_slice(&res.stdout).expect("json");
     (
         j["seconds"].as_f64().unwrap_or(f64::NAN),
+        process,
         j["accepted"].as_u64().unwrap_or(0),
     )
 }
 
-/// Detector + lifter time on inputs decoded and prepared beforehand (full decodes), batch
-/// `batch` (or the model's fixed batch): (detect s, lift s, crops).
+/// Detector + lifter time on inputs decoded and prepared beforehand (full decodes): the
+/// detector as `sessions` sessions side by side sharing `threads` (each its contiguous slice,
+/// `batch` images a run, or the model's fixed batch), then one lifter session with all
+/// `threads`: (detect s, lift s, crops).
 fn inference_only(
     env: &runtime::Environment,
     det_manifest: &Path,
     images: &[Mat],
     threads: usize,
+    sessions: usize,
     batch: usize,
 ) -> (f64, f64, usize) {
-    let opts = runtime::SessionOptions {
-        intra_threads: threads,
-        spin: false,
-        device: runtime::Device::Cpu,
+    let opts = |intra_threads: usize| runtime::SessionOptions {
+        intra_threads: intra_threads.max(1),
+        ..Default::default()
     };
-    let (mut det, _) = pipeline::models::load_detector(env, det_manifest, opts).expect("detector");
+    let (mut dets, _) =
+        pipeline::models::load_detectors(env, det_manifest, opts(threads / sessions), sessions)
+            .expect("detector");
     let (mut lifter, _) =
-        pipeline::models::load_lifter(env, Path::new(DEMO_LIFTER), opts).expect("lifter");
-    let dm = det.manifest().clone();
+        pipeline::models::load_lifter(env, Path::new(DEMO_LIFTER), opts(threads)).expect("lifter");
+    let dm = dets[0].manifest().clone();
     let lm = lifter.manifest().clone();
     let prepared: Vec<detect::Prepared> = images
         .iter()
         .map(|m| detect::Detector::prepare(&dm, m).expect("prep"))
         .collect();
     let filter = detect::FilterConfig::default();
+    let per = prepared.len().div_ceil(sessions);
     let t = Instant::now();
-    let mut verdicts = Vec::new();
-    for chunk in prepared.chunks(batch) {
-        let refs: Vec<&detect::Prepared> = chunk.iter().collect();
-        for d in det
-            .detect(&refs, filter.candidate_score(), filter.nms_iou)
-            .expect("detect")
-        {
-            verdicts.push(detect::judge(&d, &filter));
-        }
-    }
+    let verdicts: Vec<detect::Verdict> = std::thread::scope(|s| {
+        let handles: Vec<_> = dets
+            .iter_mut()
+            .zip(prepared.chunks(per))
+            .map(|(det, slice)| {
+                let filter = &filter;
+                s.spawn(move || {
+                    let mut v = Vec::new();
+                    for chunk in slice.chunks(batch) {
+                        let refs: Vec<&detect::Prepared> = chunk.iter().collect();
+                        for d in det
+                            .detect(&refs, filter.candidate_score(), filter.nms_iou)
+                            .expect("detect")
+                        {
+                            v.push(detect::judge(&d, filter));
+                        }
+                    }
+                    v
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("detector thread"))
+            .collect()
+    });
     let detect_s = t.elapsed().as_secs_f64();
     let crops: Vec<Vec<f32>> = verdicts
         .iter()
@@ -209,7 +192,13 @@ fn time_each(reps: usize, mut f: impl FnMut()) -> f64 {
 
 fn main() {
     let n = env_usize("TPP_BENCH_IMAGES", 200);
-    let batch = env_usize("TPP_BENCH_BATCH", 16);
+    // 0: tpp's default for the device (the CPU's).
+    let batch_arg = env_usize("TPP_BENCH_BATCH", 0);
+    let batch = if batch_arg == 0 {
+        pipeline::build::BuildConfig::CPU_BATCH_SIZE
+    } else {
+        batch_arg
+    };
     let threads = env_usize(
         "TPP_BENCH_THREADS",
         std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -240,14 +229,14 @@ fn main() {
     let t = threads.to_string();
     let common = ["--batch-size", b.as_str(), "--threads", t.as_str()];
     println!(
-        "tpp build on {n} JPEGs 1280x960, batch {batch}, {threads} threads; one run, same images and models"
+        "tpp build on {n} JPEGs 1280x960, batch {batch}, {threads} threads; one run, same images and models; whole processes"
     );
     println!(
-        "{:<44} {:>9} {:>10} {:>9}",
+        "{:<56} {:>9} {:>10} {:>9}",
         "", "seconds", "images/s", "accepted"
     );
     let row = |name: &str, s: f64, acc: u64| {
-        println!("{name:<44} {s:>9.2} {:>10.1} {acc:>9}", per_s(s));
+        println!("{name:<56} {s:>9.2} {:>10.1} {acc:>9}", per_s(s));
     };
     for (k, (label, det, det_onnx)) in [
         (
@@ -268,7 +257,7 @@ fn main() {
         let (reduced, acc_r) =
             tpp_build(work.path(), &captions, det, &format!("out-r{k}"), &common);
         row(
-            "  tpp build (--decode reduced, the default)",
+            "  tpp build (defaults: --decode reduced, a session/core)",
             reduced,
             acc_r,
         );
@@ -282,25 +271,50 @@ fn main() {
             &full_args,
         );
         row("  tpp build --decode full", full, acc_f);
-        let tuned = [
+        let one = [
             "--batch-size",
-            "1",
+            "16",
             "--threads",
             t.as_str(),
-            "--ort-threads",
+            "--detector-sessions",
             "1",
         ];
-        let (small, acc_s) = tpp_build(work.path(), &captions, det, &format!("out-s{k}"), &tuned);
-        row("  tpp build --batch-size 1 --ort-threads 1", small, acc_s);
-        let (py, acc_p) = python_pipeline(&root, work.path(), &captions, &det_onnx);
+        let (single, acc_s) = tpp_build(work.path(), &captions, det, &format!("out-s{k}"), &one);
+        row(
+            "  tpp build --detector-sessions 1 --batch-size 16",
+            single,
+            acc_s,
+        );
+        let (py_loop, py, acc_p) = python_pipeline(&root, work.path(), &captions, &det_onnx);
         row("  plain Python (Pillow + onnxruntime + pyarrow)", py, acc_p);
-        let (d, l, crops) = inference_only(&env, det, &images, threads, batch);
-        row("  inference only (detector + lifter)", d + l, crops as u64);
+        row(
+            "    its loop alone (no start, imports, model loading)",
+            py_loop,
+            acc_p,
+        );
+        let (d1, l1, crops) = inference_only(&env, det, &images, threads, 1, batch);
+        row(
+            &format!("  inference only: 1 detector session × {threads} threads"),
+            d1 + l1,
+            crops as u64,
+        );
+        let (dn, ln, _) = inference_only(&env, det, &images, threads, threads, batch);
+        row(
+            &format!("  inference only: {threads} detector sessions × 1 thread"),
+            dn + ln,
+            crops as u64,
+        );
+        let (d, l) = if dn + ln < d1 + l1 {
+            (dn, ln)
+        } else {
+            (d1, l1)
+        };
         println!(
-            "  → tpp build is {:.2}× the Python pipeline ({:.2}× with --decode full, {:.2}× with --batch-size 1 --ort-threads 1); it takes {:.2} of the inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
+            "  → tpp build is {:.2}× the Python pipeline ({:.2}× its loop alone; {:.2}× with --decode full, {:.2}× with one detector session); it takes {:.2} of the faster inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
             py / reduced,
+            py_loop / reduced,
             py / full,
-            py / small,
+            py / single,
             reduced / (d + l),
             1e3 * d / n as f64,
             1e3 * l / crops.max(1) as f64
@@ -327,10 +341,19 @@ fn main() {
             k += 1;
         }));
     }
+    // OpenCV's imdecode on the same files (what tpp decoded JPEGs with before TurboJPEG).
+    let mut opencv_at = Vec::new();
+    for flag in [imgcodecs::IMREAD_COLOR, imgcodecs::IMREAD_REDUCED_COLOR_2] {
+        let mut k = 0;
+        opencv_at.push(time_each(reps, || {
+            let buf = Mat::from_slice(&jpg[k % reps]).expect("buf");
+            std::hint::black_box(imgcodecs::imdecode(&buf, flag).expect("opencv"));
+            k += 1;
+        }));
+    }
     let opts = runtime::SessionOptions {
         intra_threads: 1,
-        spin: false,
-        device: runtime::Device::Cpu,
+        ..Default::default()
     };
     let (det, _) = pipeline::models::load_detector(&env, &demo_det, opts).expect("detector");
     let (lifter, _) =
@@ -341,14 +364,21 @@ fn main() {
         .iter()
         .map(|b| pipeline::decode::decode_bytes_reduced(b, u64::MAX, 2).expect("d"))
         .collect();
+    // Letterbox = resize (reader threads) + the normalised, padded input (session threads).
+    let mut input = vec![0f32; 3 * (dm.input.width * dm.input.height) as usize];
+    let mut letterbox = |m: &Mat| {
+        let p = detect::Detector::prepare(&dm, m).expect("p");
+        p.write_input(&dm, &mut input).expect("input");
+        std::hint::black_box(&input);
+    };
     let mut k = 0;
     let letterbox_full = time_each(reps, || {
-        std::hint::black_box(detect::Detector::prepare(&dm, &images[k % reps]).expect("p"));
+        letterbox(&images[k % reps]);
         k += 1;
     });
     let mut k = 0;
     let letterbox_half = time_each(reps, || {
-        std::hint::black_box(detect::Detector::prepare(&dm, &halves[k % reps]).expect("p"));
+        letterbox(&halves[k % reps]);
         k += 1;
     });
     let bbox = [400.0f32, 100.0, 700.0, 900.0];
@@ -360,12 +390,14 @@ fn main() {
     println!();
     println!("single-thread CPU cost per 1280x960 JPEG (ms):");
     println!(
-        "  header {:.1} µs; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2}; letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
+        "  header {:.1} µs; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2} (OpenCV's imdecode: full {:.2}, 1/2 {:.2}); letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
         1e6 * header,
         1e3 * decode_at[0],
         1e3 * decode_at[1],
         1e3 * decode_at[2],
         1e3 * decode_at[3],
+        1e3 * opencv_at[0],
+        1e3 * opencv_at[1],
         1e3 * letterbox_full,
         1e3 * letterbox_half,
         1e3 * crop
