@@ -351,6 +351,91 @@ mod tests {
         }
     }
 
+    /// The PNG `bytes` with an eXIf chunk that says `orientation`, right after IHDR.
+    fn with_exif_orientation(bytes: &[u8], orientation: u16) -> Vec<u8> {
+        // Big-endian TIFF header, one IFD entry: Orientation (0x0112), SHORT, count 1.
+        let mut exif = b"MM\0\x2a\0\0\0\x08\0\x01\x01\x12\0\x03\0\0\0\x01".to_vec();
+        exif.extend_from_slice(&orientation.to_be_bytes());
+        exif.extend_from_slice(&[0, 0, 0, 0, 0, 0]);
+        let mut body = b"eXIf".to_vec();
+        body.extend_from_slice(&exif);
+        // CRC-32 (ISO 3309, as PNG uses it) over the type and data.
+        let mut crc = 0xFFFF_FFFFu32;
+        for &b in &body {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 == 1 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        let ihdr_end = 8 + 4 + 4 + 13 + 4;
+        let mut out = bytes[..ihdr_end].to_vec();
+        out.extend_from_slice(&(exif.len() as u32).to_be_bytes());
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&(!crc).to_be_bytes());
+        out.extend_from_slice(&bytes[ihdr_end..]);
+        out
+    }
+
+    #[test]
+    fn a_png_s_exif_orientation_is_applied_as_opencv_s_flips_and_rotations_would() {
+        // Every pixel different, wider than tall, so that each of the eight orientations
+        // gives a different image.
+        let (w, h) = (5, 3);
+        let mut stored =
+            Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, cv::Scalar::all(0.0)).expect("mat");
+        for y in 0..h {
+            for x in 0..w {
+                *stored.at_2d_mut::<cv::Vec3b>(y, x).expect("px") =
+                    cv::Vec3b::from([(10 * x + y) as u8, (20 * y) as u8, 100]);
+            }
+        }
+        let png = encode(".png", &stored);
+        let flip = |m: &Mat, code| {
+            let mut o = Mat::default();
+            cv::flip(m, &mut o, code).expect("flip");
+            o
+        };
+        let rotate = |m: &Mat, code| {
+            let mut o = Mat::default();
+            cv::rotate(m, &mut o, code).expect("rotate");
+            o
+        };
+        let transpose = |m: &Mat| {
+            let mut o = Mat::default();
+            cv::transpose(m, &mut o).expect("transpose");
+            o
+        };
+        // EXIF 2.32, tag 0x0112: what a viewer does to the stored pixels to show them upright.
+        let expected = [
+            (1, stored.clone()),
+            (2, flip(&stored, 1)),
+            (3, rotate(&stored, cv::ROTATE_180)),
+            (4, flip(&stored, 0)),
+            (5, transpose(&stored)),
+            (6, rotate(&stored, cv::ROTATE_90_CLOCKWISE)),
+            (7, rotate(&transpose(&stored), cv::ROTATE_180)),
+            (8, rotate(&stored, cv::ROTATE_90_COUNTERCLOCKWISE)),
+        ];
+        for (orientation, want) in expected {
+            let ours =
+                decode_bytes(&with_exif_orientation(&png, orientation), 1 << 30).expect("decode");
+            assert_eq!(
+                (ours.cols(), ours.rows()),
+                (want.cols(), want.rows()),
+                "orientation {orientation}"
+            );
+            assert_eq!(
+                ours.data_bytes().expect("ours"),
+                want.data_bytes().expect("want"),
+                "orientation {orientation}"
+            );
+        }
+    }
+
     #[test]
     fn size_is_checked_from_the_header() {
         let png = encode(".png", &red(100, 100, cv::CV_8UC3, 255.0));
