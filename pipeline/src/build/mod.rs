@@ -112,8 +112,12 @@ impl BuildConfig {
     /// Images per session in a pipeline chunk, at least: a chunk ends with its last run alone
     /// on one worker, so short runs in long chunks waste the least.
     pub const MIN_CHUNK_PER_SESSION: usize = 8;
-    /// Chunks that may wait between the reader and the models.
-    pub const QUEUE_CHUNKS: usize = 8;
+    /// Decoded images that may wait between the reader and the models (rounded up to whole
+    /// chunks): each holds its decode and its 8-bit letterbox, about 2 MB for a 1280×960
+    /// photo into a 640 input, so the queue stays near 256 MB whatever the chunk.
+    pub const QUEUE_IMAGES: usize = 128;
+    /// Chunks that may wait, at least (the reader fills one while the models take another).
+    pub const MIN_QUEUE_CHUNKS: usize = 2;
     /// Rejected rows held in memory before they are checkpointed on their own.
     pub const REJECT_SEGMENT_ROWS: usize = 50_000;
 
@@ -146,6 +150,20 @@ impl BuildConfig {
             (0, runtime::Device::Cuda(_)) => 1,
             (n, _) => n,
         }
+    }
+
+    /// Rows per pipeline chunk for `sessions` detector sessions running `batch` images a run:
+    /// at least [`Self::MIN_RUNS_PER_SESSION`] runs and [`Self::MIN_CHUNK_PER_SESSION`] images
+    /// each.
+    pub fn chunk_rows(sessions: usize, batch: usize) -> usize {
+        sessions.max(1) * (batch * Self::MIN_RUNS_PER_SESSION).max(Self::MIN_CHUNK_PER_SESSION)
+    }
+
+    /// Chunks of `chunk` rows that may wait between the reader and the models.
+    pub fn queue_chunks(chunk: usize) -> usize {
+        Self::QUEUE_IMAGES
+            .div_ceil(chunk.max(1))
+            .max(Self::MIN_QUEUE_CHUNKS)
     }
 
     /// Checks the settings before anything is opened.
@@ -437,13 +455,12 @@ fn run_threads(
     let detectors: Vec<std::sync::Mutex<Detector>> =
         detectors.into_iter().map(std::sync::Mutex::new).collect();
     let lift_manifest = lifter.manifest().clone();
-    let (tx, rx) = sync_channel(BuildConfig::QUEUE_CHUNKS);
+    let chunk = BuildConfig::chunk_rows(sessions, cfg.batch_for());
+    let (tx, rx) = sync_channel(BuildConfig::queue_chunks(chunk));
     let plan = reader::ReadPlan {
         root,
         part: cfg.part,
-        chunk: sessions
-            * (cfg.batch_for() * BuildConfig::MIN_RUNS_PER_SESSION)
-                .max(BuildConfig::MIN_CHUNK_PER_SESSION),
+        chunk,
         max_pixels: cfg.max_pixels,
         detector: &det_manifest,
         decode: cfg.decode,
@@ -651,4 +668,32 @@ fn host() -> String {
     std::fs::read_to_string("/etc/hostname")
         .map(|s| s.trim().to_string())
         .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::BuildConfig;
+
+    #[test]
+    fn chunks_hold_every_session_s_runs_and_the_queue_holds_a_bounded_number_of_images() {
+        // (sessions, batch) → (rows per chunk, chunks queued): the CPU default on 2 cores, a
+        // GPU's one session at batch 16, 8 sessions at batch 16.
+        for (sessions, batch, chunk, queued) in [(2, 1, 16, 8), (1, 16, 32, 4), (8, 16, 256, 2)] {
+            let c = BuildConfig::chunk_rows(sessions, batch);
+            assert_eq!(c, chunk, "{sessions} sessions, batch {batch}");
+            assert_eq!(BuildConfig::queue_chunks(c), queued, "chunk {c}");
+            // Every session gets at least two runs of a chunk.
+            assert!(c >= sessions * batch * 2);
+        }
+        // Whatever the chunk, the images waiting stay within the bound (rounded up to whole
+        // chunks, or two chunks where one chunk is larger than the bound).
+        for c in 1..=600 {
+            let waiting = c * BuildConfig::queue_chunks(c);
+            assert!(
+                waiting < BuildConfig::QUEUE_IMAGES + c || waiting == 2 * c,
+                "chunk {c}: {waiting}"
+            );
+            assert!(BuildConfig::queue_chunks(c) >= BuildConfig::MIN_QUEUE_CHUNKS);
+        }
+    }
 }
