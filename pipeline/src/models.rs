@@ -64,29 +64,51 @@ fn load<M, T, E>(
     manifest_path: &Path,
     count: usize,
     model_of: fn(&M) -> &str,
-    build: impl Fn(&str, &[u8], M) -> Result<T, E>,
+    build: impl Fn(&str, &[u8], M) -> Result<T, E> + Sync,
     is_user: fn(&E) -> bool,
     wrap: fn(E) -> Error,
 ) -> Result<(Vec<T>, ModelInfo)>
 where
-    M: serde::de::DeserializeOwned + serde::Serialize + Clone,
+    M: serde::de::DeserializeOwned + serde::Serialize + Clone + Sync,
+    T: Send,
     E: std::error::Error + Send + Sync + 'static,
 {
     let (m, dir): (M, _) = read_manifest(manifest_path)?;
     let (model_path, bytes, sha256) = read_model(&dir, model_of(&m), manifest_path)?;
     let manifest = dataset::json_value(&m);
     let name = model_path.display().to_string();
-    let models = (0..count.max(1))
-        .map(|_| {
-            build(&name, &bytes, m.clone()).map_err(|e| {
-                if is_user(&e) {
-                    Error::User(error_chain(&e))
-                } else {
-                    wrap(e)
-                }
-            })
+    let make = || {
+        build(&name, &bytes, m.clone()).map_err(|e| {
+            if is_user(&e) {
+                Error::User(error_chain(&e))
+            } else {
+                wrap(e)
+            }
         })
-        .collect::<Result<Vec<T>>>()?;
+    };
+    // Building a session (graph optimisation) is single-threaded work, ~50 ms for a
+    // YOLO11n-size model: several are built side by side, at most one per core.
+    let count = count.max(1);
+    let workers = count.min(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let per = count.div_ceil(workers);
+    let models = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..count)
+            .step_by(per)
+            .map(|start| {
+                let make = &make;
+                s.spawn(move || {
+                    (start..(start + per).min(count))
+                        .map(|_| make())
+                        .collect::<Result<Vec<T>>>()
+                })
+            })
+            .collect();
+        let mut models = Vec::with_capacity(count);
+        for h in handles {
+            models.extend(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))?);
+        }
+        Ok::<_, Error>(models)
+    })?;
     Ok((
         models,
         ModelInfo {
