@@ -5,7 +5,8 @@
 //!   onnxruntime, pyarrow) on the same images and models,
 //!
 //! with the demo models and with the demo detector that has YOLO11n-pose's compute (fixed
-//! batch 1), `--decode reduced` (the default) and `--decode full`; then the single-thread CPU
+//! batch 1), `--decode reduced` (the default) and `--decode full` (and what the reduced decode
+//! changes in the shards: verdicts, boxes, keypoints, poses); then the single-thread CPU
 //! cost of each stage (header, decode at each scale, letterbox, crop) and a projection to
 //! 35M images on one GPU node.
 //!
@@ -13,7 +14,8 @@
 //! the manifest included, for both); the Python loop's own timer is printed beside them.
 //!
 //! `cargo bench -p cli --bench build_throughput` (env: `TPP_BENCH_IMAGES`, default 200;
-//! `TPP_BENCH_BATCH`, default tpp's CPU default; `TPP_BENCH_THREADS`, default all cores). Not a
+//! `TPP_BENCH_BATCH`, default tpp's CPU default; `TPP_BENCH_THREADS`, default all cores;
+//! `TPP_BENCH_REPEATS`, default 3: interleaved build / inference-only pairs). Not a
 //! test: it asserts nothing about speed, it prints figures.
 
 use std::path::Path;
@@ -181,6 +183,56 @@ fn inference_only(
     (detect_s, t.elapsed().as_secs_f64(), crops.len())
 }
 
+/// The accepted records of a build, by key.
+fn records(out: &Path) -> std::collections::HashMap<String, dataset::PoseRecord> {
+    let m = dataset::read_manifest(out).expect("manifest");
+    m.shards
+        .iter()
+        .flat_map(|s| dataset::read_shard(&out.join(&s.path)).expect("shard"))
+        .map(|r| (r.key.clone(), r))
+        .collect()
+}
+
+/// What `--decode reduced` changes against `--decode full` on the same corpus: images whose
+/// verdict differs, then over the images both accept the largest and mean absolute differences
+/// of the box, the keypoints' x, y (full-resolution pixels) and the pose's 135 floats.
+fn accuracy_cost(reduced: &Path, full: &Path) {
+    let (r, f) = (records(reduced), records(full));
+    let flipped = r.keys().filter(|k| !f.contains_key(*k)).count()
+        + f.keys().filter(|k| !r.contains_key(*k)).count();
+    let mut stats = [(0f64, 0f64, 0usize); 3];
+    let mut add = |i: usize, a: &[f32], b: &[f32]| {
+        for (x, y) in a.iter().zip(b) {
+            let d = (x - y).abs() as f64;
+            stats[i].0 = stats[i].0.max(d);
+            stats[i].1 += d;
+            stats[i].2 += 1;
+        }
+    };
+    let both: Vec<_> = r
+        .iter()
+        .filter_map(|(k, a)| f.get(k).map(|b| (a, b)))
+        .collect();
+    for (a, b) in &both {
+        add(0, &a.bbox, &b.bbox);
+        let xy = |kp: &[f32; 51]| -> Vec<f32> {
+            kp.chunks_exact(3).flat_map(|p| [p[0], p[1]]).collect()
+        };
+        add(1, &xy(&a.keypoints), &xy(&b.keypoints));
+        add(2, &a.pose, &b.pose);
+    }
+    let show = |(max, sum, n): (f64, f64, usize)| {
+        format!("max {max:.3}, mean {:.4}", sum / n.max(1) as f64)
+    };
+    println!(
+        "  accuracy of --decode reduced against --decode full: {flipped} of the verdicts differ; over the {} accepted by both: box px {}; keypoint px {}; pose (135 floats) {}",
+        both.len(),
+        show(stats[0]),
+        show(stats[1]),
+        show(stats[2])
+    );
+}
+
 /// Mean single-thread seconds of `f` over `reps` runs.
 fn time_each(reps: usize, mut f: impl FnMut()) -> f64 {
     let t = Instant::now();
@@ -199,6 +251,7 @@ fn main() {
     } else {
         batch_arg
     };
+    let repeats = env_usize("TPP_BENCH_REPEATS", 3).max(1);
     let threads = env_usize(
         "TPP_BENCH_THREADS",
         std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -254,12 +307,48 @@ fn main() {
     .enumerate()
     {
         println!("{label}:");
-        let (reduced, acc_r) =
-            tpp_build(work.path(), &captions, det, &format!("out-r{k}"), &common);
+        // This VM's speed drifts by a third from one minute to the next, so the build and the
+        // per-core inference-only time are measured in `repeats` interleaved pairs and
+        // compared by their minima (each pair's ratio printed too).
+        let mut pairs = Vec::new();
+        let mut acc_r = 0;
+        let mut crops = 0;
+        for r in 0..repeats {
+            let (b, acc) = tpp_build(
+                work.path(),
+                &captions,
+                det,
+                &format!("out-r{k}-{r}"),
+                &common,
+            );
+            let (dn, ln, c) = inference_only(&env, det, &images, threads, threads, batch);
+            acc_r = acc;
+            crops = c;
+            pairs.push((b, dn, ln));
+        }
+        let reduced = pairs.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+        let (_, dn, ln) = *pairs
+            .iter()
+            .min_by(|a, b| (a.1 + a.2).total_cmp(&(b.1 + b.2)))
+            .expect("one pair");
         row(
-            "  tpp build (defaults: --decode reduced, a session/core)",
+            &format!("  tpp build (defaults: --decode reduced, a session/core), best of {repeats}"),
             reduced,
             acc_r,
+        );
+        row(
+            &format!("  inference only: {threads} detector sessions × 1 thread, best of {repeats}"),
+            dn + ln,
+            crops as u64,
+        );
+        let each: Vec<String> = pairs
+            .iter()
+            .map(|(b, d, l)| format!("{:.2}", b / (d + l)))
+            .collect();
+        println!(
+            "  → build ÷ inference only: {:.2} of the best times (each interleaved pair: {})",
+            reduced / (dn + ln),
+            each.join(", ")
         );
         let mut full_args = common.to_vec();
         full_args.extend(["--decode", "full"]);
@@ -271,6 +360,10 @@ fn main() {
             &full_args,
         );
         row("  tpp build --decode full", full, acc_f);
+        accuracy_cost(
+            &work.path().join(format!("out-r{k}-0")),
+            &work.path().join(format!("out-f{k}")),
+        );
         let one = [
             "--batch-size",
             "16",
@@ -292,32 +385,20 @@ fn main() {
             py_loop,
             acc_p,
         );
-        let (d1, l1, crops) = inference_only(&env, det, &images, threads, 1, batch);
+        let (d1, l1, _) = inference_only(&env, det, &images, threads, 1, batch);
         row(
             &format!("  inference only: 1 detector session × {threads} threads"),
             d1 + l1,
             crops as u64,
         );
-        let (dn, ln, _) = inference_only(&env, det, &images, threads, threads, batch);
-        row(
-            &format!("  inference only: {threads} detector sessions × 1 thread"),
-            dn + ln,
-            crops as u64,
-        );
-        let (d, l) = if dn + ln < d1 + l1 {
-            (dn, ln)
-        } else {
-            (d1, l1)
-        };
         println!(
-            "  → tpp build is {:.2}× the Python pipeline ({:.2}× its loop alone; {:.2}× with --decode full, {:.2}× with one detector session); it takes {:.2} of the faster inference-only time ({:.1} ms/image detector, {:.1} ms/crop lifter)",
+            "  → tpp build (best) is {:.2}× the Python pipeline ({:.2}× its loop alone; {:.2}× with --decode full, {:.2}× with one detector session); per-core inference {:.1} ms/image detector, {:.1} ms/crop lifter",
             py / reduced,
             py_loop / reduced,
             py / full,
             py / single,
-            reduced / (d + l),
-            1e3 * d / n as f64,
-            1e3 * l / crops.max(1) as f64
+            1e3 * dn / n as f64,
+            1e3 * ln / crops.max(1) as f64
         );
     }
 
