@@ -285,11 +285,11 @@ fn main() {
         "tpp build on {n} JPEGs 1280x960, batch {batch}, {threads} threads; one run, same images and models; whole processes"
     );
     println!(
-        "{:<56} {:>9} {:>10} {:>9}",
+        "{:<62} {:>9} {:>10} {:>9}",
         "", "seconds", "images/s", "accepted"
     );
     let row = |name: &str, s: f64, acc: u64| {
-        println!("{name:<56} {s:>9.2} {:>10.1} {acc:>9}", per_s(s));
+        println!("{name:<62} {s:>9.2} {:>10.1} {acc:>9}", per_s(s));
     };
     for (k, (label, det, det_onnx)) in [
         (
@@ -332,12 +332,12 @@ fn main() {
             .min_by(|a, b| (a.1 + a.2).total_cmp(&(b.1 + b.2)))
             .expect("one pair");
         row(
-            &format!("  tpp build (defaults: --decode reduced, a session/core), best of {repeats}"),
+            &format!("  tpp build (the defaults), best of {repeats}"),
             reduced,
             acc_r,
         );
         row(
-            &format!("  inference only: {threads} detector sessions × 1 thread, best of {repeats}"),
+            &format!("  inference only: {threads} sessions × 1 thread, best of {repeats}"),
             dn + ln,
             crops as u64,
         );
