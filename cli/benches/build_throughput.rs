@@ -233,14 +233,8 @@ fn accuracy_cost(reduced: &Path, full: &Path) {
     );
 }
 
-/// Mean single-thread seconds of `f` over `reps` runs.
-fn time_each(reps: usize, mut f: impl FnMut()) -> f64 {
-    let t = Instant::now();
-    for _ in 0..reps {
-        f();
-    }
-    t.elapsed().as_secs_f64() / reps as f64
-}
+/// Rounds of the single-thread stage timings (the best round is printed).
+const STAGE_ROUNDS: usize = 5;
 
 fn main() {
     let n = env_usize("TPP_BENCH_IMAGES", 200);
@@ -402,36 +396,12 @@ fn main() {
         );
     }
 
-    // Single-thread stage costs.
+    // Single-thread stage costs: every stage once per round, the best of the rounds, so that
+    // a slow minute of this VM does not land on one stage alone.
     let jpg: Vec<Vec<u8>> = (0..n.min(50))
         .map(|i| std::fs::read(work.path().join(format!("images/img-{i:05}.jpg"))).expect("read"))
         .collect();
     let reps = jpg.len();
-    let mut k = 0;
-    let header = time_each(reps, || {
-        std::hint::black_box(pipeline::decode::header_size(&jpg[k % reps]).expect("header"));
-        k += 1;
-    });
-    let mut decode_at = Vec::new();
-    for s in pipeline::scale::REDUCTIONS {
-        let mut k = 0;
-        decode_at.push(time_each(reps, || {
-            std::hint::black_box(
-                pipeline::decode::decode_bytes_reduced(&jpg[k % reps], u64::MAX, s).expect("d"),
-            );
-            k += 1;
-        }));
-    }
-    // OpenCV's imdecode on the same files (what tpp decoded JPEGs with before TurboJPEG).
-    let mut opencv_at = Vec::new();
-    for flag in [imgcodecs::IMREAD_COLOR, imgcodecs::IMREAD_REDUCED_COLOR_2] {
-        let mut k = 0;
-        opencv_at.push(time_each(reps, || {
-            let buf = Mat::from_slice(&jpg[k % reps]).expect("buf");
-            std::hint::black_box(imgcodecs::imdecode(&buf, flag).expect("opencv"));
-            k += 1;
-        }));
-    }
     let opts = runtime::SessionOptions {
         intra_threads: 1,
         ..Default::default()
@@ -446,30 +416,57 @@ fn main() {
         .map(|b| pipeline::decode::decode_bytes_reduced(b, u64::MAX, 2).expect("d"))
         .collect();
     // Letterbox = resize (reader threads) + the normalised, padded input (session threads).
-    let mut input = vec![0f32; 3 * (dm.input.width * dm.input.height) as usize];
-    let mut letterbox = |m: &Mat| {
+    let letterbox = |m: &Mat, input: &mut Vec<f32>| {
         let p = detect::Detector::prepare(&dm, m).expect("p");
-        p.write_input(&dm, &mut input).expect("input");
+        input.resize(3 * (dm.input.width * dm.input.height) as usize, 0.0);
+        p.write_input(&dm, input).expect("input");
         std::hint::black_box(&input);
     };
-    let mut k = 0;
-    let letterbox_full = time_each(reps, || {
-        letterbox(&images[k % reps]);
-        k += 1;
-    });
-    let mut k = 0;
-    let letterbox_half = time_each(reps, || {
-        letterbox(&halves[k % reps]);
-        k += 1;
-    });
+    let (mut input_full, mut input_half) = (Vec::new(), Vec::new());
     let bbox = [400.0f32, 100.0, 700.0, 900.0];
-    let mut k = 0;
-    let crop = time_each(reps, || {
-        std::hint::black_box(pose_lift::Lifter::prepare(&lm, &images[k % reps], bbox).expect("c"));
-        k += 1;
-    });
+    type Stage<'a> = Box<dyn FnMut(usize) + 'a>;
+    let mut stages: Vec<Stage> = vec![Box::new(|k| {
+        std::hint::black_box(pipeline::decode::header_size(&jpg[k]).expect("header"));
+    })];
+    for s in pipeline::scale::REDUCTIONS {
+        let jpg = &jpg;
+        stages.push(Box::new(move |k| {
+            std::hint::black_box(
+                pipeline::decode::decode_bytes_reduced(&jpg[k], u64::MAX, s).expect("d"),
+            );
+        }));
+    }
+    // OpenCV's imdecode on the same files (what tpp decoded JPEGs with before TurboJPEG).
+    for flag in [imgcodecs::IMREAD_COLOR, imgcodecs::IMREAD_REDUCED_COLOR_2] {
+        let jpg = &jpg;
+        stages.push(Box::new(move |k| {
+            let buf = Mat::from_slice(&jpg[k]).expect("buf");
+            std::hint::black_box(imgcodecs::imdecode(&buf, flag).expect("opencv"));
+        }));
+    }
+    stages.push(Box::new(|k| letterbox(&images[k], &mut input_full)));
+    stages.push(Box::new(|k| letterbox(&halves[k], &mut input_half)));
+    stages.push(Box::new(|k| {
+        std::hint::black_box(pose_lift::Lifter::prepare(&lm, &images[k], bbox).expect("c"));
+    }));
+    let mut best = vec![f64::INFINITY; stages.len()];
+    for _ in 0..STAGE_ROUNDS {
+        for (b, stage) in best.iter_mut().zip(stages.iter_mut()) {
+            let t = Instant::now();
+            for k in 0..reps {
+                stage(k);
+            }
+            *b = b.min(t.elapsed().as_secs_f64() / reps as f64);
+        }
+    }
+    drop(stages);
+    let [header, d1, d2, d4, d8, cv1, cv2, letterbox_full, letterbox_half, crop] = best[..] else {
+        unreachable!("ten stages")
+    };
+    let decode_at = [d1, d2, d4, d8];
+    let opencv_at = [cv1, cv2];
     println!();
-    println!("single-thread CPU cost per 1280x960 JPEG (ms):");
+    println!("single-thread CPU cost per 1280x960 JPEG (ms, best of {STAGE_ROUNDS} rounds):");
     println!(
         "  header {:.1} µs; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2} (OpenCV's imdecode: full {:.2}, 1/2 {:.2}); letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
         1e6 * header,

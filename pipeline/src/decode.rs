@@ -266,6 +266,20 @@ mod tests {
             .expect("mat")
     }
 
+    /// A `w`×`h` BGR image with structure in every channel; no two pixels alike
+    /// (w ≤ 37, h ≤ 24).
+    fn gradient(w: i32, h: i32) -> Mat {
+        let mut m =
+            Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, cv::Scalar::all(0.0)).expect("mat");
+        for y in 0..h {
+            for x in 0..w {
+                *m.at_2d_mut::<cv::Vec3b>(y, x).expect("px") =
+                    cv::Vec3b::from([(7 * x) as u8, (11 * y) as u8, (x * y) as u8]);
+            }
+        }
+        m
+    }
+
     #[test]
     fn every_format_decodes_to_8bit_bgr() {
         for ext in [".jpg", ".png", ".webp", ".bmp", ".tiff"] {
@@ -296,15 +310,7 @@ mod tests {
     fn lossless_formats_decode_to_the_pixels_opencv_gave() {
         // A gradient with structure in every channel, as 8-bit and 16-bit colour, grey and
         // with alpha: the `image` path must give what OpenCV's imdecode gives.
-        let (w, h) = (37, 23);
-        let mut c8 =
-            Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, cv::Scalar::all(0.0)).expect("mat");
-        for y in 0..h {
-            for x in 0..w {
-                *c8.at_2d_mut::<cv::Vec3b>(y, x).expect("px") =
-                    cv::Vec3b::from([(7 * x) as u8, (11 * y) as u8, (x * y) as u8]);
-            }
-        }
+        let c8 = gradient(37, 23);
         let convert = |typ: i32, scale: f64| {
             let mut m = Mat::default();
             c8.convert_to(&mut m, typ, scale, 0.0).expect("convert");
@@ -384,15 +390,7 @@ mod tests {
     fn a_png_s_exif_orientation_is_applied_as_opencv_s_flips_and_rotations_would() {
         // Every pixel different, wider than tall, so that each of the eight orientations
         // gives a different image.
-        let (w, h) = (5, 3);
-        let mut stored =
-            Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, cv::Scalar::all(0.0)).expect("mat");
-        for y in 0..h {
-            for x in 0..w {
-                *stored.at_2d_mut::<cv::Vec3b>(y, x).expect("px") =
-                    cv::Vec3b::from([(10 * x + y) as u8, (20 * y) as u8, 100]);
-            }
-        }
+        let stored = gradient(5, 3);
         let png = encode(".png", &stored);
         let flip = |m: &Mat, code| {
             let mut o = Mat::default();
