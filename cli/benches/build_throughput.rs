@@ -416,13 +416,15 @@ fn main() {
         .map(|b| pipeline::decode::decode_bytes_reduced(b, u64::MAX, 2).expect("d"))
         .collect();
     // Letterbox = resize (reader threads) + the normalised, padded input (session threads).
-    let letterbox = |m: &Mat, input: &mut Vec<f32>| {
+    // One input buffer for both, as a session has.
+    let input =
+        std::cell::RefCell::new(vec![0f32; 3 * (dm.input.width * dm.input.height) as usize]);
+    let letterbox = |m: &Mat| {
         let p = detect::Detector::prepare(&dm, m).expect("p");
-        input.resize(3 * (dm.input.width * dm.input.height) as usize, 0.0);
-        p.write_input(&dm, input).expect("input");
+        let mut input = input.borrow_mut();
+        p.write_input(&dm, &mut input).expect("input");
         std::hint::black_box(&input);
     };
-    let (mut input_full, mut input_half) = (Vec::new(), Vec::new());
     let bbox = [400.0f32, 100.0, 700.0, 900.0];
     type Stage<'a> = Box<dyn FnMut(usize) + 'a>;
     let mut stages: Vec<Stage> = vec![Box::new(|k| {
@@ -444,10 +446,24 @@ fn main() {
             std::hint::black_box(imgcodecs::imdecode(&buf, flag).expect("opencv"));
         }));
     }
-    stages.push(Box::new(|k| letterbox(&images[k], &mut input_full)));
-    stages.push(Box::new(|k| letterbox(&halves[k], &mut input_half)));
+    stages.push(Box::new(|k| letterbox(&images[k])));
+    stages.push(Box::new(|k| letterbox(&halves[k])));
     stages.push(Box::new(|k| {
         std::hint::black_box(pose_lift::Lifter::prepare(&lm, &images[k], bbox).expect("c"));
+    }));
+    // The reduced path as a reader thread runs it, image after image: header, 1/2 decode,
+    // letterbox, and the crop for 4 images in 5 (about the share accepted).
+    stages.push(Box::new(|k| {
+        let b = &jpg[k];
+        std::hint::black_box(pipeline::decode::header_size(b).expect("header"));
+        let half = pipeline::decode::decode_bytes_reduced(b, u64::MAX, 2).expect("d");
+        letterbox(&half);
+        if k % 5 != 0 {
+            let [x1, y1, x2, y2] = bbox.map(|v| v / 2.0);
+            std::hint::black_box(
+                pose_lift::Lifter::prepare(&lm, &half, [x1, y1, x2, y2]).expect("c"),
+            );
+        }
     }));
     let mut best = vec![f64::INFINITY; stages.len()];
     for _ in 0..STAGE_ROUNDS {
@@ -460,15 +476,28 @@ fn main() {
         }
     }
     drop(stages);
-    let [header, d1, d2, d4, d8, cv1, cv2, letterbox_full, letterbox_half, crop] = best[..] else {
-        unreachable!("ten stages")
+    let [
+        header,
+        d1,
+        d2,
+        d4,
+        d8,
+        cv1,
+        cv2,
+        letterbox_full,
+        letterbox_half,
+        crop,
+        reduced_path,
+    ] = best[..]
+    else {
+        unreachable!("eleven stages")
     };
     let decode_at = [d1, d2, d4, d8];
     let opencv_at = [cv1, cv2];
     println!();
     println!("single-thread CPU cost per 1280x960 JPEG (ms, best of {STAGE_ROUNDS} rounds):");
     println!(
-        "  header {:.1} µs; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2} (OpenCV's imdecode: full {:.2}, 1/2 {:.2}); letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}",
+        "  header {:.1} µs; decode full {:.2}, 1/2 {:.2}, 1/4 {:.2}, 1/8 {:.2} (OpenCV's imdecode: full {:.2}, 1/2 {:.2}); letterbox from full {:.2}, from 1/2 {:.2}; lifter crop {:.2}; all of the reduced path, image after image (header, 1/2 decode, letterbox, the crop for 4 in 5) {:.2}",
         1e6 * header,
         1e3 * decode_at[0],
         1e3 * decode_at[1],
@@ -478,15 +507,16 @@ fn main() {
         1e3 * opencv_at[1],
         1e3 * letterbox_full,
         1e3 * letterbox_half,
-        1e3 * crop
+        1e3 * crop,
+        1e3 * reduced_path
     );
 
     // The road to 35M images on one node with 8 GPUs.
-    let cpu_ms = 1e3 * (header + decode_at[1] + letterbox_half) + 1e3 * crop * 0.8;
+    let cpu_ms = 1e3 * reduced_path;
     println!();
     println!("projection: 35M images on one node with 8 GPUs (ONNX Runtime CUDA provider)");
     println!(
-        "  CPU work per image here, reduced decode path: {cpu_ms:.1} ms (header + 1/2 decode + letterbox + crop for the ~80 % accepted)"
+        "  CPU work per image here, reduced decode path: {cpu_ms:.1} ms (header + 1/2 decode + letterbox + crop for 4 in 5, as a reader thread runs them)"
     );
     println!(
         "{:<40} {:>12} {:>11} {:>10} {:>18}",
