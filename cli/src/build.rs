@@ -63,8 +63,8 @@ pub struct BuildArgs {
     /// --threads, and the lifter has them all).
     #[arg(long, default_value_t = 0)]
     ort_threads: usize,
-    /// Largest image decoded, in megapixels (held by the header, by OpenCV's decoder and on the
-    /// decoded image; files are read only up to what such an image can need).
+    /// Largest image decoded, in megapixels (held by the header, by the decoder's own header
+    /// reading and on the decoded image; files are read only up to what such an image can need).
     #[arg(long, default_value_t = BuildConfig::MAX_PIXELS as f64 / 1e6)]
     max_megapixels: f64,
     /// How images are decoded: `reduced` decodes JPEGs at 1/2, 1/4 or 1/8 of their size when

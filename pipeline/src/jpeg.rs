@@ -5,9 +5,9 @@
 //! This is the decoder OpenCV 4.6 uses (the same libjpeg-turbo, the same default IDCT and
 //! upsampling), without OpenCV's per-pixel RGB-to-BGR pass after it: the pixels are the same,
 //! bit for bit (the tests compare the two at every orientation and scale), for less CPU. It
-//! does no file I/O; it holds the pixel limit on the size its own header reader finds, as
-//! OpenCV's decoder holds its cap. CMYK and YCCK JPEGs, and any TurboJPEG declines, are left to OpenCV ([`decode_bgr`]
-//! returns `None`).
+//! does no file I/O; it holds the pixel limit on the size its own header reader finds. CMYK and
+//! YCCK JPEGs, and any TurboJPEG declines, are left to the `image` crate ([`decode_bgr`]
+//! returns `None`; [`crate::decode`] takes them).
 //!
 //! Through the `turbojpeg` crate's 0.5 line, which binds the TurboJPEG 2 API that Debian 12
 //! ships (its 1.x line needs TurboJPEG 3, built from source).
