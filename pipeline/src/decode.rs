@@ -435,6 +435,63 @@ mod tests {
     }
 
     #[test]
+    fn a_cmyk_jpeg_which_turbojpeg_declines_decodes_to_the_colours_opencv_gives() {
+        // Four patches of CMYK ink (white paper, cyan, magenta + yellow, black), compressed by
+        // TurboJPEG into a YCCK JPEG with Adobe's marker, as print workflows write them.
+        let (w, h) = (64usize, 32usize);
+        let mut cmyk = vec![0u8; w * h * 4];
+        for (i, px) in cmyk.chunks_exact_mut(4).enumerate() {
+            let ink: [u8; 4] = match (i % w) / 16 {
+                0 => [0, 0, 0, 0],
+                1 => [255, 0, 0, 0],
+                2 => [0, 255, 255, 0],
+                _ => [0, 0, 0, 255],
+            };
+            // Adobe's JPEGs store ink inverted (255 = none), which is what decoders expect.
+            px.copy_from_slice(&ink.map(|v| 255 - v));
+        }
+        let image = turbojpeg::Image {
+            pixels: cmyk.as_slice(),
+            width: w,
+            pitch: w * 4,
+            height: h,
+            format: turbojpeg::PixelFormat::CMYK,
+        };
+        let jpg = turbojpeg::compress(image, 95, turbojpeg::Subsamp::None)
+            .expect("compress")
+            .to_vec();
+        let header = turbojpeg::read_header(&jpg).expect("header");
+        assert_eq!(header.colorspace, turbojpeg::Colorspace::YCCK);
+        let ours = decode_bytes(&jpg, 1 << 30).expect("a YCCK JPEG decodes");
+        let theirs = imgcodecs::imdecode(
+            &Mat::from_slice(&jpg).expect("buf"),
+            imgcodecs::IMREAD_COLOR,
+        )
+        .expect("opencv");
+        assert_eq!(
+            (ours.cols(), ours.rows(), ours.typ()),
+            (64, 32, cv::CV_8UC3)
+        );
+        // BGR at each patch's centre: white, cyan, red, black.
+        for (x, want) in [
+            (8, [255, 255, 255]),
+            (24, [255, 255, 0]),
+            (40, [0, 0, 255]),
+            (56, [0, 0, 0]),
+        ] {
+            let a = ours.at_2d::<cv::Vec3b>(16, x).expect("px").0;
+            let b = theirs.at_2d::<cv::Vec3b>(16, x).expect("px").0;
+            for c in 0..3 {
+                assert!(
+                    a[c].abs_diff(b[c]) <= 2,
+                    "x {x}: ours {a:?}, OpenCV's {b:?}"
+                );
+                assert!(a[c].abs_diff(want[c]) <= 8, "x {x}: {a:?}, not {want:?}");
+            }
+        }
+    }
+
+    #[test]
     fn size_is_checked_from_the_header() {
         let png = encode(".png", &red(100, 100, cv::CV_8UC3, 255.0));
         match decode_bytes(&png, 9_999) {
