@@ -195,11 +195,10 @@ fn decode_other(
     if dw * dh > max_pixels {
         return Err(fooled(dw, dh));
     }
-    let orientation = decoder
-        .orientation()
-        .unwrap_or(image::metadata::Orientation::NoTransforms);
-    let mut img = image::DynamicImage::from_decoder(decoder).map_err(bad)?;
-    img.apply_orientation(orientation);
+    // EXIF orientation (PNG's eXIf, TIFF's tag, WebP's EXIF), turned upright below by the
+    // same code as a JPEG's.
+    let orientation = decoder.orientation().map_or(1, |o| o.to_exif());
+    let img = image::DynamicImage::from_decoder(decoder).map_err(bad)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
     let rgb: Vec<u8> = if img.color().bytes_per_pixel() / img.color().channel_count() > 1 {
         img.to_rgb16()
@@ -221,15 +220,17 @@ fn decode_other(
     for (d, s) in dst.chunks_exact_mut(3).zip(rgb.chunks_exact(3)) {
         d.copy_from_slice(&[s[2], s[1], s[0]]);
     }
+    let mat = crate::jpeg::orient(mat, orientation.into()).map_err(DecodeProblem::Undecodable)?;
     if reduction == 1 {
         return Ok(mat);
     }
-    let s = reduction as usize;
+    // The upright size (orientation may have swapped the sides).
+    let (s, upright_w, upright_h) = (reduction as i32, mat.cols(), mat.rows());
     let mut small = Mat::default();
     opencv::imgproc::resize(
         &mat,
         &mut small,
-        opencv::core::Size::new(width.div_ceil(s) as i32, height.div_ceil(s) as i32),
+        opencv::core::Size::new((upright_w + s - 1) / s, (upright_h + s - 1) / s),
         0.0,
         0.0,
         opencv::imgproc::INTER_AREA,
@@ -487,6 +488,28 @@ mod tests {
                     "x {x}: ours {a:?}, OpenCV's {b:?}"
                 );
                 assert!(a[c].abs_diff(want[c]) <= 8, "x {x}: {a:?}, not {want:?}");
+            }
+        }
+        // Stored on its side (EXIF 6) and decoded at 1/2: upright, then halved, as OpenCV's
+        // reduced decode gives it.
+        let turned = crate::jpeg::tests::with_orientation(&jpg, 6, false);
+        let ours = decode_bytes_reduced(&turned, 1 << 30, 2).expect("reduced");
+        let theirs = imgcodecs::imdecode(
+            &Mat::from_slice(&turned).expect("buf"),
+            imgcodecs::IMREAD_REDUCED_COLOR_2,
+        )
+        .expect("opencv");
+        assert_eq!((ours.cols(), ours.rows()), (16, 32));
+        assert_eq!((theirs.cols(), theirs.rows()), (16, 32));
+        // Stored column x is upright row x (a quarter turn clockwise), halved.
+        for row in [4, 12, 20, 28] {
+            let a = ours.at_2d::<cv::Vec3b>(row, 8).expect("px").0;
+            let b = theirs.at_2d::<cv::Vec3b>(row, 8).expect("px").0;
+            for c in 0..3 {
+                assert!(
+                    a[c].abs_diff(b[c]) <= 8,
+                    "row {row}: ours {a:?}, OpenCV's {b:?}"
+                );
             }
         }
     }

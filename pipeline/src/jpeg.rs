@@ -104,8 +104,9 @@ pub fn orientation(bytes: &[u8]) -> u32 {
         .unwrap_or(1)
 }
 
-/// Turns an image stored with EXIF `orientation` upright, as OpenCV's `imdecode` does.
-fn orient(mat: Mat, orientation: u32) -> Result<Mat, String> {
+/// Turns an image stored with EXIF `orientation` upright, as OpenCV's `imdecode` does (every
+/// format's decode goes through it).
+pub(crate) fn orient(mat: Mat, orientation: u32) -> Result<Mat, String> {
     let err = |e: opencv::Error| format!("OpenCV: {}", e.message);
     let flip = |m: &Mat, code: i32| -> Result<Mat, String> {
         let mut out = Mat::default();
@@ -130,7 +131,7 @@ fn orient(mat: Mat, orientation: u32) -> Result<Mat, String> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use opencv::core::Vector;
     use opencv::imgcodecs;
@@ -162,7 +163,7 @@ mod tests {
     }
 
     /// `jpg` with an APP1 EXIF segment carrying `orientation`, big- or little-endian.
-    fn with_orientation(jpg: &[u8], orientation: u16, big_endian: bool) -> Vec<u8> {
+    pub(crate) fn with_orientation(jpg: &[u8], orientation: u16, big_endian: bool) -> Vec<u8> {
         let u16b = |v: u16| {
             if big_endian {
                 v.to_be_bytes()
@@ -266,10 +267,10 @@ mod tests {
     }
 
     #[test]
-    fn what_turbojpeg_declines_goes_to_opencv() {
+    fn what_turbojpeg_declines_is_left_to_the_caller() {
         let plain = jpeg(64, 64, false);
         // Corrupt entropy-coded data (after the headers): TurboJPEG complains, so the caller
-        // falls back to OpenCV, which decides as it always has.
+        // falls back to the `image` crate, which decides.
         let mut corrupt = plain.clone();
         let n = corrupt.len();
         for b in &mut corrupt[n / 2..n - 2] {
