@@ -176,7 +176,7 @@ impl BuildConfig {
         }
         if self.batch_size > Self::MAX_BATCH_SIZE {
             return Err(Error::User(format!(
-                "--batch-size {} must be in 1..={}",
+                "--batch-size {} must be at most {} (0 = the device's default)",
                 self.batch_size,
                 Self::MAX_BATCH_SIZE
             )));
