@@ -34,10 +34,6 @@ const DETECTORS: [(&str, &str); 2] = [
     ("demo", "manifests/demo/detector.toml"),
 ];
 
-fn peak_rss_mib() -> f64 {
-    pipeline::build::peak_rss_mib()
-}
-
 /// Runs one setting in this process and prints `ms_per_image peak_rss_mib`.
 fn child(s: Setting, n: usize) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -84,7 +80,7 @@ fn child(s: Setting, n: usize) {
     println!(
         "{} {}",
         1e3 * secs / (per * s.sessions) as f64,
-        peak_rss_mib()
+        pipeline::build::peak_rss_mib()
     );
 }
 

@@ -26,7 +26,7 @@ thread_local! {
 /// Decodes a JPEG at `1 / reduction` of its stored size (rounded up, as libjpeg does), to
 /// 8-bit BGR, turned upright as its EXIF orientation says. `Ok(None)` where TurboJPEG declines
 /// or complains (CMYK and YCCK JPEGs, corrupt data, even data it would decode with a warning):
-/// those go to OpenCV, which decides as before. `Err((width, height))` when the size
+/// the caller hands those to the `image` crate. `Err((width, height))` when the size
 /// TurboJPEG's own header reader finds is over `max_pixels`, before anything is allocated
 /// (whatever another header reader saw).
 pub fn decode_bgr(
