@@ -71,6 +71,19 @@ pub fn to_smpl_axis_angle(pose: &Pose) -> Option<([f32; 3], [f32; BODY_AXIS_ANGL
     Some((root, body, translation(pose)))
 }
 
+/// The mean geodesic angle (radians) between the 21 body joints' rotations of two frames
+/// (SMPL joints 1–21; the root and the translation are left out: they say where the body is,
+/// not what pose it holds). `None` if a 6D pair of either frame is degenerate.
+pub fn body_angle(a: &Pose, b: &Pose) -> Option<f32> {
+    let mut sum = 0f32;
+    for j in 1..JOINTS {
+        let ra = rotation::sixd_to_matrix(&joint_6d(a, j))?;
+        let rb = rotation::sixd_to_matrix(&joint_6d(b, j))?;
+        sum += rotation::geodesic_angle(&ra, &rb);
+    }
+    Some(sum / BODY_JOINTS as f32)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -83,6 +96,22 @@ mod tests {
         assert_eq!(TRANSLATION.end, POSE_DIM);
         assert_eq!(joint(21), 126..132);
         assert_eq!(ROTATIONS, 0..132);
+    }
+
+    #[test]
+    fn body_angle_is_the_mean_over_the_21_body_joints_only() {
+        use rotation::{axis_angle_to_matrix, matrix_to_6d};
+        let rest = skeleton::rest_pose();
+        let mut bent = rest;
+        // One body joint by 0.42 rad, the root and the translation by anything: 0.42 / 21.
+        bent[joint(4)].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix([0.42, 0.0, 0.0])));
+        bent[joint(0)].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix([0.0, 2.0, 0.0])));
+        bent[TRANSLATION].copy_from_slice(&[5.0, 1.0, -3.0]);
+        let a = body_angle(&rest, &bent).expect("decodes");
+        assert!((a - 0.42 / 21.0).abs() < 1e-5, "{a}");
+        assert_eq!(body_angle(&rest, &rest), Some(0.0));
+        bent[joint(7)].fill(0.0);
+        assert_eq!(body_angle(&rest, &bent), None);
     }
 
     #[test]

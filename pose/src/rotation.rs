@@ -99,6 +99,18 @@ fn norm(v: [f64; 3]) -> f64 {
     (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
 }
 
+/// The geodesic angle between two rotations, in radians (`[0, π]`): the angle of `aᵀb`,
+/// from its trace, clamped so that rounding near 0 and π gives no NaN.
+pub fn geodesic_angle(a: &Mat3, b: &Mat3) -> f32 {
+    let mut trace = 0f64;
+    for i in 0..3 {
+        for k in 0..3 {
+            trace += a[k][i] as f64 * b[k][i] as f64;
+        }
+    }
+    ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos() as f32
+}
+
 /// How far `m` is from a proper rotation: the largest entry of `|MᵀM − I|` and `|det M − 1|`.
 pub fn rotation_error(m: &Mat3) -> f32 {
     let mut err = 0f32;
@@ -212,6 +224,34 @@ mod tests {
                 close(&rv, &want_rv, 2e-4),
                 "axis-angle of {aa:?}: {rv:?} vs {want_rv:?}"
             );
+        }
+    }
+
+    /// scipy's `(R_i⁻¹ R_{i+1}).magnitude()` for consecutive fixture rotations, and the
+    /// angle of each to the identity (its canonical rotation vector's norm).
+    #[test]
+    fn geodesic_angles_match_scipy() {
+        let text = include_str!("../../tests/fixtures/rotations.json");
+        let cases: Vec<serde_json::Value> = serde_json::from_str(text).expect("fixture parses");
+        let m = |c: &serde_json::Value| {
+            let v: Vec<f32> = c["rotvec"]
+                .as_array()
+                .expect("array")
+                .iter()
+                .map(|v| v.as_f64().expect("number") as f32)
+                .collect();
+            axis_angle_to_matrix([v[0], v[1], v[2]])
+        };
+        let eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        for (i, c) in cases.iter().enumerate() {
+            let next = &cases[(i + 1) % cases.len()];
+            let want = c["angle_to_next"].as_f64().expect("angle") as f32;
+            let got = geodesic_angle(&m(c), &m(next));
+            assert!((got - want).abs() < 1e-4, "case {i}: {got} vs scipy {want}");
+            let rv = matrix_to_axis_angle(&m(c));
+            let norm = (rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]).sqrt();
+            assert!((geodesic_angle(&eye, &m(c)) - norm).abs() < 1e-4);
+            assert!(geodesic_angle(&m(c), &m(c)) < 1e-3, "case {i} to itself");
         }
     }
 
