@@ -49,7 +49,7 @@ fn child() {
         batch_size: BATCH,
         log_every: 1,
         checkpoint_every: steps,
-        warmup: 1,
+        warmup: Some(1),
         shuffle_buffer: 1024,
         ..TrainConfig::default()
     };

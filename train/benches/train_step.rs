@@ -105,7 +105,7 @@ fn main() {
             batch_size: BATCH,
             log_every: 1,
             checkpoint_every: 1 + timed,
-            warmup: 1,
+            warmup: Some(1),
             shuffle_buffer: 1024,
             ..TrainConfig::default()
         };

@@ -31,35 +31,25 @@ fn camera() -> String {
 }
 
 impl Normalization {
-    /// Computed in one streaming pass (f64 sums) over the shards, their poses moved to `frame`.
-    /// Rows [`read`] leaves out are left out here too.
-    pub fn compute(
-        shards: &[PathBuf],
-        enc: &TextEncoder,
+    /// From per-channel sums of the poses and of their squares over `n` rows (std 1 where a
+    /// channel is constant).
+    pub fn from_sums(
+        sum: &[f64],
+        sq: &[f64],
+        n: f64,
         frame: Frame,
+        path: &Path,
     ) -> Result<Self, TrainError> {
-        let mut sum = vec![0f64; POSE_DIM];
-        let mut sq = vec![0f64; POSE_DIM];
-        let mut n = 0f64;
-        for s in shards {
-            for r in read(s, enc, frame)?.0 {
-                for (k, v) in r.1.iter().enumerate() {
-                    sum[k] += *v as f64;
-                    sq[k] += (*v as f64) * (*v as f64);
-                }
-                n += 1.0;
-            }
-        }
-        if n == 0.0 {
+        if n <= 0.0 {
             return Err(TrainError::Data {
-                path: shards.first().cloned().unwrap_or_default(),
+                path: path.to_path_buf(),
                 detail: "no rows".into(),
             });
         }
         let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
         let std = sum
             .iter()
-            .zip(&sq)
+            .zip(sq)
             .map(|(s, q)| {
                 let var = (q / n - (s / n) * (s / n)).max(0.0);
                 if var.sqrt() < 1e-6 {
@@ -120,8 +110,79 @@ pub type ShardRows<R> = (Vec<R>, Vec<SkippedRow>);
 /// Reads one shard's trainable rows, in `frame`; `enc` decides which captions can be trained on.
 pub type ShardReader<R> = fn(&Path, &TextEncoder, Frame) -> Result<ShardRows<R>, TrainError>;
 
-/// A pose shard row the trainer uses: caption and pose.
-pub type PoseRow = (String, [f32; POSE_DIM]);
+/// A pose shard row the trainer uses.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseRow {
+    /// The row's key.
+    pub key: String,
+    /// Its caption.
+    pub caption: String,
+    /// Its pose, in the run's frame.
+    pub pose: [f32; POSE_DIM],
+}
+
+/// A row that belongs to a group of the validation split (its key; stage 2: its clip).
+pub trait Grouped {
+    /// The group the split holds out or keeps as a whole.
+    fn group(&self) -> &str;
+}
+
+impl Grouped for PoseRow {
+    fn group(&self) -> &str {
+        &self.key
+    }
+}
+
+/// One pass over the pose shards before a run: the normalisation of the training rows, the
+/// validation split and the held-out rows (smallest hash first).
+pub struct PoseScan {
+    /// Per-channel mean and std of the rows training sees.
+    pub norm: Normalization,
+    /// Which rows are held out.
+    pub split: crate::validation::Split,
+    /// The held-out rows.
+    pub held_out: Vec<PoseRow>,
+}
+
+/// Reads every shard once ([`read`]'s rows, in `frame`): sums for the normalisation, and the
+/// validation split at `share`; the held-out rows' poses are taken back out of the sums, so
+/// that the normalisation is the training rows' alone.
+pub fn scan_poses(
+    shards: &[PathBuf],
+    enc: &TextEncoder,
+    frame: Frame,
+    share: f64,
+) -> Result<PoseScan, TrainError> {
+    let mut sum = vec![0f64; POSE_DIM];
+    let mut sq = vec![0f64; POSE_DIM];
+    let mut n = 0f64;
+    let mut select = crate::validation::Selector::default();
+    for s in shards {
+        for r in read(s, enc, frame)?.0 {
+            for (k, v) in r.pose.iter().enumerate() {
+                sum[k] += *v as f64;
+                sq[k] += (*v as f64) * (*v as f64);
+            }
+            n += 1.0;
+            select.offer(&r.key.clone(), r);
+        }
+    }
+    let (split, held_out) = select.finish(share, "rows");
+    for r in &held_out {
+        for (k, v) in r.pose.iter().enumerate() {
+            sum[k] -= *v as f64;
+            sq[k] -= (*v as f64) * (*v as f64);
+        }
+        n -= 1.0;
+    }
+    let first = shards.first().cloned().unwrap_or_default();
+    let norm = Normalization::from_sums(&sum, &sq, n, frame, &first)?;
+    Ok(PoseScan {
+        norm,
+        split,
+        held_out,
+    })
+}
 
 fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows<PoseRow>, TrainError> {
     let data_err = |e: dataset::Error| TrainError::Data {
@@ -152,7 +213,11 @@ fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows<PoseRo
         } else if r.pose.iter().any(|v| !v.is_finite()) {
             "non_finite_pose"
         } else {
-            keep.push((r.caption, pose::frame::convert(&r.pose, from, frame)));
+            keep.push(PoseRow {
+                key: r.key,
+                caption: r.caption,
+                pose: pose::frame::convert(&r.pose, from, frame),
+            });
             continue;
         };
         skipped.push(SkippedRow {
@@ -180,6 +245,8 @@ pub struct ShardStream<R = PoseRow> {
     pub skipped: Vec<SkippedRow>,
     /// The frame poses are given in.
     frame: Frame,
+    /// Groups held out for validation: never drawn.
+    held_out: std::sync::Arc<std::collections::HashSet<String>>,
 }
 
 impl ShardStream {
@@ -189,7 +256,7 @@ impl ShardStream {
     }
 }
 
-impl<R> ShardStream<R> {
+impl<R: Grouped> ShardStream<R> {
     /// A stream over `shards` whose rows `read` gives.
     pub fn with_reader(
         shards: Vec<PathBuf>,
@@ -208,7 +275,17 @@ impl<R> ShardStream<R> {
             capacity: capacity.max(1),
             rng,
             skipped: Vec::new(),
+            held_out: Default::default(),
         }
+    }
+
+    /// The stream without the rows of the `held_out` groups (the validation set).
+    pub fn holding_out(
+        mut self,
+        held_out: std::sync::Arc<std::collections::HashSet<String>>,
+    ) -> Self {
+        self.held_out = held_out;
+        self
     }
 
     fn refill(&mut self, enc: &TextEncoder) -> Result<(), TrainError> {
@@ -227,12 +304,14 @@ impl<R> ShardStream<R> {
             let (rows, skipped) =
                 (self.read)(&self.shards[self.order[self.next]], enc, self.frame)?;
             self.next += 1;
-            self.buffer.extend(rows);
+            let held_out = &self.held_out;
+            self.buffer
+                .extend(rows.into_iter().filter(|r| !held_out.contains(r.group())));
             self.skipped.extend(skipped);
             if self.next == self.order.len() && self.buffer.is_empty() {
                 return Err(TrainError::Data {
                     path: self.shards.first().cloned().unwrap_or_default(),
-                    detail: "the shards hold no trainable rows (see skipped_rows.jsonl)".into(),
+                    detail: "the shards hold no trainable rows (see skipped_rows.jsonl; rows held out for validation are not trained on)".into(),
                 });
             }
         }

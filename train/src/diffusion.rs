@@ -260,6 +260,25 @@ pub fn hybrid_loss(
     t: &[usize],
     vb_weight: f64,
 ) -> LossTerms {
+    let (mse, vb) = hybrid_terms(s, model_out, x0, xt, noise, t);
+    let loss = (mse.clone() + vb.clone() * vb_weight).mean();
+    LossTerms {
+        loss,
+        mse: mse.mean(),
+        vb: vb.mean(),
+    }
+}
+
+/// The two terms of [`hybrid_loss`] row by row (`[batch, 1]` each: v MSE, bound term in bits
+/// per dimension), before they are averaged: validation reports them per timestep bucket.
+pub fn hybrid_terms(
+    s: &Schedule,
+    model_out: Tensor<2>,
+    x0: Tensor<2>,
+    xt: Tensor<2>,
+    noise: Tensor<2>,
+    t: &[usize],
+) -> (Tensor<2>, Tensor<2>) {
     let [b, two_d] = model_out.dims();
     let dims = two_d / 2;
     let v = model_out.clone().slice([0..b, 0..dims]);
@@ -284,12 +303,7 @@ pub fn hybrid_loss(
     let at_zero: Vec<f32> = t.iter().map(|&i| if i == 0 { 1.0 } else { 0.0 }).collect();
     let mask = Tensor::<2>::from_data(TensorData::new(at_zero, [b, 1]), &kl.device());
     let vb = mask.clone() * nll + (mask.neg() + 1.0) * kl;
-    let loss = (mse.clone() + vb.clone() * vb_weight).mean();
-    LossTerms {
-        loss,
-        mse: mse.mean(),
-        vb: vb.mean(),
-    }
+    (mse, vb)
 }
 
 #[cfg(test)]

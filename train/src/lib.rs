@@ -5,7 +5,8 @@
 //! convolutions, timestep and pooled-text conditioning, cross-attention to text tokens), the
 //! frozen text encoders ([`text`]), named parameter files and the EMA ([`params`]), the
 //! training loop ([`trainer`], over [`data`] and [`run_files`]; data-parallel over MPI through
-//! [`collective`] and `replicas`) and sampling ([`sampler`]).
+//! [`collective`] and `replicas`), validation on a held-out split ([`validation`]: per-bucket
+//! losses and pose-space retrieval at every `eval_every` steps) and sampling ([`sampler`]).
 //!
 //! `train` reads only shards (through `dataset`), the text encoder's folder and its run folder;
 //! it knows nothing of ONNX, images or pictures, and no library code names a backend: it comes
@@ -26,5 +27,8 @@ pub mod temporal;
 pub mod text;
 pub mod trainer;
 pub mod unet;
+mod validate_motion;
+mod validate_pose;
+pub mod validation;
 
 pub use error::TrainError;

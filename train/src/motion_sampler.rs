@@ -16,7 +16,7 @@ use crate::rng::Rng;
 use crate::run_files::read_json;
 use crate::sampler::{SampleConfig, denoise, load_encoder, run_settings};
 use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
-use crate::text::TextEncoder;
+use crate::text::{TextBatch, TextEncoder};
 
 /// A trained stage-2 run, loaded for sampling.
 pub struct MotionRun {
@@ -125,17 +125,35 @@ impl MotionRun {
         let b = texts.len();
         let cond = self.encoder.encode(texts, false, device)?;
         let null = self.encoder.encode(&vec![""; b], false, device)?;
-        let cond_kv = self.model.text_context(cond.tokens, cond.mask);
-        let null_kv = self.model.text_context(null.tokens, null.mask);
-        let mask = FrameMask::new(&vec![frames; b], frames, device);
-        denoise(&self.schedule, cfg, b * frames, rng, device, |x, s| {
-            let t = vec![s; b];
-            (
-                self.model
-                    .forward(x.clone(), &mask, &t, &cond_kv, cond.pooled.clone()),
-                self.model
-                    .forward(x, &mask, &t, &null_kv, null.pooled.clone()),
-            )
-        })
+        let lengths = vec![frames; b];
+        sample_motions(&self.model, &self.schedule, cond, null, &lengths, cfg, rng, device)
     }
+}
+
+/// Guided samples of `model`, one motion per row of `cond` (`null`: the null text) of
+/// `lengths[i]` frames, padded to the longest (padded frames masked, their values noise):
+/// `[b × F × 135]`, normalised. What `tpp sample motion` and validation both run.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn sample_motions(
+    model: &MotionUNet,
+    schedule: &Schedule,
+    cond: TextBatch,
+    null: TextBatch,
+    lengths: &[usize],
+    cfg: &SampleConfig,
+    rng: &mut Rng,
+    device: &Device,
+) -> Result<Vec<f32>, TrainError> {
+    let b = lengths.len();
+    let frames = lengths.iter().copied().max().unwrap_or(1);
+    let cond_kv = model.text_context(cond.tokens, cond.mask);
+    let null_kv = model.text_context(null.tokens, null.mask);
+    let mask = FrameMask::new(lengths, frames, device);
+    denoise(schedule, cfg, b * frames, rng, device, |x, s| {
+        let t = vec![s; b];
+        (
+            model.forward(x.clone(), &mask, &t, &cond_kv, cond.pooled.clone()),
+            model.forward(x, &mask, &t, &null_kv, null.pooled.clone()),
+        )
+    })
 }

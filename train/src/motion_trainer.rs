@@ -39,7 +39,8 @@ use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::text::{TextBatch, TextEncoder};
 use crate::trainer::{
     Advanced, RunState, StepEnv, StepLog, TextCache, TrainConfig, TrainSummary, agree,
-    check_encoder, check_resumed_config, drive, load_optimizer, optimizer, share_state, update,
+    check_encoder, check_resumed_config, drive, load_optimizer, optimizer, salt, share_split,
+    share_state, update,
 };
 use crate::unet::PoseUNetConfig;
 
@@ -118,6 +119,11 @@ pub struct MotionData {
 /// A motion example as training uses it.
 #[derive(Debug, Clone)]
 pub struct MotionRow {
+    /// The example's key.
+    pub key: String,
+    /// The clip it comes from ([`crate::validation::clip_of`]): the validation split holds
+    /// out whole clips, their mirror images and sub-ranges with them.
+    pub clip: String,
     /// The captions that have tokens (none: the null text).
     pub captions: Vec<String>,
     /// The frames, in the run's frame.
@@ -188,7 +194,13 @@ fn read_with(
             .iter()
             .map(|p| pose::frame::convert(p, Frame::Training, frame))
             .collect();
-        rows.push(MotionRow { captions, frames });
+        let clip = crate::validation::clip_of(&r.key, r.mirrored).to_string();
+        rows.push(MotionRow {
+            key: r.key,
+            clip,
+            captions,
+            frames,
+        });
     }
     Ok((rows, skipped))
 }
@@ -213,21 +225,82 @@ pub fn read_unconditional(
     read_with(path, enc, frame, false)
 }
 
+impl crate::data::Grouped for MotionRow {
+    fn group(&self) -> &str {
+        &self.clip
+    }
+}
+
+/// The motion data scanned before a run: the normalisation of the clips training sees, the
+/// validation split (by clip) and one held-out example of each of the first held-out clips
+/// (smallest hash first; the example of smallest key), at most `examples`.
+pub(crate) struct MotionScan {
+    pub(crate) norm: Normalization,
+    pub(crate) split: crate::validation::Split,
+    pub(crate) held_out: Vec<MotionRow>,
+}
+
+/// Two passes over the conditional shards: the clips (for the split), then the normalisation
+/// without the held-out clips and their examples.
+pub(crate) fn scan_motions(
+    stage1: &Normalization,
+    shards: &[PathBuf],
+    enc: &TextEncoder,
+    frame: Frame,
+    share: f64,
+    examples: usize,
+) -> Result<MotionScan, TrainError> {
+    let mut clips = std::collections::BTreeSet::new();
+    for s in shards {
+        clips.extend(read_motions(s, enc, frame)?.0.into_iter().map(|r| r.clip));
+    }
+    let mut select = crate::validation::Selector::<()>::default();
+    clips.iter().for_each(|c| select.offer(c, ()));
+    let (split, _) = select.finish(share, "clips");
+    let held = split.key_set();
+    let rank: std::collections::HashMap<&str, usize> = split
+        .keys
+        .iter()
+        .take(examples)
+        .enumerate()
+        .map(|(i, k)| (k.as_str(), i))
+        .collect();
+    let mut chosen: Vec<Option<MotionRow>> = vec![None; rank.len()];
+    let norm = motion_normalization(stage1, shards, enc, frame, |row| {
+        if let Some(&i) = rank.get(row.clip.as_str())
+            && chosen[i].as_ref().is_none_or(|c| row.key < c.key)
+            && !row.captions.is_empty()
+        {
+            chosen[i] = Some(row.clone());
+        }
+        held.contains(&row.clip)
+    })?;
+    Ok(MotionScan {
+        norm,
+        split,
+        held_out: chosen.into_iter().flatten().collect(),
+    })
+}
+
 /// The stage-1 normalisation adapted to the motions: the translation channels' mean and std
 /// taken over every frame of the motions; each rotation channel keeps the stage-1 mean, and its
 /// std widens to the motions' RMS distance from that mean where that is larger, so that a
 /// channel the stage-1 poses barely varied, or where they sat elsewhere (a small or synthetic
 /// pose set), does not blow the motions' values up: they stay within a few units. Rows the
-/// reader skips are left out.
+/// reader skips are left out, and so are the clips `held_out` names (the validation set).
 fn motion_normalization(
     stage1: &Normalization,
     shards: &[PathBuf],
     enc: &TextEncoder,
     frame: Frame,
+    mut held_out: impl FnMut(&MotionRow) -> bool,
 ) -> Result<Normalization, TrainError> {
     let (mut sum, mut sq, mut n) = (vec![0f64; POSE_DIM], vec![0f64; POSE_DIM], 0f64);
     for s in shards {
         for row in read_motions(s, enc, frame)?.0 {
+            if held_out(&row) {
+                continue;
+            }
             for p in &row.frames {
                 for (k, &v) in p.iter().enumerate() {
                     sum[k] += v as f64;
@@ -329,7 +402,7 @@ fn open_run(
     encoder: &TextEncoder,
     text_dir: &Path,
     device: &Device,
-) -> Result<(RunState<MotionUNet>, MotionUNetConfig), TrainError> {
+) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
     let spatial_cfg: PoseUNetConfig = read_json(&init.join("config.json"))?;
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
     model_cfg.validate().map_err(TrainError::Config)?;
@@ -355,20 +428,22 @@ fn open_run(
                 run.display()
             )));
         }
-        crate::run_files::DataRecord::check(run, &all)?;
-        check_resumed_config(run, cfg)?;
     }
+    let examples = cfg
+        .eval_captions
+        .unwrap_or(crate::validation::MOTION_CAPTIONS);
+    let stage1: Normalization = read_json(&init.join("normalization.json"))?;
+    let frame = stage1.frame()?;
     if !ckpt_path.exists() {
-        let stage1: Normalization = read_json(&init.join("normalization.json"))?;
-        let frame = stage1.frame()?;
-        let norm = motion_normalization(&stage1, &data.shards, encoder, frame)?;
+        let scan = scan_motions(&stage1, &data.shards, encoder, frame, cfg.val_share, examples)?;
+        let norm = scan.norm;
         std::fs::create_dir_all(run).map_err(io("create", run))?;
         write_json(&run.join("text_encoder.json"), &text_record)?;
         write_json(&run.join("normalization.json"), &norm)?;
         write_json(&run.join("config.json"), &model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
         write_json(&run.join("motion.json"), &record)?;
-        crate::run_files::DataRecord::write(run, &all)?;
+        crate::run_files::DataRecord::write(run, &all, &scan.split)?;
         let spatial = params::load(
             model_cfg.spatial.init(device).map_err(TrainError::Config)?,
             &init.join("ema.safetensors"),
@@ -389,8 +464,11 @@ fn open_run(
                 skipped: 0,
             },
             model_cfg,
+            (scan.split, scan.held_out),
         ));
     }
+    let split = crate::run_files::DataRecord::check(run, &all)?;
+    check_resumed_config(run, cfg)?;
     let saved: MotionUNetConfig = read_json(&run.join("config.json"))?;
     let saved_record: MotionRunRecord = read_json(&run.join("motion.json"))?;
     read_json::<TextEncoderRecord>(&run.join("text_encoder.json"))?.check(&text_record, run)?;
@@ -416,6 +494,21 @@ fn open_run(
     let dir = run.join(&ck.dir);
     let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
     let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
+    let held = match split.absent {
+        Some(_) => (split, Vec::new()),
+        None => {
+            // The held-out examples again (the same by construction, on the recorded data).
+            let scan = scan_motions(&stage1, &data.shards, encoder, frame, split.share, examples)?;
+            if scan.split.keys != split.keys {
+                return Err(TrainError::Config(format!(
+                    "{}: the data no longer gives the validation split its data.json records; \
+                     resume it with the same data, or use another --out",
+                    run.display()
+                )));
+            }
+            (split, scan.held_out)
+        }
+    };
     Ok((
         RunState {
             norm: read_json(&run.join("normalization.json"))?,
@@ -427,8 +520,12 @@ fn open_run(
             skipped: ck.skipped,
         },
         saved,
+        held,
     ))
 }
+
+/// A stage-2 run's validation split and its held-out examples.
+type HeldMotions = (crate::validation::Split, Vec<MotionRow>);
 
 /// A motion U-Net of `cfg`'s architecture (weights to be loaded).
 pub(crate) fn build(cfg: &MotionUNetConfig, device: &Device) -> Result<MotionUNet, TrainError> {
@@ -530,7 +627,7 @@ fn step(
     env: &StepEnv<'_>,
     batch: MotionBatch,
     text: TextBatch,
-    lr: f64,
+    done: usize,
 ) -> (RunState<MotionUNet>, Option<(f64, f64, f64)>) {
     let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
     let (b, f, g) = (batch.lengths.len(), batch.frames, cfg.batch_size);
@@ -564,7 +661,7 @@ fn step(
         &real_t,
         vb_weight,
     );
-    update(st, terms, lr, env, n)
+    update(st, terms, done, env, n)
 }
 
 /// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on
@@ -582,6 +679,9 @@ pub fn train_motion(
     world: &World,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
+    check_init(init)?;
+    let spatial: PoseUNetConfig = read_json(&init.join("config.json"))?;
+    let cfg = &cfg.for_model(&spatial);
     check_inputs(data, init, cfg, mcfg)?;
     cfg.check_world(world)?;
     agree(world, &(cfg, mcfg, data, init, text_dir))?;
@@ -590,11 +690,15 @@ pub fn train_motion(
     // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
     let encoder = crate::sampler::load_encoder(init, Some(&text_dir), device)?;
     let model_cfg = MotionUNetConfig::of(read_json(&init.join("config.json"))?);
-    let root = match world.is_root() {
-        true => Some(open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?.0),
-        false => None,
+    let (root, held) = match world.is_root() {
+        true => {
+            let (st, _, held) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
+            (Some(st), Some(held))
+        }
+        false => (None, None),
     };
     let st = share_state(world, root, cfg, || build(&model_cfg, device))?;
+    let split = share_split(world, held.as_ref().map(|h| &h.0))?;
     mcfg.validate(model_cfg.max_frames)?;
     let frame = st.norm.frame()?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
@@ -608,10 +712,11 @@ pub fn train_motion(
         )
     };
     let mut draw = Draw {
-        cond: stream(&data.shards, 0x5EED, read_motions),
+        cond: stream(&data.shards, salt::MOTION_STREAM, read_motions)
+            .holding_out(std::sync::Arc::new(split.key_set())),
         uncond: (!data.unconditional.is_empty())
-            .then(|| stream(&data.unconditional, 0x0C0D, read_unconditional)),
-        rng: Rng(cfg.seed ^ 0xD8A3),
+            .then(|| stream(&data.unconditional, salt::UNCONDITIONAL_STREAM, read_unconditional)),
+        rng: Rng(cfg.seed ^ salt::MOTION_DRAW),
     };
     for _ in 0..st.start {
         draw.batch(&encoder, &st.norm, cfg, mcfg)?;
@@ -624,6 +729,18 @@ pub fn train_motion(
     let mut cache = TextCache::new(cfg.text_cache);
     let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
+    let mut validate = match held {
+        Some((split, rows)) if split.absent.is_none() => Some(
+            crate::validate_motion::MotionValidation::new(
+                rows, &st.norm, &encoder, cfg, mcfg, device,
+            )?,
+        ),
+        _ => None,
+    };
+    let sched = &schedule;
+    let mut evaluate = validate
+        .as_mut()
+        .map(|v| move |st: &RunState<MotionUNet>| v.run(&st.model, &st.ema, sched));
     let advance =
         |slot: &mut Option<RunState<MotionUNet>>, done: usize| -> Result<Advanced, TrainError> {
             let st = slot.take().expect("state is put back after every step");
@@ -632,7 +749,7 @@ pub fn train_motion(
                 .batch(&encoder, &st.norm, cfg, mcfg)?
                 .share(env.part.clone());
             let text = cache.batch(&encoder, &batch.captions, device)?;
-            let (next, terms) = step(st, &env, batch, text, cfg.lr_at(done));
+            let (next, terms) = step(st, &env, batch, text, done);
             *slot = Some(next);
             let mut skipped = std::mem::take(&mut draw.cond.skipped);
             if let Some(u) = &mut draw.uncond {
@@ -640,7 +757,10 @@ pub fn train_motion(
             }
             Ok((terms, skipped, env.sync.take()))
         };
-    drive(run, cfg, st, skipped_rows, world, advance, on_log)
+    let evaluator = evaluate.as_mut().map(|e| {
+        e as &mut dyn FnMut(&RunState<MotionUNet>) -> Result<crate::validation::Validation, TrainError>
+    });
+    drive(run, cfg, st, skipped_rows, world, advance, evaluator, &split, on_log)
 }
 
 #[cfg(test)]

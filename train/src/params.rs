@@ -67,6 +67,18 @@ impl ModuleVisitor for Collect {
     }
 }
 
+/// A tensor's values on the host as f32; `what` names it in the error (a device that cannot
+/// give its data back is a backend failure, never silently empty data).
+pub fn to_host<const D: usize>(
+    t: Tensor<D>,
+    what: &str,
+) -> Result<Vec<f32>, crate::TrainError> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .map_err(|e| crate::TrainError::Backend(format!("read {what} back as f32 ({e:?})")))
+}
+
 /// Every float parameter of `m`: (name, shape, values).
 pub fn collect<M: Module>(m: &M) -> Vec<(String, Vec<usize>, Vec<f32>)> {
     let mut c = Collect::default();

@@ -14,6 +14,7 @@ use crate::params;
 use crate::rng::Rng;
 use crate::text::TextEncoder;
 use crate::trainer::StepLog;
+use crate::validation::Split;
 
 /// Where a run stands; `checkpoint.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -240,13 +241,18 @@ pub struct DataFile {
     pub sha256: String,
 }
 
-/// Exactly which files a run trains on; `data.json`, written when the run starts. A resumed
-/// run must be given the same set (paths and sizes: hashing every shard again at each resume
-/// would cost minutes at paper scale), or it is refused with the difference named.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// Exactly which files a run trains on, and which of their rows it holds out; `data.json`,
+/// written when the run starts. A resumed run must be given the same set (paths and sizes:
+/// hashing every shard again at each resume would cost minutes at paper scale), or it is
+/// refused with the difference named.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DataRecord {
     /// The files, in the order training reads them.
     pub files: Vec<DataFile>,
+    /// The validation split (absent in runs recorded before validation sets existed, which
+    /// train on every row).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<Split>,
 }
 
 impl DataRecord {
@@ -262,7 +268,7 @@ impl DataRecord {
     }
 
     /// Writes `data.json` of a run that starts now (replacing one a failed start left).
-    pub(crate) fn write(run: &Path, shards: &[PathBuf]) -> Result<(), TrainError> {
+    pub(crate) fn write(run: &Path, shards: &[PathBuf], split: &Split) -> Result<(), TrainError> {
         let files = Self::sizes(shards)?
             .into_iter()
             .map(|(p, bytes)| {
@@ -273,18 +279,29 @@ impl DataRecord {
                 })
             })
             .collect::<Result<_, TrainError>>()?;
-        write_json(&run.join("data.json"), &DataRecord { files })
+        let record = DataRecord {
+            files,
+            validation: Some(split.clone()),
+        };
+        write_json(&run.join("data.json"), &record)
     }
 
     /// Checks a resumed run's files against its `data.json` (a run from before `data.json`
-    /// existed gets one now).
-    pub(crate) fn check(run: &Path, shards: &[PathBuf]) -> Result<(), TrainError> {
+    /// existed gets one now) and returns its validation split ([`Split::before_validation`]
+    /// for a run recorded without one).
+    pub(crate) fn check(run: &Path, shards: &[PathBuf]) -> Result<Split, TrainError> {
         let path = run.join("data.json");
         if !path.exists() {
-            return Self::write(run, shards);
+            let split = Split::before_validation();
+            Self::write(run, shards, &split)?;
+            return Ok(split);
         }
         let now = Self::sizes(shards)?;
         let was: DataRecord = read_json(&path)?;
+        let split = was
+            .validation
+            .clone()
+            .unwrap_or_else(Split::before_validation);
         let before: HashSet<(&Path, u64)> = was
             .files
             .iter()
@@ -292,7 +309,7 @@ impl DataRecord {
             .collect();
         let after: HashSet<(&Path, u64)> = now.iter().map(|(p, b)| (p.as_path(), *b)).collect();
         if before == after {
-            return Ok(());
+            return Ok(split);
         }
         let list = |v: Vec<&(&Path, u64)>| {
             let mut names: Vec<String> = v

@@ -14,7 +14,7 @@ use crate::error::TrainError;
 use crate::params;
 use crate::rng::Rng;
 use crate::run_files::{TextEncoderRecord, read_json};
-use crate::text::TextEncoder;
+use crate::text::{TextBatch, TextEncoder};
 use crate::trainer::TrainConfig;
 use crate::unet::{PoseUNet, PoseUNetConfig};
 use pose::POSE_DIM;
@@ -199,19 +199,32 @@ impl Run {
         let n = texts.len();
         let cond = self.encoder.encode(texts, false, device)?;
         let null = self.encoder.encode(&vec![""; n], false, device)?;
-        // The text's keys and values do not change between steps: projected once.
-        let cond_kv = self.model.text_context(cond.tokens, cond.mask);
-        let null_kv = self.model.text_context(null.tokens, null.mask);
-        denoise(&self.schedule, cfg, n, rng, device, |x, s| {
-            let t = vec![s; n];
-            (
-                self.model
-                    .forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone()),
-                self.model
-                    .forward_with(x, &t, &null_kv, null.pooled.clone()),
-            )
-        })
+        sample_guided(&self.model, &self.schedule, cond, null, cfg, rng, device)
     }
+}
+
+/// Guided samples of `model`, one per row of `cond` (`null`: the null text, as many rows),
+/// normalised; what `tpp sample pose` and validation both run.
+pub(crate) fn sample_guided(
+    model: &PoseUNet,
+    schedule: &Schedule,
+    cond: TextBatch,
+    null: TextBatch,
+    cfg: &SampleConfig,
+    rng: &mut Rng,
+    device: &Device,
+) -> Result<Vec<f32>, TrainError> {
+    let n = cond.pooled.dims()[0];
+    // The text's keys and values do not change between steps: projected once.
+    let cond_kv = model.text_context(cond.tokens, cond.mask);
+    let null_kv = model.text_context(null.tokens, null.mask);
+    denoise(schedule, cfg, n, rng, device, |x, s| {
+        let t = vec![s; n];
+        (
+            model.forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone()),
+            model.forward_with(x, &t, &null_kv, null.pooled.clone()),
+        )
+    })
 }
 
 /// The denoising loop of every sampler: `rows` rows of pose channels from noise, where

@@ -26,7 +26,7 @@ use pose::POSE_DIM;
 use serde::{Deserialize, Serialize};
 
 use crate::collective::World;
-use crate::data::{Normalization, ShardStream};
+use crate::data::{Normalization, PoseRow, ShardStream};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::{TrainError, io};
 use crate::params;
@@ -38,6 +38,25 @@ use crate::run_files::{
 };
 use crate::text::{TextBatch, TextEncoder};
 use crate::unet::{PoseUNet, PoseUNetConfig};
+use crate::validation::{Split, Validation};
+
+/// How the EMA's decay moves over a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EmaSchedule {
+    /// `ema_decay` from the first update (runs recorded before the warm-up rule): after n
+    /// updates the EMA still holds `ema_decay^n` of the initial weights (0.999^600 ≈ 55 %).
+    Constant,
+    /// The decay at update n (0-based) is `min(ema_decay, (1 + n) / (10 + n))`, Improved
+    /// DDPM's / ADM's rule (diffusers' `EMAModel` without `use_ema_warmup`; TensorFlow's
+    /// `ExponentialMovingAverage(num_updates=…)`): early on the EMA tracks the model, and it
+    /// averages over a window of about n / 9 updates that grows with the run until it reaches
+    /// `1 / (1 − ema_decay)`. The initial weights keep `9! · n! / (n + 9)!` of the EMA (below
+    /// 1e-13 after 600 updates). Chosen over the inverse-gamma form
+    /// (`1 − (1 + n / γ)^−p`, diffusers' `use_ema_warmup`) because it has no extra settings to
+    /// choose and forgets the initialisation as fast at every run length.
+    Warmup,
+}
 
 /// Training settings, with named defaults; saved as `train.json` in the run folder.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -47,16 +66,20 @@ pub struct TrainConfig {
     pub steps: usize,
     /// Poses per step.
     pub batch_size: usize,
-    /// Peak learning rate.
-    pub lr: f64,
-    /// Linear warm-up steps.
-    pub warmup: usize,
+    /// Peak learning rate; unset: the model's ([`PoseUNetConfig::default_lr`], by its widest
+    /// level), which a run records in `train.json` when it starts.
+    pub lr: Option<f64>,
+    /// Linear warm-up steps; unset (`null`): [`TrainConfig::WARMUP_SHARE`] of `steps`, at most
+    /// [`TrainConfig::WARMUP_MAX`].
+    pub warmup: Option<usize>,
     /// AdamW weight decay.
     pub weight_decay: f32,
     /// Gradient norm clipping.
     pub grad_clip: f32,
-    /// EMA decay per step.
+    /// EMA decay per step (its ceiling under the `warmup` schedule).
     pub ema_decay: f32,
+    /// How the EMA decay moves over the run.
+    pub ema_schedule: EmaSchedule,
     /// Fraction of captions replaced by the null text (classifier-free guidance).
     pub cond_drop: f64,
     /// Diffusion steps T.
@@ -73,6 +96,16 @@ pub struct TrainConfig {
     pub shuffle_buffer: usize,
     /// Captions whose text embeddings are kept (0 = no cache).
     pub text_cache: usize,
+    /// Share of the rows (stage 1) or clips (stage 2) held out for validation, by key hash;
+    /// at least [`crate::validation::MIN_HELD_OUT`] and at most
+    /// [`crate::validation::MAX_HELD_OUT`]. 0: no validation set.
+    pub val_share: f64,
+    /// Steps between validations (and at the last step); unset: 10 per run, at least every
+    /// [`TrainConfig::EVAL_EVERY_MAX`] steps.
+    pub eval_every: Option<usize>,
+    /// Validation captions sampled for retrieval at each validation; unset: 256 for stage 1,
+    /// 64 for stage 2 (a motion costs its frames). 0: no retrieval.
+    pub eval_captions: Option<usize>,
 }
 
 impl Default for TrainConfig {
@@ -80,11 +113,12 @@ impl Default for TrainConfig {
         Self {
             steps: 10_000,
             batch_size: 256,
-            lr: 1e-4,
-            warmup: 500,
+            lr: None,
+            warmup: None,
             weight_decay: 0.0,
             grad_clip: 1.0,
             ema_decay: 0.999,
+            ema_schedule: EmaSchedule::Warmup,
             cond_drop: 0.1,
             diffusion_steps: Schedule::STEPS,
             vb_weight: None,
@@ -93,6 +127,9 @@ impl Default for TrainConfig {
             log_every: 10,
             shuffle_buffer: 10_000,
             text_cache: 100_000,
+            val_share: 0.01,
+            eval_every: None,
+            eval_captions: None,
         }
     }
 }
@@ -100,6 +137,71 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// The largest learning rate accepted (AdamW diverges long before).
     pub const MAX_LR: f64 = 1.0;
+    /// The default warm-up's share of the run.
+    pub const WARMUP_SHARE: f64 = 0.05;
+    /// The longest default warm-up (the old fixed default, which suits long runs).
+    pub const WARMUP_MAX: usize = 500;
+    /// Validations per run when `eval_every` is unset.
+    pub const EVALS_PER_RUN: usize = 10;
+    /// The most steps between validations when `eval_every` is unset.
+    pub const EVAL_EVERY_MAX: usize = 1000;
+
+    /// The warm-up of this run: `warmup` as given, else [`TrainConfig::WARMUP_SHARE`] of the
+    /// steps (rounded down), at most [`TrainConfig::WARMUP_MAX`].
+    pub fn warmup_steps(&self) -> usize {
+        self.warmup.unwrap_or_else(|| {
+            ((self.steps as f64 * Self::WARMUP_SHARE) as usize).min(Self::WARMUP_MAX)
+        })
+    }
+
+    /// Steps between validations: `eval_every` as given, else a tenth of the run (rounded
+    /// up), at most [`TrainConfig::EVAL_EVERY_MAX`].
+    pub fn eval_interval(&self) -> usize {
+        self.eval_every.unwrap_or_else(|| {
+            self.steps
+                .div_ceil(Self::EVALS_PER_RUN)
+                .clamp(1, Self::EVAL_EVERY_MAX)
+        })
+    }
+
+    /// The EMA decay of update `n` (0-based: the update after step `n + 1`'s optimiser step).
+    pub fn ema_decay_at(&self, n: usize) -> f32 {
+        match self.ema_schedule {
+            EmaSchedule::Constant => self.ema_decay,
+            EmaSchedule::Warmup => {
+                let warm = (1.0 + n as f64) / (10.0 + n as f64);
+                (warm as f32).min(self.ema_decay)
+            }
+        }
+    }
+
+    /// A run's `train.json` as recorded: a record from before [`EmaSchedule`] existed
+    /// trained with [`EmaSchedule::Constant`], and keeps it (a missing key elsewhere takes
+    /// today's default). The second value says whether the record predates the schedule.
+    pub fn from_record(text: &str, path: &Path) -> Result<(Self, bool), TrainError> {
+        let bad = |detail: String| TrainError::Data {
+            path: path.to_path_buf(),
+            detail,
+        };
+        let mut v: serde_json::Value =
+            serde_json::from_str(text).map_err(|e| bad(format!("not JSON: {e}")))?;
+        let obj = v
+            .as_object_mut()
+            .ok_or_else(|| bad("not a JSON object".into()))?;
+        let legacy = !obj.contains_key("ema_schedule");
+        if legacy {
+            obj.insert("ema_schedule".into(), serde_json::json!("constant"));
+        }
+        let cfg = serde_json::from_value(v).map_err(|e| bad(format!("not a training config: {e}")))?;
+        Ok((cfg, legacy))
+    }
+
+    /// Reads `train.json` of `run` ([`TrainConfig::from_record`]).
+    pub fn read_record(run: &Path) -> Result<(Self, bool), TrainError> {
+        let path = run.join("train.json");
+        let text = std::fs::read_to_string(&path).map_err(io("read", &path))?;
+        Self::from_record(&text, &path)
+    }
 
     /// Checks every setting; the error names the setting and the value.
     pub fn validate(&self) -> Result<(), TrainError> {
@@ -122,8 +224,10 @@ impl TrainConfig {
         if !(0.0..=1.0).contains(&self.cond_drop) {
             return bad("cond_drop", &self.cond_drop, "must be in [0, 1]");
         }
-        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr <= Self::MAX_LR) {
-            return bad("lr", &self.lr, "must be a number in (0, 1]");
+        if let Some(lr) = self.lr
+            && !(lr.is_finite() && lr > 0.0 && lr <= Self::MAX_LR)
+        {
+            return bad("lr", &lr, "must be a number in (0, 1]");
         }
         let weight_decay = self.weight_decay as f64;
         if !(weight_decay.is_finite() && (0.0..=1.0).contains(&weight_decay)) {
@@ -143,6 +247,21 @@ impl TrainConfig {
             && !(w.is_finite() && (0.0..=f32::MAX as f64).contains(&w))
         {
             return bad("vb_weight", &w, "must be a number >= 0 (and an f32)");
+        }
+        if !(0.0..0.5).contains(&self.val_share) {
+            return bad("val_share", &self.val_share, "must be in [0, 0.5)");
+        }
+        if self.eval_every == Some(0) {
+            return bad("eval_every", &0, "must be at least 1 (or unset)");
+        }
+        if let Some(n) = self.eval_captions
+            && n > crate::validation::MAX_EVAL_CAPTIONS
+        {
+            return bad(
+                "eval_captions",
+                &n,
+                &format!("must be at most {}", crate::validation::MAX_EVAL_CAPTIONS),
+            );
         }
         for (name, v) in [
             ("checkpoint_every", self.checkpoint_every),
@@ -199,14 +318,29 @@ impl TrainConfig {
         world.rank() * b..(world.rank() + 1) * b
     }
 
+    /// The settings with what depends on the model filled in: `lr` from
+    /// [`PoseUNetConfig::default_lr`] when unset.
+    pub fn for_model(&self, model: &PoseUNetConfig) -> Self {
+        Self {
+            lr: Some(self.lr.unwrap_or_else(|| model.default_lr())),
+            ..self.clone()
+        }
+    }
+
+    /// The peak learning rate ([`TrainConfig::for_model`] sets it; unset, the tiny preset's).
+    pub fn peak_lr(&self) -> f64 {
+        self.lr.unwrap_or(PoseUNetConfig::LR_NARROW)
+    }
+
     /// The learning rate at `step`: linear warm-up, then cosine decay to 0.
     pub fn lr_at(&self, step: usize) -> f64 {
-        if step < self.warmup {
-            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        let (lr, warmup) = (self.peak_lr(), self.warmup_steps());
+        if step < warmup {
+            return lr * (step + 1) as f64 / warmup as f64;
         }
-        let span = (self.steps - self.warmup).max(1) as f64;
-        let p = ((step - self.warmup) as f64 / span).min(1.0);
-        self.lr * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
+        let span = self.steps.saturating_sub(warmup).max(1) as f64;
+        let p = ((step - warmup) as f64 / span).min(1.0);
+        lr * 0.5 * (1.0 + (std::f64::consts::PI * p).cos())
     }
 }
 
@@ -234,6 +368,9 @@ pub struct StepLog {
     /// See `sync_ms`.
     #[serde(default)]
     pub allreduce_ms: f64,
+    /// What the validation of this step measured (every `eval_every` steps and at the last).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub validation: Option<Validation>,
 }
 
 /// What a training run did.
@@ -256,6 +393,18 @@ pub struct TrainSummary {
     /// Checkpoints at which a rank's weights had drifted from rank 0's and were reset to them
     /// (0 in a healthy run: every rank applies the same update to the same weights).
     pub replica_resyncs: usize,
+    /// The warm-up steps of the learning rate.
+    pub warmup: usize,
+    /// How the EMA decay moved.
+    pub ema_schedule: EmaSchedule,
+    /// Rows (stage 2: clips) held out for validation.
+    pub held_out: usize,
+    /// The last validation of this invocation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation: Option<Validation>,
+    /// Why there is no validation, when there is none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub validation_absent: Option<String>,
 }
 
 /// Text embeddings per caption, kept on the host.
@@ -405,7 +554,8 @@ pub(crate) fn check_encoder(
 }
 
 /// Opens the run folder: records (or checks) the text encoder, then resumes from the
-/// checkpoint or starts fresh (normalisation, config files, seeded initial weights).
+/// checkpoint or starts fresh (the data scanned for normalisation and the validation split,
+/// config files, seeded initial weights). Returns the state and the held-out rows.
 fn open_run(
     run: &Path,
     shards: &[PathBuf],
@@ -414,7 +564,7 @@ fn open_run(
     encoder: &TextEncoder,
     text_dir: &Path,
     device: &Device,
-) -> Result<RunState, TrainError> {
+) -> Result<(RunState, Held), TrainError> {
     std::fs::create_dir_all(run).map_err(io("create", run))?;
     let text_record = TextEncoderRecord::of(text_dir, encoder)?;
     let text_path = run.join("text_encoder.json");
@@ -428,24 +578,26 @@ fn open_run(
     let norm_path = run.join("normalization.json");
     if !ckpt_path.exists() {
         // New runs train in the training frame (y up, facing +z), as stage 2 does.
-        let norm = Normalization::compute(shards, encoder, pose::frame::Frame::Training)?;
-        write_json(&norm_path, &norm)?;
+        let frame = pose::frame::Frame::Training;
+        let scan = crate::data::scan_poses(shards, encoder, frame, cfg.val_share)?;
+        write_json(&norm_path, &scan.norm)?;
         write_json(&run.join("config.json"), model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
-        crate::run_files::DataRecord::write(run, shards)?;
+        crate::run_files::DataRecord::write(run, shards, &scan.split)?;
         // The initial weights come from the seed too.
         device.seed(cfg.seed);
         let model = params::name_ids(model_cfg.init(device).map_err(TrainError::Config)?);
         let ema = model.clone();
-        return Ok(RunState {
-            norm,
+        let st = RunState {
+            norm: scan.norm,
             model,
             ema,
             optim,
             rng: Rng(cfg.seed),
             start: 0,
             skipped: 0,
-        });
+        };
+        return Ok((st, (scan.split, scan.held_out)));
     }
     if crate::motion_trainer::is_motion_run(run) {
         return Err(TrainError::Config(format!(
@@ -453,7 +605,7 @@ fn open_run(
             run.display()
         )));
     }
-    crate::run_files::DataRecord::check(run, shards)?;
+    let split = crate::run_files::DataRecord::check(run, shards)?;
     check_resumed_config(run, cfg)?;
     let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
     let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
@@ -463,27 +615,46 @@ fn open_run(
             run.display()
         )));
     }
+    let norm = read_json::<Normalization>(&norm_path)?;
+    // The held-out rows again (the same by construction: the data is the recorded data).
+    let held = match split.absent {
+        Some(_) => (split, Vec::new()),
+        None => {
+            let scan = crate::data::scan_poses(shards, encoder, norm.frame()?, split.share)?;
+            if scan.split.keys != split.keys {
+                return Err(TrainError::Config(format!(
+                    "{}: the data no longer gives the validation split its data.json records;                      resume it with the same data, or use another --out",
+                    run.display()
+                )));
+            }
+            (split, scan.held_out)
+        }
+    };
     let net = model_cfg.init(device).map_err(TrainError::Config)?;
     let dir = run.join(&ck.dir);
     let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
     let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
     let optim = load_optimizer(optim, &dir)?;
-    Ok(RunState {
-        norm: read_json::<Normalization>(&norm_path)?,
+    let st = RunState {
+        norm,
         model,
         ema,
         optim,
         rng: ck.rng,
         start: ck.step,
         skipped: ck.skipped,
-    })
+    };
+    Ok((st, held))
 }
+
+/// A run's validation split and its held-out rows.
+type Held = (Split, Vec<PoseRow>);
 
 /// Refuses to resume `run` with settings that would change what it replays (see
 /// [`TrainConfig::resume_differences`]), naming each; the others are recorded in `train.json`.
 pub(crate) fn check_resumed_config(run: &Path, cfg: &TrainConfig) -> Result<(), TrainError> {
     let path = run.join("train.json");
-    let saved: TrainConfig = read_json(&path)?;
+    let (saved, _) = TrainConfig::read_record(run)?;
     let diff = cfg.resume_differences(&saved);
     if !diff.is_empty() {
         return Err(TrainError::Config(format!(
@@ -626,12 +797,12 @@ fn draw_batch(
     let mut poses = Vec::with_capacity(b * POSE_DIM);
     let mut captions = Vec::with_capacity(b);
     for _ in 0..b {
-        let (caption, pose) = stream.next_row(encoder)?;
-        poses.extend_from_slice(&st.norm.apply(&pose));
+        let row = stream.next_row(encoder)?;
+        poses.extend_from_slice(&st.norm.apply(&row.pose));
         captions.push(if st.rng.uniform() < cfg.cond_drop {
             String::new()
         } else {
-            caption
+            row.caption
         });
     }
     Ok((poses, captions))
@@ -646,7 +817,7 @@ fn step(
     mut st: RunState,
     env: &StepEnv<'_>,
     batch: (Vec<f32>, TextBatch),
-    lr: f64,
+    done: usize,
 ) -> (RunState, Option<(f64, f64, f64)>) {
     let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
     let (poses, text) = batch;
@@ -667,22 +838,24 @@ fn step(
         .vb_weight
         .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
     let terms = hybrid_loss(schedule, out, x0, xt, noise, &t, vb_weight);
-    update(st, terms, lr, env, b)
+    update(st, terms, done, env, b)
 }
 
-/// The update of a step from its loss: `None` (and nothing changed) when the loss is not
-/// finite, else AdamW on the gradients, the EMA, and the loss, v MSE and bound term. In a
+/// The update of step `done` (0-based) from its loss: `None` (and nothing changed) when the
+/// loss is not finite, else AdamW on the gradients at the step's learning rate, the EMA at the
+/// step's decay, and the loss, v MSE and bound term. In a
 /// data-parallel world the gradients and terms are first averaged over the ranks, each
 /// weighted by the `rows` its loss is a mean over; a non-finite loss on any rank skips the
 /// step on all of them.
 pub(crate) fn update<M: Module>(
     mut st: RunState<M>,
     terms: crate::diffusion::LossTerms,
-    lr: f64,
+    done: usize,
     env: &StepEnv<'_>,
     rows: usize,
 ) -> (RunState<M>, Option<(f64, f64, f64)>) {
     let cfg = env.cfg;
+    let (lr, decay) = (cfg.lr_at(done), cfg.ema_decay_at(done));
     let loss = terms.loss.clone().into_scalar::<f32>() as f64;
     if env.world.is_parallel() {
         let local = if loss.is_finite() {
@@ -709,7 +882,7 @@ pub(crate) fn update<M: Module>(
         st.model = st.optim.step(lr, st.model, grads);
         // Only rank 0 writes the EMA; the others need not keep it.
         if env.world.is_root() {
-            st.ema = params::ema_update(st.ema, &st.model, cfg.ema_decay);
+            st.ema = params::ema_update(st.ema, &st.model, decay);
         }
         return (st, Some(terms));
     }
@@ -718,7 +891,7 @@ pub(crate) fn update<M: Module>(
     }
     let grads = GradientsParams::from_grads(terms.loss.backward(), &st.model);
     st.model = st.optim.step(lr, st.model, grads);
-    st.ema = params::ema_update(st.ema, &st.model, cfg.ema_decay);
+    st.ema = params::ema_update(st.ema, &st.model, decay);
     let terms = (
         loss,
         terms.mse.into_scalar::<f32>() as f64,
@@ -766,13 +939,14 @@ impl Metrics {
         })
     }
 
-    /// Writes the line of step `done` and starts a new window.
+    /// Writes the line of step `done` (with its validation, if any) and starts a new window.
     fn line(
         &mut self,
         done: usize,
         lr: f64,
         batch: usize,
         skipped: usize,
+        validation: Option<Validation>,
     ) -> Result<StepLog, TrainError> {
         let n = self.window.len().max(1) as f64;
         let mean = |k: usize| self.window.iter().map(|w| [w.0, w.1, w.2][k]).sum::<f64>() / n;
@@ -791,6 +965,7 @@ impl Metrics {
             skipped,
             sync_ms: ms(|t| t.total),
             allreduce_ms: ms(|t| t.mpi),
+            validation,
         };
         if !self.window.is_empty() {
             self.first_loss.get_or_insert(log.loss);
@@ -852,36 +1027,50 @@ pub fn train(
     world: &World,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
+    let cfg = &cfg.for_model(model_cfg);
     check_inputs(&shards, cfg, run)?;
     cfg.check_world(world)?;
     agree(world, &(cfg, model_cfg, &shards, text_dir))?;
     let encoder = TextEncoder::load(text_dir, device)?;
     check_encoder(model_cfg, &encoder, text_dir)?;
-    let root = match world.is_root() {
-        true => Some(open_run(
-            run, &shards, model_cfg, cfg, &encoder, text_dir, device,
-        )?),
-        false => None,
+    let (root, held) = match world.is_root() {
+        true => {
+            let (st, held) = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
+            (Some(st), Some(held))
+        }
+        false => (None, None),
     };
     let st = share_state(world, root, cfg, || {
         Ok(params::name_ids(
             model_cfg.init(device).map_err(TrainError::Config)?,
         ))
     })?;
+    let split = share_split(world, held.as_ref().map(|h| &h.0))?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
     // The data order replays from the seed, so a resumed run draws the batches it would have.
     let mut stream = ShardStream::new(
         shards,
         cfg.shuffle_buffer,
-        Rng(cfg.seed ^ 0x5EED),
+        Rng(cfg.seed ^ salt::POSE_STREAM),
         st.norm.frame()?,
-    );
+    )
+    .holding_out(std::sync::Arc::new(split.key_set()));
     let mut cache = TextCache::new(cfg.text_cache);
     for _ in 0..st.start * cfg.batch_size {
         stream.next_row(&encoder)?;
     }
     let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
+    let mut validate = match held {
+        Some((split, rows)) if split.absent.is_none() => Some(
+            crate::validate_pose::PoseValidation::new(rows, &st.norm, &encoder, cfg, device)?,
+        ),
+        _ => None,
+    };
+    let sched = &schedule;
+    let mut evaluate = validate
+        .as_mut()
+        .map(|v| move |st: &RunState| v.run(&st.model, &st.ema, sched));
     let advance = |st: &mut Option<RunState>, done: usize| {
         let mut s = st.take().expect("state is put back after every step");
         // Every rank draws the whole global batch (the same rows, in the same order) and
@@ -890,11 +1079,46 @@ pub fn train(
         let p = env.part.clone();
         let poses = poses[p.start * POSE_DIM..p.end * POSE_DIM].to_vec();
         let text = cache.batch(&encoder, &captions[p], device)?;
-        let (next, terms) = step(s, &env, (poses, text), cfg.lr_at(done));
+        let (next, terms) = step(s, &env, (poses, text), done);
         *st = Some(next);
         Ok((terms, std::mem::take(&mut stream.skipped), env.sync.take()))
     };
-    drive(run, cfg, st, skipped_rows, world, advance, on_log)
+    let evaluator = evaluate
+        .as_mut()
+        .map(|e| e as &mut dyn FnMut(&RunState) -> Result<Validation, TrainError>);
+    drive(run, cfg, st, skipped_rows, world, advance, evaluator, &split, on_log)
+}
+
+/// The salts of the run's generators: each draws from `seed ^ salt`, so that the streams of
+/// random choices are independent and a new one never shifts another.
+pub(crate) mod salt {
+    /// Stage 1's shard and row order.
+    pub(crate) const POSE_STREAM: u64 = 0x5EED;
+    /// Stage 2's conditional motion order.
+    pub(crate) const MOTION_STREAM: u64 = 0x5EED;
+    /// Stage 2's unconditional motion order.
+    pub(crate) const UNCONDITIONAL_STREAM: u64 = 0x0C0D;
+    /// Stage 2's data choices (set, window, caption, drop).
+    pub(crate) const MOTION_DRAW: u64 = 0xD8A3;
+    /// Validation: its timesteps, noise and sampling noise (never the training's).
+    pub(crate) const VALIDATION: u64 = crate::validation::SALT;
+}
+
+/// Gives every rank rank 0's validation split (`root`, `Some` on rank 0 only): every rank's
+/// stream must hold out the same rows.
+pub(crate) fn share_split(world: &World, root: Option<&Split>) -> Result<Split, TrainError> {
+    if !world.is_parallel() {
+        return root
+            .cloned()
+            .ok_or_else(|| TrainError::Parallel("rank 0 has no validation split".into()));
+    }
+    let bytes = match root {
+        Some(s) => serde_json::to_vec(s)
+            .map_err(|e| TrainError::Parallel(format!("sharing the validation split: {e}")))?,
+        None => Vec::new(),
+    };
+    serde_json::from_slice(&world.broadcast_bytes(bytes))
+        .map_err(|e| TrainError::Parallel(format!("sharing the validation split: {e}")))
 }
 
 /// What one step of [`drive`] did: its loss terms (`None`: skipped for a non-finite loss), the
@@ -912,6 +1136,7 @@ pub(crate) type Advanced = (
 /// In a data-parallel world every rank runs it in step: the ranks vote on stopping at each
 /// metrics line, check at each checkpoint that their weights still equal rank 0's (resetting
 /// any that drifted), and rank 0 alone writes.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn drive<M: Module>(
     run: &Path,
     cfg: &TrainConfig,
@@ -919,10 +1144,13 @@ pub(crate) fn drive<M: Module>(
     mut skipped_rows: SkippedLog,
     world: &World,
     mut advance: impl FnMut(&mut Option<RunState<M>>, usize) -> Result<Advanced, TrainError>,
+    mut evaluate: Option<&mut dyn FnMut(&RunState<M>) -> Result<Validation, TrainError>>,
+    split: &Split,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
     let mut metrics = Metrics::open(run, st.start, world.is_root())?;
     let mut resyncs = 0;
+    let mut last_validation = None;
     let mut done = st.start;
     let mut slot = Some(st);
     while done < cfg.steps {
@@ -937,8 +1165,20 @@ pub(crate) fn drive<M: Module>(
         }
         done += 1;
         let mut stop = false;
-        if done.is_multiple_of(cfg.log_every.max(1)) || done == cfg.steps {
-            let log = metrics.line(done, lr, cfg.batch_size, st.skipped)?;
+        // Rank 0 validates (the others hold no EMA); a validation step always gets a line.
+        let validation = match &mut evaluate {
+            Some(eval) if done.is_multiple_of(cfg.eval_interval()) || done == cfg.steps => {
+                Some(eval(st)?)
+            }
+            _ => None,
+        };
+        if validation.is_some() {
+            last_validation = validation.clone();
+        }
+        // Every rank writes (or counts) the same lines: the stop vote below is a collective.
+        let due = done.is_multiple_of(cfg.eval_interval()) && split.absent.is_none();
+        if done.is_multiple_of(cfg.log_every.max(1)) || done == cfg.steps || due {
+            let log = metrics.line(done, lr, cfg.batch_size, st.skipped, validation)?;
             // A stop on any rank (a signal reaches one task first) stops all of them here.
             stop = world.any(on_log(&log).is_break());
         }
@@ -965,6 +1205,11 @@ pub(crate) fn drive<M: Module>(
         last_loss: metrics.last_loss,
         world_size: world.size(),
         replica_resyncs: resyncs,
+        warmup: cfg.warmup_steps(),
+        ema_schedule: cfg.ema_schedule,
+        held_out: split.keys.len(),
+        validation: last_validation,
+        validation_absent: split.absent.clone(),
     })
 }
 
@@ -1010,7 +1255,7 @@ mod tests {
         let env = StepEnv::new(&schedule, &cfg, &device, &world);
         let mut poisoned = vec![0.1f32; 4 * POSE_DIM];
         poisoned[7] = f32::NAN;
-        let (st, terms) = step(st, &env, (poisoned, text()), 1e-3);
+        let (st, terms) = step(st, &env, (poisoned, text()), 0);
         assert!(terms.is_none(), "a NaN pose gives a non-finite loss");
         assert_eq!(
             params::collect(&st.model),
@@ -1023,7 +1268,7 @@ mod tests {
             "the skipped step changed the EMA"
         );
         // A finite batch does move the weights (so the comparison above can fail).
-        let (st, terms) = step(st, &env, (vec![0.1; 4 * POSE_DIM], text()), 1e-3);
+        let (st, terms) = step(st, &env, (vec![0.1; 4 * POSE_DIM], text()), 0);
         assert!(terms.is_some());
         assert_ne!(params::collect(&st.model), before);
     }
@@ -1035,13 +1280,25 @@ mod tests {
         let cases: Vec<(TrainConfig, &str)> = vec![
             (
                 TrainConfig {
-                    lr: f64::NAN,
+                    lr: Some(f64::NAN),
                     ..d()
                 },
                 "lr = NaN",
             ),
-            (TrainConfig { lr: -1e-4, ..d() }, "lr = -0.0001"),
-            (TrainConfig { lr: 1e6, ..d() }, "lr = 1000000"),
+            (
+                TrainConfig {
+                    lr: Some(-1e-4),
+                    ..d()
+                },
+                "lr = -0.0001",
+            ),
+            (
+                TrainConfig {
+                    lr: Some(1e6),
+                    ..d()
+                },
+                "lr = 1000000",
+            ),
             (
                 TrainConfig {
                     ema_decay: 5.0,
@@ -1106,11 +1363,123 @@ mod tests {
     }
 
     #[test]
+    fn the_ema_decay_warms_up_by_the_improved_ddpm_rule_to_its_ceiling() {
+        let c = TrainConfig::default();
+        assert_eq!(c.ema_schedule, EmaSchedule::Warmup);
+        // min(0.999, (1 + n) / (10 + n)), by hand.
+        for (n, want) in [
+            (0, 0.1),
+            (1, 2.0 / 11.0),
+            (8, 0.5),
+            (90, 0.91),
+            (990, 0.991),
+            (9000, 0.999),
+            (1_000_000, 0.999),
+        ] {
+            let got = c.ema_decay_at(n) as f64;
+            assert!((got - want).abs() < 1e-6, "update {n}: {got} vs {want}");
+        }
+        // What the EMA still holds of the initial weights after 600 updates: the product of
+        // the decays (9! · 600! / 609!) against 0.999^600 ≈ 55 % under the constant rule.
+        let left = |c: &TrainConfig| (0..600).map(|n| c.ema_decay_at(n) as f64).product::<f64>();
+        assert!(left(&c) < 1e-13, "{}", left(&c));
+        let old = TrainConfig {
+            ema_schedule: EmaSchedule::Constant,
+            ..TrainConfig::default()
+        };
+        assert!((left(&old) - 0.999f64.powi(600)).abs() < 1e-4);
+        assert!((0..5).all(|n| old.ema_decay_at(n) == 0.999));
+    }
+
+    /// The EMA the loop keeps is the sequence of [`params::ema_update`]s at these decays: on a
+    /// real module, three updates towards models at 1, 2, 3 give the hand-computed blend.
+    #[test]
+    fn the_ema_of_a_module_follows_the_warm_up_sequence() {
+        let device = Device::flex();
+        let cfg = || PoseUNetConfig::new(vec![32]).with_blocks_per_level(1).with_heads(4).with_groups(2).with_text_dim(8);
+        let base = cfg().init(&device).expect("model");
+        let at = |v: f32| {
+            params::name_ids(base.clone()).map(&mut Fill(v))
+        };
+        let c = TrainConfig::default();
+        let mut ema = at(0.0);
+        for (n, v) in [1.0f32, 2.0, 3.0].into_iter().enumerate() {
+            ema = params::ema_update(ema, &at(v), c.ema_decay_at(n));
+        }
+        // e1 = 0.9·1; e2 = (2/11)·e1 + (9/11)·2; e3 = (3/12)·e2 + (9/12)·3.
+        let e1 = 0.9f64;
+        let e2 = 2.0 / 11.0 * e1 + 9.0 / 11.0 * 2.0;
+        let e3 = 3.0 / 12.0 * e2 + 9.0 / 12.0 * 3.0;
+        for (name, _, values) in params::collect(&ema) {
+            for v in values {
+                assert!((v as f64 - e3).abs() < 1e-5, "{name}: {v} vs {e3}");
+            }
+        }
+    }
+
+    /// Sets every float parameter to one value.
+    struct Fill(f32);
+
+    impl burn::module::ModuleMapper for Fill {
+        fn map_float<const D: usize>(
+            &mut self,
+            param: burn::module::Param<Tensor<D>>,
+        ) -> burn::module::Param<Tensor<D>> {
+            let v = self.0;
+            param.map(|t| t.zeros_like() + v)
+        }
+    }
+
+    #[test]
+    fn the_default_warm_up_is_a_twentieth_of_the_run_at_most_500_steps() {
+        let at = |steps, warmup| TrainConfig {
+            steps,
+            warmup,
+            ..TrainConfig::default()
+        };
+        assert_eq!(at(600, None).warmup_steps(), 30);
+        assert_eq!(at(300, None).warmup_steps(), 15);
+        assert_eq!(at(10_000, None).warmup_steps(), 500);
+        assert_eq!(at(1_000_000, None).warmup_steps(), 500);
+        assert_eq!(at(600, Some(200)).warmup_steps(), 200, "given: kept");
+        // No warm-up at all for a run under 20 steps: full rate at once, then the cosine.
+        let short = at(10, None);
+        assert_eq!(short.warmup_steps(), 0);
+        assert!((short.lr_at(0) - short.peak_lr()).abs() < 1e-12);
+        // Validations: ten per run, at most 1000 steps apart.
+        assert_eq!(at(600, None).eval_interval(), 60);
+        assert_eq!(at(50_000, None).eval_interval(), 1000);
+        assert_eq!(at(5, None).eval_interval(), 1);
+    }
+
+    #[test]
+    fn a_run_recorded_before_the_ema_rule_keeps_the_constant_decay() {
+        let path = Path::new("train.json");
+        let mut old = serde_json::to_value(TrainConfig::default()).expect("json");
+        old.as_object_mut().expect("object").remove("ema_schedule");
+        old["warmup"] = serde_json::json!(500);
+        let (cfg, legacy) = TrainConfig::from_record(&old.to_string(), path).expect("reads");
+        assert!(legacy);
+        assert_eq!(cfg.ema_schedule, EmaSchedule::Constant);
+        assert_eq!(cfg.warmup, Some(500));
+        let now = serde_json::to_string(&TrainConfig::default()).expect("json");
+        let (cfg, legacy) = TrainConfig::from_record(&now, path).expect("reads");
+        assert!(!legacy);
+        assert_eq!(cfg, TrainConfig::default());
+        // Resuming it with today's defaults would change its EMA: refused by name.
+        let diff = TrainConfig::default().resume_differences(&TrainConfig {
+            ema_schedule: EmaSchedule::Constant,
+            ..TrainConfig::default()
+        });
+        assert!(diff.iter().any(|d| d.starts_with("ema_schedule")), "{diff:?}");
+    }
+
+    #[test]
     fn learning_rate_warms_up_then_decays_to_zero() {
         let c = TrainConfig {
             steps: 100,
-            warmup: 10,
-            lr: 1.0,
+            warmup: Some(10),
+            lr: Some(1.0),
             ..TrainConfig::default()
         };
         assert!((c.lr_at(0) - 0.1).abs() < 1e-12);

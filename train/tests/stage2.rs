@@ -1,8 +1,10 @@
 //! Stage 2 end to end on CPU, on generated motions whose caption decides them ("waves the left
-//! hand", "walks forward", "turns around"): a short stage-1 run on their frames, then the
+//! hand", "walks forward", "raises both arms"): a short stage-1 run on their frames, then the
 //! motion U-Net built on its weights computes exactly stage 1 on every frame; fine-tuned on the
-//! motions (with an unconditional set beside them), its loss on a fixed evaluation batch falls
-//! and most guided samples are nearest their own prompt's motion; a stopped run resumed from
+//! motions (with an unconditional set beside them) with the shipped defaults, its loss on a
+//! fixed evaluation batch falls, its own validation retrieves held-out clips by their captions
+//! (R@1 ≥ 0.9, within twice the angle between real clips of one caption) and most guided
+//! samples are nearest their own prompt's motion; a stopped run resumed from
 //! its checkpoint ends bit-identical to an unbroken one; bad input is refused before anything
 //! is written.
 
@@ -29,7 +31,9 @@ use train::unet::PoseUNetConfig;
 static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 const FRAMES: usize = 24;
-const PROMPTS: [&str; 3] = ["waves the left hand", "walks forward", "turns around"];
+/// Clips of each prompt's motion.
+const CLIPS: usize = 48;
+const PROMPTS: [&str; 3] = ["waves the left hand", "walks forward", "raises both arms"];
 
 fn minilm() -> PathBuf {
     train::text::installed_minilm().expect("scripts/setup.sh installs all-MiniLM-L6-v2")
@@ -48,30 +52,54 @@ fn posed(rot: &[(usize, [f32; 3])], trans: [f32; 3]) -> Pose {
 /// Motion `k` of [`PROMPTS`] (and 3: a squat, for the unconditional set), 20 fps, y up,
 /// facing +z, starting at x = z = 0.
 fn motion(k: usize) -> Vec<Pose> {
+    varied(k, 0)
+}
+
+/// Clip `v` of motion `k`: clip 0 is [`motion`]; the others start at another phase, move by up
+/// to 15 % more or less, and hold every body joint 5° apart.
+fn varied(k: usize, v: usize) -> Vec<Pose> {
+    let mut rng = train::rng::Rng(1000 + v as u64);
+    let (phase, scale) = if v == 0 {
+        (0.0, 1.0)
+    } else {
+        (rng.uniform() as f32 * 0.5, 0.85 + 0.3 * rng.uniform() as f32)
+    };
+    // Like people, no two clips hold a joint the same way: each body joint of clip v > 0 is
+    // turned by 5° about a random axis for the whole clip (no channel is constant).
+    let five = 5f32.to_radians();
+    let joints: [pose::rotation::Mat3; 22] = std::array::from_fn(|_| {
+        let a = [rng.normal(), rng.normal(), rng.normal()];
+        let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+        let angle = if v == 0 { 0.0 } else { five };
+        axis_angle_to_matrix(a.map(|x| x / n * angle))
+    });
     (0..FRAMES)
         .map(|f| {
-            let t = f as f32 / 20.0;
+            let t = f as f32 / 20.0 + phase;
             let u = f as f32 / (FRAMES - 1) as f32;
             let w = 2.0 * std::f32::consts::PI * t;
             match k {
                 0 => posed(
                     &[
-                        (16, [0.0, 0.0, -1.3]),
-                        (18, [0.0, 1.2 * (1.5 * w).sin(), 0.0]),
+                        (16, [0.0, 0.0, -1.3 * scale]),
+                        (18, [0.0, 1.2 * scale * (1.5 * w).sin(), 0.0]),
                     ],
                     [0.0, 0.9, 0.0],
                 ),
                 1 => posed(
                     &[
-                        (1, [0.6 * w.sin(), 0.0, 0.0]),
-                        (2, [-0.6 * w.sin(), 0.0, 0.0]),
-                        (4, [0.4 * (1.0 + w.cos()), 0.0, 0.0]),
-                        (5, [0.4 * (1.0 - w.cos()), 0.0, 0.0]),
+                        (1, [0.6 * scale * w.sin(), 0.0, 0.0]),
+                        (2, [-0.6 * scale * w.sin(), 0.0, 0.0]),
+                        (4, [0.4 * scale * (1.0 + w.cos()), 0.0, 0.0]),
+                        (5, [0.4 * scale * (1.0 - w.cos()), 0.0, 0.0]),
                     ],
-                    [0.0, 0.9, 1.3 * t],
+                    [0.0, 0.9, 1.3 * scale * (t - phase)],
                 ),
                 2 => posed(
-                    &[(0, [0.0, std::f32::consts::PI * u, 0.0])],
+                    &[
+                        (16, [0.0, 0.0, 1.3 * scale * u]),
+                        (17, [0.0, 0.0, -1.3 * scale * u]),
+                    ],
                     [0.0, 0.9, 0.0],
                 ),
                 _ => posed(
@@ -80,7 +108,20 @@ fn motion(k: usize) -> Vec<Pose> {
                 ),
             }
         })
+        .map(|p| offset(p, &joints))
         .collect()
+}
+
+/// `p` with each body joint turned by its rotation in `joints` (identities: unchanged).
+fn offset(mut p: Pose, joints: &[pose::rotation::Mat3; 22]) -> Pose {
+    for (j, n) in joints.iter().enumerate().skip(1) {
+        let d: [f32; 6] = p[6 * j..6 * j + 6].try_into().expect("6");
+        let m = pose::rotation::sixd_to_matrix(&d).expect("a rotation");
+        let r: pose::rotation::Mat3 =
+            std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|c| m[a][c] * n[c][b]).sum()));
+        p[6 * j..6 * j + 6].copy_from_slice(&matrix_to_6d(&r));
+    }
+    p
 }
 
 fn record(key: String, frames: Vec<Pose>, captions: Vec<String>) -> MotionRecord {
@@ -122,14 +163,15 @@ fn data() -> &'static Data {
     DATA.get_or_init(|| {
         let dir = tempfile::tempdir().expect("tmp");
         let root = dir.path().to_path_buf();
-        let rows: Vec<MotionRecord> = (0..30)
+        // 48 clips of each: enough to hold out 64 for validation.
+        let rows: Vec<MotionRecord> = (0..3 * CLIPS)
             .map(|i| {
                 let k = i % 3;
                 let mut caps = vec![PROMPTS[k].to_string()];
                 if k == 0 {
                     caps.push("a person waves with the left hand".into());
                 }
-                record(format!("m{i}"), motion(k), caps)
+                record(format!("m{i}"), varied(k, i / 3), caps)
             })
             .collect();
         let motions = write_motions(&root.join("motions.parquet"), &rows);
@@ -139,7 +181,7 @@ fn data() -> &'static Data {
         let unconditional = write_motions(&root.join("gta.parquet"), &squats);
         let poses = (0..3 * FRAMES * 4).map(|i| {
             let k = i % 3;
-            (PROMPTS[k].to_string(), motion(k)[(i / 3) % FRAMES])
+            (PROMPTS[k].to_string(), varied(k, i % CLIPS)[(i / 3) % FRAMES])
         });
         // In the training frame, as the motions are (unmarked shards are the camera frame).
         let frame = vec![(
@@ -149,15 +191,10 @@ fn data() -> &'static Data {
         let shards = common::shards_with(&root.join("poses"), poses, 100, frame);
         let pose_shard = shards[0].clone();
         let stage1 = root.join("stage1");
+        // The shipped defaults: only the length and the batch are set.
         let cfg = TrainConfig {
-            steps: 200,
+            steps: 300,
             batch_size: 32,
-            lr: 5e-3,
-            warmup: 20,
-            ema_decay: 0.95,
-            log_every: 50,
-            checkpoint_every: 200,
-            shuffle_buffer: 300,
             ..TrainConfig::default()
         };
         let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
@@ -191,16 +228,11 @@ fn small() -> PoseUNetConfig {
         .with_text_dim(384)
 }
 
+/// The shipped defaults, only the length and the batch set.
 fn stage2_cfg(steps: usize) -> TrainConfig {
     TrainConfig {
         steps,
-        batch_size: 8,
-        lr: 2e-3,
-        warmup: 20,
-        ema_decay: 0.95,
-        log_every: 25,
-        checkpoint_every: 100,
-        shuffle_buffer: 30,
+        batch_size: 16,
         ..TrainConfig::default()
     }
 }
@@ -377,9 +409,39 @@ fn captions_that_decide_motions_are_learned() {
         eval_loss(&d.stage1, &run, true),
     );
     eprintln!("evaluation loss: {start:.4} at the start, {end:.4} after fine-tuning");
-    // Measured: 0.440 → 0.371. Fixed noise and steps: any fall is the training's.
+    // Measured: 1.013 → 0.647. Fixed noise and steps: any fall is the training's.
     assert!(end < 0.9 * start, "evaluation loss {start} → {end}");
     assert_eq!((summary.skipped, summary.rows_skipped), (0, 0));
+    // The run's own validation: 64 held-out clips, their motions sampled at their length.
+    assert_eq!(summary.held_out, 64);
+    let v = summary.validation.as_ref().expect("validated");
+    let r = v.retrieval.as_ref().expect("retrieval");
+    eprintln!("stage-2 validation at step 300: {v:?}");
+    assert_eq!((r.captions, r.gallery), (64, 32));
+    // How close real motions of one caption are to each other: each held-out clip against
+    // the next clip of its motion (another phase, amplitude and joint offsets). A model that
+    // samples the data's distribution lands about there.
+    let data: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
+            .expect("json");
+    let mut real: Vec<f32> = data["validation"]["keys"]
+        .as_array()
+        .expect("keys")
+        .iter()
+        .map(|k| {
+            let i: usize = k.as_str().expect("key")[1..].parse().expect("m<i>");
+            let (k, v) = (i % 3, i / 3);
+            let other = 1 + v % (CLIPS - 1);
+            train::validation::motion_angle(&varied(k, v), &varied(k, other)).to_degrees()
+        })
+        .collect();
+    real.sort_by(|a, b| a.total_cmp(b));
+    let real = real[real.len() / 2];
+    eprintln!("real clips of one caption: median {real:.1}° apart; samples {:.1}° from their own", r.median_angle_deg);
+    // Measured: R@1 0.98, 12.2° against 7.3° between real clips. With the EMA at 0.999 from
+    // step 0 the evaluation loss above barely moves (1.013 → 0.981) and this test fails there.
+    assert!(r.r1 >= 0.9, "R@1 {r:?}");
+    assert!(r.median_angle_deg <= 2.0 * real as f64, "median angle {r:?}, real clips {real}°");
     let device = Device::flex();
     let r = MotionRun::load(&run, None, &device).expect("loads");
     let sc = SampleConfig {
@@ -413,6 +475,8 @@ fn a_stopped_motion_run_resumed_from_its_checkpoint_ends_bit_identical() {
     let _turn = SEEDED.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = TrainConfig {
         checkpoint_every: 1000,
+        log_every: 5,
+        eval_every: Some(20),
         ..stage2_cfg(40)
     };
     let whole = d.root.join("whole");
