@@ -115,6 +115,123 @@ fn near(a: (u8, u8, u8), b: (u8, u8, u8)) -> bool {
     d(a.0, b.0) <= 12 && d(a.1, b.1) <= 12 && d(a.2, b.2) <= 12
 }
 
+/// `n` rows of two captions (arms up / arms down) written straight as a shard (160: enough for
+/// a validation set of 64).
+fn two_pose_shards(dir: &Path, n: usize) -> PathBuf {
+    use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
+    let mut w = dataset::ShardWriter::new(
+        dir,
+        dataset::ShardConfig {
+            rows_per_shard: 1000,
+            zstd_level: 1,
+        },
+        vec![],
+    )
+    .expect("writer");
+    for i in 0..n {
+        let up = i % 2 == 0;
+        let mut pose = pose::skeleton::rest_pose();
+        let z = if up { 1.3 } else { -1.3 };
+        pose[pose::joint(16)].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix([0.0, 0.0, z])));
+        pose[pose::joint(17)].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix([0.0, 0.0, -z])));
+        w.push(dataset::PoseRecord {
+            key: format!("row{i}"),
+            caption: if up { "arms up" } else { "arms down" }.into(),
+            image: String::new(),
+            pose,
+            betas: [0.0; 10],
+            camera: [1.0, 0.0, 0.0],
+            bbox: [0.0, 0.0, 100.0, 200.0],
+            keypoints: [0.0; 51],
+            det_score: 1.0,
+            width: 100,
+            height: 200,
+        })
+        .expect("push");
+    }
+    let written = w.finish().expect("finish");
+    dir.join(&written[0].path).parent().expect("folder").to_path_buf()
+}
+
+#[test]
+fn a_run_validates_on_held_out_rows_and_reports_it_everywhere() {
+    let f = Fixture::new();
+    let data = two_pose_shards(&f.path("shards"), 160);
+    let run = f.path("run");
+    let out = tpp(&[
+        "train", "pose", "--data", s(&data), "--out", s(&run), "--steps", "5", "--batch-size",
+        "8", "--json",
+    ]);
+    let summary = expect_code(&out, 0);
+    // 64 of 160 rows held out (1 %, at least 64); a validation at every step (ten per run:
+    // here each of the five), the last in the summary.
+    assert_eq!(summary["held_out"], 64, "{summary}");
+    let v = &summary["validation"];
+    assert_eq!(v["buckets"].as_array().expect("buckets").len(), 4, "{v}");
+    let r = &v["retrieval"];
+    assert_eq!((r["captions"].as_u64(), r["gallery"].as_u64()), (Some(64), Some(32)), "{r}");
+    for k in ["r1", "r3", "median_angle_deg"] {
+        assert!(r[k].as_f64().is_some_and(f64::is_finite), "{k}: {r}");
+    }
+    assert_eq!(summary["warmup"], 0, "5 % of 5 steps, rounded down");
+    assert_eq!(summary["ema_schedule"], "warmup");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("validation on 64 held-out") && stderr.contains("R@1"), "{stderr}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json"))
+        .collect();
+    let validated: Vec<u64> = lines
+        .iter()
+        .filter(|l| l.get("validation").is_some())
+        .map(|l| l["step"].as_u64().expect("step"))
+        .collect();
+    assert_eq!(validated, (1..=5).collect::<Vec<_>>());
+    let data_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
+            .expect("json");
+    assert_eq!(data_json["validation"]["keys"].as_array().map(Vec::len), Some(64));
+    // The loss picture: losses, then retrieval, then the angle.
+    let curve = imread(&run.join("loss.png"));
+    assert_eq!((curve.cols(), curve.rows()), (CurveLayout::SIZE.0, 3 * CurveLayout::SIZE.1));
+
+    // Too few rows for a validation set: the run says why, and reports none.
+    let small = f.path("small");
+    let few = two_pose_shards(&f.path("few"), 100);
+    let summary = expect_code(&train(&few, &small, &["--steps", "2"]), 0);
+    assert!(summary.get("validation").is_none(), "{summary}");
+    let why = summary["validation_absent"].as_str().expect("reason");
+    assert!(why.contains("100 trainable rows"), "{why}");
+}
+
+#[test]
+fn a_run_recorded_before_the_ema_warm_up_resumes_with_its_constant_decay_and_says_so() {
+    let f = built();
+    let run = f.path("run");
+    expect_code(&train(&f.out(), &run, &["--steps", "2"]), 0);
+    // What a run of the previous tpp recorded: no EMA schedule, a fixed warm-up, no split.
+    let path = run.join("train.json");
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("train.json")).expect("json");
+    cfg.as_object_mut().expect("object").remove("ema_schedule");
+    cfg["warmup"] = serde_json::json!(500);
+    std::fs::write(&path, cfg.to_string()).expect("write");
+    let out = tpp(&[
+        "train", "pose", "--data", s(&f.out()), "--out", s(&run), "--batch-size", "4", "--steps",
+        "4", "--json",
+    ]);
+    let summary = expect_code(&out, 0);
+    assert_eq!(summary["resumed_at"], 2);
+    assert_eq!(summary["ema_schedule"], "constant");
+    assert_eq!(summary["warmup"], 500);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("recorded before the EMA warm-up rule"), "{stderr}");
+    let saved: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("train.json")).expect("json");
+    assert_eq!(saved["ema_schedule"], "constant", "now recorded explicitly");
+}
+
 #[test]
 fn trains_on_a_build_resumes_plots_and_samples() {
     let f = built();

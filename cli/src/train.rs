@@ -141,35 +141,41 @@ fn motion_shards(paths: &[PathBuf], fresh: bool, flag: &str) -> Result<Vec<PathB
     Ok(out)
 }
 
-/// The training settings: the TOML file when given, else the defaults (`batch` when neither
-/// it nor a flag sets the batch size), then the flags.
+/// The training settings. A run that starts takes the defaults (`default_batch` when neither
+/// the file nor a flag sets the batch size); a run that resumes takes its own `train.json`,
+/// so that a default changed since it started does not change it. Over that: the keys the
+/// TOML file sets, then the flags. Returns the settings and, for a resumed run recorded before
+/// the EMA warm-up rule, the note that it keeps its old rule.
 fn training_config(
     path: Option<&Path>,
     steps: Option<usize>,
     batch_size: Option<usize>,
     default_batch: usize,
-) -> Result<TrainConfig> {
-    let mut cfg = match path {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .map_err(|e| UserError(format!("cannot read {}: {e}", p.display())))?;
-            let cfg = toml::from_str::<TrainConfig>(&text)
-                .map_err(|e| UserError(format!("invalid training config {}: {e}", p.display())))?;
-            let sets_batch =
-                toml::from_str::<toml::Table>(&text).is_ok_and(|t| t.contains_key("batch_size"));
-            TrainConfig {
-                batch_size: if sets_batch {
-                    cfg.batch_size
-                } else {
-                    default_batch
-                },
-                ..cfg
-            }
-        }
-        None => TrainConfig {
+    out: &Path,
+) -> Result<(TrainConfig, Option<String>)> {
+    let resumed = out.join("checkpoint.json").exists() && out.join("train.json").is_file();
+    let (base, note) = if resumed {
+        let (saved, legacy) = TrainConfig::read_record(out)
+            .map_err(|e| UserError(dataset::error_chain(&e)))?;
+        let note = legacy.then(|| {
+            format!(
+                "{} was recorded before the EMA warm-up rule: it resumes with its constant EMA \
+                 decay {} (a new run warms the EMA up)",
+                out.display(),
+                saved.ema_decay
+            )
+        });
+        (saved, note)
+    } else {
+        let base = TrainConfig {
             batch_size: default_batch,
             ..TrainConfig::default()
-        },
+        };
+        (base, None)
+    };
+    let mut cfg = match path {
+        Some(p) => overlay(base, p)?,
+        None => base,
     };
     if let Some(s) = steps {
         cfg.steps = s;
@@ -177,7 +183,30 @@ fn training_config(
     if let Some(b) = batch_size {
         cfg.batch_size = b;
     }
-    Ok(cfg)
+    Ok((cfg, note))
+}
+
+/// `base` with the keys the TOML file `p` sets (keys as in `train.json`; an unknown key or a
+/// wrong type is refused, naming the file).
+fn overlay(base: TrainConfig, p: &Path) -> Result<TrainConfig> {
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| UserError(format!("cannot read {}: {e}", p.display())))?;
+    let invalid = |e: &dyn std::fmt::Display| {
+        UserError(format!("invalid training config {}: {e}", p.display()))
+    };
+    // Parsed whole first: unknown keys and wrong types are refused here.
+    let given = toml::from_str::<TrainConfig>(&text).map_err(|e| invalid(&e))?;
+    let table = toml::from_str::<toml::Table>(&text).map_err(|e| invalid(&e))?;
+    let given = serde_json::to_value(given)?;
+    let mut merged = serde_json::to_value(base)?;
+    if let (Some(m), Some(g)) = (merged.as_object_mut(), given.as_object()) {
+        for key in table.keys() {
+            if let Some(v) = g.get(key) {
+                m.insert(key.clone(), v.clone());
+            }
+        }
+    }
+    Ok(serde_json::from_value(merged).map_err(|e| invalid(&e))?)
 }
 
 /// Runs `tpp train motion` (on every rank of a data-parallel job).
@@ -194,9 +223,14 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
         unconditional: motion_shards(&a.unconditional, fresh, "--unconditional")?,
     };
     let batch = global_batch(a.batch_size, a.batch_per_rank, world);
-    let mut cfg = training_config(a.config.as_deref(), a.steps, batch, MOTION_BATCH)?;
+    let (mut cfg, note) = training_config(a.config.as_deref(), a.steps, batch, MOTION_BATCH, &a.out)?;
     if let Some(lr) = a.lr {
-        cfg.lr = lr;
+        cfg.lr = Some(lr);
+    }
+    if let Some(n) = &note
+        && !quiet
+    {
+        eprintln!("tpp: note: {n}");
     }
     let mcfg = train::motion_trainer::MotionTrainConfig {
         frames: a.frames,
@@ -328,6 +362,30 @@ fn print_summary(s: &TrainSummary, device: &str, out: &Path) {
         s.last_loss.map_or("-".into(), |l| format!("{l:.4}")),
         out.display()
     );
+    match (&s.validation, &s.validation_absent) {
+        (Some(v), _) => {
+            let buckets: Vec<String> = v
+                .buckets
+                .iter()
+                .map(|b| format!("t {}–{} {:.4}", b.t_from, b.t_to - 1, b.ema.mse))
+                .collect();
+            eprintln!(
+                "tpp: validation on {} held-out: EMA v-MSE {}",
+                s.held_out,
+                buckets.join(", ")
+            );
+            match (&v.retrieval, &v.retrieval_absent) {
+                (Some(r), _) => eprintln!(
+                    "tpp: retrieval over {} validation captions: R@1 {:.3}, R@3 {:.3} (among {} poses), median {:.1}° from the caption's own pose",
+                    r.captions, r.r1, r.r3, r.gallery, r.median_angle_deg
+                ),
+                (None, Some(why)) => eprintln!("tpp: no retrieval: {why}"),
+                (None, None) => {}
+            }
+        }
+        (None, Some(why)) => eprintln!("tpp: no validation: {why}"),
+        (None, None) => {}
+    }
 }
 
 /// Runs a training loop under a progress bar of `steps` steps and the interrupt flag: the
@@ -346,6 +404,7 @@ fn with_progress(
         "{spinner} [{elapsed_precise}] {wide_bar} step {pos}/{len} · ETA {eta} · {msg}",
     );
     let interrupted = interrupt_flag();
+    let mut retrieval = String::new();
     let mut on_log = |l: &StepLog| {
         pb.set_position(l.step as u64);
         let sync = if l.sync_ms > 0.0 {
@@ -353,8 +412,14 @@ fn with_progress(
         } else {
             String::new()
         };
+        if let Some(r) = l.validation.as_ref().and_then(|v| v.retrieval.as_ref()) {
+            retrieval = format!(
+                " · val R@1 {:.2} ({:.1}° to own, step {})",
+                r.r1, r.median_angle_deg, l.step
+            );
+        }
         pb.set_message(format!(
-            "loss {:.4} · {:.0} samples/s · skipped {}{sync}",
+            "loss {:.4} · {:.0} samples/s · skipped {}{sync}{retrieval}",
             l.loss, l.samples_per_s, l.skipped
         ));
         if interrupted.load(Ordering::SeqCst) {
@@ -606,12 +671,18 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
             shards.push(s);
         }
     }
-    let cfg = training_config(
+    let (cfg, note) = training_config(
         req.config.as_deref(),
         req.steps,
         req.batch_size,
         TrainConfig::default().batch_size,
+        &req.out,
     )?;
+    if let Some(n) = &note
+        && req.progress
+    {
+        eprintln!("tpp: note: {n}");
+    }
     let text = match &req.text_encoder {
         Some(p) => p.clone(),
         None => default_text_encoder().ok_or_else(|| {
@@ -680,9 +751,11 @@ fn interrupt_flag() -> &'static AtomicBool {
     &FLAG
 }
 
-/// Draws `RUN/loss.png` from `RUN/metrics.jsonl` (hybrid loss, v MSE and bound term against
-/// the step, log scale). Lines a kill cut short are left out. Returns the picture's path, or
-/// `None` when there is nothing to plot yet.
+/// Draws `RUN/loss.png` from `RUN/metrics.jsonl`: the training loss, v MSE and bound term
+/// and the validation EMA's v MSE per timestep bucket against the step (log scale); below,
+/// when the run validated with retrieval, R@1 and R@3 (0–1) and the median angle of samples
+/// to their caption's own pose. Lines a kill cut short are left out. Returns the picture's
+/// path, or `None` when there is nothing to plot yet.
 pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
     let metrics = run.join("metrics.jsonl");
     let text = std::fs::read_to_string(&metrics)
@@ -694,17 +767,70 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
     let series = |f: fn(&StepLog) -> f64| -> Vec<(f64, f64)> {
         logs.iter().map(|l| (l.step as f64, f(l))).collect()
     };
-    let curves = [
+    let validated: Vec<(f64, &train::validation::Validation)> = logs
+        .iter()
+        .filter_map(|l| l.validation.as_ref().map(|v| (l.step as f64, v)))
+        .collect();
+    let mut curves: Vec<report::draw::Curve> = vec![
         ("loss", (140, 60, 0), series(|l| l.loss)),
         ("v mse", (0, 140, 255), series(|l| l.mse)),
         ("vb term", (0, 160, 0), series(|l| l.vb)),
     ];
+    // One validation curve per bucket (the EMA's v MSE), light to dark with the noise level.
+    let names: Vec<String> = validated
+        .first()
+        .map(|(_, v)| {
+            v.buckets
+                .iter()
+                .map(|b| format!("val t{}-{}", b.t_from, b.t_to - 1))
+                .collect()
+        })
+        .unwrap_or_default();
+    const SHADES: [(u8, u8, u8); 4] = [(200, 160, 255), (150, 90, 230), (100, 40, 180), (60, 0, 110)];
+    for (k, name) in names.iter().enumerate() {
+        let points = validated
+            .iter()
+            .filter_map(|(s, v)| v.buckets.get(k).map(|b| (*s, b.ema.mse)))
+            .collect();
+        curves.push((name.as_str(), SHADES[k % SHADES.len()], points));
+    }
     let title = format!("{} ({} log lines)", run.display(), logs.len());
     let Some((img, _)) =
         report::draw::loss_curve(&title, &curves).context("drawing the loss curve")?
     else {
         return Ok(None);
     };
+    let mut panels = vec![img];
+    let retrieval: Vec<(f64, &train::validation::Retrieval)> = validated
+        .iter()
+        .filter_map(|(s, v)| v.retrieval.as_ref().map(|r| (*s, r)))
+        .collect();
+    if !retrieval.is_empty() {
+        let pick = |f: fn(&train::validation::Retrieval) -> f64| -> Vec<(f64, f64)> {
+            retrieval.iter().map(|(s, r)| (*s, f(r))).collect()
+        };
+        let rates = [
+            ("R@1", (0, 0, 200), pick(|r| r.r1)),
+            ("R@3", (0, 140, 255), pick(|r| r.r3)),
+        ];
+        let title = format!(
+            "validation retrieval: own pose among {} (chance R@1 {:.3})",
+            retrieval[0].1.gallery,
+            1.0 / retrieval[0].1.gallery.max(1) as f64
+        );
+        let angle = [("median angle to own, deg", (60, 60, 60), pick(|r| r.median_angle_deg))];
+        for (t, c, range) in [
+            (title.as_str(), &rates[..], Some((0.0, 1.0))),
+            ("validation: median angle of samples to their caption's own pose (degrees)", &angle[..], Some((0.0, 10.0))),
+        ] {
+            if let Some((p, _)) =
+                report::draw::value_curve(t, c, range).context("drawing the retrieval curve")?
+            {
+                panels.push(p);
+            }
+        }
+    }
+    let img = report::draw::stack(&panels).context("stacking the loss picture")?;
     let out = run.join("loss.png");
     let bytes = report::draw::png(&img).context("encoding the loss curve")?;
     dataset::write_atomically(&out, &bytes)

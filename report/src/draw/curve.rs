@@ -1,17 +1,30 @@
-//! A training run's `loss.png`: loss curves over steps on a log scale.
+//! A training run's `loss.png`: loss curves over steps on a log scale, and panels of bounded
+//! values (retrieval rates, angles) on a linear one, stacked into one picture.
 
-use opencv::core::{self as cv, Mat, Point, Rect};
+use opencv::core::{self as cv, Mat, Point, Rect, Vector};
 use opencv::imgproc;
 
 use super::canvas::{colors, sc, text};
 
-/// Geometry of a loss-curve picture: steps on x (linear), values on y (log10).
+/// How values map to height.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Scale {
+    /// log10 of the value (values ≤ 0 are left out).
+    Log,
+    /// The value itself.
+    Linear,
+}
+
+/// Geometry of a curve panel: steps on x (linear), values on y.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CurveLayout {
     /// First and last step shown.
     pub steps: (f64, f64),
-    /// log10 of the lowest and highest value shown.
-    pub log_range: (f64, f64),
+    /// The lowest and highest height shown: log10 of the values for [`Scale::Log`], the
+    /// values for [`Scale::Linear`].
+    pub range: (f64, f64),
+    /// How values map to height.
+    pub scale: Scale,
 }
 
 impl CurveLayout {
@@ -20,15 +33,26 @@ impl CurveLayout {
     /// The plot area inside the picture (room for tick labels and the legend around it).
     pub const AREA: (i32, i32, i32, i32) = (80, 40, 860, 440);
 
-    /// Where `(step, value)` lands (`value` > 0).
+    fn height(&self, value: f64) -> f64 {
+        match self.scale {
+            Scale::Log => value.log10(),
+            Scale::Linear => value,
+        }
+    }
+
+    /// Where `(step, value)` lands (`value` > 0 on a log scale).
     pub fn point(&self, step: f64, value: f64) -> (i32, i32) {
         let (x, y, w, h) = Self::AREA;
         let fx = (step - self.steps.0) / (self.steps.1 - self.steps.0).max(1e-12);
-        let fy = (value.log10() - self.log_range.0) / (self.log_range.1 - self.log_range.0);
+        let fy = (self.height(value) - self.range.0) / (self.range.1 - self.range.0);
         (
             x + (fx * w as f64).round() as i32,
             y + h - (fy * h as f64).round() as i32,
         )
+    }
+
+    fn shows(&self, value: f64) -> bool {
+        value.is_finite() && (self.scale == Scale::Linear || value > 0.0)
     }
 }
 
@@ -38,32 +62,72 @@ pub type Curve<'a> = (&'a str, (u8, u8, u8), Vec<(f64, f64)>);
 /// Draws loss curves on a log scale; values ≤ 0 or not finite are left out. `None` when no
 /// curve has a point to draw.
 pub fn loss_curve(title: &str, curves: &[Curve]) -> opencv::Result<Option<(Mat, CurveLayout)>> {
+    panel(title, curves, Scale::Log, None)
+}
+
+/// Draws curves on a linear scale over `range` (grown to hold every point) or, without one,
+/// over the points' own range. `None` when no curve has a finite point.
+pub fn value_curve(
+    title: &str,
+    curves: &[Curve],
+    range: Option<(f64, f64)>,
+) -> opencv::Result<Option<(Mat, CurveLayout)>> {
+    panel(title, curves, Scale::Linear, range)
+}
+
+/// Panels one above the other, in one picture (all must have the same width).
+pub fn stack(panels: &[Mat]) -> opencv::Result<Mat> {
+    let mut out = Mat::default();
+    let v: Vector<Mat> = panels.iter().cloned().collect();
+    cv::vconcat(&v, &mut out)?;
+    Ok(out)
+}
+
+fn panel(
+    title: &str,
+    curves: &[Curve],
+    scale: Scale,
+    fixed: Option<(f64, f64)>,
+) -> opencv::Result<Option<(Mat, CurveLayout)>> {
+    let probe = CurveLayout {
+        steps: (0.0, 1.0),
+        range: (0.0, 1.0),
+        scale,
+    };
     let pts = || {
         curves
             .iter()
             .flat_map(|c| c.2.iter())
-            .filter(|p| p.1 > 0.0 && p.1.is_finite())
+            .filter(|p| probe.shows(p.1))
     };
     let Some(first) = pts().next() else {
         return Ok(None);
     };
-    let (mut s0, mut s1, mut lo, mut hi) = (first.0, first.0, first.1, first.1);
+    let (mut s0, mut s1) = (first.0, first.0);
+    let (mut lo, mut hi) = (probe.height(first.1), probe.height(first.1));
     for p in pts() {
         s0 = s0.min(p.0);
         s1 = s1.max(p.0);
-        lo = lo.min(p.1);
-        hi = hi.max(p.1);
+        lo = lo.min(probe.height(p.1));
+        hi = hi.max(probe.height(p.1));
     }
     if s1 <= s0 {
         s1 = s0 + 1.0;
     }
-    let (mut l0, mut l1) = (lo.log10(), hi.log10());
-    let pad = ((l1 - l0) * 0.05).max(0.05);
-    l0 -= pad;
-    l1 += pad;
+    let (l0, l1) = match fixed {
+        Some((a, b)) => (a.min(lo), b.max(hi)),
+        None => {
+            let pad = ((hi - lo) * 0.05).max(match scale {
+                Scale::Log => 0.05,
+                Scale::Linear => 0.05 * hi.abs().max(1e-6),
+            });
+            (lo - pad, hi + pad)
+        }
+    };
     let lay = CurveLayout {
         steps: (s0, s1),
-        log_range: (l0, l1),
+        range: (l0, l1),
+        scale,
     };
     let (w, h) = CurveLayout::SIZE;
     let (ax, ay, aw, ah) = CurveLayout::AREA;
@@ -93,15 +157,14 @@ pub fn loss_curve(title: &str, curves: &[Curve]) -> opencv::Result<Option<(Mat, 
     let decades: Vec<f64> = (l0.ceil() as i32..=l1.floor() as i32)
         .map(|e| e as f64)
         .collect();
-    let ticks: Vec<f64> = if decades.len() >= 2 {
-        decades
-    } else {
-        (0..=4)
-            .map(|i| l0 + (l1 - l0) * (i as f64 + 0.5) / 5.0)
-            .collect()
+    let ticks: Vec<f64> = match scale {
+        Scale::Log if decades.len() >= 2 => decades.iter().map(|e| 10f64.powf(*e)).collect(),
+        Scale::Log => (0..=4)
+            .map(|i| 10f64.powf(l0 + (l1 - l0) * (i as f64 + 0.5) / 5.0))
+            .collect(),
+        Scale::Linear => (0..=4).map(|i| l0 + (l1 - l0) * i as f64 / 4.0).collect(),
     };
-    for e in ticks {
-        let v = 10f64.powf(e);
+    for v in ticks {
         let (_, y) = lay.point(s0, v);
         imgproc::line(
             &mut canvas,
@@ -126,7 +189,7 @@ pub fn loss_curve(title: &str, curves: &[Curve]) -> opencv::Result<Option<(Mat, 
     for (k, (name, colour, points)) in curves.iter().enumerate() {
         let ok: Vec<Point> = points
             .iter()
-            .filter(|p| p.1 > 0.0 && p.1.is_finite())
+            .filter(|p| lay.shows(p.1))
             .map(|p| {
                 let (x, y) = lay.point(p.0, p.1);
                 Point::new(x, y)
@@ -143,11 +206,12 @@ pub fn loss_curve(title: &str, curves: &[Curve]) -> opencv::Result<Option<(Mat, 
                 0,
             )?;
         }
-        if let [only] = ok.as_slice() {
-            imgproc::circle(&mut canvas, *only, 3, sc(*colour), -1, imgproc::LINE_AA, 0)?;
+        for p in &ok {
+            imgproc::circle(&mut canvas, *p, 3, sc(*colour), -1, imgproc::LINE_AA, 0)?;
         }
-        let lx = ax + aw - 200 + 100 * (k as i32 % 2);
-        let ly = 14 + 14 * (k as i32 / 2);
+        // Legend: three columns at the top right, above the plot area.
+        let lx = ax + aw - 420 + 140 * (k as i32 % 3);
+        let ly = 10 + 12 * (k as i32 / 3);
         imgproc::line(
             &mut canvas,
             Point::new(lx, ly),
@@ -157,7 +221,7 @@ pub fn loss_curve(title: &str, curves: &[Curve]) -> opencv::Result<Option<(Mat, 
             imgproc::LINE_8,
             0,
         )?;
-        text(&mut canvas, name, lx + 24, ly + 4, 0.4)?;
+        text(&mut canvas, name, lx + 24, ly + 4, 0.38)?;
     }
     Ok(Some((canvas, lay)))
 }
@@ -186,7 +250,7 @@ mod tests {
         assert_eq!((img.cols(), img.rows()), CurveLayout::SIZE);
         assert_eq!(lay.steps, (100.0, 1000.0));
         // The range spans the lowest (0.001) and highest (1) values, padded.
-        assert!(lay.log_range.0 < -3.0 && lay.log_range.1 > 0.0, "{lay:?}");
+        assert!(lay.range.0 < -3.0 && lay.range.1 > 0.0, "{lay:?}");
         for &(step, v) in &loss {
             assert_eq!(
                 at(&img, lay.point(step, v)),
@@ -209,5 +273,31 @@ mod tests {
                 .expect("runs")
                 .is_none()
         );
+    }
+
+    #[test]
+    fn value_curves_are_linear_and_stack_under_the_loss_panel() {
+        let r1 = vec![(100.0, 0.25), (200.0, 0.5), (300.0, 1.0)];
+        let (img, lay) = value_curve("r", &[("R@1", (0, 0, 200), r1.clone())], Some((0.0, 1.0)))
+            .expect("draws")
+            .expect("points");
+        assert_eq!(lay.range, (0.0, 1.0));
+        for &(step, v) in &r1 {
+            assert_eq!(at(&img, lay.point(step, v)), (0, 0, 200), "R@1 at {step}");
+        }
+        // Linear: equal differences, equal heights.
+        let (a, b, c) = (
+            lay.point(100.0, 0.0).1,
+            lay.point(100.0, 0.5).1,
+            lay.point(100.0, 1.0).1,
+        );
+        assert!(((b - a) - (c - b)).abs() <= 1, "{a} {b} {c}");
+        // A point outside the given range widens it.
+        let (_, wide) = value_curve("r", &[("x", (0, 0, 0), vec![(1.0, 2.0)])], Some((0.0, 1.0)))
+            .expect("draws")
+            .expect("points");
+        assert_eq!(wide.range, (0.0, 2.0));
+        let both = stack(&[img.clone(), img]).expect("stacks");
+        assert_eq!((both.cols(), both.rows()), (CurveLayout::SIZE.0, 2 * CurveLayout::SIZE.1));
     }
 }

@@ -16,7 +16,7 @@ pub mod sheet;
 
 pub use animation::{AnimationError, AnimationLayout, animation};
 pub use canvas::{PngError, View, colors, png, root_relative_joints, viewed_joints};
-pub use curve::{Curve, CurveLayout, loss_curve};
+pub use curve::{Curve, CurveLayout, Scale, loss_curve, stack, value_curve};
 pub use filmstrip::{FilmstripLayout, filmstrip};
 pub use plot::{Panel, PlotData, PlotLayout, plot};
 pub use render::{RenderLayout, render};
