@@ -155,8 +155,8 @@ fn training_config(
 ) -> Result<(TrainConfig, Option<String>)> {
     let resumed = out.join("checkpoint.json").exists() && out.join("train.json").is_file();
     let (base, note) = if resumed {
-        let (saved, legacy) = TrainConfig::read_record(out)
-            .map_err(|e| UserError(dataset::error_chain(&e)))?;
+        let (saved, legacy) =
+            TrainConfig::read_record(out).map_err(|e| UserError(dataset::error_chain(&e)))?;
         let note = legacy.then(|| {
             format!(
                 "{} was recorded before the EMA warm-up rule: it resumes with its constant EMA \
@@ -195,18 +195,12 @@ fn overlay(base: TrainConfig, p: &Path) -> Result<TrainConfig> {
         UserError(format!("invalid training config {}: {e}", p.display()))
     };
     // Parsed whole first: unknown keys and wrong types are refused here.
-    let given = toml::from_str::<TrainConfig>(&text).map_err(|e| invalid(&e))?;
-    let table = toml::from_str::<toml::Table>(&text).map_err(|e| invalid(&e))?;
-    let given = serde_json::to_value(given)?;
-    let mut merged = serde_json::to_value(base)?;
-    if let (Some(m), Some(g)) = (merged.as_object_mut(), given.as_object()) {
-        for key in table.keys() {
-            if let Some(v) = g.get(key) {
-                m.insert(key.clone(), v.clone());
-            }
-        }
-    }
-    Ok(serde_json::from_value(merged).map_err(|e| invalid(&e))?)
+    toml::from_str::<TrainConfig>(&text).map_err(|e| invalid(&e))?;
+    let given = toml::from_str::<toml::Table>(&text).map_err(|e| invalid(&e))?;
+    // Merged as TOML, not JSON: JSON has no NaN or infinity, which must reach `validate`.
+    let mut merged = toml::Table::try_from(base)?;
+    merged.extend(given);
+    Ok(merged.try_into().map_err(|e| invalid(&e))?)
 }
 
 /// Runs `tpp train motion` (on every rank of a data-parallel job).
@@ -223,7 +217,8 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
         unconditional: motion_shards(&a.unconditional, fresh, "--unconditional")?,
     };
     let batch = global_batch(a.batch_size, a.batch_per_rank, world);
-    let (mut cfg, note) = training_config(a.config.as_deref(), a.steps, batch, MOTION_BATCH, &a.out)?;
+    let (mut cfg, note) =
+        training_config(a.config.as_deref(), a.steps, batch, MOTION_BATCH, &a.out)?;
     if let Some(lr) = a.lr {
         cfg.lr = Some(lr);
     }
@@ -786,7 +781,12 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
                 .collect()
         })
         .unwrap_or_default();
-    const SHADES: [(u8, u8, u8); 4] = [(200, 160, 255), (150, 90, 230), (100, 40, 180), (60, 0, 110)];
+    const SHADES: [(u8, u8, u8); 4] = [
+        (200, 160, 255),
+        (150, 90, 230),
+        (100, 40, 180),
+        (60, 0, 110),
+    ];
     for (k, name) in names.iter().enumerate() {
         let points = validated
             .iter()
@@ -818,10 +818,18 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
             retrieval[0].1.gallery,
             1.0 / retrieval[0].1.gallery.max(1) as f64
         );
-        let angle = [("median angle to own, deg", (60, 60, 60), pick(|r| r.median_angle_deg))];
+        let angle = [(
+            "median angle to own, deg",
+            (60, 60, 60),
+            pick(|r| r.median_angle_deg),
+        )];
         for (t, c, range) in [
             (title.as_str(), &rates[..], Some((0.0, 1.0))),
-            ("validation: median angle of samples to their caption's own pose (degrees)", &angle[..], Some((0.0, 10.0))),
+            (
+                "validation: median angle of samples to their caption's own pose (degrees)",
+                &angle[..],
+                Some((0.0, 10.0)),
+            ),
         ] {
             if let Some((p, _)) =
                 report::draw::value_curve(t, c, range).context("drawing the retrieval curve")?

@@ -3,7 +3,7 @@
 //! (text-conditional: one of an example's captions at random each time, dropped to the null
 //! text at `cond_drop`) and, in the same batches, on an unconditional motion set such as
 //! GTA-Human (always the null text). Each example is a random window of at most
-//! [`MotionTrainConfig::frames`] frames; a batch is padded to its longest window and padded
+//! [`MotionTrainConfig::frames`] frames, moved to start above the origin; a batch is padded to its longest window and padded
 //! frames are masked (see [`crate::temporal`]) and left out of the loss, which is stage 1's
 //! hybrid loss over every real frame. All frames are denoised at once.
 //!
@@ -17,7 +17,7 @@
 //! rotation channels (the network's input space stays the one it was trained on), each std
 //! widened to the motions' RMS distance from that mean where it is larger; the translation
 //! channels' own, from the
-//! motions (stage 1's are image-space camera translations, which say nothing about a walk's
+//! motions' windows (stage 1's are image-space camera translations, which say nothing about a walk's
 //! metres).
 
 use std::path::{Path, PathBuf};
@@ -249,6 +249,7 @@ pub(crate) fn scan_motions(
     frame: Frame,
     share: f64,
     examples: usize,
+    window_len: usize,
 ) -> Result<MotionScan, TrainError> {
     let mut clips = std::collections::BTreeSet::new();
     for s in shards {
@@ -266,7 +267,7 @@ pub(crate) fn scan_motions(
         .map(|(i, k)| (k.as_str(), i))
         .collect();
     let mut chosen: Vec<Option<MotionRow>> = vec![None; rank.len()];
-    let norm = motion_normalization(stage1, shards, enc, frame, |row| {
+    let norm = motion_normalization(stage1, shards, enc, frame, window_len, |row| {
         if let Some(&i) = rank.get(row.clip.as_str())
             && chosen[i].as_ref().is_none_or(|c| row.key < c.key)
             && !row.captions.is_empty()
@@ -282,6 +283,27 @@ pub(crate) fn scan_motions(
     })
 }
 
+/// Frames `start..start + len` of a motion, moved over the ground so that the window starts
+/// above the origin (x = z = 0 of the training frame; the height is kept), as HumanML3D's
+/// clips do: where a window was cut from a long walk says nothing about its text, and absolute
+/// positions metres along would swamp the translation channels.
+pub(crate) fn window(frames: &[Pose], start: usize, len: usize) -> Vec<Pose> {
+    let (x, z) = (TRANSLATION.start, TRANSLATION.start + 2);
+    let Some(first) = frames.get(start).filter(|_| len > 0) else {
+        return Vec::new();
+    };
+    let (x0, z0) = (first[x], first[z]);
+    frames[start..start + len]
+        .iter()
+        .map(|p| {
+            let mut p = *p;
+            p[x] -= x0;
+            p[z] -= z0;
+            p
+        })
+        .collect()
+}
+
 /// The stage-1 normalisation adapted to the motions: the translation channels' mean and std
 /// taken over every frame of the motions; each rotation channel keeps the stage-1 mean, and its
 /// std widens to the motions' RMS distance from that mean where that is larger, so that a
@@ -293,6 +315,7 @@ fn motion_normalization(
     shards: &[PathBuf],
     enc: &TextEncoder,
     frame: Frame,
+    window_len: usize,
     mut held_out: impl FnMut(&MotionRow) -> bool,
 ) -> Result<Normalization, TrainError> {
     let (mut sum, mut sq, mut n) = (vec![0f64; POSE_DIM], vec![0f64; POSE_DIM], 0f64);
@@ -301,12 +324,24 @@ fn motion_normalization(
             if held_out(&row) {
                 continue;
             }
-            for p in &row.frames {
-                for (k, &v) in p.iter().enumerate() {
-                    sum[k] += v as f64;
-                    sq[k] += v as f64 * v as f64;
+            // Windows as training draws them (translation from each window's start), at up
+            // to eight evenly spaced starts per clip.
+            let len = row.frames.len().min(window_len.max(1));
+            let last = row.frames.len() - len;
+            let starts = (last + 1).min(8);
+            for i in 0..starts {
+                let start = if starts == 1 {
+                    0
+                } else {
+                    i * last / (starts - 1)
+                };
+                for p in window(&row.frames, start, len) {
+                    for (k, &v) in p.iter().enumerate() {
+                        sum[k] += v as f64;
+                        sq[k] += v as f64 * v as f64;
+                    }
+                    n += 1.0;
                 }
-                n += 1.0;
             }
         }
     }
@@ -435,7 +470,15 @@ fn open_run(
     let stage1: Normalization = read_json(&init.join("normalization.json"))?;
     let frame = stage1.frame()?;
     if !ckpt_path.exists() {
-        let scan = scan_motions(&stage1, &data.shards, encoder, frame, cfg.val_share, examples)?;
+        let scan = scan_motions(
+            &stage1,
+            &data.shards,
+            encoder,
+            frame,
+            cfg.val_share,
+            examples,
+            mcfg.frames,
+        )?;
         let norm = scan.norm;
         std::fs::create_dir_all(run).map_err(io("create", run))?;
         write_json(&run.join("text_encoder.json"), &text_record)?;
@@ -498,7 +541,15 @@ fn open_run(
         Some(_) => (split, Vec::new()),
         None => {
             // The held-out examples again (the same by construction, on the recorded data).
-            let scan = scan_motions(&stage1, &data.shards, encoder, frame, split.share, examples)?;
+            let scan = scan_motions(
+                &stage1,
+                &data.shards,
+                encoder,
+                frame,
+                split.share,
+                examples,
+                mcfg.frames,
+            )?;
             if scan.split.keys != split.keys {
                 return Err(TrainError::Config(format!(
                     "{}: the data no longer gives the validation split its data.json records; \
@@ -586,7 +637,7 @@ impl Draw {
             let n = row.frames.len();
             let len = n.min(mcfg.frames);
             let start = self.rng.below(n - len + 1);
-            windows.push(row.frames[start..start + len].to_vec());
+            windows.push(window(&row.frames, start, len));
             captions.push(caption);
         }
         let frames = windows.iter().map(Vec::len).max().unwrap_or(1);
@@ -681,7 +732,7 @@ pub fn train_motion(
 ) -> Result<TrainSummary, TrainError> {
     check_init(init)?;
     let spatial: PoseUNetConfig = read_json(&init.join("config.json"))?;
-    let cfg = &cfg.for_model(&spatial);
+    let cfg = &cfg.for_motion_model(&spatial);
     check_inputs(data, init, cfg, mcfg)?;
     cfg.check_world(world)?;
     agree(world, &(cfg, mcfg, data, init, text_dir))?;
@@ -714,8 +765,13 @@ pub fn train_motion(
     let mut draw = Draw {
         cond: stream(&data.shards, salt::MOTION_STREAM, read_motions)
             .holding_out(std::sync::Arc::new(split.key_set())),
-        uncond: (!data.unconditional.is_empty())
-            .then(|| stream(&data.unconditional, salt::UNCONDITIONAL_STREAM, read_unconditional)),
+        uncond: (!data.unconditional.is_empty()).then(|| {
+            stream(
+                &data.unconditional,
+                salt::UNCONDITIONAL_STREAM,
+                read_unconditional,
+            )
+        }),
         rng: Rng(cfg.seed ^ salt::MOTION_DRAW),
     };
     for _ in 0..st.start {
@@ -730,11 +786,11 @@ pub fn train_motion(
     let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
     let mut validate = match held {
-        Some((split, rows)) if split.absent.is_none() => Some(
-            crate::validate_motion::MotionValidation::new(
+        Some((split, rows)) if split.absent.is_none() => {
+            Some(crate::validate_motion::MotionValidation::new(
                 rows, &st.norm, &encoder, cfg, mcfg, device,
-            )?,
-        ),
+            )?)
+        }
         _ => None,
     };
     let sched = &schedule;
@@ -758,9 +814,21 @@ pub fn train_motion(
             Ok((terms, skipped, env.sync.take()))
         };
     let evaluator = evaluate.as_mut().map(|e| {
-        e as &mut dyn FnMut(&RunState<MotionUNet>) -> Result<crate::validation::Validation, TrainError>
+        e as &mut dyn FnMut(
+            &RunState<MotionUNet>,
+        ) -> Result<crate::validation::Validation, TrainError>
     });
-    drive(run, cfg, st, skipped_rows, world, advance, evaluator, &split, on_log)
+    drive(
+        run,
+        cfg,
+        st,
+        skipped_rows,
+        world,
+        advance,
+        evaluator,
+        &split,
+        on_log,
+    )
 }
 
 #[cfg(test)]
@@ -804,5 +872,33 @@ mod tests {
             let e = c.validate(1024).expect_err(want).to_string();
             assert!(e.contains(want), "{want}: {e}");
         }
+    }
+
+    #[test]
+    fn a_window_starts_above_the_origin_and_keeps_its_height_and_rotations() {
+        let frames: Vec<Pose> = (0..5)
+            .map(|i| {
+                let mut p = pose::skeleton::rest_pose();
+                p[7] = 0.1 * i as f32;
+                p[TRANSLATION].copy_from_slice(&[
+                    2.0 + i as f32,
+                    0.9 + 0.01 * i as f32,
+                    -3.0 - 0.5 * i as f32,
+                ]);
+                p
+            })
+            .collect();
+        let w = window(&frames, 2, 3);
+        assert_eq!(w.len(), 3);
+        for (k, p) in w.iter().enumerate() {
+            let src = &frames[2 + k];
+            assert_eq!(&p[..TRANSLATION.start], &src[..TRANSLATION.start]);
+            let t = &p[TRANSLATION];
+            assert!((t[0] - k as f32).abs() < 1e-6, "{t:?}");
+            assert_eq!(t[1], src[TRANSLATION.start + 1]);
+            assert!((t[2] + 0.5 * k as f32).abs() < 1e-6, "{t:?}");
+        }
+        assert!(window(&frames, 0, 0).is_empty());
+        assert!(window(&[], 0, 0).is_empty());
     }
 }

@@ -192,7 +192,8 @@ impl TrainConfig {
         if legacy {
             obj.insert("ema_schedule".into(), serde_json::json!("constant"));
         }
-        let cfg = serde_json::from_value(v).map_err(|e| bad(format!("not a training config: {e}")))?;
+        let cfg =
+            serde_json::from_value(v).map_err(|e| bad(format!("not a training config: {e}")))?;
         Ok((cfg, legacy))
     }
 
@@ -323,6 +324,17 @@ impl TrainConfig {
     pub fn for_model(&self, model: &PoseUNetConfig) -> Self {
         Self {
             lr: Some(self.lr.unwrap_or_else(|| model.default_lr())),
+            ..self.clone()
+        }
+    }
+
+    /// Stage 2's settings for a motion network built on `spatial`: `lr` unset is a third of
+    /// stage 1's for that network (fine-tuning: at stage 1's 3e-3 the demo's tiny stage-2 run
+    /// collapsed within 300 steps to an output that no longer depended on the timestep or the
+    /// text; at 1e-3 it learns, and the stage-2 test's retrieval is R@1 1.0).
+    pub fn for_motion_model(&self, spatial: &PoseUNetConfig) -> Self {
+        Self {
+            lr: Some(self.lr.unwrap_or_else(|| spatial.default_lr() / 3.0)),
             ..self.clone()
         }
     }
@@ -1086,7 +1098,17 @@ pub fn train(
     let evaluator = evaluate
         .as_mut()
         .map(|e| e as &mut dyn FnMut(&RunState) -> Result<Validation, TrainError>);
-    drive(run, cfg, st, skipped_rows, world, advance, evaluator, &split, on_log)
+    drive(
+        run,
+        cfg,
+        st,
+        skipped_rows,
+        world,
+        advance,
+        evaluator,
+        &split,
+        on_log,
+    )
 }
 
 /// The salts of the run's generators: each draws from `seed ^ salt`, so that the streams of
@@ -1396,11 +1418,15 @@ mod tests {
     #[test]
     fn the_ema_of_a_module_follows_the_warm_up_sequence() {
         let device = Device::flex();
-        let cfg = || PoseUNetConfig::new(vec![32]).with_blocks_per_level(1).with_heads(4).with_groups(2).with_text_dim(8);
-        let base = cfg().init(&device).expect("model");
-        let at = |v: f32| {
-            params::name_ids(base.clone()).map(&mut Fill(v))
+        let cfg = || {
+            PoseUNetConfig::new(vec![32])
+                .with_blocks_per_level(1)
+                .with_heads(4)
+                .with_groups(2)
+                .with_text_dim(8)
         };
+        let base = cfg().init(&device).expect("model");
+        let at = |v: f32| params::name_ids(base.clone()).map(&mut Fill(v));
         let c = TrainConfig::default();
         let mut ema = at(0.0);
         for (n, v) in [1.0f32, 2.0, 3.0].into_iter().enumerate() {
@@ -1471,7 +1497,10 @@ mod tests {
             ema_schedule: EmaSchedule::Constant,
             ..TrainConfig::default()
         });
-        assert!(diff.iter().any(|d| d.starts_with("ema_schedule")), "{diff:?}");
+        assert!(
+            diff.iter().any(|d| d.starts_with("ema_schedule")),
+            "{diff:?}"
+        );
     }
 
     #[test]

@@ -61,7 +61,7 @@ impl MotionValidation {
         let inner = device.clone().without_autodiff();
         let motions: Vec<Vec<Pose>> = rows
             .iter()
-            .map(|r| r.frames[..r.frames.len().min(mcfg.frames)].to_vec())
+            .map(|r| crate::motion_trainer::window(&r.frames, 0, r.frames.len().min(mcfg.frames)))
             .collect();
         let frames = motions.iter().map(Vec::len).max().unwrap_or(1);
         let n = motions.len();
@@ -80,7 +80,10 @@ impl MotionValidation {
         for chunk in captions.chunks(MotionRun::BATCH) {
             let caps: Vec<&str> = chunk.iter().map(String::as_str).collect();
             let c = to_device(encoder.encode(&caps, false, device)?, &inner)?;
-            let u = to_device(encoder.encode(&vec![""; caps.len()], false, device)?, &inner)?;
+            let u = to_device(
+                encoder.encode(&vec![""; caps.len()], false, device)?,
+                &inner,
+            )?;
             text.push((c, u));
         }
         let galleries = validation::galleries(&captions);
@@ -135,10 +138,14 @@ impl MotionValidation {
             let ctx = model.text_context(text.tokens.clone(), text.mask.clone());
             let outp = model.forward(xt.clone(), &mask, &t, &ctx, text.pooled.clone());
             let (mse, vb) = hybrid_terms(schedule, outp, x0, xt, noise, &t_rows);
-            let (mse, vb) = (to_host(mse, "validation MSE")?, to_host(vb, "validation bound")?);
+            let (mse, vb) = (
+                to_host(mse, "validation MSE")?,
+                to_host(vb, "validation bound")?,
+            );
             for (i, &len) in lens.iter().enumerate() {
                 let rows = i * f..i * f + len;
-                let mean = |v: &[f32]| v[rows.clone()].iter().map(|&x| x as f64).sum::<f64>() / len as f64;
+                let mean =
+                    |v: &[f32]| v[rows.clone()].iter().map(|&x| x as f64).sum::<f64>() / len as f64;
                 out.push((mean(&mse), mean(&vb)));
             }
         }
@@ -172,7 +179,8 @@ impl MotionValidation {
             let mut rng = Rng(sc.seed ^ salt::VALIDATION);
             let mut samples: Vec<Vec<Pose>> = Vec::with_capacity(lengths.len());
             for (c, (cond, null)) in self.text.iter().enumerate() {
-                let lens = &lengths[c * MotionRun::BATCH..((c + 1) * MotionRun::BATCH).min(lengths.len())];
+                let lens =
+                    &lengths[c * MotionRun::BATCH..((c + 1) * MotionRun::BATCH).min(lengths.len())];
                 let f = lens.iter().copied().max().unwrap_or(1);
                 let x = sample_motions(
                     &ema,

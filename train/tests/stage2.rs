@@ -62,7 +62,10 @@ fn varied(k: usize, v: usize) -> Vec<Pose> {
     let (phase, scale) = if v == 0 {
         (0.0, 1.0)
     } else {
-        (rng.uniform() as f32 * 0.5, 0.85 + 0.3 * rng.uniform() as f32)
+        (
+            rng.uniform() as f32 * 0.5,
+            0.85 + 0.3 * rng.uniform() as f32,
+        )
     };
     // Like people, no two clips hold a joint the same way: each body joint of clip v > 0 is
     // turned by 5° about a random axis for the whole clip (no channel is constant).
@@ -117,8 +120,9 @@ fn offset(mut p: Pose, joints: &[pose::rotation::Mat3; 22]) -> Pose {
     for (j, n) in joints.iter().enumerate().skip(1) {
         let d: [f32; 6] = p[6 * j..6 * j + 6].try_into().expect("6");
         let m = pose::rotation::sixd_to_matrix(&d).expect("a rotation");
-        let r: pose::rotation::Mat3 =
-            std::array::from_fn(|a| std::array::from_fn(|b| (0..3).map(|c| m[a][c] * n[c][b]).sum()));
+        let r: pose::rotation::Mat3 = std::array::from_fn(|a| {
+            std::array::from_fn(|b| (0..3).map(|c| m[a][c] * n[c][b]).sum())
+        });
         p[6 * j..6 * j + 6].copy_from_slice(&matrix_to_6d(&r));
     }
     p
@@ -181,7 +185,10 @@ fn data() -> &'static Data {
         let unconditional = write_motions(&root.join("gta.parquet"), &squats);
         let poses = (0..3 * FRAMES * 4).map(|i| {
             let k = i % 3;
-            (PROMPTS[k].to_string(), varied(k, i % CLIPS)[(i / 3) % FRAMES])
+            (
+                PROMPTS[k].to_string(),
+                varied(k, i % CLIPS)[(i / 3) % FRAMES],
+            )
         });
         // In the training frame, as the motions are (unmarked shards are the camera frame).
         let frame = vec![(
@@ -409,7 +416,7 @@ fn captions_that_decide_motions_are_learned() {
         eval_loss(&d.stage1, &run, true),
     );
     eprintln!("evaluation loss: {start:.4} at the start, {end:.4} after fine-tuning");
-    // Measured: 1.013 → 0.647. Fixed noise and steps: any fall is the training's.
+    // Measured: 1.013 → 0.608. Fixed noise and steps: any fall is the training's.
     assert!(end < 0.9 * start, "evaluation loss {start} → {end}");
     assert_eq!((summary.skipped, summary.rows_skipped), (0, 0));
     // The run's own validation: 64 held-out clips, their motions sampled at their length.
@@ -437,11 +444,17 @@ fn captions_that_decide_motions_are_learned() {
         .collect();
     real.sort_by(|a, b| a.total_cmp(b));
     let real = real[real.len() / 2];
-    eprintln!("real clips of one caption: median {real:.1}° apart; samples {:.1}° from their own", r.median_angle_deg);
-    // Measured: R@1 0.98, 12.2° against 7.3° between real clips. With the EMA at 0.999 from
+    eprintln!(
+        "real clips of one caption: median {real:.1}° apart; samples {:.1}° from their own",
+        r.median_angle_deg
+    );
+    // Measured: R@1 1.0, 13.1° against 7.3° between real clips. With the EMA at 0.999 from
     // step 0 the evaluation loss above barely moves (1.013 → 0.981) and this test fails there.
     assert!(r.r1 >= 0.9, "R@1 {r:?}");
-    assert!(r.median_angle_deg <= 2.0 * real as f64, "median angle {r:?}, real clips {real}°");
+    assert!(
+        r.median_angle_deg <= 2.0 * real as f64,
+        "median angle {r:?}, real clips {real}°"
+    );
     let device = Device::flex();
     let r = MotionRun::load(&run, None, &device).expect("loads");
     let sc = SampleConfig {
