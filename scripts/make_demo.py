@@ -11,17 +11,27 @@ ways a test can predict:
   through its centre, along its row (x) and its column (y): the exact extent of an axis-aligned
   rectangle. Its 17 keypoints sit at fixed fractions of the box (a stick-figure template), each
   scored 1 - blue at that spot, so painting part of a person blue removes keypoints.
-* lifter.onnx (smpl, rotation matrices): 48 features (channel means of a 4x4 grid over the
-  normalised crop) map linearly to axis-angle for the root and 23 SMPL body joints, turned into
-  rotation matrices inside the graph (Rodrigues); betas and a weak-perspective camera also come
-  from the features.
+* lifter.onnx (smpl, rotation matrices): it recognises which of eight kinds of pose a demo
+  person is drawn in (arms up, sitting, squatting, walking, running, waving, arms out, bending;
+  see POSE_KINDS) and returns that kind's body pose, upright and facing the camera. Its
+  features are how dark in green each cell of a 16x16 grid over the crop is (1 - G, averaged:
+  the figure's dark-red limbs; the box and the background are alike in green); a softmax over minus the squared distance to each
+  kind's mean features (computed here from rendered figures; temperature TEMPERATURE) blends
+  the kinds' axis-angle poses, plus a small linear term of 48 colour statistics (channel means
+  of a 4x4 grid) so that no two images give quite the same pose. Rodrigues inside the graph
+  gives rotation matrices; betas and a weak-perspective camera come from the colour statistics.
 * detector-yolo11n-cost.onnx: the same detector with the compute of YOLO11n-pose beside it
   (a stride-32 convolutional backbone, 2.7M weights and 8.6 GFLOPs at 640x640, fixed batch
   1 as many real exports are), whose output enters the scores times 0: the detections are the
   demo detector's, the time is a real detector's, so benchmarks time real inference without
   real weights.
-* lifter_aa.onnx (smplx, axis-angle): the same features give one `pose` tensor [B, 66] of
+* lifter_aa.onnx (smplx, axis-angle): the same model gives one `pose` tensor [B, 66] of
   axis-angle (root + 21 body joints).
+
+The example (--example) draws each person as the front view of its kind's pose (SMPL's neutral
+skeleton, 5 degrees of noise per joint): dark-red limbs on a light-red box, captioned with one
+of its kind's captions. Every example person is checked to be recognised as its kind, through
+the crop tpp takes, before it is written.
 
 None of them is a trained model: they exist to exercise the pipeline for real. Real exports plug
 in through the manifests (see manifests/README.md).
@@ -37,6 +47,7 @@ import zlib
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
+from scipy.spatial.transform import Rotation
 
 OPSET = 18
 SEED = 20230601
@@ -192,18 +203,223 @@ def detector_model(heavy=False):
 
 def lifter_weights(n_joints):
     rng = np.random.default_rng(SEED)
-    w_pose = rng.normal(0.0, 0.12, size=(48, 3 * n_joints)).astype(np.float32)
-    b_pose = rng.normal(0.0, 0.3, size=(3 * n_joints,)).astype(np.float32)
+    w_pose = rng.normal(0.0, 0.012, size=(48, 3 * n_joints)).astype(np.float32)
     w_betas = rng.normal(0.0, 0.2, size=(48, 10)).astype(np.float32)
     w_cam = rng.normal(0.0, 0.05, size=(48, 3)).astype(np.float32)
-    return w_pose, b_pose, w_betas, w_cam
+    return w_pose, w_betas, w_cam
+
+
+# SMPL's kinematic tree and neutral rest offsets (metres, y up): pose/src/skeleton.rs's table.
+PARENTS = [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19]
+OFFSETS = np.array([
+    [0.0, 0.0, 0.0], [0.05858135, -0.08228004, -0.01766408], [-0.06030973, -0.09051332, -0.01354254],
+    [0.00443945, 0.12440352, -0.03838522], [0.04345142, -0.38646945, 0.008037],
+    [-0.04325663, -0.3836879, -0.00484304], [0.00448844, 0.1379564, 0.02682033],
+    [-0.01479032, -0.42687458, -0.037428], [0.01905555, -0.4200455, -0.03456167],
+    [-0.00226458, 0.05603239, 0.00285505], [0.04105436, -0.06028581, 0.12204243],
+    [-0.03483987, -0.06210566, 0.13032329], [-0.0133902, 0.21163553, -0.03346758],
+    [0.07170245, 0.11399969, -0.01889817], [-0.08295366, 0.11247234, -0.02370739],
+    [0.01011321, 0.08893734, 0.05040987], [0.12292141, 0.04520509, -0.019046],
+    [-0.11322832, 0.04685326, -0.00847207], [0.2553319, -0.01564902, -0.02294649],
+    [-0.26012748, -0.01436928, -0.03126873], [0.26570925, 0.01269811, -0.00737473],
+    [-0.26910836, 0.00679372, -0.00602676]])
+L_HIP, R_HIP, SPINE1, L_KNEE, R_KNEE, SPINE2, SPINE3 = 1, 2, 3, 4, 5, 6, 9
+L_COL, R_COL, L_SH, R_SH, L_EL, R_EL = 13, 14, 16, 17, 18, 19
+
+# The demo's kinds of pose: local axis-angle of SMPL joints (the rest at zero; SMPL's rest is
+# a T-pose, x to the body's left, y up, z forward), and their captions.
+POSE_KINDS = {
+    "arms_up": ({L_SH: [0, 0, 1.35], R_SH: [0, 0, -1.35], L_COL: [0, 0, 0.2], R_COL: [0, 0, -0.2]}, [
+        "a person raising both arms", "someone lifts both hands above the head",
+        "a woman with her arms up in the air", "a man holding both arms high",
+        "a child reaching up with both hands"]),
+    "sitting": ({L_HIP: [-1.45, 0, 0.15], R_HIP: [-1.45, 0, -0.15], SPINE1: [0.15, 0, 0],
+                 L_SH: [0.0, -0.5, -1.1], R_SH: [0.0, 0.5, 1.1], L_EL: [0, -0.4, 0], R_EL: [0, 0.4, 0]}, [
+        "a person sitting on the floor", "someone sits on the ground with the legs stretched out",
+        "a woman seated on the floor", "a man sitting down on the grass", "a kid sits on the ground"]),
+    "squatting": ({L_HIP: [-1.9, 0, 0.35], R_HIP: [-1.9, 0, -0.35], L_KNEE: [2.1, 0, 0],
+                   R_KNEE: [2.1, 0, 0], SPINE1: [0.45, 0, 0], L_SH: [0, -1.2, -0.3], R_SH: [0, 1.2, 0.3]}, [
+        "someone squatting, low to the ground", "a person crouches down", "a man in a deep squat",
+        "a woman squats on her heels"]),
+    "walking": ({L_HIP: [-0.45, 0, 0], R_HIP: [0.35, 0, 0], L_KNEE: [0.25, 0, 0], R_KNEE: [0.55, 0, 0],
+                 L_SH: [0.35, 0, -1.25], R_SH: [-0.35, 0, 1.25], L_EL: [0, -0.3, 0], R_EL: [0, 0.3, 0]}, [
+        "a man walks forward", "a person walking down the street", "a woman strolling in the park",
+        "someone takes a step forward"]),
+    "running": ({L_HIP: [-1.0, 0, 0], R_HIP: [0.6, 0, 0], L_KNEE: [0.9, 0, 0], R_KNEE: [1.6, 0, 0],
+                 SPINE1: [0.2, 0, 0], L_SH: [0.8, 0, -1.2], R_SH: [-0.8, 0, 1.2],
+                 L_EL: [0, -1.6, 0], R_EL: [0, 1.6, 0]}, [
+        "une personne qui court", "a runner in full stride", "a jogger running fast",
+        "a person sprinting"]),
+    "waving": ({R_SH: [0, 0, -0.4], R_EL: [0, 0, -1.7], L_SH: [0, 0, -1.25]}, [
+        "a person waves with the right hand", "someone waving hello",
+        "a man raising one hand to wave", "a woman waves at the camera"]),
+    "arms_out": ({L_COL: [0, 0, 0.05], R_COL: [0, 0, -0.05]}, [
+        "a person stretching both arms out to the sides", "someone standing with the arms spread wide",
+        'a dancer, "mid-spin", arms out', "a man in a t-pose"]),
+    # Bent forward; the arms turned back by the bend (-1.4 about x) so that they hang down.
+    "bending": ({SPINE1: [0.6, 0, 0], SPINE2: [0.5, 0, 0], SPINE3: [0.3, 0, 0], L_HIP: [-0.5, 0, 0],
+                 R_HIP: [-0.5, 0, 0], L_SH: [-1.091, -1.069, -1.269], R_SH: [-1.091, 1.069, 1.269]}, [
+        "a person bends down to pick something up", "someone bending over",
+        "a woman leans forward to touch her toes", "a man stooping down"]),
+}
+KIND_NAMES = list(POSE_KINDS)
+TEMPERATURE = 0.125
+GRID = 16  # the figure features' grid over the 224x224 crop
+# The demo person: a light-red box (red enough for the detector's person score, R - G > 0.5;
+# blue low enough for its keypoint scores) with the figure's limbs in dark red (darker in
+# green, which the lifter reads); a greyish-violet background with the box's green, so that
+# only the limbs tell kinds apart.
+BACKGROUND, BOX, LIMB = (110, 100, 160), (255, 100, 60), (150, 0, 0)
+MEAN, STD = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+
+
+# The demo people are seen from 23 degrees to their left (a three-quarter view shows depth).
+YAW = 0.4
+
+
+def kind_pose(kind, noise=None):
+    """[24, 3] axis-angle of SMPL's 24 joints (hands at rest), the root upright and turned by
+    YAW from facing the camera (180 degrees about x in camera coordinates, as HMR 2.0
+    regresses an upright person facing it)."""
+    aa = np.zeros((24, 3))
+    aa[0] = (Rotation.from_rotvec([np.pi, 0.0, 0.0]) * Rotation.from_rotvec([0.0, YAW, 0.0])).as_rotvec()
+    for j, v in POSE_KINDS[kind][0].items():
+        aa[j] = v
+    if noise is not None:
+        aa[1:] = (Rotation.from_rotvec(aa[1:]) * Rotation.from_rotvec(noise[1:])).as_rotvec()
+    return aa
+
+
+def figure_2d(aa):
+    """The camera's view of a pose (x right, y down, metres; orthographic): 22 joints and the
+    top of the head."""
+    rots = Rotation.from_rotvec(aa[:22]).as_matrix()
+    glob, pos = [None] * 22, np.zeros((22, 3))
+    glob[0] = rots[0]
+    for j in range(1, 22):
+        glob[j] = glob[PARENTS[j]] @ rots[j]
+        pos[j] = pos[PARENTS[j]] + glob[PARENTS[j]] @ OFFSETS[j]
+    head = pos[15] + glob[15] @ [0.0, 0.1, 0.0]
+    uv = np.vstack([pos, head])[:, :2]  # camera coordinates: x right, y down
+    return uv
+
+
+SEGMENTS = [(j, PARENTS[j]) for j in range(1, 22)] + [(22, 15)]
+
+
+def draw_figure(img, aa, height_px, cx, cy):
+    """Draws a person of pose `aa`, `height_px` tall, centred at (cx, cy): its box in BOX, its
+    limbs in LIMB. Returns the box (x1, y1, x2, y2)."""
+    uv = figure_2d(aa)
+    lo, hi = uv.min(0), uv.max(0)
+    scale = height_px / (hi[1] - lo[1])
+    width = max(3.0, 0.05 * height_px)
+    margin = 0.5 * width + 0.04 * height_px
+    bw, bh = (hi - lo) * scale + 2 * margin
+    # At least 0.55 of its height and 72 px wide: the filter wants 64 px on each side.
+    extra = max(0.0, max(0.55 * bh, 72.0) - bw) / 2
+    bw += 2 * extra
+    x1, y1 = int(round(cx - bw / 2)), int(round(cy - bh / 2))
+    x2, y2 = int(round(cx + bw / 2)), int(round(cy + bh / 2))
+    img[y1:y2, x1:x2] = BOX
+    pts = (uv - lo) * scale + [x1 + margin + extra, y1 + margin]
+    yy, xx = np.mgrid[y1:y2, x1:x2]
+    p = np.stack([xx + 0.5, yy + 0.5], -1)
+    limb = np.zeros(p.shape[:2], bool)
+    for a, b in SEGMENTS:
+        d = pts[b] - pts[a]
+        t = np.clip(((p - pts[a]) @ d) / max(d @ d, 1e-9), 0, 1)
+        limb |= ((p - (pts[a] + t[..., None] * d)) ** 2).sum(-1) <= (width / 2) ** 2
+    img[y1:y2, x1:x2][limb] = LIMB
+    return x1, y1, x2, y2
+
+
+def crop(rgb, bbox, size=224, crop_scale=1.2):
+    """The lifter's square crop (bilinear, black outside): tests/oracle.py's, which matches tpp."""
+    side = crop_scale * max(bbox[2] - bbox[0], bbox[3] - bbox[1])
+    cx, cy = (bbox[0] + bbox[2]) / 2, (bbox[1] + bbox[3]) / 2
+    s = size / side
+    u, v = np.meshgrid(np.arange(size), np.arange(size))
+    x = (u + 0.5) / s + cx - side / 2 - 0.5
+    y = (v + 0.5) / s + cy - side / 2 - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    img = rgb.astype(np.float64)
+    hh, ww, _ = img.shape
+
+    def px(yy, xx):
+        ok = ((yy >= 0) & (yy < hh) & (xx >= 0) & (xx < ww))[..., None]
+        return np.where(ok, img[np.clip(yy, 0, hh - 1), np.clip(xx, 0, ww - 1)], 0.0)
+
+    out = (px(y0, x0) * (1 - fx) * (1 - fy) + px(y0, x0 + 1) * fx * (1 - fy)
+           + px(y0 + 1, x0) * (1 - fx) * fy + px(y0 + 1, x0 + 1) * fx * fy)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def figure_features(crop_rgb):
+    """What the lifter graph computes from a crop: how dark it is in green (1 - G), averaged
+    over the 16x16 grid."""
+    g = 1.0 - crop_rgb[..., 1] / 255.0
+    k = crop_rgb.shape[0] // GRID
+    return g.reshape(GRID, k, GRID, k).mean(axis=(1, 3)).reshape(-1)
+
+
+def noise_of(rng, degrees=5.0):
+    """Each joint turned by `degrees` about a random axis."""
+    axes = rng.normal(size=(24, 3))
+    return axes / np.linalg.norm(axes, axis=1, keepdims=True) * np.radians(degrees)
+
+
+_CENTRES = None
+
+
+def kind_centres():
+    """Each kind's mean figure features over 16 noisy renders of several sizes."""
+    global _CENTRES
+    if _CENTRES is None:
+        rng = np.random.default_rng(SEED + 5)
+        out = []
+        for kind in KIND_NAMES:
+            fs = []
+            for i in range(16):
+                img = np.zeros((480, 480, 3), np.uint8)
+                img[:] = BACKGROUND
+                box = draw_figure(img, kind_pose(kind, noise_of(rng)), 100 + 8 * i, 240, 240)
+                fs.append(figure_features(crop(img, box)))
+            out.append(np.mean(fs, axis=0))
+        _CENTRES = np.array(out, np.float32)
+    return _CENTRES
+
+
+def kind_weights(n_joints):
+    """Softmax logits = F @ W + b (minus the squared distance to each centre, over the
+    temperature; the common |F|^2 dropped) and the kinds' axis-angle poses [K, 3n]."""
+    c = kind_centres().astype(np.float64)
+    w = (2.0 * c.T / TEMPERATURE).astype(np.float32)
+    b = (-(c ** 2).sum(1) / TEMPERATURE).astype(np.float32)
+    poses = np.array([kind_pose(k)[:n_joints].reshape(-1) for k in KIND_NAMES], np.float32)
+    return w, b, poses
+
+
+def recognised(crop_rgb):
+    """The kind probabilities the lifter gives a crop (its softmax, in numpy)."""
+    w, b, _ = kind_weights(22)
+    logits = figure_features(crop_rgb) @ w + b
+    p = np.exp(logits - logits.max())
+    return p / p.sum()
 
 
 def lifter_features(g, size):
+    """[B, 48] colour statistics and [B, 256] figure features of the normalised crop."""
     i64 = lambda v: g.const(v, np.int64)
     k = size // 4
     pooled = g.op("AveragePool", "img", kernel_shape=[k, k], strides=[k, k])  # [B,3,4,4]
-    return g.op("Reshape", pooled, i64([0, 48])), i64
+    # 1 - G from the normalised green channel, averaged over the 16x16 grid.
+    green = g.op("Slice", "img", i64([1]), i64([2]), i64([1]))
+    dark = g.op("Sub", g.const(np.float32(1.0 - MEAN[1])), g.op("Mul", green, g.const(np.float32(STD[1]))))
+    cell = size // GRID
+    fig = g.op("AveragePool", dark, kernel_shape=[cell, cell], strides=[cell, cell])
+    return g.op("Reshape", pooled, i64([0, 48])), g.op("Reshape", fig, i64([0, GRID * GRID])), i64
 
 
 def rodrigues(g, aa, i64, n):
@@ -230,11 +446,13 @@ def lifter_model(layout, poison=False):
     g = G()
     size = 224
     n = 24 if layout == "rotmat" else 22
-    feats, i64 = lifter_features(g, size)
-    w_pose, b_pose, w_betas, w_cam = lifter_weights(n)
+    feats, fig, i64 = lifter_features(g, size)
+    w_pose, w_betas, w_cam = lifter_weights(n)
+    w_kind, b_kind, kind_poses = kind_weights(n)
     if poison:
         feats = g.op("Mul", feats, g.const(np.float32(np.nan)))
-    aa = g.op("Add", g.op("MatMul", feats, g.const(w_pose)), g.const(b_pose))
+    kind = g.op("Softmax", g.op("Add", g.op("MatMul", fig, g.const(w_kind)), g.const(b_kind)), axis=1)
+    aa = g.op("Add", g.op("MatMul", kind, g.const(kind_poses)), g.op("MatMul", feats, g.const(w_pose)))
     g.op("MatMul", feats, g.const(w_betas), out="betas")
     cam = g.op("MatMul", feats, g.const(w_cam))
     g.op("Add", cam, g.const([0.9, 0.0, 0.0]), out="pred_cam")
@@ -265,38 +483,44 @@ def write_png(path, rgb):
 
 
 def draw_person(img, x1, y1, x2, y2, red=255, legs_blue=0):
-    """A demo "person": a red box with a darker lower half (so the lifter sees structure)."""
+    """A plain demo "person" for the rejection cases: a red box with a darker lower half."""
     ym = (y1 + y2) // 2
     img[y1:ym, x1:x2] = (red, 0, 40)
     img[ym:y2, x1:x2] = (max(red - 60, 0), 0, legs_blue)
 
 
+PER_KIND = 20  # example images of each kind: 160 in all, enough for a validation set
+
+
 def make_example(out):
-    """A dozen images with captions: mostly one person, plus the cases the filter rejects."""
+    """160 people (20 of each kind of pose) with captions, plus the cases the filter rejects."""
     os.makedirs(os.path.join(out, "images"), exist_ok=True)
     rng = np.random.default_rng(SEED)
     rows = []
-    captions = [
-        "a person raising both arms", "someone squatting, low to the ground", "a man walks forward",
-        "a woman stands still, arms crossed", "a dancer, \"mid-spin\"", "une personne qui court",
-        "kid jumping over a puddle", "a person bends down to pick something up",
-    ]
-    for i, cap in enumerate(captions):
-        h, w = (480, 640) if i % 2 == 0 else (640, 480)
-        img = np.full((h, w, 3), 200, np.uint8)
-        img[:, :, 2] = 220  # bluish-grey background, not red
-        pw, ph = int(rng.integers(90, 160)), int(rng.integers(200, 300))
-        x1, y1 = int(rng.integers(10, w - pw - 10)), int(rng.integers(10, h - ph - 10))
-        draw_person(img, x1, y1, x1 + pw, y1 + ph, red=int(rng.integers(200, 256)))
-        name = f"person-{i:02d}.png"
+    for i in range(PER_KIND * len(KIND_NAMES)):
+        kind = KIND_NAMES[i % len(KIND_NAMES)]
+        captions = POSE_KINDS[kind][1]
+        w, h = (320, 240) if i % 2 == 0 else (240, 320)
+        for attempt in range(100):
+            img = np.zeros((h, w, 3), np.uint8)
+            img[:] = BACKGROUND
+            tall = int(rng.integers(110, 160)) if h == 240 else int(rng.integers(120, 180))
+            cx, cy = w / 2 + rng.uniform(-25, 25), h / 2 + rng.uniform(-10, 10)
+            box = draw_figure(img, kind_pose(kind, noise_of(rng)), tall, cx, cy)
+            inside = box[0] >= 4 and box[1] >= 4 and box[2] <= w - 4 and box[3] <= h - 4
+            if inside and recognised(crop(img, box))[KIND_NAMES.index(kind)] >= 0.8:
+                break
+        else:
+            raise SystemExit(f"make_demo.py: no drawing of {kind} is recognised as one")
+        name = f"{kind}-{i // len(KIND_NAMES):02d}.png"
         write_png(os.path.join(out, "images", name), img)
-        rows.append((name, cap))
-    img = np.full((480, 640, 3), 200, np.uint8)
+        rows.append((name, captions[(i // len(KIND_NAMES)) % len(captions)]))
+    img = np.full((240, 320, 3), 200, np.uint8)
     write_png(os.path.join(out, "images", "empty-room.png"), img)
     rows.append(("empty-room.png", "an empty room"))
-    img = np.full((480, 640, 3), 200, np.uint8)
-    draw_person(img, 40, 100, 160, 400)
-    draw_person(img, 420, 90, 560, 420)
+    img = np.full((240, 320, 3), 200, np.uint8)
+    draw_person(img, 20, 50, 80, 200)
+    draw_person(img, 210, 45, 280, 210)
     write_png(os.path.join(out, "images", "two-people.png"), img)
     rows.append(("two-people.png", "two friends talking"))
     img = np.full((480, 640, 3), 200, np.uint8)
@@ -305,9 +529,9 @@ def make_example(out):
     rows.append(("far-away.png", "a tiny figure in the distance"))
     rows.append(("missing.png", "this image is not there"))
     rows.append(("../outside.png", "a path that leaves the images folder"))
-    rows.append(("person-01.png", "the same image again, a duplicate key"))
-    img = np.full((480, 640, 3), 200, np.uint8)
-    draw_person(img, 200, 100, 320, 400)
+    rows.append((rows[1][0], "the same image again, a duplicate key"))
+    img = np.full((240, 320, 3), 200, np.uint8)
+    draw_person(img, 100, 50, 160, 200)
     write_png(os.path.join(out, "images", "no-caption.png"), img)
     rows.append(("no-caption.png", "   "))
     with open(os.path.join(out, "captions.csv"), "w", newline="", encoding="utf-8") as f:

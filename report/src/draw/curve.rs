@@ -132,7 +132,8 @@ fn panel(
     let (w, h) = CurveLayout::SIZE;
     let (ax, ay, aw, ah) = CurveLayout::AREA;
     let mut canvas = Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, sc(colors::BACKGROUND))?;
-    text(&mut canvas, title, ax, 26, 0.55)?;
+    // The title above the plot area, the legend above the title (three columns, right).
+    text(&mut canvas, title, 8, 36, 0.5)?;
     // Ticks: five steps, and every power of ten (or five log-spaced values in a narrow range).
     for i in 0..=4 {
         let step = s0 + (s1 - s0) * i as f64 / 4.0;
@@ -175,7 +176,11 @@ fn panel(
             imgproc::LINE_8,
             0,
         )?;
-        text(&mut canvas, &format!("{v:.3}"), 8, y + 5, 0.42)?;
+        let label = match scale {
+            Scale::Linear if l1 - l0 > 5.0 => format!("{v:.1}"),
+            _ => format!("{v:.3}"),
+        };
+        text(&mut canvas, &label, 8, y + 5, 0.42)?;
     }
     imgproc::rectangle(
         &mut canvas,
@@ -211,7 +216,7 @@ fn panel(
         }
         // Legend: three columns at the top right, above the plot area.
         let lx = ax + aw - 420 + 140 * (k as i32 % 3);
-        let ly = 10 + 12 * (k as i32 / 3);
+        let ly = 6 + 10 * (k as i32 / 3);
         imgproc::line(
             &mut canvas,
             Point::new(lx, ly),
@@ -298,6 +303,9 @@ mod tests {
             .expect("points");
         assert_eq!(wide.range, (0.0, 2.0));
         let both = stack(&[img.clone(), img]).expect("stacks");
-        assert_eq!((both.cols(), both.rows()), (CurveLayout::SIZE.0, 2 * CurveLayout::SIZE.1));
+        assert_eq!(
+            (both.cols(), both.rows()),
+            (CurveLayout::SIZE.0, 2 * CurveLayout::SIZE.1)
+        );
     }
 }
