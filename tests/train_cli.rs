@@ -150,7 +150,10 @@ fn two_pose_shards(dir: &Path, n: usize) -> PathBuf {
         .expect("push");
     }
     let written = w.finish().expect("finish");
-    dir.join(&written[0].path).parent().expect("folder").to_path_buf()
+    dir.join(&written[0].path)
+        .parent()
+        .expect("folder")
+        .to_path_buf()
 }
 
 #[test]
@@ -159,8 +162,17 @@ fn a_run_validates_on_held_out_rows_and_reports_it_everywhere() {
     let data = two_pose_shards(&f.path("shards"), 160);
     let run = f.path("run");
     let out = tpp(&[
-        "train", "pose", "--data", s(&data), "--out", s(&run), "--steps", "5", "--batch-size",
-        "8", "--json",
+        "train",
+        "pose",
+        "--data",
+        s(&data),
+        "--out",
+        s(&run),
+        "--steps",
+        "5",
+        "--batch-size",
+        "8",
+        "--json",
     ]);
     let summary = expect_code(&out, 0);
     // 64 of 160 rows held out (1 %, at least 64); a validation at every step (ten per run:
@@ -169,14 +181,21 @@ fn a_run_validates_on_held_out_rows_and_reports_it_everywhere() {
     let v = &summary["validation"];
     assert_eq!(v["buckets"].as_array().expect("buckets").len(), 4, "{v}");
     let r = &v["retrieval"];
-    assert_eq!((r["captions"].as_u64(), r["gallery"].as_u64()), (Some(64), Some(32)), "{r}");
+    assert_eq!(
+        (r["captions"].as_u64(), r["gallery"].as_u64()),
+        (Some(64), Some(32)),
+        "{r}"
+    );
     for k in ["r1", "r3", "median_angle_deg"] {
         assert!(r[k].as_f64().is_some_and(f64::is_finite), "{k}: {r}");
     }
     assert_eq!(summary["warmup"], 0, "5 % of 5 steps, rounded down");
     assert_eq!(summary["ema_schedule"], "warmup");
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("validation on 64 held-out") && stderr.contains("R@1"), "{stderr}");
+    assert!(
+        stderr.contains("validation on 64 held-out") && stderr.contains("R@1"),
+        "{stderr}"
+    );
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
         .expect("metrics")
         .lines()
@@ -191,10 +210,16 @@ fn a_run_validates_on_held_out_rows_and_reports_it_everywhere() {
     let data_json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
             .expect("json");
-    assert_eq!(data_json["validation"]["keys"].as_array().map(Vec::len), Some(64));
+    assert_eq!(
+        data_json["validation"]["keys"].as_array().map(Vec::len),
+        Some(64)
+    );
     // The loss picture: losses, then retrieval, then the angle.
     let curve = imread(&run.join("loss.png"));
-    assert_eq!((curve.cols(), curve.rows()), (CurveLayout::SIZE.0, 3 * CurveLayout::SIZE.1));
+    assert_eq!(
+        (curve.cols(), curve.rows()),
+        (CurveLayout::SIZE.0, 3 * CurveLayout::SIZE.1)
+    );
 
     // Too few rows for a validation set: the run says why, and reports none.
     let small = f.path("small");
@@ -218,15 +243,27 @@ fn a_run_recorded_before_the_ema_warm_up_resumes_with_its_constant_decay_and_say
     cfg["warmup"] = serde_json::json!(500);
     std::fs::write(&path, cfg.to_string()).expect("write");
     let out = tpp(&[
-        "train", "pose", "--data", s(&f.out()), "--out", s(&run), "--batch-size", "4", "--steps",
-        "4", "--json",
+        "train",
+        "pose",
+        "--data",
+        s(&f.out()),
+        "--out",
+        s(&run),
+        "--batch-size",
+        "4",
+        "--steps",
+        "4",
+        "--json",
     ]);
     let summary = expect_code(&out, 0);
     assert_eq!(summary["resumed_at"], 2);
     assert_eq!(summary["ema_schedule"], "constant");
     assert_eq!(summary["warmup"], 500);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("recorded before the EMA warm-up rule"), "{stderr}");
+    assert!(
+        stderr.contains("recorded before the EMA warm-up rule"),
+        "{stderr}"
+    );
     let saved: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).expect("train.json")).expect("json");
     assert_eq!(saved["ema_schedule"], "constant", "now recorded explicitly");

@@ -81,14 +81,14 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() {
-    let names = std::env::var("TPP_LEARN_ROWS").unwrap_or_else(|_| {
-        "defaults-300,defaults-600,defaults-2000,old-defaults-600".to_string()
-    });
+    let names = std::env::var("TPP_LEARN_ROWS")
+        .unwrap_or_else(|_| "defaults-300,defaults-600,defaults-2000,old-defaults-600".to_string());
     let batch: usize = std::env::var("TPP_LEARN_BATCH")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(64);
-    let minilm = train::text::installed_minilm().expect("scripts/setup.sh installs all-MiniLM-L6-v2");
+    let minilm =
+        train::text::installed_minilm().expect("scripts/setup.sh installs all-MiniLM-L6-v2");
     let dir = tempfile::tempdir().expect("tmp");
     let (prompts, targets, rows) = common::three_poses(128);
     let frame = vec![(
@@ -152,7 +152,9 @@ fn main() {
             num: 32,
             ..SampleConfig::default()
         };
-        let samples = sampler.sample(&prompts, &sc, &Device::flex()).expect("samples");
+        let samples = sampler
+            .sample(&prompts, &sc, &Device::flex())
+            .expect("samples");
         let to_prompt: Vec<f64> = samples
             .iter()
             .enumerate()

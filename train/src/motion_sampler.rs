@@ -126,7 +126,16 @@ impl MotionRun {
         let cond = self.encoder.encode(texts, false, device)?;
         let null = self.encoder.encode(&vec![""; b], false, device)?;
         let lengths = vec![frames; b];
-        sample_motions(&self.model, &self.schedule, cond, null, &lengths, cfg, rng, device)
+        sample_motions(
+            &self.model,
+            &self.schedule,
+            cond,
+            null,
+            &lengths,
+            cfg,
+            rng,
+            device,
+        )
     }
 }
 

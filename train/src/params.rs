@@ -69,10 +69,7 @@ impl ModuleVisitor for Collect {
 
 /// A tensor's values on the host as f32; `what` names it in the error (a device that cannot
 /// give its data back is a backend failure, never silently empty data).
-pub fn to_host<const D: usize>(
-    t: Tensor<D>,
-    what: &str,
-) -> Result<Vec<f32>, crate::TrainError> {
+pub fn to_host<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>, crate::TrainError> {
     t.into_data()
         .convert::<f32>()
         .try_into_vec::<f32>()

@@ -134,8 +134,15 @@ impl PoseValidation {
         let text = self.text.clone();
         let out = model.forward(xt.clone(), &self.t, text.tokens, text.mask, text.pooled);
         let (mse, vb) = hybrid_terms(schedule, out, x0, xt, noise, &self.t);
-        let (mse, vb) = (to_host(mse, "validation MSE")?, to_host(vb, "validation bound")?);
-        Ok(mse.iter().zip(&vb).map(|(&m, &v)| (m as f64, v as f64)).collect())
+        let (mse, vb) = (
+            to_host(mse, "validation MSE")?,
+            to_host(vb, "validation bound")?,
+        );
+        Ok(mse
+            .iter()
+            .zip(&vb)
+            .map(|(&m, &v)| (m as f64, v as f64))
+            .collect())
     }
 
     /// Validates the raw `model` and the `ema` weights.

@@ -159,7 +159,9 @@ impl Split {
             rule: RULE.into(),
             groups: 0,
             keys: Vec::new(),
-            absent: Some("the run started before validation sets existed: it trains on every row".into()),
+            absent: Some(
+                "the run started before validation sets existed: it trains on every row".into(),
+            ),
         }
     }
 
@@ -186,7 +188,9 @@ pub fn buckets(t_total: usize) -> Vec<(usize, usize)> {
     let mut out: Vec<(usize, usize)> = Vec::new();
     for w in edges.windows(2) {
         let lo = out.last().map_or(0, |b| b.1);
-        let hi = ((w[1] * t_total as f64).round() as usize).max(lo + 1).min(t_total);
+        let hi = ((w[1] * t_total as f64).round() as usize)
+            .max(lo + 1)
+            .min(t_total);
         if hi > lo {
             out.push((lo, hi));
         }

@@ -33,7 +33,6 @@ fn posed(rot: &[(usize, [f32; 3])]) -> [f32; 135] {
     p
 }
 
-
 /// Trains `model` on `shards` into `run` with MiniLM on the CPU; returns the summary and every
 /// metrics line.
 fn train_logged(
@@ -76,7 +75,11 @@ fn learnability_shards(dir: &Path) -> (Vec<PathBuf>, [&'static str; 3], [[f32; 1
         dataset::FRAME_KEY.to_string(),
         Frame::Training.name().to_string(),
     )];
-    (common::shards_with(dir, rows.into_iter(), 200, frame), prompts, targets)
+    (
+        common::shards_with(dir, rows.into_iter(), 200, frame),
+        prompts,
+        targets,
+    )
 }
 
 /// The shipped defaults, only the run's length and batch set: the tiny preset learns which
@@ -111,7 +114,10 @@ fn captions_that_decide_poses_are_learned() {
     let steps: Vec<usize> = validated.iter().map(|l| l.step).collect();
     assert_eq!(steps, (1..=10).map(|k| 60 * k).collect::<Vec<_>>());
     let v = summary.validation.expect("validated");
-    assert_eq!(Some(&v), validated.last().and_then(|l| l.validation.as_ref()));
+    assert_eq!(
+        Some(&v),
+        validated.last().and_then(|l| l.validation.as_ref())
+    );
     assert_eq!(v.buckets.len(), 4);
     let r = v.retrieval.as_ref().expect("retrieval");
     eprintln!("validation at step 600: {v:?}");
@@ -119,8 +125,15 @@ fn captions_that_decide_poses_are_learned() {
     assert!(r.r1 >= 0.9, "R@1 {r:?}");
     assert!(r.median_angle_deg <= 10.0, "median angle {r:?}");
     // The first validation (step 60) is worse than the last: the metric follows the training.
-    let early = validated[0].validation.as_ref().and_then(|v| v.retrieval.clone()).expect("early");
-    assert!(early.median_angle_deg > r.median_angle_deg, "{early:?} then {r:?}");
+    let early = validated[0]
+        .validation
+        .as_ref()
+        .and_then(|v| v.retrieval.clone())
+        .expect("early");
+    assert!(
+        early.median_angle_deg > r.median_angle_deg,
+        "{early:?} then {r:?}"
+    );
 
     // Directly: guided samples for each prompt are nearest that prompt's noise-free pose.
     let sampler = Run::load(&run, None, &Device::flex()).expect("loads the run");
@@ -132,14 +145,21 @@ fn captions_that_decide_poses_are_learned() {
             num: 4,
             sampler: kind,
         };
-        let samples = sampler.sample(&prompts, &sc, &Device::flex()).expect("samples");
+        let samples = sampler
+            .sample(&prompts, &sc, &Device::flex())
+            .expect("samples");
         for (i, s) in samples.iter().enumerate() {
             let d: Vec<f32> = targets
                 .iter()
                 .map(|t| pose::body_angle(s, t).expect("decodes").to_degrees())
                 .collect();
             let nearest = (0..3).min_by(|a, b| d[*a].total_cmp(&d[*b])).expect("3");
-            assert_eq!(nearest, i / 4, "{kind:?} sample {i} for {:?}: {d:?}", prompts[i / 4]);
+            assert_eq!(
+                nearest,
+                i / 4,
+                "{kind:?} sample {i} for {:?}: {d:?}",
+                prompts[i / 4]
+            );
         }
     }
     let _ = device;
@@ -155,11 +175,15 @@ fn the_validation_split_is_stable_held_out_and_its_losses_are_the_hybrid_loss() 
     let dir = tempfile::tempdir().expect("tmp");
     let (shards, _, _) = learnability_shards(&dir.path().join("data"));
     let enc = train::text::TextEncoder::load(&minilm(), &Device::flex()).expect("encoder");
-    let scan = |share| train::data::scan_poses(&shards, &enc, Frame::Training, share).expect("scans");
+    let scan =
+        |share| train::data::scan_poses(&shards, &enc, Frame::Training, share).expect("scans");
     let (a, b) = (scan(0.01), scan(0.01));
     assert_eq!(a.split, b.split);
     assert_eq!(a.split.keys.len(), 64);
-    assert_eq!(a.held_out.iter().map(|r| r.key.clone()).collect::<Vec<_>>(), a.split.keys);
+    assert_eq!(
+        a.held_out.iter().map(|r| r.key.clone()).collect::<Vec<_>>(),
+        a.split.keys
+    );
     // The normalisation is the training rows' alone.
     let all = scan(0.0);
     assert!(all.split.absent.is_some() && all.held_out.is_empty());
@@ -184,7 +208,10 @@ fn the_validation_split_is_stable_held_out_and_its_losses_are_the_hybrid_loss() 
         .iter()
         .map(|k| k.as_str().expect("key").to_string())
         .collect();
-    assert_eq!(recorded, a.split.keys, "seed 42 holds out what the default seed does");
+    assert_eq!(
+        recorded, a.split.keys,
+        "seed 42 holds out what the default seed does"
+    );
     // The stream of training rows never yields a held-out key, and yields every other.
     let held: std::collections::HashSet<String> = recorded.iter().cloned().collect();
     let mut stream =
@@ -217,10 +244,18 @@ fn the_validation_split_is_stable_held_out_and_its_losses_are_the_hybrid_loss() 
     let noise: Vec<f32> = (0..rows.len() * 135).map(|_| rng.normal()).collect();
     let schedule = train::diffusion::Schedule::cosine(1000);
     for b in &v.buckets {
-        let idx: Vec<usize> = (0..rows.len()).filter(|&i| (b.t_from..b.t_to).contains(&t[i])).collect();
+        let idx: Vec<usize> = (0..rows.len())
+            .filter(|&i| (b.t_from..b.t_to).contains(&t[i]))
+            .collect();
         assert_eq!(idx.len(), b.rows);
-        let x: Vec<f32> = idx.iter().flat_map(|&i| norm.apply(&rows[i].pose)).collect();
-        let e: Vec<f32> = idx.iter().flat_map(|&i| noise[i * 135..(i + 1) * 135].to_vec()).collect();
+        let x: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| norm.apply(&rows[i].pose))
+            .collect();
+        let e: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| noise[i * 135..(i + 1) * 135].to_vec())
+            .collect();
         let ts: Vec<usize> = idx.iter().map(|&i| t[i]).collect();
         let n = idx.len();
         let x0 = Tensor::<2>::from_data(burn::tensor::TensorData::new(x, [n, 135]), &device);
@@ -234,8 +269,20 @@ fn the_validation_split_is_stable_held_out_and_its_losses_are_the_hybrid_loss() 
             terms.mse.into_scalar::<f32>() as f64,
             terms.vb.into_scalar::<f32>() as f64,
         );
-        assert!((mse - b.ema.mse).abs() < 1e-4 * mse.max(1.0), "t {}..{}: {mse} vs {}", b.t_from, b.t_to, b.ema.mse);
-        assert!((vb - b.ema.vb).abs() < 1e-4 * vb.abs().max(1.0), "t {}..{}: {vb} vs {}", b.t_from, b.t_to, b.ema.vb);
+        assert!(
+            (mse - b.ema.mse).abs() < 1e-4 * mse.max(1.0),
+            "t {}..{}: {mse} vs {}",
+            b.t_from,
+            b.t_to,
+            b.ema.mse
+        );
+        assert!(
+            (vb - b.ema.vb).abs() < 1e-4 * vb.abs().max(1.0),
+            "t {}..{}: {vb} vs {}",
+            b.t_from,
+            b.t_to,
+            b.ema.vb
+        );
     }
     // Eight captions sampled, each ranked among 32 poses.
     let r = v.retrieval.expect("retrieval");
