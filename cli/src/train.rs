@@ -377,6 +377,12 @@ fn print_summary(s: &TrainSummary, device: &str, out: &Path) {
                 (None, Some(why)) => eprintln!("tpp: no retrieval: {why}"),
                 (None, None) => {}
             }
+            if let Some(f) = &v.frame_step {
+                eprintln!(
+                    "tpp: sampled motions move {:.1}° per frame (median body-joint angle between frames); the held-out motions {:.1}°",
+                    f.samples_deg, f.real_deg
+                );
+            }
         }
         (None, Some(why)) => eprintln!("tpp: no validation: {why}"),
         (None, None) => {}

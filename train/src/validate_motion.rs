@@ -170,6 +170,7 @@ impl MotionValidation {
             &self.terms(&model, schedule)?,
         );
         let mut retrieval = None;
+        let mut frame_step = None;
         let mut absent = self.absent.clone();
         if absent.is_none() {
             let sc = SampleConfig {
@@ -214,6 +215,17 @@ impl MotionValidation {
                 })
                 .collect();
             retrieval = validation::retrieval(&dist);
+            // Each sample against the held-out motion of its caption, cut to the same length.
+            let real = self.galleries.iter().zip(&samples).map(|(g, s)| {
+                let own = &self.motions[g[0]];
+                validation::frame_step(&own[..own.len().min(s.len())])
+            });
+            frame_step = Some(validation::FrameStep {
+                samples_deg: validation::median_deg(
+                    samples.iter().map(|s| validation::frame_step(s)),
+                ),
+                real_deg: validation::median_deg(real),
+            });
             if retrieval.is_none() {
                 absent = Some("no validation caption has another to be told from".into());
             }
@@ -222,6 +234,7 @@ impl MotionValidation {
             buckets,
             retrieval,
             retrieval_absent: absent,
+            frame_step,
             seconds: clock.elapsed().as_secs_f64(),
         })
     }

@@ -203,6 +203,7 @@ impl PoseValidation {
             buckets,
             retrieval,
             retrieval_absent: absent,
+            frame_step: None,
             seconds: clock.elapsed().as_secs_f64(),
         })
     }

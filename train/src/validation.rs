@@ -360,6 +360,39 @@ pub fn motion_angle(a: &[Pose], b: &[Pose]) -> f32 {
     a.iter().zip(b).map(|(x, y)| pose_angle(x, y)).sum::<f32>() / n as f32
 }
 
+/// The median over motions of their mean body-joint angle between consecutive frames
+/// ([`frame_step`]), degrees.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameStep {
+    /// Of the sampled motions.
+    pub samples_deg: f64,
+    /// Of the held-out motions that were sampled for (at the same lengths).
+    pub real_deg: f64,
+}
+
+/// The mean body-joint angle (radians) between consecutive frames of a motion; NaN for a
+/// motion of fewer than two frames or with a degenerate frame.
+pub fn frame_step(m: &[Pose]) -> f32 {
+    if m.len() < 2 {
+        return f32::NAN;
+    }
+    motion_angle(&m[1..], &m[..m.len() - 1])
+}
+
+/// The median of the finite values (degrees from radians); NaN when none is.
+pub fn median_deg(v: impl IntoIterator<Item = f32>) -> f64 {
+    let mut v: Vec<f64> = v
+        .into_iter()
+        .filter(|a| a.is_finite())
+        .map(|a| (a as f64).to_degrees())
+        .collect();
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
 /// What one validation measured; in `metrics.jsonl` (the `validation` of its step's line)
 /// and, the last one, in the run's summary.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -372,6 +405,11 @@ pub struct Validation {
     /// Why there is no retrieval, when there is none.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub retrieval_absent: Option<String>,
+    /// Stage 2: how far the sampled motions move from one frame to the next, beside the
+    /// held-out motions themselves (a model that denoises each frame on its own samples
+    /// frames that are right one by one and jump between them).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_step: Option<FrameStep>,
     /// Seconds the validation took.
     pub seconds: f64,
 }
@@ -466,6 +504,29 @@ mod tests {
         let many: Vec<String> = (0..100).map(|i| format!("c{}", i % 3)).collect();
         assert!(galleries(&many).iter().all(|g| g.len() == GALLERY));
         assert_eq!(galleries(&["x".to_string(), "x".to_string()])[0], vec![0]);
+    }
+
+    #[test]
+    fn the_frame_step_is_the_mean_joint_angle_between_consecutive_frames() {
+        use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
+        // Joint 3 turns 2.1° per frame about x, joint 5 by 4.2° on the last step only.
+        let frames: Vec<Pose> = (0..4)
+            .map(|i| {
+                let mut p = pose::skeleton::rest_pose();
+                let a = (2.1f32 * i as f32).to_radians();
+                p[18..24].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix([a, 0.0, 0.0])));
+                let b = if i == 3 { 4.2f32.to_radians() } else { 0.0 };
+                p[30..36].copy_from_slice(&matrix_to_6d(&axis_angle_to_matrix([0.0, b, 0.0])));
+                p
+            })
+            .collect();
+        // Steps of 2.1°, 2.1°, 2.1° + 4.2° over 21 joints: mean (3 · 2.1 + 4.2) / 3 / 21.
+        let want = (3.0 * 2.1 + 4.2) / 3.0 / 21.0;
+        let got = frame_step(&frames).to_degrees();
+        assert!((got - want).abs() < 1e-3, "{got} vs {want}");
+        assert!(frame_step(&frames[..1]).is_nan());
+        assert!((median_deg([0.1f32, f32::NAN, 0.3, 0.2]) - 0.2f64.to_degrees()).abs() < 1e-6);
+        assert!(median_deg([f32::NAN]).is_nan());
     }
 
     #[test]

@@ -455,6 +455,36 @@ fn captions_that_decide_motions_are_learned() {
         r.median_angle_deg <= 2.0 * real as f64,
         "median angle {r:?}, real clips {real}°"
     );
+    // How far frames move: the held-out clips' own figure, recomputed here from the keys.
+    let fs = v
+        .frame_step
+        .as_ref()
+        .expect("stage 2 reports the frame step");
+    let mut steps: Vec<f64> = data["validation"]["keys"]
+        .as_array()
+        .expect("keys")
+        .iter()
+        .take(r.captions)
+        .map(|k| {
+            let i: usize = k.as_str().expect("key")[1..].parse().expect("m<i>");
+            let clip = varied(i % 3, i / 3);
+            let m = &clip[..clip.len().min(FRAMES)];
+            (train::validation::frame_step(m) as f64).to_degrees()
+        })
+        .collect();
+    steps.sort_by(f64::total_cmp);
+    let real_step = steps[steps.len() / 2];
+    eprintln!(
+        "frames move {:.1}° per frame in the samples, {:.1}° in the held-out clips",
+        fs.samples_deg, fs.real_deg
+    );
+    assert!(
+        (fs.real_deg - real_step).abs() < 1e-3,
+        "{fs:?} vs {real_step}"
+    );
+    // Measured: samples 10.4° per frame against 1.0°: the frames are not yet tied together
+    // (README, stage 2, "How well it learns"); finite, so the samples decode.
+    assert!(fs.samples_deg.is_finite(), "{fs:?}");
     let device = Device::flex();
     let r = MotionRun::load(&run, None, &device).expect("loads");
     let sc = SampleConfig {
