@@ -239,7 +239,7 @@ fn sigterm_to_one_rank_stops_both_after_one_checkpoint() {
     )
     .expect("write");
     let run = f.path("run");
-    let child = mpirun(&pose_args(
+    let mut child = mpirun(&pose_args(
         &f.out(),
         &run,
         &["--config", s(&toml), "--batch-per-rank", "2"],
@@ -248,7 +248,7 @@ fn sigterm_to_one_rank_stops_both_after_one_checkpoint() {
     .stderr(Stdio::piped())
     .spawn()
     .expect("mpirun");
-    wait_until("two metrics lines", || metrics(&run).len() >= 2);
+    wait_until(&mut child, "two metrics lines", || metrics(&run).len() >= 2);
     let pid = rank_pid(&run, 1).expect("rank 1 is running");
     let status = Command::new("kill")
         .args(["-TERM", &pid.to_string()])

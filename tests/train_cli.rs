@@ -694,14 +694,14 @@ fn sigterm_stops_training_at_a_checkpoint_with_exit_code_130() {
     )
     .expect("write");
     let run = f.path("run");
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"))
         .args(["train", "pose", "--data", s(&f.out()), "--out", s(&run)])
         .args(["--batch-size", "4", "-q", "--json", "--config", s(&toml)])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("spawn");
-    wait_until("three metrics lines", || logged(&run) >= 3);
+    wait_until(&mut child, "three metrics lines", || logged(&run) >= 3);
     // What Slurm sends at a time limit or preemption.
     let status = std::process::Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
@@ -755,5 +755,26 @@ fn a_shard_written_by_pyarrow_trains_and_its_bad_rows_are_recorded_not_fatal() {
             .map(|l| l["key"].as_str().unwrap_or(""))
             .collect::<Vec<_>>(),
         vec!["p1.png", "p2.png"]
+    );
+}
+
+#[test]
+fn waiting_on_a_child_that_crashed_fails_at_once_with_its_stderr() {
+    let mut child = std::process::Command::new("sh")
+        .args(["-c", "echo 'it broke' >&2; exit 3"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn sh");
+    let t = std::time::Instant::now();
+    let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        wait_until(&mut child, "something that never happens", || false)
+    }));
+    let msg = caught.expect_err("a crash fails the wait");
+    let msg = msg.downcast_ref::<String>().cloned().unwrap_or_default();
+    assert!(msg.contains("it broke") && msg.contains("3"), "{msg}");
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(30),
+        "{:?}",
+        t.elapsed()
     );
 }

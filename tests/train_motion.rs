@@ -377,7 +377,7 @@ fn a_killed_motion_run_resumes_bit_identical_and_sigterm_stops_it_at_a_checkpoin
     )
     .expect("write");
     let run = st.root.join("termed");
-    let child = Command::new(env!("CARGO_BIN_EXE_tpp"))
+    let mut child = Command::new(env!("CARGO_BIN_EXE_tpp"))
         .args([
             "train",
             "motion",
@@ -401,7 +401,7 @@ fn a_killed_motion_run_resumes_bit_identical_and_sigterm_stops_it_at_a_checkpoin
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("spawn");
-    wait_until("two metrics lines", || logged(&run) >= 2);
+    wait_until(&mut child, "two metrics lines", || logged(&run) >= 2);
     let status = Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()

@@ -315,10 +315,23 @@ pub fn kill_when(child: &mut std::process::Child, ready: impl Fn() -> bool) -> b
     }
 }
 
-/// Waits until `ready()` holds, failing the test after [`CHILD_LIMIT`].
-pub fn wait_until(what: &str, ready: impl Fn() -> bool) {
+/// Waits until `ready()` holds while `child` runs, failing the test after [`CHILD_LIMIT`], or
+/// at once, with its exit status and stderr, if the child ends first (a crash must not stall
+/// the test for the whole limit and lose what the child said).
+pub fn wait_until(child: &mut std::process::Child, what: &str, ready: impl Fn() -> bool) {
+    use std::io::Read;
     let t = std::time::Instant::now();
     while !ready() {
+        if let Some(status) = child.try_wait().expect("poll the child") {
+            if ready() {
+                return;
+            }
+            let mut err = String::new();
+            if let Some(mut p) = child.stderr.take() {
+                let _ = p.read_to_string(&mut err);
+            }
+            panic!("the child ended ({status}) before {what}; its stderr:\n{err}");
+        }
         assert!(
             t.elapsed() < CHILD_LIMIT,
             "waited {CHILD_LIMIT:?} for {what}"
