@@ -679,7 +679,7 @@ fn step(
     batch: MotionBatch,
     text: TextBatch,
     done: usize,
-) -> (RunState<MotionUNet>, Option<(f64, f64, f64)>) {
+) -> Result<(RunState<MotionUNet>, Option<(f64, f64, f64)>), TrainError> {
     let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
     let (b, f, g) = (batch.lengths.len(), batch.frames, cfg.batch_size);
     let t: Vec<usize> = (0..g).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
@@ -805,7 +805,7 @@ pub fn train_motion(
                 .batch(&encoder, &st.norm, cfg, mcfg)?
                 .share(env.part.clone());
             let text = cache.batch(&encoder, &batch.captions, device)?;
-            let (next, terms) = step(st, &env, batch, text, done);
+            let (next, terms) = step(st, &env, batch, text, done)?;
             *slot = Some(next);
             let mut skipped = std::mem::take(&mut draw.cond.skipped);
             if let Some(u) = &mut draw.uncond {

@@ -31,6 +31,14 @@ pub enum ParamsError {
         /// What is wrong.
         detail: String,
     },
+    /// A parameter could not be read back from the device (a backend failure).
+    #[error("the tensor backend failed to read parameter {name} back as f32 ({detail})")]
+    Device {
+        /// The parameter.
+        name: String,
+        /// The backend's error.
+        detail: String,
+    },
 }
 
 impl ParamsError {
@@ -45,6 +53,17 @@ struct Collect {
     path: Vec<String>,
     out: Vec<(String, Vec<usize>, Vec<f32>)>,
     ids: Vec<(String, u64)>,
+    /// The first parameter that could not be read back.
+    failed: Option<ParamsError>,
+}
+
+impl Collect {
+    fn finish(self) -> Result<Self, ParamsError> {
+        match self.failed {
+            Some(e) => Err(e),
+            None => Ok(self),
+        }
+    }
 }
 
 impl ModuleVisitor for Collect {
@@ -57,11 +76,16 @@ impl ModuleVisitor for Collect {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let t = param.val();
         let shape = t.dims().to_vec();
-        let data = t
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .unwrap_or_default();
+        let data = match t.into_data().convert::<f32>().try_into_vec::<f32>() {
+            Ok(d) => d,
+            Err(e) => {
+                self.failed.get_or_insert(ParamsError::Device {
+                    name: self.path.join("."),
+                    detail: format!("{e:?}"),
+                });
+                Vec::new()
+            }
+        };
         self.ids.push((self.path.join("."), param.id.val()));
         self.out.push((self.path.join("."), shape, data));
     }
@@ -77,10 +101,10 @@ pub fn to_host<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>, cra
 }
 
 /// Every float parameter of `m`: (name, shape, values).
-pub fn collect<M: Module>(m: &M) -> Vec<(String, Vec<usize>, Vec<f32>)> {
+pub fn collect<M: Module>(m: &M) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, ParamsError> {
     let mut c = Collect::default();
     m.visit(&mut c);
-    c.out
+    Ok(c.finish()?.out)
 }
 
 /// The metadata key holding the parameters' ids: one JSON object, name → id, sorted by name
@@ -93,6 +117,7 @@ const IDS_KEY: &str = "tpp.param_ids";
 pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
     let mut c = Collect::default();
     m.visit(&mut c);
+    let c = c.finish()?;
     let sorted: std::collections::BTreeMap<String, String> = c
         .ids
         .into_iter()
@@ -349,10 +374,10 @@ mod tests {
         std::fs::create_dir_all(&dir).expect("mkdir");
         let file = dir.join("w.safetensors");
         save(&a, &file).expect("save");
-        let pa = collect(&a);
-        assert_ne!(pa, collect(&b), "two inits differ");
+        let pa = collect(&a).expect("read back");
+        assert_ne!(pa, collect(&b).expect("read back"), "two inits differ");
         let b = load(b, &file, &device).expect("load");
-        assert_eq!(pa, collect(&b));
+        assert_eq!(pa, collect(&b).expect("read back"));
         // The ids come back too (optimiser state is keyed by them).
         let ids = |m: &crate::unet::PoseUNet| {
             let mut c = Collect::default();
@@ -381,10 +406,10 @@ mod tests {
         let device = Device::flex();
         let model = cfg().init(&device).expect("valid");
         let ema = cfg().init(&device).expect("valid");
-        let before = collect(&ema);
+        let before = collect(&ema).expect("read back");
         let ema = ema_update(ema, &model, 0.9);
-        let after = collect(&ema);
-        let cur = collect(&model);
+        let after = collect(&ema).expect("read back");
+        let cur = collect(&model).expect("read back");
         for ((b, m), a) in before.iter().zip(&cur).zip(&after) {
             for ((x, y), z) in b.2.iter().zip(&m.2).zip(&a.2) {
                 assert!((z - (0.9 * x + 0.1 * y)).abs() < 1e-6, "{}", a.0);

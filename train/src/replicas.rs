@@ -11,6 +11,7 @@ use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::TensorData;
 
+use crate::TrainError;
 use crate::collective::World;
 
 /// The loss terms of one rank's share of a step: (loss, v MSE, bound term), each a mean over
@@ -32,8 +33,9 @@ pub(crate) struct SyncTime {
     pub(crate) mpi: std::time::Duration,
 }
 
-/// The global batch's gradients and (loss, v MSE, bound term), or `None` for a skipped step.
-pub(crate) type Reduced = Option<(GradientsParams, (f64, f64, f64))>;
+/// The global batch's gradients and (loss, v MSE, bound term), or `None` for a skipped step;
+/// an error when a rank could not read its gradients back from the device.
+pub(crate) type Reduced = Result<Option<(GradientsParams, (f64, f64, f64))>, TrainError>;
 
 /// Every trainable parameter in visit order: id, shape.
 fn layout<M: Module>(m: &M) -> Vec<(ParamId, Vec<usize>)> {
@@ -57,6 +59,9 @@ struct Flatten<'a> {
     values: Vec<f32>,
     present: Vec<f32>,
     device: Option<Device>,
+    /// The first gradient that could not be read back: the rank still takes part in the
+    /// sum (with zeros), and every rank fails after it.
+    failed: Option<String>,
 }
 
 impl ModuleVisitor for Flatten<'_> {
@@ -68,11 +73,13 @@ impl ModuleVisitor for Flatten<'_> {
         match self.grads.remove::<D>(param.id) {
             Some(g) => {
                 self.device.get_or_insert_with(|| g.device());
-                let v = g
-                    .into_data()
-                    .convert::<f32>()
-                    .try_into_vec::<f32>()
-                    .unwrap_or_else(|_| vec![0.0; n]);
+                let v = match g.into_data().convert::<f32>().try_into_vec::<f32>() {
+                    Ok(v) => v,
+                    Err(e) => {
+                        self.failed.get_or_insert(format!("{e:?}"));
+                        vec![0.0; n]
+                    }
+                };
                 self.values.extend_from_slice(&v);
                 self.present.push(1.0);
             }
@@ -116,6 +123,7 @@ fn reduce<M: Module>(
         values: Vec::new(),
         present: Vec::with_capacity(params.len()),
         device: None,
+        failed: None,
     };
     model.visit(&mut f);
     let w = share.map_or(0.0, |s| s.rows);
@@ -125,9 +133,11 @@ fn reduce<M: Module>(
     }
     let n_values = f.values.len();
     let (loss, mse, vb) = share.map_or((f64::NAN, 0.0, 0.0), |s| s.terms);
+    let failed = f.failed;
     let mut bucket = f.values;
     bucket.extend_from_slice(&f.present);
     bucket.extend_from_slice(&[
+        if failed.is_some() { 1.0 } else { 0.0 },
         w as f32,
         (loss * w) as f32,
         (mse * w) as f32,
@@ -136,18 +146,29 @@ fn reduce<M: Module>(
     let clock = std::time::Instant::now();
     world.sum(&mut bucket);
     *mpi_time = clock.elapsed();
-    let tail = &bucket[bucket.len() - 4..];
-    let total = tail[0] as f64;
+    let tail = &bucket[bucket.len() - 5..];
+    if tail[0] > 0.0 {
+        return Err(TrainError::Backend(match failed {
+            Some(e) => format!("read a gradient back from the device on this rank ({e})"),
+            None => format!(
+                "read gradients back from the device on {} other rank(s)",
+                tail[0]
+            ),
+        }));
+    }
+    let total = tail[1] as f64;
     let terms = (
-        tail[1] as f64 / total,
         tail[2] as f64 / total,
         tail[3] as f64 / total,
+        tail[4] as f64 / total,
     );
     if !(terms.0.is_finite() && total > 0.0) {
-        return None;
+        return Ok(None);
     }
     // Every rank had gradients (the loss was finite on all of them), so this is `Some`.
-    let device = f.device?;
+    let Some(device) = f.device else {
+        return Ok(None);
+    };
     let mut out = GradientsParams::new();
     let mut at = 0;
     for (i, (id, shape)) in params.iter().enumerate() {
@@ -161,7 +182,7 @@ fn reduce<M: Module>(
         }
         at += n;
     }
-    Some((out, terms))
+    Ok(Some((out, terms)))
 }
 
 /// Registers a flat gradient under `id` with its rank (burn keys gradients by rank too).
@@ -176,37 +197,53 @@ fn register(out: &mut GradientsParams, id: ParamId, v: Vec<f32>, shape: &[usize]
     }
 }
 
-/// Every float parameter of `m` replaced by rank 0's (ids and trainability kept).
-pub(crate) fn broadcast<M: Module>(world: &World, m: M) -> M {
+/// Every float parameter of `m` replaced by rank 0's (ids and trainability kept). A
+/// parameter that cannot be read back from the device on any rank fails every rank, after
+/// the collective (so that none is left waiting in it).
+pub(crate) fn broadcast<M: Module>(world: &World, m: M) -> Result<M, TrainError> {
     if !world.is_parallel() {
-        return m;
+        return Ok(m);
     }
-    struct Bcast<'a>(&'a World);
+    struct Bcast<'a>(&'a World, Option<String>);
     impl ModuleMapper for Bcast<'_> {
         fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
             let t = param.val();
             let (shape, device, grad) = (t.dims(), t.device(), t.is_require_grad());
-            let mut v = t
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .unwrap_or_default();
+            let n: usize = shape.iter().product();
+            let mut v = match t.into_data().convert::<f32>().try_into_vec::<f32>() {
+                Ok(v) => v,
+                Err(e) => {
+                    self.1.get_or_insert(format!("{e:?}"));
+                    vec![0.0; n]
+                }
+            };
             self.0.broadcast(&mut v);
             let t = Tensor::<D>::from_data(TensorData::new(v, shape), &device);
             let t = if grad { t.require_grad() } else { t };
             Param::initialized(param.id, t)
         }
     }
-    m.map(&mut Bcast(world))
+    let mut b = Bcast(world, None);
+    let m = m.map(&mut b);
+    let here = b.1;
+    if world.any(here.is_some()) {
+        return Err(TrainError::Backend(match here {
+            Some(e) => format!("read a parameter back from the device to share it ({e})"),
+            None => "read a parameter back from the device on another rank".into(),
+        }));
+    }
+    Ok(m)
 }
 
 /// FNV-1a over the bits of every float parameter, in visit order: equal replicas, equal
-/// fingerprints.
-pub(crate) fn fingerprint<M: Module>(m: &M) -> u64 {
+/// fingerprints. A model that cannot be read back gets no fingerprint of its own (`None`):
+/// it differs from every other, so the weights are shared again, which then fails by name.
+pub(crate) fn fingerprint<M: Module>(m: &M) -> Option<u64> {
     let bits = crate::params::collect(m)
+        .ok()?
         .into_iter()
         .flat_map(|(_, _, v)| v.into_iter().flat_map(|x| x.to_bits().to_le_bytes()));
-    crate::params::fnv1a(crate::params::FNV_OFFSET, bits)
+    Some(crate::params::fnv1a(crate::params::FNV_OFFSET, bits))
 }
 
 /// The ranks whose weights differ from rank 0's.
@@ -214,5 +251,7 @@ pub(crate) fn drifted<M: Module>(world: &World, m: &M) -> Vec<usize> {
     if !world.is_parallel() {
         return Vec::new();
     }
-    world.differing_from_root(&fingerprint(m).to_le_bytes())
+    // An unreadable model sends an empty fingerprint, which no readable one equals.
+    let bytes = fingerprint(m).map_or_else(Vec::new, |f| f.to_le_bytes().to_vec());
+    world.differing_from_root(&bytes)
 }

@@ -459,18 +459,8 @@ impl TextCache {
             let ids = enc.tokenize(&[c])?;
             let n = ids[0].len();
             let tb = enc.forward_ids(&ids, device);
-            let tokens = tb
-                .tokens
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .unwrap_or_default();
-            let pooled = tb
-                .pooled
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .unwrap_or_default();
+            let tokens = params::to_host(tb.tokens, "a caption's token embeddings")?;
+            let pooled = params::to_host(tb.pooled, "a caption's pooled embedding")?;
             fresh.insert(c.to_string(), (n, tokens[..n * d].to_vec(), pooled));
         }
         let get = |c: &str| fresh.get(c).or_else(|| self.map.get(c));
@@ -689,8 +679,18 @@ pub(crate) fn agree<T: Serialize>(world: &World, what: &T) -> Result<(), TrainEr
     if !world.is_parallel() {
         return Ok(());
     }
-    let bytes = serde_json::to_vec(what).unwrap_or_default();
+    // A rank that cannot serialise its settings still takes part (with no bytes, which no
+    // serialised settings equal) and then fails.
+    let (bytes, failed) = match serde_json::to_vec(what) {
+        Ok(b) => (b, None),
+        Err(e) => (Vec::new(), Some(e)),
+    };
     let differ = world.differing_from_root(&bytes);
+    if let Some(e) = failed {
+        return Err(TrainError::Parallel(format!(
+            "cannot serialise this rank's settings to compare them with rank 0's: {e}"
+        )));
+    }
     if !differ.is_empty() {
         let ranks: Vec<String> = differ.iter().map(usize::to_string).collect();
         return Err(TrainError::Parallel(format!(
@@ -757,7 +757,7 @@ pub(crate) fn share_state<M: Module>(
     };
     Ok(RunState {
         norm: header.norm,
-        model: replicas::broadcast(world, model),
+        model: replicas::broadcast(world, model)?,
         ema,
         optim,
         rng: header.rng,
@@ -830,7 +830,7 @@ fn step(
     env: &StepEnv<'_>,
     batch: (Vec<f32>, TextBatch),
     done: usize,
-) -> (RunState, Option<(f64, f64, f64)>) {
+) -> Result<(RunState, Option<(f64, f64, f64)>), TrainError> {
     let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
     let (poses, text) = batch;
     let g = cfg.batch_size;
@@ -865,7 +865,7 @@ pub(crate) fn update<M: Module>(
     done: usize,
     env: &StepEnv<'_>,
     rows: usize,
-) -> (RunState<M>, Option<(f64, f64, f64)>) {
+) -> Result<(RunState<M>, Option<(f64, f64, f64)>), TrainError> {
     let cfg = env.cfg;
     let (lr, decay) = (cfg.lr_at(done), cfg.ema_decay_at(done));
     let loss = terms.loss.clone().into_scalar::<f32>() as f64;
@@ -888,18 +888,18 @@ pub(crate) fn update<M: Module>(
         };
         let (reduced, time) = replicas::all_reduce(env.world, &st.model, local);
         env.sync.set(time);
-        let Some((grads, terms)) = reduced else {
-            return (st, None);
+        let Some((grads, terms)) = reduced? else {
+            return Ok((st, None));
         };
         st.model = st.optim.step(lr, st.model, grads);
         // Only rank 0 writes the EMA; the others need not keep it.
         if env.world.is_root() {
             st.ema = params::ema_update(st.ema, &st.model, decay);
         }
-        return (st, Some(terms));
+        return Ok((st, Some(terms)));
     }
     if !loss.is_finite() {
-        return (st, None);
+        return Ok((st, None));
     }
     let grads = GradientsParams::from_grads(terms.loss.backward(), &st.model);
     st.model = st.optim.step(lr, st.model, grads);
@@ -909,7 +909,7 @@ pub(crate) fn update<M: Module>(
         terms.mse.into_scalar::<f32>() as f64,
         terms.vb.into_scalar::<f32>() as f64,
     );
-    (st, Some(terms))
+    Ok((st, Some(terms)))
 }
 
 /// The metrics log: means over the steps since the last line.
@@ -1091,7 +1091,7 @@ pub fn train(
         let p = env.part.clone();
         let poses = poses[p.start * POSE_DIM..p.end * POSE_DIM].to_vec();
         let text = cache.batch(&encoder, &captions[p], device)?;
-        let (next, terms) = step(s, &env, (poses, text), done);
+        let (next, terms) = step(s, &env, (poses, text), done)?;
         *st = Some(next);
         Ok((terms, std::mem::take(&mut stream.skipped), env.sync.take()))
     };
@@ -1206,7 +1206,7 @@ pub(crate) fn drive<M: Module>(
         }
         if stop || done.is_multiple_of(cfg.checkpoint_every.max(1)) || done == cfg.steps {
             if !replicas::drifted(world, &st.model).is_empty() {
-                st.model = replicas::broadcast(world, st.model.clone());
+                st.model = replicas::broadcast(world, st.model.clone())?;
                 resyncs += 1;
             }
             if world.is_root() {
@@ -1271,28 +1271,28 @@ mod tests {
             mask: Tensor::<2, Bool>::from_data(TensorData::new(vec![false; 12], [4, 3]), &device),
             pooled: Tensor::zeros([4, 8], &device),
         };
-        let before = params::collect(&st.model);
+        let before = params::collect(&st.model).expect("read back");
         let schedule = Schedule::cosine(cfg.diffusion_steps);
         let world = World::single();
         let env = StepEnv::new(&schedule, &cfg, &device, &world);
         let mut poisoned = vec![0.1f32; 4 * POSE_DIM];
         poisoned[7] = f32::NAN;
-        let (st, terms) = step(st, &env, (poisoned, text()), 0);
+        let (st, terms) = step(st, &env, (poisoned, text()), 0).expect("steps");
         assert!(terms.is_none(), "a NaN pose gives a non-finite loss");
         assert_eq!(
-            params::collect(&st.model),
+            params::collect(&st.model).expect("read back"),
             before,
             "the skipped step changed the model"
         );
         assert_eq!(
-            params::collect(&st.ema),
+            params::collect(&st.ema).expect("read back"),
             before,
             "the skipped step changed the EMA"
         );
         // A finite batch does move the weights (so the comparison above can fail).
-        let (st, terms) = step(st, &env, (vec![0.1; 4 * POSE_DIM], text()), 0);
+        let (st, terms) = step(st, &env, (vec![0.1; 4 * POSE_DIM], text()), 0).expect("steps");
         assert!(terms.is_some());
-        assert_ne!(params::collect(&st.model), before);
+        assert_ne!(params::collect(&st.model).expect("read back"), before);
     }
 
     #[test]
@@ -1436,7 +1436,7 @@ mod tests {
         let e1 = 0.9f64;
         let e2 = 2.0 / 11.0 * e1 + 9.0 / 11.0 * 2.0;
         let e3 = 3.0 / 12.0 * e2 + 9.0 / 12.0 * 3.0;
-        for (name, _, values) in params::collect(&ema) {
+        for (name, _, values) in params::collect(&ema).expect("read back") {
             for v in values {
                 assert!((v as f64 - e3).abs() < 1e-5, "{name}: {v} vs {e3}");
             }
