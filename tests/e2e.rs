@@ -609,6 +609,32 @@ fn a_build_with_the_demo_models_cannot_be_mistaken_for_a_real_one() {
             && err.contains("manifests/demo/detector.toml"),
         "{err}"
     );
+    // With nothing at all: one error lists every missing flag, the models' hint included.
+    let o = tpp(&["build"]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    for flag in ["--images", "--captions", "--out", "--detector", "--lifter"] {
+        assert!(err.contains(&format!("{flag} <")), "{flag}: {err}");
+    }
+    assert!(err.contains("manifests/demo/lifter.toml"), "{err}");
+    // Only the models missing the hint: a missing --out alone gets none.
+    let o = tpp(&[
+        "build",
+        "--images",
+        "i",
+        "--captions",
+        "c",
+        "--detector",
+        "d",
+        "--lifter",
+        "l",
+    ]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--out <OUT>") && !err.contains("hint:"),
+        "{err}"
+    );
     assert!(!f.out().exists());
     // With them: said at the start and in the summary, recorded, and repeated by inspect.
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_tpp"));

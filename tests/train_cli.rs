@@ -478,7 +478,13 @@ fn bad_input_is_named() {
     let run = f.path("run");
     let out = train(&f.path("nothing"), &run, &[]);
     expect_code(&out, 1);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing: no such file or folder"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--data")
+            && err.contains("nothing: no such file or folder")
+            && err.contains("tpp build --out"),
+        "{err}"
+    );
 
     // A build that accepted no row: the message names the dataset, not the run folder.
     let empty = Fixture::new();
@@ -558,7 +564,19 @@ fn bad_input_is_named() {
     // Sampling: a folder that is not a run, then a prompt with no tokens.
     let out = sample(&f.path("nothing"), &f.path("x.npz"), &["--prompt", "hi"]);
     expect_code(&out, 1);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("text_encoder.json"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--run")
+            && err.contains("nothing: no such run folder")
+            && err.contains("tpp train pose"),
+        "{err}"
+    );
+    // A folder that is not a run: named as such, not as a missing JSON file.
+    std::fs::create_dir_all(f.path("not-a-run")).expect("mkdir");
+    let out = sample(&f.path("not-a-run"), &f.path("x.npz"), &["--prompt", "hi"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("not a training run (no config.json)"), "{err}");
     // Numbers that would make the run unusable are refused at start, by name.
     for (toml, want) in [
         ("lr = nan\n", "lr = NaN"),

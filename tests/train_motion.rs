@@ -263,6 +263,28 @@ fn bad_input_is_named_and_writes_nothing() {
         train(&st.motions, &st.root.join("nowhere"), &[]),
         "no such run folder",
     );
+    refused(
+        train(&st.root.join("no-motions"), &st.stage1, &[]),
+        "no-motions: no such file or folder (give a `tpp motion import --out` folder",
+    );
+    let sampled = st.root.join("x.npz");
+    refused(
+        tpp(&[
+            "sample",
+            "motion",
+            "--run",
+            s(&st.root.join("nowhere")),
+            "--prompt",
+            "walks",
+            "--frames",
+            "8",
+            "--out",
+            s(&sampled),
+            "-q",
+        ]),
+        "nowhere: no such run folder; a run folder is what `tpp train motion",
+    );
+    assert!(!sampled.exists());
     let incomplete = st.root.join("incomplete");
     std::fs::create_dir_all(&incomplete).expect("mkdir");
     std::fs::copy(

@@ -30,11 +30,11 @@ pub struct BuildArgs {
     /// Detector manifest (TOML) for a YOLO-pose export (manifests/README.md shows one); the
     /// synthetic demo detector is manifests/demo/detector.toml.
     #[arg(long)]
-    detector: Option<PathBuf>,
+    detector: PathBuf,
     /// Lifter manifest (TOML) for an HMR 2.0 / PyMAF-X style SMPL regressor export; the
     /// synthetic demo lifter is manifests/demo/lifter.toml.
     #[arg(long)]
-    lifter: Option<PathBuf>,
+    lifter: PathBuf,
     /// CSV column holding image paths.
     #[arg(long, default_value = "image")]
     image_column: String,
@@ -128,20 +128,18 @@ pub struct BuildArgs {
     quiet: bool,
 }
 
-/// The model manifests, which a build never takes by default: a forgotten flag must not build
-/// a dataset with the demo models.
+/// What `tpp build` adds to clap's list of missing arguments when a model manifest is among
+/// them: the models are never taken by default (a forgotten flag must not build a dataset
+/// with the demo models), so the error says where real ones come from and how to ask for the
+/// demo ones.
+pub const MISSING_MODELS_HINT: &str = "tpp build needs --detector and --lifter: the manifests of \
+     your detector and SMPL regressor exports (manifests/README.md shows both)\nhint: to try the \
+     pipeline on the synthetic demo models, pass --detector manifests/demo/detector.toml \
+     --lifter manifests/demo/lifter.toml (they detect red regions, not people)";
+
+/// The model manifests.
 fn models(args: &BuildArgs) -> Result<(PathBuf, PathBuf)> {
-    match (&args.detector, &args.lifter) {
-        (Some(d), Some(l)) => Ok((d.clone(), l.clone())),
-        _ => Err(UserError(
-            "tpp build needs --detector and --lifter: the manifests of your detector and SMPL \
-             regressor exports (manifests/README.md shows both)\nhint: to try the pipeline on the \
-             synthetic demo models, pass --detector manifests/demo/detector.toml --lifter \
-             manifests/demo/lifter.toml (they detect red regions, not people)"
-                .into(),
-        )
-        .into()),
-    }
+    Ok((args.detector.clone(), args.lifter.clone()))
 }
 
 impl BuildArgs {

@@ -62,6 +62,15 @@ fn main() -> ExitCode {
             // --help and --version are not errors; every argument error is the user's: 1.
             let code = if e.use_stderr() { exit::USER } else { 0 };
             let _ = e.print();
+            // One error lists every missing argument; a missing model manifest also gets the
+            // way to real and demo models.
+            if e.kind() == clap::error::ErrorKind::MissingRequiredArgument {
+                let text = e.render().to_string();
+                let missing = text.split("Usage:").next().unwrap_or_default();
+                if missing.contains("--detector <") || missing.contains("--lifter <") {
+                    eprintln!("\n{}", build::MISSING_MODELS_HINT);
+                }
+            }
             return ExitCode::from(code);
         }
     };

@@ -178,6 +178,7 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
     if req.cfg.num == 0 || req.cfg.steps == 0 {
         return Err(UserError("--num and --steps must be at least 1".into()).into());
     }
+    check_run(&req.run, "tpp train pose --data DATA --out RUN")?;
     check_writable(&req.out, "--out")?;
     if let Some(p) = &req.png {
         check_writable(p, "--png")?;
@@ -312,4 +313,22 @@ fn write_npz(
         ],
     )
     .with_context(|| format!("writing {}", req.out.display()))
+}
+
+/// Refuses a `--run` that is not a training run folder, saying how to make one (`make`).
+pub(crate) fn check_run(run: &Path, make: &str) -> Result<()> {
+    let why = if std::fs::symlink_metadata(run).is_err() {
+        "no such run folder"
+    } else if !run.is_dir() {
+        "not a folder"
+    } else if !run.join("config.json").is_file() {
+        "not a training run (no config.json)"
+    } else {
+        return Ok(());
+    };
+    Err(UserError(format!(
+        "--run {}: {why}; a run folder is what `{make}` writes",
+        run.display()
+    ))
+    .into())
 }

@@ -153,6 +153,10 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
         num: a.num,
         sampler: a.sampler.into(),
     };
+    crate::sample::check_run(
+        &a.run,
+        "tpp train motion --data MOTIONS --init STAGE1_RUN --out RUN",
+    )?;
     let device = crate::train::device()?;
     let run = MotionRun::load(&a.run, a.text_encoder.as_deref(), &device)?;
     let prompts: Vec<&str> = a.prompts.iter().map(String::as_str).collect();

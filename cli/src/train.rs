@@ -99,9 +99,12 @@ fn motion_shards(paths: &[PathBuf], fresh: bool, flag: &str) -> Result<Vec<PathB
             continue;
         }
         if !p.exists() {
-            return Err(
-                UserError(format!("{flag} {}: no such file or folder", p.display())).into(),
-            );
+            return Err(UserError(format!(
+                "{flag} {}: no such file or folder (give a `tpp motion import --out` folder, \
+                 motion shards or a glob)",
+                p.display()
+            ))
+            .into());
         }
         if !report::motions::is_motions(p) {
             return Err(UserError(format!(
@@ -480,6 +483,17 @@ pub fn train_pose(a: &TrainPoseArgs) -> Result<()> {
 }
 
 fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
+    for d in &a.data {
+        let pattern = d.to_string_lossy().contains(['*', '?', '[']);
+        if !pattern && std::fs::symlink_metadata(d).is_err() {
+            return Err(UserError(format!(
+                "--data {}: no such file or folder (give a `tpp build --out` folder, a pose \
+                 shard, a folder of shards or a glob)",
+                d.display()
+            ))
+            .into());
+        }
+    }
     let req = TrainRequest {
         data: a.data.clone(),
         out: a.out.clone(),
