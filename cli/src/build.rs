@@ -122,8 +122,9 @@ pub struct BuildArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// Errors only on stderr: no progress bar, summary, or OpenCV/libjpeg warnings (each
-    /// image's problem is still recorded in rejected.parquet).
+    /// Only errors on stderr: no progress bar, messages, summary or warnings (OpenCV's and
+    /// libjpeg's included; each image's problem is still recorded in rejected.parquet, and
+    /// the use of the demo models in manifest.json).
     #[arg(short, long)]
     quiet: bool,
 }

@@ -20,7 +20,7 @@ pub struct MergeArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// Nothing on stderr but errors.
+    /// Only errors and warnings on stderr: no progress bar, messages or summary.
     #[arg(short, long)]
     quiet: bool,
 }

@@ -44,7 +44,7 @@ pub struct ImportArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// Errors only on stderr.
+    /// Only errors and warnings on stderr: no progress bar, messages or summary.
     #[arg(short, long)]
     quiet: bool,
 }

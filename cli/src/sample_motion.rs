@@ -73,7 +73,7 @@ pub struct SampleMotionArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// No messages.
+    /// Only errors and warnings on stderr: no progress bar, messages or summary.
     #[arg(short, long)]
     quiet: bool,
 }

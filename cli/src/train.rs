@@ -71,7 +71,7 @@ pub struct TrainMotionArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// No progress bar.
+    /// Only errors and warnings on stderr: no progress bar, messages or summary.
     #[arg(short, long)]
     quiet: bool,
 }
@@ -471,7 +471,7 @@ pub struct TrainPoseArgs {
     /// Print the summary as JSON on stdout.
     #[arg(long)]
     json: bool,
-    /// No progress bar.
+    /// Only errors and warnings on stderr: no progress bar, messages or summary.
     #[arg(short, long)]
     quiet: bool,
 }
