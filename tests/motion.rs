@@ -195,10 +195,6 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
     expect_code(&o, 1);
     assert!(String::from_utf8_lossy(&o.stderr).contains("not a tpp motion import"));
     assert_eq!(read(&foreign.join("data.parquet")), b"x");
-
-    let o = t.import(&t.p("other"), &["--fps", "30"]);
-    expect_code(&o, 1);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("20 fps"));
 }
 
 #[test]

@@ -796,3 +796,87 @@ fn waiting_on_a_child_that_crashed_fails_at_once_with_its_stderr() {
         t.elapsed()
     );
 }
+
+#[test]
+fn help_states_the_defaults_the_code_uses() {
+    let d = train::trainer::TrainConfig::default();
+    let help = |args: &[&str]| {
+        let out = tpp(args);
+        assert_eq!(out.status.code(), Some(0), "{args:?}");
+        String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let pose = help(&["train", "pose", "--help"]);
+    assert!(
+        pose.contains(&format!("else {}; a resumed run", d.steps)),
+        "{pose}"
+    );
+    assert!(
+        pose.contains(&format!("else {}; a resumed run", d.batch_size)),
+        "{pose}"
+    );
+    let motion = help(&["train", "motion", "--help"]);
+    assert!(
+        motion.contains(&format!("else {}; a resumed run", d.steps)),
+        "{motion}"
+    );
+    assert!(
+        motion.contains(&format!("else {}; a resumed run", cli_motion_batch())),
+        "{motion}"
+    );
+    let tiny = train::unet::PoseUNetConfig::tiny(384).default_lr() / 3.0;
+    assert!(
+        motion.contains(&format!("{tiny:e} for tiny")),
+        "{tiny:e}: {motion}"
+    );
+    for cmd in [
+        "build",
+        "merge",
+        "sample pose",
+        "sample motion",
+        "train pose",
+        "train motion",
+        "motion import",
+    ] {
+        let mut args: Vec<&str> = cmd.split(' ').collect();
+        args.push("--help");
+        let h = help(&args);
+        assert!(
+            h.contains("Only errors") && h.contains("on stderr"),
+            "{cmd}: -q is worded as everywhere else: {h}"
+        );
+    }
+}
+
+/// `tpp train motion`'s batch when neither the config nor a flag says (cli's MOTION_BATCH).
+fn cli_motion_batch() -> usize {
+    32
+}
+
+#[test]
+fn a_folder_with_a_copied_build_inside_trains_on_its_shards() {
+    let f = built();
+    // As a user keeps data: build outputs copied under one folder, beside notes.
+    let kept = f.path("kept");
+    let copy = kept.join("2026/batch-a");
+    std::fs::create_dir_all(copy.join("shards")).expect("mkdir");
+    for name in ["manifest.json", "rejected.parquet"] {
+        std::fs::copy(f.out().join(name), copy.join(name)).expect("copy");
+    }
+    for e in std::fs::read_dir(f.out().join("shards")).expect("shards") {
+        let p = e.expect("entry").path();
+        std::fs::copy(&p, copy.join("shards").join(p.file_name().expect("name"))).expect("copy");
+    }
+    std::fs::write(kept.join("README.txt"), "notes").expect("write");
+    let run = f.path("run");
+    let out = train(&kept, &run, &["--steps", "1"]);
+    expect_code(&out, 0);
+    let data: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
+            .expect("json");
+    let text = data.to_string();
+    assert!(text.contains("shard-00000.parquet"), "{text}");
+    assert!(!text.contains("rejected.parquet"), "{text}");
+}

@@ -32,9 +32,6 @@ pub struct ImportArgs {
     /// GTA-Human's capture rate in fps (undocumented by its authors; resampled to 20).
     #[arg(long, default_value_t = ImportConfig::GTA_FPS)]
     gta_fps: f64,
-    /// Frame rate of every example; HumanML3D's index.csv counts frames at 20 fps, so only 20.
-    #[arg(long, default_value_t = 20.0)]
-    fps: f64,
     /// Examples per shard.
     #[arg(long, default_value_t = ImportConfig::SHARD_ROWS)]
     shard_rows: usize,
@@ -51,14 +48,6 @@ pub struct ImportArgs {
 
 /// Runs `tpp motion import`.
 pub fn import(a: &ImportArgs) -> Result<()> {
-    if a.fps != motion::humanml3d::FPS {
-        return Err(crate::exit::UserError(format!(
-            "--fps {}: HumanML3D's index.csv counts frames at 20 fps (its int(fps / 20) stride), so \
-             motions are imported at 20",
-            a.fps
-        ))
-        .into());
-    }
     let cfg = ImportConfig {
         amass: a.amass.clone(),
         humanml3d: a.humanml3d.clone(),

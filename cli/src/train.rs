@@ -52,17 +52,18 @@ pub struct TrainMotionArgs {
     /// Training settings (TOML; keys as in `train.json`).
     #[arg(long)]
     config: Option<PathBuf>,
-    /// Optimiser steps (overrides the config).
+    /// Optimiser steps [default: the config's `steps`, else 10000; a resumed run keeps its own].
     #[arg(long)]
     steps: Option<usize>,
-    /// Motions per step, over all ranks of a data-parallel run (overrides the config)
-    /// [default: 32].
+    /// Motions per step, over all ranks of a data-parallel run [default: the config's
+    /// `batch_size`, else 32; a resumed run keeps its own].
     #[arg(long)]
     batch_size: Option<usize>,
     /// Motions per step on each rank (a data-parallel run's global batch is this × ranks).
     #[arg(long, conflicts_with = "batch_size")]
     batch_per_rank: Option<usize>,
-    /// Peak learning rate (overrides the config).
+    /// Peak learning rate [default: the config's `lr`, else a third of stage 1's default for
+    /// the network: 1e-3 for tiny].
     #[arg(long)]
     lr: Option<f64>,
     /// Text encoder folder [default: the stage-1 run's]; refused if it is another encoder.
@@ -442,8 +443,8 @@ fn with_progress(
 /// `tpp train pose` arguments.
 #[derive(Args, Debug)]
 pub struct TrainPoseArgs {
-    /// A `tpp build` output, a `tpp merge` dataset, one shard, a folder of .parquet files, or a
-    /// glob pattern ('shards/*.parquet', quoted); repeat to train on several.
+    /// A `tpp build` output, a `tpp merge` dataset, one shard, a folder of .parquet files (its
+    /// subfolders too), or a glob pattern ('shards/*.parquet', quoted); repeat to train on several.
     #[arg(long = "data", required = true)]
     data: Vec<PathBuf>,
     /// The run folder (config, weights, EMA, checkpoint, metrics).
@@ -455,10 +456,11 @@ pub struct TrainPoseArgs {
     /// U-Net size.
     #[arg(long, value_enum, default_value = "tiny")]
     preset: Preset,
-    /// Optimiser steps (overrides the config).
+    /// Optimiser steps [default: the config's `steps`, else 10000; a resumed run keeps its own].
     #[arg(long)]
     steps: Option<usize>,
-    /// Poses per step, over all ranks of a data-parallel run (overrides the config).
+    /// Poses per step, over all ranks of a data-parallel run [default: the config's
+    /// `batch_size`, else 256; a resumed run keeps its own].
     #[arg(long)]
     batch_size: Option<usize>,
     /// Poses per step on each rank (a data-parallel run's global batch is this × ranks).

@@ -167,13 +167,8 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
             Box::new(read_manifest(path)?),
         ));
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(path)
-        .map_err(|e| invalid(format!("cannot list the folder ({e})")))?
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "parquet"))
-        .collect();
-    files.sort();
+    let mut files = Vec::new();
+    parquet_files(path, 0, &mut files).map_err(|e| invalid(format!("cannot list {e}")))?;
     if files.is_empty() {
         return Err(invalid(
             "not a shard, a build output (manifest.json), a merged dataset (dataset.json) or a folder of .parquet files"
@@ -181,4 +176,104 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
         ));
     }
     Ok(Dataset::Files(path.to_path_buf(), files))
+}
+
+/// How deep [`parquet_files`] looks below the folder it is given.
+const MAX_DEPTH: usize = 16;
+
+/// The `.parquet` files under `dir`, as pyarrow's and DuckDB's dataset readers find them:
+/// in subfolders too, sorted by path within each folder (files before subfolders), names
+/// starting with `.` or `_` ignored (pyarrow's default), symbolic links to folders not
+/// followed (no loops). A subfolder that is a build output (`manifest.json`) gives its
+/// `shards/` only, not its `rejected.parquet`.
+fn parquet_files(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<(), String> {
+    let mut entries: Vec<std::fs::DirEntry> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{} ({e})", dir.display()))?
+        .filter_map(Result::ok)
+        .filter(|e| !e.file_name().to_string_lossy().starts_with(['.', '_']))
+        .collect();
+    entries.sort_by_key(|e| e.file_name());
+    let mut folders = Vec::new();
+    for e in entries {
+        let p = e.path();
+        let is_dir = e.file_type().map(|t| t.is_dir()).unwrap_or(false);
+        if is_dir {
+            folders.push(p);
+        } else if p.is_file() && p.extension().is_some_and(|x| x == "parquet") {
+            out.push(p);
+        }
+    }
+    if depth >= MAX_DEPTH {
+        return Ok(());
+    }
+    for f in folders {
+        if f.join("manifest.json").is_file() {
+            let shards = f.join("shards");
+            if shards.is_dir() {
+                parquet_files(&shards, depth + 2, out)?;
+            }
+            continue;
+        }
+        parquet_files(&f, depth + 1, out)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plain_folder_gives_its_parquet_files_in_subfolders_as_pyarrow_finds_them() {
+        let d = tempfile::tempdir().expect("tmp");
+        let root = d.path();
+        let touch = |rel: &str| {
+            let p = root.join(rel);
+            std::fs::create_dir_all(p.parent().expect("parent")).expect("mkdir");
+            std::fs::write(&p, b"x").expect("write");
+        };
+        for rel in [
+            "b.parquet",
+            "a.parquet",
+            "notes.txt",
+            ".hidden.parquet",
+            "_SUCCESS.parquet",
+            "z/inner.parquet",
+            "m/deeper/x.parquet",
+            ".tpp/lock.parquet",
+            "_tmp/part.parquet",
+            // A build output copied in: its shards, not its rejected rows.
+            "copied/manifest.json",
+            "copied/shards/shard-00001.parquet",
+            "copied/shards/shard-00000.parquet",
+            "copied/rejected.parquet",
+        ] {
+            touch(rel);
+        }
+        // A link back up would loop: links to folders are not followed.
+        std::os::unix::fs::symlink(root, root.join("loop")).expect("symlink");
+        let Dataset::Files(_, files) = resolve(root).expect("resolves") else {
+            panic!("a plain folder is a set of files");
+        };
+        let rel: Vec<String> = files
+            .iter()
+            .map(|p| {
+                p.strip_prefix(root)
+                    .expect("under root")
+                    .display()
+                    .to_string()
+            })
+            .collect();
+        assert_eq!(
+            rel,
+            [
+                "a.parquet",
+                "b.parquet",
+                "copied/shards/shard-00000.parquet",
+                "copied/shards/shard-00001.parquet",
+                "m/deeper/x.parquet",
+                "z/inner.parquet",
+            ]
+        );
+    }
 }
