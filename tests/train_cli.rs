@@ -880,3 +880,72 @@ fn a_folder_with_a_copied_build_inside_trains_on_its_shards() {
     assert!(text.contains("shard-00000.parquet"), "{text}");
     assert!(!text.contains("rejected.parquet"), "{text}");
 }
+
+#[test]
+fn every_subcommand_shows_examples_that_parse() {
+    let commands = [
+        "build",
+        "merge",
+        "inspect",
+        "motion import",
+        "train pose",
+        "train motion",
+        "sample pose",
+        "sample motion",
+    ];
+    for cmd in commands {
+        let mut args: Vec<&str> = cmd.split(' ').collect();
+        args.push("--help");
+        let out = tpp(&args);
+        assert_eq!(out.status.code(), Some(0), "{cmd}");
+        let help = String::from_utf8_lossy(&out.stdout).to_string();
+        let examples = help
+            .split("Examples:")
+            .nth(1)
+            .unwrap_or_else(|| panic!("{cmd}: no examples"));
+        // Each example, its continuation lines joined, comments dropped.
+        let joined = examples.replace("\\\n", " ");
+        let lines: Vec<&str> = joined
+            .lines()
+            .map(|l| l.split("  # ").next().unwrap_or("").trim())
+            .filter(|l| l.starts_with("tpp ") || l.starts_with("mpirun "))
+            .collect();
+        assert!(!lines.is_empty(), "{cmd}: {help}");
+        for line in lines {
+            let words = shell_words(line);
+            let at = words.iter().position(|w| w == "tpp").expect("tpp") + 1;
+            assert_eq!(words[at..at + args.len() - 1].join(" "), cmd, "{line}");
+            // Every flag and value parses: `--help` at the end is only reached if they do.
+            let mut given: Vec<&str> = words[at..].iter().map(String::as_str).collect();
+            given.push("--help");
+            let out = tpp(&given);
+            assert_eq!(
+                out.status.code(),
+                Some(0),
+                "{line}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+    }
+}
+
+/// Splits a shell line on spaces, keeping double-quoted words whole (enough for the examples).
+fn shell_words(line: &str) -> Vec<String> {
+    let (mut out, mut word, mut quoted) = (Vec::new(), String::new(), false);
+    for c in line.chars() {
+        match c {
+            '"' => quoted = !quoted,
+            '\'' => {}
+            ' ' if !quoted => {
+                if !word.is_empty() {
+                    out.push(std::mem::take(&mut word));
+                }
+            }
+            c => word.push(c),
+        }
+    }
+    if !word.is_empty() {
+        out.push(word);
+    }
+    out
+}

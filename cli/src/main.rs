@@ -39,10 +39,26 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Images + captions CSV → single-person filter → SMPL poses → Parquet shards in --out.
+    #[command(after_help = "Examples:
+  # The bundled example with the synthetic demo models (a pipeline test, not a dataset):
+  tpp build --images example/images --captions example/captions.csv --out example/out \\
+      --detector manifests/demo/detector.toml --lifter manifests/demo/lifter.toml
+  # Your exports (manifests/README.md), part 3 of 16 of a cluster job:
+  tpp build --images /data/img --captions caps.csv --out /data/tpp/part-03 \\
+      --detector yolo-pose.toml --lifter hmr2.toml --part 3/16")]
     Build(build::BuildArgs),
     /// The parts of a partitioned build → one dataset (--out/dataset.json).
+    #[command(after_help = "Examples:
+  tpp merge --out /data/tpp/all /data/tpp/part-*
+  tpp merge --out /data/tpp/all --move /data/tpp/part-*   # move the shards instead of referencing them")]
     Merge(merge::MergeArgs),
     /// Summary, verification, rows, a rendered sample or histograms of any tpp data.
+    #[command(after_help = "Examples:
+  tpp inspect example/out                      # what a build kept and rejected, and why
+  tpp inspect example/out --verify             # checksums, schemas, rotations; exit 3 on problems
+  tpp inspect example/out --rows 5 --json      # rows as JSON on stdout
+  tpp inspect example/out --render arms_up-01.png --out person.png
+  tpp inspect 'example/out/shards/*.parquet' --plot hist.png")]
     Inspect(inspect::InspectArgs),
     /// Motion data for stage 2 (AMASS + HumanML3D → motion shards).
     #[command(subcommand)]

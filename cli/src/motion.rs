@@ -11,6 +11,9 @@ use motion::{ImportConfig, Progress, run_import};
 #[derive(Subcommand, Debug)]
 pub enum MotionCommand {
     /// AMASS + HumanML3D texts (+ GTA-Human) → mirrored motion shards in --out (training frame).
+    #[command(after_help = "Examples:
+  tpp motion import --amass AMASS --humanml3d HumanML3D --out motions
+  tpp motion import --amass AMASS --humanml3d HumanML3D --gta gta/npz --out motions --json")]
     Import(ImportArgs),
 }
 

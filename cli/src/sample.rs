@@ -18,8 +18,14 @@ use crate::exit::UserError;
 #[derive(Subcommand, Debug)]
 pub enum SampleCommand {
     /// Stage 1: poses for text prompts, as .npz (and stick figures with --png).
+    #[command(after_help = "Examples:
+  tpp sample pose --run example/run --prompt \"a person raises both arms\" --num 4 \\
+      --out samples.npz --png samples.png")]
     Pose(SamplePoseArgs),
     /// Stage 2: motions for text prompts, as AMASS .npz (and BVH, GIF, filmstrip PNG).
+    #[command(after_help = "Examples:
+  tpp sample motion --run example/run2 --prompt \"a person walks\" --frames 120 \\
+      --out walk.npz --bvh walk.bvh --gif walk.gif")]
     Motion(crate::sample_motion::SampleMotionArgs),
 }
 

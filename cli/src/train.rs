@@ -19,9 +19,17 @@ use crate::exit::{Interrupted, UserError};
 #[derive(Subcommand, Debug)]
 pub enum TrainCommand {
     /// Stage 1: the text-to-pose diffusion U-Net (resumes when --out holds a checkpoint).
+    #[command(after_help = "Examples:
+  tpp train pose --data example/out --out example/run --steps 300 --batch-size 16
+  tpp train pose --data /data/tpp/all --out runs/base --preset base --config train.toml
+  mpirun -n 4 tpp train pose --data /data/tpp/all --out runs/base --batch-per-rank 64")]
     Pose(TrainPoseArgs),
     /// Stage 2: temporal layers on a stage-1 run, fine-tuned on motion shards (resumes when
     /// --out holds a checkpoint).
+    #[command(after_help = "Examples:
+  tpp train motion --data motions --init runs/base --out runs/motion
+  tpp train motion --data motions --unconditional gta-motions --init runs/base \\
+      --out runs/motion --frames 64 --steps 300")]
     Motion(TrainMotionArgs),
 }
 
