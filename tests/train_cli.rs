@@ -834,6 +834,7 @@ fn help_states_the_defaults_the_code_uses() {
     for cmd in [
         "build",
         "merge",
+        "inspect",
         "sample pose",
         "sample motion",
         "train pose",

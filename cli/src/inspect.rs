@@ -13,7 +13,9 @@ use crate::exit::{self, UserError};
 /// `tpp inspect` arguments.
 #[derive(Args, Debug)]
 pub struct InspectArgs {
-    /// A shard (.parquet), a `tpp build` output folder, or a `tpp merge` dataset folder.
+    /// A shard (.parquet), a `tpp build` output, a `tpp merge` dataset, a folder of .parquet
+    /// files (its subfolders too), a glob ('shards/*.parquet', quoted), or motion data (a `tpp
+    /// motion import` output or a motion shard).
     path: PathBuf,
     /// Check checksums, row counts, schema, metadata, finite values, rotations and unique keys;
     /// exit code 3 if anything is wrong.
@@ -44,6 +46,9 @@ pub struct InspectArgs {
     /// JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// Only errors, warnings and --verify's problems on stderr: no messages.
+    #[arg(short, long)]
+    quiet: bool,
 }
 
 impl InspectArgs {
@@ -70,10 +75,16 @@ pub fn run(args: &InspectArgs) -> Result<u8> {
             .as_ref()
             .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
         render(&d, key, args.images.as_deref(), args.max_pixels(), out)?;
+        if !args.quiet {
+            eprintln!("tpp: drew `{key}` into {}", out.display());
+        }
         return Ok(0);
     }
     if let Some(out) = &args.plot {
-        plot(&d, out)?;
+        let n = plot(&d, out)?;
+        if !args.quiet {
+            eprintln!("tpp: plotted {n} rows into {}", out.display());
+        }
         return Ok(0);
     }
     if args.rows.is_some() || args.key.is_some() {
@@ -134,12 +145,11 @@ fn render(
     let (img, _) =
         report::draw::render(&row, &image, FilterConfig::KEYPOINT_SCORE).context("drawing")?;
     write_png(out, &img)?;
-    eprintln!("tpp: drew `{key}` into {}", out.display());
     Ok(())
 }
 
-/// `--plot F.png`.
-fn plot(d: &dataset::Dataset, out: &std::path::Path) -> Result<()> {
+/// `--plot F.png`; the rows plotted.
+fn plot(d: &dataset::Dataset, out: &std::path::Path) -> Result<usize> {
     let mut scores = Vec::new();
     let mut shorts = Vec::new();
     let mut dist = report::Distributions::default();
@@ -151,8 +161,7 @@ fn plot(d: &dataset::Dataset, out: &std::path::Path) -> Result<()> {
     let data = report::draw::PlotData::new(&scores, &shorts, dist.joint_angle);
     let img = report::draw::plot(&data, scores.len() as u64).context("drawing")?;
     write_png(out, &img)?;
-    eprintln!("tpp: plotted {} rows into {}", scores.len(), out.display());
-    Ok(())
+    Ok(scores.len())
 }
 
 /// `--rows N` / `--key K`, on stdout.
@@ -204,11 +213,13 @@ fn motions(args: &InspectArgs) -> Result<u8> {
         };
         let (img, _) = report::draw::filmstrip(&title, &r.pose, r.fps).context("drawing")?;
         write_png(out, &img)?;
-        eprintln!(
-            "tpp: drew `{key}` ({} frames) into {}",
-            r.pose.len(),
-            out.display()
-        );
+        if !args.quiet {
+            eprintln!(
+                "tpp: drew `{key}` ({} frames) into {}",
+                r.pose.len(),
+                out.display()
+            );
+        }
         return Ok(0);
     }
     if args.verify {
@@ -334,10 +345,12 @@ fn report_problems(args: &InspectArgs, rows: u64, what: &str, problems: &[report
         );
     }
     if problems.is_empty() {
-        eprintln!(
-            "tpp: {} verified: {rows} {what}, no problems",
-            args.path.display()
-        );
+        if !args.quiet {
+            eprintln!(
+                "tpp: {} verified: {rows} {what}, no problems",
+                args.path.display()
+            );
+        }
         return 0;
     }
     eprintln!(
