@@ -94,7 +94,11 @@ fn verify_passes_clean_data_and_names_the_damage() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("no problems"));
     // Quiet: the exit code says it; nothing on stderr.
     let o = expect_code_raw(inspect(&[out.to_str().expect("utf8"), "--verify", "-q"]));
-    assert!(o.stderr.is_empty(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 
     // Truncated shard.
     let shard = out.join("shards/shard-00001.parquet");

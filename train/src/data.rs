@@ -20,6 +20,13 @@ pub struct Normalization {
     pub mean: Vec<f32>,
     /// Standard deviation per channel (1 where a channel is constant, e.g. translation).
     pub std: Vec<f32>,
+    /// The channels the training data holds constant (spread < 1e-6), e.g. the translation of
+    /// poses lifted from images: [`Normalization::invert`] writes their mean. The network does
+    /// not learn a constant channel (it would need a gain of alpha_t / sigma_t on its input),
+    /// so sampled values there are the sampler's noise. Absent in runs from before it was
+    /// recorded (their samples keep that noise).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub constant: Vec<usize>,
     /// The body frame the run trains in (its name); runs from before frames were recorded
     /// trained in the regressor's camera frame.
     #[serde(default = "camera")]
@@ -47,6 +54,10 @@ impl Normalization {
             });
         }
         let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let spread = |s: f64, q: f64| (q / n - (s / n) * (s / n)).max(0.0).sqrt();
+        let constant = (0..sum.len())
+            .filter(|&k| spread(sum[k], sq[k]) < 1e-6)
+            .collect();
         let std = sum
             .iter()
             .zip(sq)
@@ -62,6 +73,7 @@ impl Normalization {
         Ok(Self {
             mean,
             std,
+            constant,
             frame: frame.name().into(),
         })
     }
@@ -81,12 +93,21 @@ impl Normalization {
         std::array::from_fn(|k| (pose[k] - self.mean[k]) / self.std[k])
     }
 
-    /// Undoes [`Normalization::apply`].
+    /// Undoes [`Normalization::apply`]; the constant channels get their value.
     pub fn invert(&self, x: &[f32]) -> Vec<f32> {
-        x.iter()
+        let mut out: Vec<f32> = x
+            .iter()
             .enumerate()
             .map(|(k, v)| v * self.std[k % POSE_DIM] + self.mean[k % POSE_DIM])
-            .collect()
+            .collect();
+        for row in out.chunks_mut(POSE_DIM) {
+            for &k in &self.constant {
+                if let Some(v) = row.get_mut(k) {
+                    *v = self.mean[k];
+                }
+            }
+        }
+        out
     }
 }
 
@@ -335,6 +356,43 @@ impl<R: Grouped> ShardStream<R> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_constant_channel_is_recorded_and_inverted_to_its_value() {
+        // Two rows: channel 0 varies, channel 132 is 0.5 in both, the rest 0.
+        let (mut sum, mut sq) = (vec![0f64; POSE_DIM], vec![0f64; POSE_DIM]);
+        for v in [1.0, 3.0] {
+            sum[0] += v;
+            sq[0] += v * v;
+            sum[132] += 0.5;
+            sq[132] += 0.25;
+        }
+        let n = Normalization::from_sums(&sum, &sq, 2.0, Frame::Training, Path::new("x"))
+            .expect("stats");
+        assert!(
+            n.constant.contains(&132) && !n.constant.contains(&0),
+            "{:?}",
+            n.constant
+        );
+        assert_eq!((n.mean[0], n.std[0]), (2.0, 1.0));
+        assert_eq!((n.mean[132], n.std[132]), (0.5, 1.0));
+        // Two sampled rows: the varying channel is scaled back, the constant one is its value
+        // whatever the sampler left there.
+        let mut x = vec![0.7f32; 2 * POSE_DIM];
+        x[0] = -1.0;
+        let y = n.invert(&x);
+        assert_eq!(y[0], 1.0);
+        assert_eq!((y[132], y[POSE_DIM + 132]), (0.5, 0.5));
+        assert_eq!(y[POSE_DIM], 2.7);
+        // A run recorded before the list: nothing is overwritten.
+        let old: Normalization = serde_json::from_str(
+            &serde_json::json!({"mean": n.mean, "std": n.std, "frame": "training-y-up"})
+                .to_string(),
+        )
+        .expect("old record");
+        assert!(old.constant.is_empty());
+        assert_eq!(old.invert(&x)[132], 0.7 + 0.5);
+    }
 
     #[test]
     fn a_run_from_before_frames_were_recorded_is_a_camera_frame_run() {

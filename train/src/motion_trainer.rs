@@ -352,12 +352,17 @@ fn motion_normalization(
         });
     }
     let mut norm = stage1.clone();
+    // Constant in the motions, not in stage 1's poses: decided again here.
+    norm.constant.clear();
     for k in 0..POSE_DIM {
         let mean = sum[k] / n;
         let sd = (sq[k] / n - mean * mean).max(0.0).sqrt();
         if TRANSLATION.contains(&k) {
             norm.mean[k] = mean as f32;
             norm.std[k] = if sd < 1e-6 { 1.0 } else { sd as f32 };
+            if sd < 1e-6 {
+                norm.constant.push(k);
+            }
         } else {
             // The motions' RMS distance from the stage-1 mean: their own spread and how far
             // their mean sits from stage 1's.
@@ -365,6 +370,9 @@ fn motion_normalization(
             let rms = (sd * sd + shift * shift).sqrt();
             if rms > norm.std[k] as f64 {
                 norm.std[k] = rms as f32;
+            }
+            if rms < 1e-6 {
+                norm.constant.push(k);
             }
         }
     }

@@ -1257,6 +1257,7 @@ mod tests {
             norm: Normalization {
                 mean: vec![0.0; POSE_DIM],
                 std: vec![1.0; POSE_DIM],
+                constant: Vec::new(),
                 frame: pose::frame::Frame::Training.name().into(),
             },
             model: model.clone(),
