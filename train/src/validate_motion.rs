@@ -205,16 +205,12 @@ impl MotionValidation {
                     );
                 }
             }
-            let dist: Vec<Vec<f32>> = samples
-                .iter()
-                .zip(&self.galleries)
-                .map(|(s, g)| {
-                    g.iter()
-                        .map(|&j| validation::motion_angle(s, &self.motions[j]))
-                        .collect()
-                })
-                .collect();
-            retrieval = validation::retrieval(&dist);
+            retrieval = validation::retrieve::<[Pose]>(
+                &samples,
+                &self.galleries,
+                &self.motions,
+                validation::motion_angle,
+            );
             // Each sample against the held-out motion of its caption, cut to the same length.
             let real = self.galleries.iter().zip(&samples).map(|(g, s)| {
                 let own = &self.motions[g[0]];

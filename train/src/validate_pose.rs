@@ -185,16 +185,12 @@ impl PoseValidation {
                 .chunks_exact(POSE_DIM)
                 .map(|c| std::array::from_fn(|k| c[k]))
                 .collect();
-            let dist: Vec<Vec<f32>> = samples
-                .iter()
-                .zip(&self.galleries)
-                .map(|(s, g)| {
-                    g.iter()
-                        .map(|&j| validation::pose_angle(s, &self.poses[j]))
-                        .collect()
-                })
-                .collect();
-            retrieval = validation::retrieval(&dist);
+            retrieval = validation::retrieve::<Pose>(
+                &samples,
+                &self.galleries,
+                &self.poses,
+                validation::pose_angle,
+            );
             if retrieval.is_none() {
                 absent = Some("no validation caption has another to be told from".into());
             }

@@ -330,13 +330,8 @@ pub fn retrieval(dist: &[Vec<f32>]) -> Option<Retrieval> {
         r3 += usize::from(closer < 3);
         own.push((d[0] as f64).to_degrees());
     }
-    own.sort_by(|a, b| a.total_cmp(b));
     let m = own.len();
-    let median = if m % 2 == 1 {
-        own[m / 2]
-    } else {
-        (own[m / 2 - 1] + own[m / 2]) / 2.0
-    };
+    let median = median(own);
     Some(Retrieval {
         captions: m,
         gallery: ranked.iter().map(|d| d.len()).min().unwrap_or(0),
@@ -379,18 +374,44 @@ pub fn frame_step(m: &[Pose]) -> f32 {
     motion_angle(&m[1..], &m[..m.len() - 1])
 }
 
-/// The median of the finite values (degrees from radians); NaN when none is.
-pub fn median_deg(v: impl IntoIterator<Item = f32>) -> f64 {
-    let mut v: Vec<f64> = v
-        .into_iter()
-        .filter(|a| a.is_finite())
-        .map(|a| (a as f64).to_degrees())
-        .collect();
-    if v.is_empty() {
-        return f64::NAN;
-    }
+/// The median (the mean of the middle two for an even count; NaN sorts last); NaN for none.
+fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    match v.len() {
+        0 => f64::NAN,
+        m if m % 2 == 1 => v[m / 2],
+        m => (v[m / 2 - 1] + v[m / 2]) / 2.0,
+    }
+}
+
+/// The [`median`] of the finite values (degrees from radians); NaN when none is.
+pub fn median_deg(v: impl IntoIterator<Item = f32>) -> f64 {
+    median(
+        v.into_iter()
+            .filter(|a| a.is_finite())
+            .map(|a| (a as f64).to_degrees())
+            .collect(),
+    )
+}
+
+/// Retrieval of each sample among its gallery (`galleries[i]`: indices into `examples`, the
+/// sample's own example first) by `angle` (see [`retrieval`]).
+pub fn retrieve<T: ?Sized>(
+    samples: &[impl std::borrow::Borrow<T>],
+    galleries: &[Vec<usize>],
+    examples: &[impl std::borrow::Borrow<T>],
+    angle: impl Fn(&T, &T) -> f32,
+) -> Option<Retrieval> {
+    let dist: Vec<Vec<f32>> = samples
+        .iter()
+        .zip(galleries)
+        .map(|(s, g)| {
+            g.iter()
+                .map(|&j| angle(s.borrow(), examples[j].borrow()))
+                .collect()
+        })
+        .collect();
+    retrieval(&dist)
 }
 
 /// What one validation measured; in `metrics.jsonl` (the `validation` of its step's line)
@@ -526,6 +547,8 @@ mod tests {
         assert!((got - want).abs() < 1e-3, "{got} vs {want}");
         assert!(frame_step(&frames[..1]).is_nan());
         assert!((median_deg([0.1f32, f32::NAN, 0.3, 0.2]) - 0.2f64.to_degrees()).abs() < 1e-6);
+        let even = median_deg([0.1f32, 0.4, 0.2, 0.3]);
+        assert!((even - 0.25f64.to_degrees()).abs() < 1e-6, "{even}");
         assert!(median_deg([f32::NAN]).is_nan());
     }
 

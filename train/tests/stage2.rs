@@ -473,7 +473,12 @@ fn captions_that_decide_motions_are_learned() {
         })
         .collect();
     steps.sort_by(f64::total_cmp);
-    let real_step = steps[steps.len() / 2];
+    let m = steps.len();
+    let real_step = if m % 2 == 1 {
+        steps[m / 2]
+    } else {
+        (steps[m / 2 - 1] + steps[m / 2]) / 2.0
+    };
     eprintln!(
         "frames move {:.1}° per frame in the samples, {:.1}° in the held-out clips",
         fs.samples_deg, fs.real_deg
