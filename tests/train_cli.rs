@@ -15,6 +15,12 @@ fn built() -> Fixture {
     four_people("a person stands")
 }
 
+/// A JSON file of a run, parsed.
+fn json_file(p: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
@@ -207,9 +213,7 @@ fn a_run_validates_on_held_out_rows_and_reports_it_everywhere() {
         .map(|l| l["step"].as_u64().expect("step"))
         .collect();
     assert_eq!(validated, (1..=5).collect::<Vec<_>>());
-    let data_json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
-            .expect("json");
+    let data_json = json_file(&run.join("data.json"));
     assert_eq!(
         data_json["validation"]["keys"].as_array().map(Vec::len),
         Some(64)
@@ -237,8 +241,7 @@ fn a_run_recorded_before_the_ema_warm_up_resumes_with_its_constant_decay_and_say
     expect_code(&train(&f.out(), &run, &["--steps", "2"]), 0);
     // What a run of the previous tpp recorded: no EMA schedule, a fixed warm-up, no split.
     let path = run.join("train.json");
-    let mut cfg: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).expect("train.json")).expect("json");
+    let mut cfg = json_file(&path);
     cfg.as_object_mut().expect("object").remove("ema_schedule");
     cfg["warmup"] = serde_json::json!(500);
     std::fs::write(&path, cfg.to_string()).expect("write");
@@ -264,8 +267,7 @@ fn a_run_recorded_before_the_ema_warm_up_resumes_with_its_constant_decay_and_say
         stderr.contains("recorded before the EMA warm-up rule"),
         "{stderr}"
     );
-    let saved: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).expect("train.json")).expect("json");
+    let saved = json_file(&path);
     assert_eq!(saved["ema_schedule"], "constant", "now recorded explicitly");
 }
 
@@ -874,9 +876,7 @@ fn a_folder_with_a_copied_build_inside_trains_on_its_shards() {
     let run = f.path("run");
     let out = train(&kept, &run, &["--steps", "1"]);
     expect_code(&out, 0);
-    let data: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("data.json")).expect("data.json"))
-            .expect("json");
+    let data = json_file(&run.join("data.json"));
     let text = data.to_string();
     assert!(text.contains("shard-00000.parquet"), "{text}");
     assert!(!text.contains("rejected.parquet"), "{text}");
