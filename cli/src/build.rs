@@ -138,11 +138,6 @@ pub const MISSING_MODELS_HINT: &str = "tpp build needs --detector and --lifter: 
      pipeline on the synthetic demo models, pass --detector manifests/demo/detector.toml \
      --lifter manifests/demo/lifter.toml (they detect red regions, not people)";
 
-/// The model manifests.
-fn models(args: &BuildArgs) -> Result<(PathBuf, PathBuf)> {
-    Ok((args.detector.clone(), args.lifter.clone()))
-}
-
 impl BuildArgs {
     /// The pixel limit, 0 when the flag is not a positive number (refused later, by name).
     pub fn max_pixels(&self) -> u64 {
@@ -168,8 +163,8 @@ impl BuildArgs {
             images: self.images.clone(),
             captions: self.captions.clone(),
             out: self.out.clone(),
-            detector: models(self)?.0,
-            lifter: models(self)?.1,
+            detector: self.detector.clone(),
+            lifter: self.lifter.clone(),
             columns: Columns {
                 image: self.image_column.clone(),
                 caption: self.caption_column.clone(),
@@ -220,8 +215,7 @@ pub fn run(args: &BuildArgs) -> Result<()> {
         // Errors still reach the terminal, through the kept copy of stderr.
         crate::stderr::silence_libraries().context("silencing stderr for -q")?;
     }
-    let (detector, lifter) = models(args)?;
-    let demo = [&detector, &lifter]
+    let demo = [&args.detector, &args.lifter]
         .iter()
         .any(|m| pipeline::models::is_synthetic(m));
     if demo && !args.quiet {

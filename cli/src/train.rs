@@ -494,8 +494,7 @@ pub fn train_pose(a: &TrainPoseArgs) -> Result<()> {
 
 fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
     for d in &a.data {
-        let pattern = d.to_string_lossy().contains(['*', '?', '[']);
-        if !pattern && std::fs::symlink_metadata(d).is_err() {
+        if !dataset::is_pattern(d) && std::fs::symlink_metadata(d).is_err() {
             return Err(UserError(format!(
                 "--data {}: no such file or folder (give a `tpp build --out` folder, a pose \
                  shard, a folder of shards or a glob)",

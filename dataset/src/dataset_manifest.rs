@@ -124,8 +124,8 @@ impl Dataset {
     }
 }
 
-/// Whether a path is meant as a glob pattern.
-fn is_pattern(path: &Path) -> bool {
+/// Whether a path is meant as a glob pattern (as [`resolve`] takes it).
+pub fn is_pattern(path: &Path) -> bool {
     path.to_string_lossy().contains(['*', '?', '['])
 }
 

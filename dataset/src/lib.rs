@@ -14,8 +14,8 @@ mod schema;
 mod writer;
 
 pub use dataset_manifest::{
-    DATASET_FORMAT_VERSION, Dataset, DatasetManifest, PartEntry, read_dataset_manifest, resolve,
-    write_dataset_manifest,
+    DATASET_FORMAT_VERSION, Dataset, DatasetManifest, PartEntry, is_pattern, read_dataset_manifest,
+    resolve, write_dataset_manifest,
 };
 pub use manifest::{
     BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, MAX_JSON_BYTES, Part, ToolInfo,
