@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Rewrites tpp's shards the way people do, with other tools, for `tests/interop.rs`:
+"""Rewrites tpp's shards the way people do, with other tools, for `tests/it/interop.rs`:
 
     interop_write.py SHARDS_DIR OUT_DIR  ->  writes OUT_DIR/{duckdb,polars,pandas}.parquet,
                                             prints {"rows": {...}} on stdout

@@ -1,9 +1,7 @@
 //! End-to-end tests of `tpp build`: each builds its own fixture folder, runs the real binary with
 //! the generated demo models, and checks what lands on disk.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use dataset::Reason;
 
 fn ok_person(f: &Fixture, name: &str) {

@@ -1,11 +1,9 @@
 //! Crash safety, resume, the output lock, settings mismatches, partitions and merging: the
 //! guarantees of a build that runs for days on many nodes.
 
-mod common;
-
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 
 /// A varied corpus: accepted rows, rejections of several kinds, a duplicate, in `n` rows.
 fn corpus(f: &Fixture, n: usize) {
@@ -395,7 +393,7 @@ fn the_slurm_array_script_builds_its_task_s_part() {
     corpus(&f, 8);
     let root = f.path("parts");
     let out = std::process::Command::new("bash")
-        .arg(common::root().join("deploy/slurm-array.sh"))
+        .arg(crate::common::root().join("deploy/slurm-array.sh"))
         .arg(&f.images)
         .arg(f.path("captions.csv"))
         .arg(&root)

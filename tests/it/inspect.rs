@@ -1,9 +1,7 @@
 //! `tpp inspect`: summaries, `--verify` catching damaged data, samples, and pictures whose
 //! content is checked pixel by pixel against the documented layouts.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use opencv::core::{self as cv, Mat, Vector};
 use opencv::prelude::*;
 use report::draw::{Panel, PlotLayout, RenderLayout, colors};

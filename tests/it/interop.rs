@@ -6,12 +6,10 @@
 //! `datasets` is not tested: it pulls in fsspec, huggingface-hub, aiohttp, multiprocess and
 //! more, too heavy for the project's environment.)
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
@@ -22,7 +20,7 @@ fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
     let f = four_people("a person stands");
     let dir = tempfile::tempdir().expect("tmp");
     let o = Command::new(python())
-        .arg(common::root().join("tests/oracle/interop_write.py"))
+        .arg(root().join("tests/oracle/interop_write.py"))
         .args([f.out().join("shards"), dir.path().to_path_buf()])
         .output_bounded()
         .expect("python");

@@ -1,8 +1,6 @@
 //! Fixtures for the end-to-end tests: images drawn with OpenCV in a fresh temporary folder, a
 //! captions CSV written byte by byte, and a runner for the `tpp` binary.
 
-#![allow(dead_code)]
-
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

@@ -6,12 +6,10 @@
 //! and frame, the BVH's forward kinematics equal to tpp's to 1e-4. Bad input is named and
 //! writes nothing.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
@@ -125,7 +123,7 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
     assert_eq!(j["samples"].as_array().expect("samples").len(), 1);
     assert_eq!(j["fps"], 20.0);
     let o = Command::new(python())
-        .arg(common::root().join("tests/oracle/motion_sample.py"))
+        .arg(root().join("tests/oracle/motion_sample.py"))
         .args([&out, &bvh, &gif])
         .output_bounded()
         .expect("python");

@@ -4,13 +4,11 @@
 //! resumes on another number of processes, SIGTERM to one rank stops both at one checkpoint,
 //! and a rank that fails ends the job with its rank named instead of leaving the other waiting.
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-use common::*;
+use crate::common::*;
 
 fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")

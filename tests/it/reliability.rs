@@ -2,11 +2,9 @@
 //! files it did not write, write among its input images, decode past its limit, read outside
 //! its images folder, hang on a pipe, or accept a setting that makes its output unusable.
 
-mod common;
-
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 
 fn ok_person(f: &Fixture, name: &str) {
     let mut m = canvas(640, 480, GREY);

@@ -3,11 +3,9 @@
 //! against scipy's rotations, stick figures where the layout puts them, a T5 text encoder, and
 //! bad input named.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::*;
+use crate::common::*;
 use opencv::prelude::*;
 use report::draw::{CurveLayout, SheetLayout, colors, viewed_joints};
 

@@ -3,12 +3,10 @@
 //! accounted for, every example recomputed by an independent NumPy/SciPy implementation
 //! (`tests/oracle/motion_import.py`), mirror symmetry, and the output folder rules.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::*;
+use crate::common::*;
 
 struct Tree {
     _dir: tempfile::TempDir,
@@ -19,7 +17,7 @@ impl Tree {
     fn new() -> Self {
         let dir = tempfile::tempdir().expect("tmp");
         let root = dir.path().to_path_buf();
-        common::motion_tree(&root);
+        motion_tree(&root);
         Self { _dir: dir, root }
     }
 
@@ -110,7 +108,7 @@ fn every_index_row_is_imported_or_rejected_and_every_example_matches_an_independ
 
     // The independent reimplementation, reading the shards with pyarrow.
     let o = Command::new(python())
-        .arg(common::root().join("tests/oracle/motion_import.py"))
+        .arg(root().join("tests/oracle/motion_import.py"))
         .args([t.p("amass"), t.p("humanml3d"), t.p("gta/npz"), out.clone()])
         .output_bounded()
         .expect("oracle");

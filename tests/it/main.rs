@@ -1,0 +1,16 @@
+//! The end-to-end tests, one binary with a module per area (as ripgrep's `tests/`): each test
+//! runs the real `tpp` binary on fixtures it makes in a fresh temporary folder. One binary links
+//! burn, OpenCV and ONNX Runtime once instead of once per area; run one area with
+//! `cargo test -p cli --test it -- motion::`.
+
+mod common;
+
+mod e2e;
+mod inspect;
+mod interop;
+mod motion;
+mod mpi;
+mod reliability;
+mod resume;
+mod train_cli;
+mod train_motion;
