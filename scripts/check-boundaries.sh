@@ -47,6 +47,28 @@ forbid detect normal 1 "detect reaches ONNX Runtime only through runtime" ort nd
 forbid pose_lift normal 1 "pose_lift reaches ONNX Runtime only through runtime" ort ndarray
 forbid runtime normal 1000 "runtime knows no model format and no images" opencv detect pose_lift
 
+# forbid_use WHY PATTERN FILE...: no FILE's product code (before its `#[cfg(test)]`) names
+# `crate::PATTERN`. The module boundaries inside `train`: the run machinery and the shared
+# parts know no stage, and stage 1 knows nothing of stage 2 (which builds on it).
+forbid_use() {
+  local why=$1 pat=$2
+  shift 2
+  local f
+  for f in "$@"; do
+    [ -f "$f" ] || { echo "check-boundaries: no file $f" >&2; exit 2; }
+    if awk '/^#\[cfg\(test\)\]/{exit} !/^[[:space:]]*\/\//{print}' "$f" | grep -Eq "crate::($pat)\b"; then
+      echo "boundary crossed: $f names crate::{$pat} ($why)" >&2
+      fail=1
+    fi
+  done
+}
+
+shopt -s globstar
+forbid_use "the run machinery knows no stage" "pose|motion" train/src/run/**/*.rs
+forbid_use "the shared parts of train know no stage" "pose|motion" \
+  train/src/{collective,data,diffusion,error,params,rng,sampling,text,validation}.rs
+forbid_use "stage 1 knows nothing of stage 2" "motion" train/src/pose/**/*.rs
+
 if [ "$fail" -ne 0 ]; then
   echo "check-boundaries: see ARCHITECTURE.md, Invariants" >&2
   exit 1

@@ -1,4 +1,4 @@
-//! `tpp sample pose` (and the dispatch of `tpp sample motion`, in [`crate::sample_motion`]): poses from a trained stage-1 run ([`train::sampler::Run`]), written as an
+//! `tpp sample pose` (and the dispatch of `tpp sample motion`, in [`crate::sample_motion`]): poses from a trained stage-1 run ([`train::sampling::Run`]), written as an
 //! `.npz` in the shard layout and in the layout SMPL tools read, and optionally drawn as stick
 //! figures. The sampling itself is the train crate's; this module converts and writes.
 
@@ -10,7 +10,8 @@ use clap::{Args, Subcommand};
 use dataset::npz::{self, Array};
 use pose::POSE_DIM;
 use serde::Serialize;
-use train::sampler::{Run, SampleConfig};
+use train::pose::Run;
+use train::sampling::SampleConfig;
 
 use crate::exit::UserError;
 
@@ -79,11 +80,11 @@ pub enum SamplerArg {
     Ddim,
 }
 
-impl From<SamplerArg> for train::sampler::Sampler {
+impl From<SamplerArg> for train::sampling::Sampler {
     fn from(s: SamplerArg) -> Self {
         match s {
-            SamplerArg::Ddpm => train::sampler::Sampler::Ddpm,
-            SamplerArg::Ddim => train::sampler::Sampler::Ddim,
+            SamplerArg::Ddpm => train::sampling::Sampler::Ddpm,
+            SamplerArg::Ddim => train::sampling::Sampler::Ddim,
         }
     }
 }
@@ -96,7 +97,7 @@ pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
         out: a.out.clone(),
         png: a.png.clone(),
         text_encoder: a.text_encoder.clone(),
-        cfg: train::sampler::SampleConfig {
+        cfg: train::sampling::SampleConfig {
             guidance: a.guidance,
             steps: a.steps,
             seed: a.seed,

@@ -1,4 +1,4 @@
-//! `tpp sample motion`: motions from a stage-2 run ([`train::motion_sampler::MotionRun`]),
+//! `tpp sample motion`: motions from a stage-2 run ([`train::motion::MotionRun`]),
 //! written as `.npz` files in the AMASS layout (so that AMASS tools and body-model libraries
 //! load them unchanged), and optionally as BVH, an animated GIF and a filmstrip PNG. The
 //! sampling is the train crate's; this module converts and writes.
@@ -16,8 +16,8 @@ use dataset::npz::{self, Array};
 use pose::frame::Frame;
 use pose::{BODY_AXIS_ANGLE, POSE_DIM, Pose};
 use serde::Serialize;
-use train::motion_sampler::MotionRun;
-use train::sampler::SampleConfig;
+use train::motion::MotionRun;
+use train::sampling::SampleConfig;
 
 use crate::exit::UserError;
 use crate::sample::{SamplerArg, check_writable};

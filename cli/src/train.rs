@@ -1,7 +1,7 @@
 //! `tpp train pose` and `tpp train motion`: the command-line side of stage-1 and stage-2
 //! training — presets, the TOML config, the default text encoder, the device, a progress bar,
-//! Ctrl-C, `loss.png` — around [`train::trainer::train`] and
-//! [`train::motion_trainer::train_motion`].
+//! Ctrl-C, `loss.png` — around [`train::run::train`] and
+//! [`train::motion::train_motion`].
 
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use train::collective::World;
-use train::trainer::{StepLog, TrainConfig, TrainSummary};
-use train::unet::PoseUNetConfig;
+use train::pose::PoseUNetConfig;
+use train::run::{StepLog, TrainConfig, TrainSummary};
 
 use crate::exit::{Interrupted, UserError};
 
@@ -52,10 +52,10 @@ pub struct TrainMotionArgs {
     #[arg(long)]
     unconditional: Vec<PathBuf>,
     /// Share of each batch drawn from --unconditional.
-    #[arg(long, default_value_t = train::motion_trainer::MotionTrainConfig::UNCONDITIONAL_SHARE)]
+    #[arg(long, default_value_t = train::motion::MotionTrainConfig::UNCONDITIONAL_SHARE)]
     unconditional_share: f64,
     /// The longest window of an example, in frames at 20 fps (HumanML3D's 196 by default).
-    #[arg(long, default_value_t = train::motion_trainer::MotionTrainConfig::FRAMES)]
+    #[arg(long, default_value_t = train::motion::MotionTrainConfig::FRAMES)]
     frames: usize,
     /// Training settings (TOML; keys as in `train.json`).
     #[arg(long)]
@@ -224,7 +224,7 @@ pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
 fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
     let quiet = a.quiet || !world.is_root();
     let fresh = !a.out.join("checkpoint.json").exists();
-    let data = train::motion_trainer::MotionData {
+    let data = train::motion::MotionData {
         shards: motion_shards(&a.data, fresh, "--data")?,
         unconditional: motion_shards(&a.unconditional, fresh, "--unconditional")?,
     };
@@ -239,14 +239,14 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
     {
         eprintln!("tpp: note: {n}");
     }
-    let mcfg = train::motion_trainer::MotionTrainConfig {
+    let mcfg = train::motion::MotionTrainConfig {
         frames: a.frames,
         unconditional_share: a.unconditional_share,
     };
     let base = device_for(world)?;
     let device = base.clone().autodiff();
     let (summary, interrupted) = with_progress(!quiet, cfg.steps, |on_log| {
-        train::motion_trainer::train_motion(
+        train::motion::train_motion(
             &data,
             &a.init,
             &a.out,
@@ -719,7 +719,7 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
     let base = device_for(world)?;
     let device = base.clone().autodiff();
     let (s, interrupted) = with_progress(req.progress, cfg.steps, |on_log| {
-        train::trainer::train(
+        train::pose::train(
             shards, &req.out, &model, &cfg, &text, &device, world, on_log,
         )
     })?;

@@ -607,7 +607,7 @@ fn bad_input_is_named() {
     }
     // More poses than one batch: sampled batch by batch, every one of them.
     let many = f.path("many.npz");
-    let n = train::sampler::SampleConfig::BATCH + 3;
+    let n = train::sampling::SampleConfig::BATCH + 3;
     let out = sample(&run, &many, &["--prompt", "fine", "--num", &n.to_string()]);
     expect_code(&out, 0);
     let npz = read_npz(&many);
@@ -799,7 +799,7 @@ fn waiting_on_a_child_that_crashed_fails_at_once_with_its_stderr() {
 
 #[test]
 fn help_states_the_defaults_the_code_uses() {
-    let d = train::trainer::TrainConfig::default();
+    let d = train::run::TrainConfig::default();
     let help = |args: &[&str]| {
         let out = tpp(args);
         assert_eq!(out.status.code(), Some(0), "{args:?}");
@@ -826,7 +826,7 @@ fn help_states_the_defaults_the_code_uses() {
         motion.contains(&format!("else {}; a resumed run", cli_motion_batch())),
         "{motion}"
     );
-    let tiny = train::unet::PoseUNetConfig::tiny(384).default_lr() / 3.0;
+    let tiny = train::pose::PoseUNetConfig::tiny(384).default_lr() / 3.0;
     assert!(
         motion.contains(&format!("{tiny:e} for tiny")),
         "{tiny:e}: {motion}"

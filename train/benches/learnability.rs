@@ -21,9 +21,11 @@ use std::ops::ControlFlow;
 use std::time::Instant;
 
 use burn::prelude::*;
-use train::sampler::{Run, SampleConfig};
-use train::trainer::{EmaSchedule, TrainConfig, train};
-use train::unet::PoseUNetConfig;
+use train::pose::PoseUNetConfig;
+use train::pose::Run;
+use train::pose::train;
+use train::run::{EmaSchedule, TrainConfig};
+use train::sampling::SampleConfig;
 
 fn row_config(name: &str, batch: usize) -> Option<TrainConfig> {
     let parts: Vec<&str> = name.split('-').collect();
@@ -117,7 +119,7 @@ fn main() {
         } else {
             cfg.steps
         };
-        let mut stop = |l: &train::trainer::StepLog| {
+        let mut stop = |l: &train::run::StepLog| {
             if l.step >= steps {
                 ControlFlow::Break(())
             } else {

@@ -1,5 +1,5 @@
 //! Stage-2 training and sampling speed on this machine's CPU (burn `flex`), through the real
-//! loop (`train::motion_trainer::train_motion`: windows, padding masks, cached text embeddings,
+//! loop (`train::motion::train_motion`: windows, padding masks, cached text embeddings,
 //! the motion U-Net with its temporal convolutions and rotary temporal attention, hybrid loss
 //! over real frames, backward, AdamW, EMA) at batch 32 motions with captions of 16 tokens
 //! (all-MiniLM-L6-v2), for the tiny (widths 128,256 × 1 block) and base (256,512,1024 × 2)
@@ -20,12 +20,13 @@ use std::time::Instant;
 
 use burn::prelude::*;
 use dataset::motion::MotionRecord;
-use train::motion_sampler::MotionRun;
-use train::motion_trainer::{MotionData, MotionTrainConfig, train_motion};
-use train::sampler::{SampleConfig, Sampler};
-use train::temporal::{MotionUNetConfig, Sites};
-use train::trainer::{TrainConfig, train};
-use train::unet::PoseUNetConfig;
+use train::motion::MotionRun;
+use train::motion::model::{MotionUNetConfig, Sites};
+use train::motion::{MotionData, MotionTrainConfig, train_motion};
+use train::pose::PoseUNetConfig;
+use train::pose::train;
+use train::run::TrainConfig;
+use train::sampling::{SampleConfig, Sampler};
 
 const BATCH: usize = 32;
 /// "a person walks forward and then turns around to the left" and its kin: 16 MiniLM tokens.
@@ -130,7 +131,7 @@ fn main() {
         let mcfg = MotionUNetConfig::of(spatial.clone());
         let net = spatial.init(&device).expect("valid");
         let sites = Sites::of(&net, &spatial, &device);
-        let params = train::temporal::MotionUNet::new(net, &mcfg, &device)
+        let params = train::motion::MotionUNet::new(net, &mcfg, &device)
             .expect("valid")
             .num_params();
         for frames in [64usize, 196] {

@@ -1,5 +1,5 @@
 //! Stage-1 training and sampling speed on this machine's CPU (burn `flex`), through the real
-//! training loop (`train::trainer::train`: batching, cached text embeddings, hybrid loss,
+//! training loop (`train::run::train`: batching, cached text embeddings, hybrid loss,
 //! backward, AdamW, EMA) at batch 256 with captions of exactly 16 tokens (all-MiniLM-L6-v2,
 //! 384 wide), for two sizes: widths 128,256 with one residual + attention block per level, and
 //! widths 256,512,1024 with two. Reports samples/s, model FLOP/s and MFU (against the CPU's
@@ -19,10 +19,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::prelude::*;
-use train::sampler::{Run, SampleConfig, Sampler};
+use train::pose::PoseUNetConfig;
+use train::pose::Run;
+use train::pose::train;
+use train::run::TrainConfig;
+use train::sampling::{SampleConfig, Sampler};
 use train::text::TextEncoder;
-use train::trainer::{TrainConfig, train};
-use train::unet::PoseUNetConfig;
 
 const BATCH: usize = 256;
 const TOKENS: usize = 16;

@@ -4,7 +4,7 @@
 //! state). MPI is the engine (the `mpi` feature); without it, or outside a launcher, the world
 //! is one process and every collective is the identity.
 //!
-//! What it does not do: touch tensors, files or devices (that is [`crate::replicas`] and the
+//! What it does not do: touch tensors, files or devices (that is `run::replicas` and the
 //! trainers), or start processes (the launcher does). Buffers are host memory.
 
 use crate::error::TrainError;

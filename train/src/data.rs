@@ -165,7 +165,7 @@ pub struct PoseScan {
     pub held_out: Vec<PoseRow>,
 }
 
-/// Reads every shard once ([`read`]'s rows, in `frame`): sums for the normalisation, and the
+/// Reads every shard once (`read`'s rows, in `frame`): sums for the normalisation, and the
 /// validation split at `share`; the held-out rows' poses are taken back out of the sums, so
 /// that the normalisation is the training rows' alone.
 pub fn scan_poses(

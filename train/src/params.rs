@@ -355,7 +355,7 @@ pub fn name_ids<M: Module>(m: M) -> M {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::unet::PoseUNetConfig;
+    use crate::pose::model::PoseUNetConfig;
 
     fn cfg() -> PoseUNetConfig {
         PoseUNetConfig::new(vec![32])
@@ -379,7 +379,7 @@ mod tests {
         let b = load(b, &file, &device).expect("load");
         assert_eq!(pa, collect(&b).expect("read back"));
         // The ids come back too (optimiser state is keyed by them).
-        let ids = |m: &crate::unet::PoseUNet| {
+        let ids = |m: &crate::pose::model::PoseUNet| {
             let mut c = Collect::default();
             m.visit(&mut c);
             c.ids

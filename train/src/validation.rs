@@ -384,7 +384,7 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-/// The [`median`] of the finite values (degrees from radians); NaN when none is.
+/// The `median` of the finite values (degrees from radians); NaN when none is.
 pub fn median_deg(v: impl IntoIterator<Item = f32>) -> f64 {
     median(
         v.into_iter()

@@ -12,10 +12,12 @@ use common::shards_of;
 use pose::frame::Frame;
 use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
 use pose::skeleton::rest_pose;
-use train::sampler::{Run, SampleConfig, Sampler};
-use train::trainer::{StepLog, TrainConfig, train};
+use train::pose::Run;
+use train::pose::train;
+use train::run::{StepLog, TrainConfig};
+use train::sampling::{SampleConfig, Sampler};
 
-use train::unet::PoseUNetConfig;
+use train::pose::PoseUNetConfig;
 
 /// The backend's random generator is process-wide: tests that seed it take turns.
 static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -40,7 +42,7 @@ fn train_logged(
     run: &Path,
     model: &PoseUNetConfig,
     cfg: &TrainConfig,
-) -> (train::trainer::TrainSummary, Vec<StepLog>) {
+) -> (train::run::TrainSummary, Vec<StepLog>) {
     let mut logs = Vec::new();
     let s = train(
         shards,

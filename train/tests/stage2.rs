@@ -20,12 +20,13 @@ use dataset::motion::MotionRecord;
 use pose::Pose;
 use pose::rotation::{axis_angle_to_matrix, matrix_to_6d};
 use pose::skeleton::rest_pose;
-use train::motion_sampler::MotionRun;
-use train::motion_trainer::{MotionData, MotionTrainConfig, train_motion};
-use train::sampler::{SampleConfig, Sampler};
-use train::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
-use train::trainer::{StepLog, TrainConfig, TrainSummary, train};
-use train::unet::PoseUNetConfig;
+use train::motion::MotionRun;
+use train::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
+use train::motion::{MotionData, MotionTrainConfig, train_motion};
+use train::pose::PoseUNetConfig;
+use train::pose::train;
+use train::run::{StepLog, TrainConfig, TrainSummary};
+use train::sampling::{SampleConfig, Sampler};
 
 /// The backend's random generator is process-wide: tests that seed it take turns.
 static SEEDED: std::sync::Mutex<()> = std::sync::Mutex::new(());

@@ -13,15 +13,15 @@ use burn::tensor::TensorData;
 
 use crate::TrainError;
 use crate::collective::World;
+use crate::run::driver::Losses;
 
-/// The loss terms of one rank's share of a step: (loss, v MSE, bound term), each a mean over
-/// `rows` rows.
+/// The loss terms of one rank's share of a step, each a mean over `rows` rows.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Share {
     /// Rows the means are over (the rank's weight in the global mean).
     pub(crate) rows: f64,
-    /// (loss, v MSE, bound term).
-    pub(crate) terms: (f64, f64, f64),
+    /// Loss, v MSE, bound term.
+    pub(crate) terms: Losses,
 }
 
 /// Where one step's gradient exchange spent its time.
@@ -33,9 +33,9 @@ pub(crate) struct SyncTime {
     pub(crate) mpi: std::time::Duration,
 }
 
-/// The global batch's gradients and (loss, v MSE, bound term), or `None` for a skipped step;
+/// The global batch's gradients and loss terms, or `None` for a skipped step;
 /// an error when a rank could not read its gradients back from the device.
-pub(crate) type Reduced = Result<Option<(GradientsParams, (f64, f64, f64))>, TrainError>;
+pub(crate) type Reduced = Result<Option<(GradientsParams, Losses)>, TrainError>;
 
 /// Every trainable parameter in visit order: id, shape.
 fn layout<M: Module>(m: &M) -> Vec<(ParamId, Vec<usize>)> {
@@ -132,7 +132,14 @@ fn reduce<M: Module>(
         *v *= w as f32;
     }
     let n_values = f.values.len();
-    let (loss, mse, vb) = share.map_or((f64::NAN, 0.0, 0.0), |s| s.terms);
+    let Losses { loss, mse, vb } = share.map_or(
+        Losses {
+            loss: f64::NAN,
+            mse: 0.0,
+            vb: 0.0,
+        },
+        |s| s.terms,
+    );
     let failed = f.failed;
     let mut bucket = f.values;
     bucket.extend_from_slice(&f.present);
@@ -157,12 +164,12 @@ fn reduce<M: Module>(
         }));
     }
     let total = tail[1] as f64;
-    let terms = (
-        tail[2] as f64 / total,
-        tail[3] as f64 / total,
-        tail[4] as f64 / total,
-    );
-    if !(terms.0.is_finite() && total > 0.0) {
+    let terms = Losses {
+        loss: tail[2] as f64 / total,
+        mse: tail[3] as f64 / total,
+        vb: tail[4] as f64 / total,
+    };
+    if !(terms.loss.is_finite() && total > 0.0) {
         return Ok(None);
     }
     // Every rank had gradients (the loss was finite on all of them), so this is `Some`.

@@ -17,11 +17,12 @@ use crate::TrainError;
 use crate::data::{Normalization, PoseRow};
 use crate::diffusion::{Schedule, hybrid_terms};
 use crate::params::to_host;
+use crate::pose::model::PoseUNet;
+use crate::pose::sampler::sample_guided;
 use crate::rng::Rng;
-use crate::sampler::{SampleConfig, sample_guided};
+use crate::run::config::{TrainConfig, salt};
+use crate::sampling::SampleConfig;
 use crate::text::{TextBatch, TextEncoder};
-use crate::trainer::{TrainConfig, salt};
-use crate::unet::PoseUNet;
 use crate::validation::{self, Validation};
 
 /// A text batch moved to `device` (the text encoder runs on the training device).

@@ -1,5 +1,5 @@
 //! Sampling motions from a stage-2 run: every frame of a motion denoised at once (not one
-//! after another), with stage 1's guidance and samplers ([`crate::sampler::denoise`]). Returns
+//! after another), with stage 1's guidance and samplers (`crate::sampling::denoise`). Returns
 //! frames in the run's body frame, de-normalised; writing files is the caller's.
 
 use std::path::Path;
@@ -10,12 +10,13 @@ use pose::{POSE_DIM, Pose};
 use crate::data::Normalization;
 use crate::diffusion::Schedule;
 use crate::error::TrainError;
-use crate::motion_trainer::{build, is_motion_run};
+use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
+use crate::motion::trainer::build;
 use crate::params;
 use crate::rng::Rng;
-use crate::run_files::read_json;
-use crate::sampler::{SampleConfig, denoise, load_encoder, run_settings};
-use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
+use crate::run::files::is_motion_run;
+use crate::run::files::read_json;
+use crate::sampling::{SampleConfig, denoise, load_encoder, run_settings};
 use crate::text::{TextBatch, TextEncoder};
 
 /// A trained stage-2 run, loaded for sampling.

@@ -4,7 +4,7 @@
 //! text at `cond_drop`) and, in the same batches, on an unconditional motion set such as
 //! GTA-Human (always the null text). Each example is a random window of at most
 //! [`MotionTrainConfig::frames`] frames, moved to start above the origin; a batch is padded to its longest window and padded
-//! frames are masked (see [`crate::temporal`]) and left out of the loss, which is stage 1's
+//! frames are masked (see [`crate::motion::model`]) and left out of the loss, which is stage 1's
 //! hybrid loss over every real frame. All frames are denoised at once.
 //!
 //! Everything else is stage 1's: AdamW with warm-up and cosine decay, EMA, NaN steps skipped
@@ -32,17 +32,19 @@ use crate::collective::World;
 use crate::data::{Normalization, ShardRows, ShardStream, SkippedRow};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::{TrainError, io};
+use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::params;
+use crate::pose::model::PoseUNetConfig;
 use crate::rng::Rng;
-use crate::run_files::{Checkpoint, SkippedLog, TextEncoderRecord, read_json, write_json};
-use crate::temporal::{FrameMask, MotionUNet, MotionUNetConfig};
-use crate::text::{TextBatch, TextEncoder};
-use crate::trainer::{
-    Advanced, RunState, StepEnv, StepLog, TextCache, TrainConfig, TrainSummary, agree,
-    check_encoder, check_resumed_config, drive, load_optimizer, optimizer, salt, share_split,
-    share_state, update,
+use crate::run::config::{TrainConfig, salt};
+use crate::run::driver::{
+    Advanced, Losses, RunState, StepEnv, StepLog, TextCache, TrainSummary, agree, check_encoder,
+    check_resumed_config, drive, load_optimizer, optimizer, share_split, share_state, update,
 };
-use crate::unet::PoseUNetConfig;
+use crate::run::files::{
+    Checkpoint, SkippedLog, TextEncoderRecord, is_motion_run, read_json, write_json,
+};
+use crate::text::{TextBatch, TextEncoder};
 
 /// Stage-2 settings beside [`TrainConfig`]; recorded in `motion.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -100,11 +102,6 @@ pub struct MotionRunRecord {
     pub config: MotionTrainConfig,
     /// Whether an unconditional set was given.
     pub unconditional: bool,
-}
-
-/// Whether `dir` is a stage-2 run (it has `motion.json`).
-pub fn is_motion_run(dir: &Path) -> bool {
-    dir.join("motion.json").is_file()
 }
 
 /// What stage 2 trains on.
@@ -449,7 +446,7 @@ fn open_run(
     let spatial_cfg: PoseUNetConfig = read_json(&init.join("config.json"))?;
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
     model_cfg.validate().map_err(TrainError::Config)?;
-    check_encoder(&model_cfg.spatial, encoder, text_dir)?;
+    check_encoder(model_cfg.spatial.text_dim, encoder, text_dir)?;
     let text_record = TextEncoderRecord::of(text_dir, encoder)?;
     let record = MotionRunRecord {
         init: std::path::absolute(init).unwrap_or_else(|_| init.to_path_buf()),
@@ -494,7 +491,7 @@ fn open_run(
         write_json(&run.join("config.json"), &model_cfg)?;
         write_json(&run.join("train.json"), cfg)?;
         write_json(&run.join("motion.json"), &record)?;
-        crate::run_files::DataRecord::write(run, &all, &scan.split)?;
+        crate::run::files::DataRecord::write(run, &all, &scan.split)?;
         let spatial = params::load(
             model_cfg.spatial.init(device).map_err(TrainError::Config)?,
             &init.join("ema.safetensors"),
@@ -518,7 +515,7 @@ fn open_run(
             (scan.split, scan.held_out),
         ));
     }
-    let split = crate::run_files::DataRecord::check(run, &all)?;
+    let split = crate::run::files::DataRecord::check(run, &all)?;
     check_resumed_config(run, cfg)?;
     let saved: MotionUNetConfig = read_json(&run.join("config.json"))?;
     let saved_record: MotionRunRecord = read_json(&run.join("motion.json"))?;
@@ -687,7 +684,7 @@ fn step(
     batch: MotionBatch,
     text: TextBatch,
     done: usize,
-) -> Result<(RunState<MotionUNet>, Option<(f64, f64, f64)>), TrainError> {
+) -> Result<(RunState<MotionUNet>, Option<Losses>), TrainError> {
     let (schedule, cfg, device) = (env.schedule, env.cfg, env.device);
     let (b, f, g) = (batch.lengths.len(), batch.frames, cfg.batch_size);
     let t: Vec<usize> = (0..g).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
@@ -740,14 +737,18 @@ pub fn train_motion(
 ) -> Result<TrainSummary, TrainError> {
     check_init(init)?;
     let spatial: PoseUNetConfig = read_json(&init.join("config.json"))?;
-    let cfg = &cfg.for_motion_model(&spatial);
+    // Unset, stage 2's lr is a third of stage 1's for its network (fine-tuning: at stage 1's
+    // 3e-3 the demo's tiny stage-2 run collapsed within 300 steps to an output that no longer
+    // depended on the timestep or the text; at 1e-3 it learns, and the stage-2 test's
+    // retrieval is R@1 1.0).
+    let cfg = &cfg.with_default_lr(spatial.default_lr() / 3.0);
     check_inputs(data, init, cfg, mcfg)?;
     cfg.check_world(world)?;
     agree(world, &(cfg, mcfg, data, init, text_dir))?;
     let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
     let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
     // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
-    let encoder = crate::sampler::load_encoder(init, Some(&text_dir), device)?;
+    let encoder = crate::sampling::load_encoder(init, Some(&text_dir), device)?;
     let model_cfg = MotionUNetConfig::of(read_json(&init.join("config.json"))?);
     let (root, held) = match world.is_root() {
         true => {
@@ -795,7 +796,7 @@ pub fn train_motion(
     let env = StepEnv::new(&schedule, cfg, device, world);
     let mut validate = match held {
         Some((split, rows)) if split.absent.is_none() => {
-            Some(crate::validate_motion::MotionValidation::new(
+            Some(crate::motion::validate::MotionValidation::new(
                 rows, &st.norm, &encoder, cfg, mcfg, device,
             )?)
         }

@@ -8,7 +8,7 @@
 //! The same network runs on motions ([`PoseUNet::forward_frames`]: `F` frames of each sample as
 //! rows `b·F + f`, every frame attending to its sample's text) with a hook called after every
 //! 1×1 convolution and every cross-attention block ([`Site`]): stage 2's temporal layers
-//! ([`crate::temporal`]) go there. With no hook, each frame is the stage-1 model's pose.
+//! ([`crate::motion::model`]) go there. With no hook, each frame is the stage-1 model's pose.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{
@@ -17,6 +17,8 @@ use burn::nn::{
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::activation::{silu, softmax};
+
+use crate::run::TrainConfig;
 
 /// Sizes of the U-Net; saved as `config.json` beside the weights.
 #[derive(Config, Debug, PartialEq)]
@@ -64,27 +66,10 @@ impl PoseUNetConfig {
             .with_text_dim(text_dim)
     }
 
-    /// The default peak learning rate of a network no wider than 256 channels (the tiny
-    /// preset): `cargo bench -p train --bench learnability` at 600 steps of batch 64 gives a
-    /// median angle of 7.4° (to the prompt's pose) at 3e-3, 8.2° at 1e-3, 9.2° at 1e-4; 1e-2
-    /// diverges (21.8°, R@1 0.31).
-    pub const LR_NARROW: f64 = 3e-3;
-    /// Up to 1024 channels (the base preset): at 300 steps 8.3° at 1e-3, 13.6° at 1e-4; 3e-3
-    /// diverges (21.9°).
-    pub const LR_BASE: f64 = 1e-3;
-    /// Wider (the paper preset; not measurable on a CPU): base's rate over the ratio that
-    /// separated tiny's from base's, rounded.
-    pub const LR_WIDE: f64 = 5e-4;
-
-    /// The peak learning rate a run of this network takes unless told: by its widest level
-    /// (wider networks diverge at lower rates: 1e-2 for tiny, 3e-3 for base), each the best of
-    /// those measured and a third of the lowest that diverged.
+    /// The peak learning rate a run of this network takes unless told, by its widest level
+    /// ([`TrainConfig::default_lr_for`]).
     pub fn default_lr(&self) -> f64 {
-        match self.widths.iter().copied().max().unwrap_or(0) {
-            0..=256 => Self::LR_NARROW,
-            257..=1024 => Self::LR_BASE,
-            _ => Self::LR_WIDE,
-        }
+        TrainConfig::default_lr_for(self.widths.iter().copied().max().unwrap_or(0))
     }
 
     /// Width of the timestep embedding.

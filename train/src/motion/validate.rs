@@ -16,15 +16,15 @@ use pose::{POSE_DIM, Pose};
 use crate::TrainError;
 use crate::data::Normalization;
 use crate::diffusion::{Schedule, hybrid_terms};
-use crate::motion_sampler::{MotionRun, sample_motions};
-use crate::motion_trainer::{MotionRow, MotionTrainConfig};
+use crate::motion::model::{FrameMask, MotionUNet};
+use crate::motion::sampler::{MotionRun, sample_motions};
+use crate::motion::trainer::{MotionRow, MotionTrainConfig};
 use crate::params::to_host;
+use crate::pose::validate::to_device;
 use crate::rng::Rng;
-use crate::sampler::SampleConfig;
-use crate::temporal::{FrameMask, MotionUNet};
+use crate::run::config::{TrainConfig, salt};
+use crate::sampling::SampleConfig;
 use crate::text::{TextBatch, TextEncoder};
-use crate::trainer::{TrainConfig, salt};
-use crate::validate_pose::to_device;
 use crate::validation::{self, Validation};
 
 /// The fixed batch and the retrieval set of a stage-2 run.
@@ -61,7 +61,7 @@ impl MotionValidation {
         let inner = device.clone().without_autodiff();
         let motions: Vec<Vec<Pose>> = rows
             .iter()
-            .map(|r| crate::motion_trainer::window(&r.frames, 0, r.frames.len().min(mcfg.frames)))
+            .map(|r| crate::motion::trainer::window(&r.frames, 0, r.frames.len().min(mcfg.frames)))
             .collect();
         let frames = motions.iter().map(Vec::len).max().unwrap_or(1);
         let n = motions.len();

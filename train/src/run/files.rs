@@ -12,8 +12,8 @@ use crate::data::SkippedRow;
 use crate::error::{TrainError, io};
 use crate::params;
 use crate::rng::Rng;
+use crate::run::driver::StepLog;
 use crate::text::TextEncoder;
-use crate::trainer::StepLog;
 use crate::validation::Split;
 
 /// Where a run stands; `checkpoint.json`.
@@ -218,6 +218,11 @@ impl SkippedLog {
         }
         Ok(())
     }
+}
+
+/// Whether `dir` is a stage-2 run (it has `motion.json`).
+pub fn is_motion_run(dir: &Path) -> bool {
+    dir.join("motion.json").is_file()
 }
 
 /// A run file, written atomically (`dataset`'s JSON writer).

@@ -23,7 +23,7 @@ use burn::tensor::TensorData;
 use burn::tensor::activation::softmax;
 use serde::{Deserialize, Serialize};
 
-use crate::unet::{PoseUNet, PoseUNetConfig, Site, TextContext};
+use crate::pose::model::{PoseUNet, PoseUNetConfig, Site, TextContext};
 
 /// Sizes of the motion U-Net; saved as `config.json` of a stage-2 run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -1,6 +1,8 @@
-//! Sampling poses from a trained run: the EMA weights, classifier-free guidance
-//! (v_u + w (v_c − v_u)), and either ancestral DDPM steps with the learned variances (on a
-//! respaced schedule when fewer steps than T are asked for) or deterministic DDIM steps.
+//! What both stages' samplers share: the settings ([`SampleConfig`]), the run's normalisation,
+//! schedule and text encoder as it recorded them, and the denoising loop (`denoise`): the
+//! EMA weights' predictions under classifier-free guidance (v_u + w (v_c − v_u)), then either
+//! ancestral DDPM steps with the learned variances (on a respaced schedule when fewer steps
+//! than T are asked for) or deterministic DDIM steps. Knows no model; writes no files.
 
 use std::path::Path;
 
@@ -11,12 +13,11 @@ use serde::{Deserialize, Serialize};
 use crate::data::Normalization;
 use crate::diffusion::{Schedule, guide};
 use crate::error::TrainError;
-use crate::params;
 use crate::rng::Rng;
-use crate::run_files::{TextEncoderRecord, read_json};
-use crate::text::{TextBatch, TextEncoder};
-use crate::trainer::TrainConfig;
-use crate::unet::{PoseUNet, PoseUNetConfig};
+use crate::run::TrainConfig;
+use crate::run::files::{TextEncoderRecord, read_json};
+use crate::text::TextEncoder;
+
 use pose::POSE_DIM;
 
 /// The two samplers.
@@ -117,114 +118,6 @@ pub(crate) fn run_settings(run: &Path) -> Result<(Normalization, Schedule), Trai
     let norm: Normalization = read_json(&run.join("normalization.json"))?;
     norm.frame()?;
     Ok((norm, Schedule::cosine(train.diffusion_steps)))
-}
-
-/// A trained run, loaded for sampling.
-pub struct Run {
-    model: PoseUNet,
-    norm: Normalization,
-    schedule: Schedule,
-    encoder: TextEncoder,
-}
-
-impl Run {
-    /// Loads `config.json`, `train.json`, `normalization.json` and `ema.safetensors` from `run`,
-    /// and the text encoder it was trained with: from `text_dir` when given (refused if it is
-    /// another encoder), else from the folder `text_encoder.json` names.
-    pub fn load(run: &Path, text_dir: Option<&Path>, device: &Device) -> Result<Self, TrainError> {
-        if crate::motion_trainer::is_motion_run(run) {
-            return Err(TrainError::Config(format!(
-                "{} is a stage-2 (motion) run: sample it with `tpp sample motion`",
-                run.display()
-            )));
-        }
-        let encoder = load_encoder(run, text_dir, device)?;
-        let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
-        let (norm, schedule) = run_settings(run)?;
-        let model = params::load(
-            cfg.init(device).map_err(TrainError::Config)?,
-            &run.join("ema.safetensors"),
-            device,
-        )?;
-        Ok(Self {
-            model,
-            norm,
-            schedule,
-            encoder,
-        })
-    }
-
-    /// The body frame the run trained in, which its samples are in.
-    pub fn frame(&self) -> pose::frame::Frame {
-        self.norm.frame().unwrap_or(pose::frame::Frame::Camera)
-    }
-
-    /// `cfg.num` poses for each prompt, in shard layout (de-normalised): `[prompts × num][135]`.
-    /// Poses are denoised [`SampleConfig::BATCH`] at a time, so that memory does not grow with
-    /// the number asked for (only the output does: 540 bytes a pose).
-    pub fn sample(
-        &self,
-        prompts: &[&str],
-        cfg: &SampleConfig,
-        device: &Device,
-    ) -> Result<Vec<[f32; POSE_DIM]>, TrainError> {
-        cfg.validate(prompts.len())?;
-        // Checked per prompt, so that an error names the prompt, not its n-th copy.
-        self.encoder.tokenize_content(prompts)?;
-        let texts: Vec<&str> = prompts
-            .iter()
-            .flat_map(|p| std::iter::repeat_n(*p, cfg.num))
-            .collect();
-        let mut rng = Rng(cfg.seed);
-        let mut poses = Vec::with_capacity(texts.len());
-        for batch in texts.chunks(SampleConfig::BATCH) {
-            let data = self.sample_batch(batch, cfg, &mut rng, device)?;
-            let data = self.norm.invert(&data);
-            poses.extend(
-                data.chunks_exact(POSE_DIM)
-                    .map(|c| std::array::from_fn::<f32, POSE_DIM, _>(|k| c[k])),
-            );
-        }
-        Ok(poses)
-    }
-
-    /// One batch of poses, one per text, normalised.
-    fn sample_batch(
-        &self,
-        texts: &[&str],
-        cfg: &SampleConfig,
-        rng: &mut Rng,
-        device: &Device,
-    ) -> Result<Vec<f32>, TrainError> {
-        let n = texts.len();
-        let cond = self.encoder.encode(texts, false, device)?;
-        let null = self.encoder.encode(&vec![""; n], false, device)?;
-        sample_guided(&self.model, &self.schedule, cond, null, cfg, rng, device)
-    }
-}
-
-/// Guided samples of `model`, one per row of `cond` (`null`: the null text, as many rows),
-/// normalised; what `tpp sample pose` and validation both run.
-pub(crate) fn sample_guided(
-    model: &PoseUNet,
-    schedule: &Schedule,
-    cond: TextBatch,
-    null: TextBatch,
-    cfg: &SampleConfig,
-    rng: &mut Rng,
-    device: &Device,
-) -> Result<Vec<f32>, TrainError> {
-    let n = cond.pooled.dims()[0];
-    // The text's keys and values do not change between steps: projected once.
-    let cond_kv = model.text_context(cond.tokens, cond.mask);
-    let null_kv = model.text_context(null.tokens, null.mask);
-    denoise(schedule, cfg, n, rng, device, |x, s| {
-        let t = vec![s; n];
-        (
-            model.forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone()),
-            model.forward_with(x, &t, &null_kv, null.pooled.clone()),
-        )
-    })
 }
 
 /// The denoising loop of every sampler: `rows` rows of pose channels from noise, where
