@@ -80,7 +80,7 @@ fn child(s: Setting, n: usize) {
     println!(
         "{} {}",
         1e3 * secs / (per * s.sessions) as f64,
-        pipeline::build::peak_rss_mib()
+        dataset::peak_rss_mib()
     );
 }
 

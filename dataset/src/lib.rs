@@ -8,6 +8,7 @@
 mod dataset_manifest;
 mod manifest;
 pub mod motion;
+mod motion_manifest;
 pub mod npz;
 mod reader;
 mod schema;
@@ -22,14 +23,18 @@ pub use manifest::{
     json_value, key_hash, part_of, read_json, read_manifest, read_regular, tidy_floats, write_json,
     write_manifest,
 };
+pub use motion_manifest::{
+    MOTION_MANIFEST_FORMAT_VERSION, MOTIONS_KIND, MotionCounts, MotionInputs, MotionManifest,
+    MotionRunStats, MotionSettings,
+};
 pub use reader::{FRAME_KEY, RowProblem, read_rejected, read_shard, read_shard_rows, shard_frame};
 pub use schema::{
     POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc,
     shard_schema,
 };
 pub use writer::{
-    RejectWriter, ShardConfig, ShardWriter, check_file, encode_shard, folder_of, hash_file,
-    write_atomically,
+    RejectWriter, ShardConfig, ShardWriter, check_file, encode_shard, folder_of, hash_file, hex,
+    peak_rss_mib, write_atomically,
 };
 
 use std::path::PathBuf;

@@ -299,9 +299,23 @@ pub fn check_file(path: &Path, info: &FileInfo) -> Result<(), Error> {
     Ok(())
 }
 
-/// Lower-case hex.
-pub(crate) fn hex(bytes: &[u8]) -> String {
+/// Lower-case hex (of a digest, for manifests).
+pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The peak resident set of this process, MiB, from /proc (0 where unavailable): what every
+/// long command records of its run.
+pub fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|kb| kb.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// Streams rejected rows into `out/rejected.parquet` (through a temporary name).

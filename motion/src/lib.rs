@@ -18,12 +18,11 @@ pub mod resample;
 pub mod source;
 pub mod text;
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use dataset::FileInfo;
 use dataset::motion::{MotionRecord, MotionReject, encode_motion_rejected, encode_motion_shard};
+use dataset::{FileInfo, MotionManifest};
 use pose::Pose;
 use pose::frame::{Frame, mirror, normalize_motion, smpl_to_pose};
 use rayon::prelude::*;
@@ -218,31 +217,7 @@ pub struct Progress {
 }
 
 /// What an import did (`--json` on stdout, and the manifest's `counts`).
-#[derive(Debug, Clone, Default, serde::Serialize)]
-pub struct Counts {
-    /// `index.csv` records.
-    pub index_rows: u64,
-    /// Records that gave at least one example (with its mirror).
-    pub rows_imported: u64,
-    /// Records that gave none (each in `rejected.parquet` with its reason).
-    pub rows_rejected: u64,
-    /// Examples written, mirrored ones and GTA-Human included.
-    pub examples: u64,
-    /// Of which mirrored.
-    pub mirrored: u64,
-    /// Of which from GTA-Human (no captions).
-    pub unconditional: u64,
-    /// Examples per split (`train`, `val`, `test`, `none`).
-    pub by_split: BTreeMap<String, u64>,
-    /// Frames in all examples.
-    pub frames: u64,
-    /// Hours of motion in all examples.
-    pub hours: f64,
-    /// Entries of `rejected.parquet` by reason (rows, examples and text lines).
-    pub rejected_by_reason: BTreeMap<String, u64>,
-    /// GTA-Human files read.
-    pub gta_files: u64,
-}
+pub use dataset::MotionCounts as Counts;
 
 /// The summary of an import.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -625,21 +600,17 @@ fn claim(out: &Path) -> Result<()> {
     if names.is_empty() {
         return Ok(());
     }
-    let manifest: Option<serde_json::Value> =
-        dataset::read_json(&out.join("manifest.json"), "manifest").ok();
-    let Some(m) = manifest.filter(|m| m["kind"] == "motions") else {
+    let Ok(m) = MotionManifest::read(out) else {
         return Err(Error::User(format!(
             "--out {} is not empty and is not a tpp motion import; use a new or empty folder",
             out.display()
         )));
     };
-    // Only what the earlier import lists, then its manifest.
-    let listed = m["shards"].as_array().cloned().unwrap_or_default();
-    for f in listed.iter().chain(std::iter::once(&m["rejected"])) {
-        if let Some(rel) = f["path"].as_str()
-            && (rel.starts_with("shards/motions-") || rel == "rejected.parquet")
-        {
-            let p = out.join(rel);
+    // Only what the earlier import lists and an import names so (never a path out of the
+    // folder, whatever the manifest says), then its manifest.
+    for f in m.shards.iter().chain(std::iter::once(&m.rejected)) {
+        if MotionManifest::is_own_file(&f.path) {
+            let p = out.join(&f.path);
             if let Err(e) = std::fs::remove_file(&p)
                 && e.kind() != std::io::ErrorKind::NotFound
             {
@@ -673,7 +644,7 @@ impl Shards<'_> {
         if self.buf.is_empty() {
             return Ok(());
         }
-        let rel = format!("shards/motions-{:05}.parquet", self.written.len());
+        let rel = MotionManifest::shard_name(self.written.len());
         let bytes = encode_motion_shard(&self.buf, self.cfg.zstd_level, &self.metadata)?;
         let path = self.out.join(&rel);
         dataset::write_atomically(&path, &bytes)?;
@@ -682,22 +653,6 @@ impl Shards<'_> {
         self.buf.clear();
         Ok(())
     }
-}
-
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
-}
-
-fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// Runs an import, reporting progress after every chunk of sources.
@@ -715,8 +670,9 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
     claim(&cfg.out)?;
     std::fs::create_dir_all(cfg.out.join("shards"))
         .map_err(io("create", &cfg.out.join("shards")))?;
+    let index_sha256 = dataset::hex(&Sha256::digest(&index_bytes));
     let provenance = serde_json::json!({
-        "index_sha256": hex(&Sha256::digest(&index_bytes)),
+        "index_sha256": index_sha256,
         "frame": Frame::Training.name(),
     });
     let mut shards = Shards {
@@ -824,34 +780,41 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
     dataset::write_atomically(&rej_path, &rej_bytes)?;
     let rejected_info = FileInfo::of("rejected.parquet".into(), rejected.len() as u64, &rej_bytes);
     let elapsed = started.elapsed().as_secs_f64();
-    let peak = peak_rss_mib();
-    let manifest = serde_json::json!({
-        "format_version": 1,
-        "kind": "motions",
-        "tool": {"name": "tpp", "version": env!("CARGO_PKG_VERSION")},
-        "frame": Frame::Training.name(),
-        "motion_schema_version": dataset::motion::MOTION_SCHEMA_VERSION,
-        "inputs": {
-            "amass": std::path::absolute(&cfg.amass).unwrap_or(cfg.amass.clone()),
-            "humanml3d": std::path::absolute(&cfg.humanml3d).unwrap_or(cfg.humanml3d.clone()),
-            "index_sha256": provenance["index_sha256"],
-            "gta": cfg.gta.as_ref().map(|g| std::path::absolute(g).unwrap_or(g.clone())),
+    let peak = dataset::peak_rss_mib();
+    let absolute = |p: &Path| std::path::absolute(p).unwrap_or(p.to_path_buf());
+    let manifest = MotionManifest {
+        format_version: dataset::MOTION_MANIFEST_FORMAT_VERSION,
+        kind: dataset::MOTIONS_KIND.into(),
+        tool: dataset::ToolInfo {
+            name: "tpp".into(),
+            version: env!("CARGO_PKG_VERSION").into(),
         },
-        "settings": {
-            "fps": humanml3d::FPS,
-            "stride": "int(source fps / 20), as HumanML3D",
-            "min_frames": humanml3d::MIN_FRAMES,
-            "max_frames": humanml3d::MAX_FRAMES,
-            "gta_fps": cfg.gta_fps,
-            "shard_rows": cfg.shard_rows,
-            "zstd_level": cfg.zstd_level,
+        frame: Frame::Training.name().into(),
+        motion_schema_version: dataset::motion::MOTION_SCHEMA_VERSION,
+        inputs: dataset::MotionInputs {
+            amass: absolute(&cfg.amass),
+            humanml3d: absolute(&cfg.humanml3d),
+            index_sha256,
+            gta: cfg.gta.as_deref().map(absolute),
         },
-        "counts": counts,
-        "shards": shards.written,
-        "rejected": rejected_info,
-        "run": {"elapsed_s": elapsed, "peak_rss_mib": peak},
-    });
-    dataset::write_json(&cfg.out.join("manifest.json"), &manifest, "manifest")?;
+        settings: dataset::MotionSettings {
+            fps: humanml3d::FPS,
+            stride: "int(source fps / 20), as HumanML3D".into(),
+            min_frames: humanml3d::MIN_FRAMES,
+            max_frames: humanml3d::MAX_FRAMES,
+            gta_fps: cfg.gta_fps,
+            shard_rows: cfg.shard_rows,
+            zstd_level: cfg.zstd_level,
+        },
+        counts: counts.clone(),
+        shards: shards.written.clone(),
+        rejected: rejected_info,
+        run: dataset::MotionRunStats {
+            elapsed_s: elapsed,
+            peak_rss_mib: peak,
+        },
+    };
+    manifest.write(&cfg.out)?;
     Ok(Summary {
         out: cfg.out.clone(),
         counts,

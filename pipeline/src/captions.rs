@@ -105,7 +105,7 @@ impl Read for At<'_> {
 }
 
 fn hex(h: Sha256) -> String {
-    h.finalize().iter().map(|b| format!("{b:02x}")).collect()
+    dataset::hex(&h.finalize())
 }
 
 /// A streaming reader over the captions file.

@@ -49,10 +49,7 @@ fn read_model(dir: &Path, rel: &str, manifest: &Path) -> Result<(PathBuf, Vec<u8
             error_chain(&e)
         ))
     })?;
-    let sha: String = Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect();
+    let sha = dataset::hex(&Sha256::digest(&bytes));
     Ok((path, bytes, sha))
 }
 

@@ -6,8 +6,8 @@
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
-use dataset::FileInfo;
 use dataset::motion::{MotionRecord, read_motion_rejected, read_motion_shard};
+use dataset::{FileInfo, MotionManifest};
 use pose::{JOINTS, joint_6d};
 
 use crate::verify::{Problem, sixd_problem};
@@ -19,7 +19,7 @@ pub struct Motions {
     /// The import folder, when it is one.
     pub dir: Option<PathBuf>,
     /// Its `manifest.json`.
-    pub manifest: Option<serde_json::Value>,
+    pub manifest: Option<MotionManifest>,
     /// The shards, with what the manifest records of each.
     pub shards: Vec<(PathBuf, Option<FileInfo>)>,
 }
@@ -28,8 +28,8 @@ pub struct Motions {
 /// motion shard.
 pub fn is_motions(path: &Path) -> bool {
     if path.is_dir() {
-        dataset::read_json::<serde_json::Value>(&path.join("manifest.json"), "manifest")
-            .is_ok_and(|m| m["kind"] == "motions")
+        dataset::read_json::<serde_json::Value>(&MotionManifest::path_in(path), "manifest")
+            .is_ok_and(|m| m["kind"] == dataset::MOTIONS_KIND)
     } else {
         dataset::motion::is_motion_shard(path)
     }
@@ -44,18 +44,13 @@ pub fn open_motions(path: &Path) -> Result<Motions> {
             shards: vec![(path.to_path_buf(), None)],
         });
     }
-    let m: serde_json::Value = dataset::read_json(&path.join("manifest.json"), "manifest")?;
-    let shards: Vec<FileInfo> = serde_json::from_value(m["shards"].clone()).map_err(|e| {
-        Error::User(format!(
-            "{}: the manifest's shards are unreadable ({e})",
-            path.display()
-        ))
-    })?;
+    let m = MotionManifest::read(path)?;
     Ok(Motions {
         dir: Some(path.to_path_buf()),
-        shards: shards
-            .into_iter()
-            .map(|f| (path.join(&f.path), Some(f)))
+        shards: m
+            .shards
+            .iter()
+            .map(|f| (path.join(&f.path), Some(f.clone())))
             .collect(),
         manifest: Some(m),
     })
@@ -120,8 +115,8 @@ pub fn motion_summary(m: &Motions) -> Result<serde_json::Value> {
         "by_split": by_split,
         "by_source": by_source,
         "frames_per_example": lengths.stats(),
-        "counts": m.manifest.as_ref().map(|x| x["counts"].clone()),
-        "frame": m.manifest.as_ref().map(|x| x["frame"].clone()),
+        "counts": m.manifest.as_ref().map(|x| &x.counts),
+        "frame": m.manifest.as_ref().map(|x| &x.frame),
     }))
 }
 
@@ -253,57 +248,48 @@ pub fn verify_motions(m: &Motions) -> Result<(u64, Vec<Problem>)> {
         }
     }
     if let (Some(dir), Some(man)) = (&m.dir, &m.manifest) {
-        let file = dir.join("manifest.json");
-        let c = &man["counts"];
-        let n = |k: &str| c[k].as_u64().unwrap_or(0);
-        if n("examples") != examples {
+        let file = MotionManifest::path_in(dir);
+        let c = &man.counts;
+        if c.examples != examples {
             problems.push(file_problem(
                 &file,
                 format!(
                     "counts.examples is {}, the shards hold {examples}",
-                    n("examples")
+                    c.examples
                 ),
             ));
         }
-        if n("rows_imported") + n("rows_rejected") != n("index_rows") {
+        if c.rows_imported + c.rows_rejected != c.index_rows {
             problems.push(file_problem(
                 &file,
                 format!(
                     "counts.index_rows is {}, but imported {} + rejected {} is {}",
-                    n("index_rows"),
-                    n("rows_imported"),
-                    n("rows_rejected"),
-                    n("rows_imported") + n("rows_rejected")
+                    c.index_rows,
+                    c.rows_imported,
+                    c.rows_rejected,
+                    c.rows_imported + c.rows_rejected
                 ),
             ));
         }
-        match serde_json::from_value::<FileInfo>(man["rejected"].clone()) {
-            Ok(info) => {
-                let p = dir.join(&info.path);
-                match dataset::check_file(&p, &info).and_then(|()| read_motion_rejected(&p)) {
-                    Ok(rej) => {
-                        let mut by: BTreeMap<String, u64> = BTreeMap::new();
-                        for r in &rej {
-                            *by.entry(r.reason.clone()).or_default() += 1;
-                        }
-                        let listed: BTreeMap<String, u64> =
-                            serde_json::from_value(c["rejected_by_reason"].clone())
-                                .unwrap_or_default();
-                        if listed != by {
-                            problems.push(file_problem(&file, format!(
-                                "counts.rejected_by_reason disagrees with {} ({} entries there)",
-                                p.display(),
-                                rej.len()
-                            )));
-                        }
-                    }
-                    Err(e) => problems.push(file_problem(&p, dataset::error_chain(&e))),
+        let p = dir.join(&man.rejected.path);
+        match dataset::check_file(&p, &man.rejected).and_then(|()| read_motion_rejected(&p)) {
+            Ok(rej) => {
+                let mut by: BTreeMap<String, u64> = BTreeMap::new();
+                for r in &rej {
+                    *by.entry(r.reason.clone()).or_default() += 1;
+                }
+                if c.rejected_by_reason != by {
+                    problems.push(file_problem(
+                        &file,
+                        format!(
+                            "counts.rejected_by_reason disagrees with {} ({} entries there)",
+                            p.display(),
+                            rej.len()
+                        ),
+                    ));
                 }
             }
-            Err(_) => problems.push(file_problem(
-                &file,
-                "the manifest names no rejected file".into(),
-            )),
+            Err(e) => problems.push(file_problem(&p, dataset::error_chain(&e))),
         }
     }
     Ok((examples, problems))

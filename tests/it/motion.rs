@@ -193,6 +193,21 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
     expect_code(&o, 1);
     assert!(String::from_utf8_lossy(&o.stderr).contains("not a tpp motion import"));
     assert_eq!(read(&foreign.join("data.parquet")), b"x");
+
+    // A manifest that names files outside the folder (or not of an import's names) decides
+    // nothing: the next import deletes only its own files.
+    let victim = t.p("victim.parquet");
+    std::fs::write(&victim, b"keep").expect("write");
+    std::fs::write(out.join("shards/mine.parquet"), b"mine").expect("write");
+    let manifest = out.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_slice(&read(&manifest)).expect("json");
+    std::fs::create_dir(out.join("shards/motions-x")).expect("mkdir");
+    m["shards"][0]["path"] = "shards/motions-x/../../../victim.parquet".into();
+    m["rejected"]["path"] = "shards/mine.parquet".into();
+    std::fs::write(&manifest, serde_json::to_vec(&m).expect("json")).expect("write");
+    expect_code(&t.import(&out, &[]), 0);
+    assert_eq!(read(&victim), b"keep");
+    assert_eq!(read(&out.join("shards/mine.parquet")), b"mine");
 }
 
 #[test]

@@ -281,7 +281,7 @@ impl Summary {
             already_complete: false,
             elapsed_s: 0.0,
             rows_per_s: 0.0,
-            peak_rss_mib: peak_rss_mib(),
+            peak_rss_mib: dataset::peak_rss_mib(),
             demo_models: false,
         }
     }
@@ -519,7 +519,7 @@ fn finish(
         metadata,
     )?;
     let elapsed = facts.started.elapsed().as_secs_f64();
-    let peak = peak_rss_mib();
+    let peak = dataset::peak_rss_mib();
     let demo_models = ["detector", "lifter"]
         .iter()
         .any(|m| models[m]["manifest"]["synthetic"] == true);
@@ -649,19 +649,6 @@ pub fn run_build(cfg: &BuildConfig, on_progress: &dyn Fn(&Progress)) -> Result<S
         final_state,
         facts,
     )
-}
-
-/// The peak resident set of this process, from /proc (0 where unavailable).
-pub fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|kb| kb.parse::<f64>().ok())
-        })
-        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 fn host() -> String {
