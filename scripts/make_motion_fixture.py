@@ -18,6 +18,7 @@ are exact mirror images of each other ("raises the left hand" / "raises the righ
 """
 
 import json
+import os
 import pickle
 import sys
 from pathlib import Path
@@ -108,6 +109,9 @@ def main(out):
     save(amass / "ACCAD/s/raise_right_poses.npz", *mirrored(*left), 60.0, "male")
     (amass / "BMLmovi").mkdir(parents=True, exist_ok=True)
     (amass / "BMLmovi/broken_poses.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    (out / "secret").mkdir(parents=True, exist_ok=True)
+    save(out / "secret/x_poses.npz", *motion(1000, 100.0, 7), 100.0, "male")
+    (amass / "KIT/3/link_poses.npz").symlink_to(out / "secret/x_poses.npz")
 
     # (source, start, end, name, expected)
     rows = [
@@ -128,6 +132,14 @@ def main(out):
         ("BMLmovi/broken_poses", "0", "50", "000014", "unreadable_source"),
         ("ACCAD/s/raise_left_poses", "0", "100", "000015", "imported"),
         ("ACCAD/s/raise_right_poses", "0", "100", "000016", "imported"),
+        # Files outside the input folders are never read: `..` out of --amass, a link out of
+        # it, a new_name out of texts/ (each names a real, readable motion or text).
+        ("../secret/x_poses", "0", "100", "000018", "bad_path"),
+        ("KIT/3/link_poses", "0", "100", "000019", "bad_path"),
+        ("KIT/3/walk_poses", "0", "100", "../outside", "bad_path"),
+        # A text file that is not UTF-8, and one that is a FIFO (never waited on).
+        ("KIT/3/walk_poses", "0", "100", "000020", "bad_text"),
+        ("KIT/3/walk_poses", "0", "100", "000021", "bad_text"),
     ]
     lines = ["source_path,start_frame,end_frame,new_name"]
     for src, a, b, name, _ in rows:
@@ -162,6 +174,11 @@ def main(out):
     text("000014", "broken.#broken/ADJ#0.0#0.0")
     text("000015", "a person raises the left hand.#a/DET person/NOUN raise/VERB the/DET left/ADJ hand/NOUN#0.0#0.0")
     text("000016", "a person raises the right hand.#a/DET person/NOUN raise/VERB the/DET right/ADJ hand/NOUN#0.0#0.0")
+    for name in ["000018", "000019"]:
+        text(name, "a secret.#a/DET secret/NOUN#0.0#0.0")
+    (hml / "outside.txt").write_text("a person outside.#a/DET person/NOUN outside/ADV#0.0#0.0\n")
+    (texts / "000020.txt").write_bytes(b"caf\xe9 au lait.#caf\xe9/NOUN#0.0#0.0\n")
+    os.mkfifo(texts / "000021.txt")
 
     (hml / "train.txt").write_text("\n".join(
         ["000000", "M000000", "000002", "M000002", "000003", "M000003", "000004", "M000004",

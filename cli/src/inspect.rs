@@ -112,7 +112,6 @@ fn render(
     out: &std::path::Path,
 ) -> Result<()> {
     use pipeline::decode::DecodeProblem;
-    use pipeline::paths::PathProblem;
     if max_pixels == 0 {
         return Err(UserError("--max-megapixels must be a positive number".into()).into());
     }
@@ -123,10 +122,10 @@ fn render(
         .with_context(|| format!("images folder {}", dir.display()))
         .map_err(|e| UserError(format!("{e:#}")))?;
     // The same rules as the build: inside the folder, a regular file, within the limits.
-    let image = pipeline::paths::resolve(&root, &row.image)
-        .and_then(|p| pipeline::paths::open_checked(&root, &p))
+    let image = dataset::paths::resolve(&root, &row.image, "images folder")
+        .and_then(|p| dataset::paths::open_checked(&root, &p, "images folder"))
         .map_err(|p| {
-            let (PathProblem::Invalid(why) | PathProblem::Missing(why)) = p;
+            let why = p.detail();
             UserError(format!(
                 "the image of `{key}` ({}) under {}: {why}",
                 row.image,

@@ -10,6 +10,7 @@ mod manifest;
 pub mod motion;
 mod motion_manifest;
 pub mod npz;
+pub mod paths;
 mod reader;
 mod schema;
 mod writer;

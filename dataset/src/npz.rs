@@ -275,11 +275,21 @@ pub fn read(
     path: &Path,
     max_bytes: u64,
 ) -> Result<std::collections::BTreeMap<String, NpyArray>, ReadError> {
-    use std::io::Read;
     let file = std::fs::File::open(path).map_err(|source| ReadError::Io {
         path: path.to_path_buf(),
         source,
     })?;
+    read_file(file, path, max_bytes)
+}
+
+/// [`read`] of an opened `file` (e.g. from [`crate::paths::open_checked`]); `path` names it in
+/// errors.
+pub fn read_file(
+    file: std::fs::File,
+    path: &Path,
+    max_bytes: u64,
+) -> Result<std::collections::BTreeMap<String, NpyArray>, ReadError> {
+    use std::io::Read;
     if !file.metadata().is_ok_and(|m| m.is_file()) {
         return Err(ReadError::Io {
             path: path.to_path_buf(),

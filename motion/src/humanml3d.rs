@@ -49,13 +49,17 @@ impl IndexRow {
 /// An `index.csv` record: a row, or its number and why it cannot be read.
 pub type IndexRecord = Result<IndexRow, (u64, String)>;
 
-/// Reads `index.csv` (`source_path,start_frame,end_frame,new_name`). A row that cannot be read
-/// is returned as `Err((row, why))`, in its place.
-pub fn read_index(path: &Path) -> Result<Vec<IndexRecord>, String> {
-    let mut r = csv::ReaderBuilder::new()
-        .flexible(true)
-        .from_path(path)
-        .map_err(|e| format!("cannot open {}: {e}", path.display()))?;
+/// The largest `index.csv` read (HumanML3D's is 1.5 MB).
+pub const MAX_INDEX_BYTES: u64 = 64 << 20;
+/// The largest split file read (`train.txt` is 160 KB).
+pub const MAX_SPLIT_BYTES: u64 = 16 << 20;
+/// The largest caption file read (HumanML3D's are under 2 KB).
+pub const MAX_TEXT_BYTES: u64 = 1 << 20;
+
+/// Parses `index.csv` (`source_path,start_frame,end_frame,new_name`), read as `bytes` from
+/// `path`. A row that cannot be read is returned as `Err((row, why))`, in its place.
+pub fn read_index(bytes: &[u8], path: &Path) -> Result<Vec<IndexRecord>, String> {
+    let mut r = csv::ReaderBuilder::new().flexible(true).from_reader(bytes);
     let header = r
         .headers()
         .map_err(|e| format!("{}: cannot read the header: {e}", path.display()))?
@@ -123,16 +127,22 @@ pub fn head_trim(source_path: &str) -> usize {
     }
 }
 
-/// The split each name is in (`train.txt`, `val.txt`, `test.txt`); missing files are empty.
+/// The split each name is in (`train.txt`, `val.txt`, `test.txt` of the HumanML3D folder
+/// `dir`, canonical); missing files are empty. Read inside `dir` (no link out, regular files,
+/// at most [`MAX_SPLIT_BYTES`] each).
 pub fn read_splits(dir: &Path) -> Result<HashMap<String, &'static str>, String> {
+    use dataset::paths::{PathProblem, read_inside};
     let mut out = HashMap::new();
     for split in ["train", "val", "test"] {
-        let p = dir.join(format!("{split}.txt"));
-        let text = match std::fs::read_to_string(&p) {
-            Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
-            Err(e) => return Err(format!("cannot read {}: {e}", p.display())),
+        let name = format!("{split}.txt");
+        let p = dir.join(&name);
+        let bytes = match read_inside(dir, &name, "--humanml3d folder", MAX_SPLIT_BYTES) {
+            Ok(b) => b,
+            Err(PathProblem::Absent) => continue,
+            Err(e) => return Err(format!("{}: {}", p.display(), e.detail())),
         };
+        let text =
+            String::from_utf8(bytes).map_err(|e| format!("{}: not UTF-8 ({e})", p.display()))?;
         for id in text.lines().map(str::trim).filter(|l| !l.is_empty()) {
             out.insert(id.to_string(), split);
         }
@@ -175,7 +185,7 @@ mod tests {
              ./pose_data/KIT/x.npy,zero,10,000002.npy\n",
         )
         .expect("write");
-        let rows = read_index(&p).expect("index");
+        let rows = read_index(&std::fs::read(&p).expect("read"), &p).expect("index");
         let r = rows[0].as_ref().expect("row");
         assert_eq!((r.row, r.dataset(), r.name.as_str()), (1, "KIT", "000000"));
         assert_eq!(r.amass_file(), "KIT/3/kick_high_left02_poses.npz");

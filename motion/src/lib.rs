@@ -46,8 +46,14 @@ pub enum Reason {
     LowFrameRate,
     /// `start_frame:end_frame` lies outside the trimmed, down-sampled clip.
     BadFrameRange,
+    /// `source_path` or `new_name` names a file outside its folder: absolute, `..` out of it,
+    /// or a symbolic link that leads out (nothing outside the input folders is read).
+    BadPath,
     /// No `texts/<name>.txt`.
     MissingText,
+    /// The text file cannot be used: not UTF-8, larger than 1 MiB, not a regular file, or a
+    /// read error.
+    BadText,
     /// A text line that is not `caption#tokens#start#end` (the other lines are used).
     BadTextLine,
     /// No usable caption line.
@@ -60,14 +66,16 @@ pub enum Reason {
 
 impl Reason {
     /// Every reason, in a fixed order.
-    pub const ALL: [Reason; 11] = [
+    pub const ALL: [Reason; 13] = [
         Reason::BadIndexRow,
         Reason::NoSmpl,
+        Reason::BadPath,
         Reason::MissingSource,
         Reason::UnreadableSource,
         Reason::LowFrameRate,
         Reason::BadFrameRange,
         Reason::MissingText,
+        Reason::BadText,
         Reason::BadTextLine,
         Reason::NoCaption,
         Reason::TooShort,
@@ -83,7 +91,9 @@ impl Reason {
             Reason::UnreadableSource => "unreadable_source",
             Reason::LowFrameRate => "low_frame_rate",
             Reason::BadFrameRange => "bad_frame_range",
+            Reason::BadPath => "bad_path",
             Reason::MissingText => "missing_text",
+            Reason::BadText => "bad_text",
             Reason::BadTextLine => "bad_text_line",
             Reason::NoCaption => "no_caption",
             Reason::TooShort => "too_short",
@@ -368,9 +378,61 @@ fn examples_of(
     }
 }
 
-/// Reads a text file of the HumanML3D folder, recording its bad lines.
-fn captions_of(row: &IndexRow, path: &Path, out: &mut Outcome) -> Option<Vec<Caption>> {
-    let text = std::fs::read_to_string(path).ok()?;
+/// The input folders, canonical: every file an import reads lies inside one of them
+/// (`dataset::paths`: no absolute path, no `..` out, no symbolic link out, regular files only,
+/// FIFOs never waited on).
+struct Roots {
+    amass: PathBuf,
+    humanml3d: PathBuf,
+    gta: Option<PathBuf>,
+}
+
+/// How messages name the folders.
+const AMASS: &str = "--amass folder";
+const TEXTS: &str = "HumanML3D texts folder";
+const GTA: &str = "--gta folder";
+
+impl Roots {
+    fn of(cfg: &ImportConfig) -> Result<Self> {
+        let canon = |p: &Path| p.canonicalize().map_err(io("resolve", p));
+        Ok(Self {
+            amass: canon(&cfg.amass)?,
+            humanml3d: canon(&cfg.humanml3d)?,
+            gta: cfg.gta.as_deref().map(canon).transpose()?,
+        })
+    }
+}
+
+/// What a caption file gave.
+enum TextFile {
+    /// Its good lines (its bad ones recorded).
+    Lines(Vec<Caption>),
+    /// No such file.
+    Absent,
+    /// A file outside the texts folder.
+    Outside(String),
+    /// A file that cannot be used.
+    Bad(String),
+}
+
+/// Reads `texts/<name>.txt` of the HumanML3D folder, recording its bad lines.
+fn captions_of(row: &IndexRow, roots: &Roots, name: &str, out: &mut Outcome) -> TextFile {
+    use dataset::paths::{PathProblem, read_inside};
+    let texts = roots.humanml3d.join("texts");
+    let rel = format!("{name}.txt");
+    let path = texts.join(&rel);
+    let bytes = match read_inside(&texts, &rel, TEXTS, humanml3d::MAX_TEXT_BYTES) {
+        Ok(b) => b,
+        Err(PathProblem::Absent) => return TextFile::Absent,
+        Err(PathProblem::Invalid(why)) => return TextFile::Outside(why),
+        Err(PathProblem::Unusable(why)) => {
+            return TextFile::Bad(format!("{}: {why}", path.display()));
+        }
+    };
+    let text = match String::from_utf8(bytes) {
+        Ok(t) => t,
+        Err(e) => return TextFile::Bad(format!("{}: not UTF-8 ({e})", path.display())),
+    };
     let (good, bad) = text::parse(&text);
     for b in bad {
         let key = format!(
@@ -387,15 +449,17 @@ fn captions_of(row: &IndexRow, path: &Path, out: &mut Outcome) -> Option<Vec<Cap
             format!("{} line {}: {}", path.display(), b.line, b.detail),
         ));
     }
-    Some(good)
+    TextFile::Lines(good)
 }
 
 /// Everything one `index.csv` row gives.
 fn import_row(
     cfg: &ImportConfig,
+    roots: &Roots,
     splits: &std::collections::HashMap<String, &'static str>,
     row: &IndexRow,
 ) -> Outcome {
+    use dataset::paths::{PathProblem, open_checked, resolve};
     let mut out = Outcome::default();
     let name = row.name.clone();
     if row.dataset() == "humanact12" || row.end < 0 {
@@ -407,27 +471,35 @@ fn import_row(
         ));
         return out;
     }
-    let file = cfg.amass.join(row.amass_file());
-    if !file.is_file() {
-        let dataset = cfg.amass.join(row.dataset());
-        let detail = if dataset.is_dir() {
-            format!("no file {}", file.display())
-        } else {
-            format!("no dataset folder {} in --amass", dataset.display())
-        };
-        out.rejects
-            .push(reject(row, &name, Reason::MissingSource, detail));
-        return out;
-    }
-    let src = match source::read_amass(&file) {
+    let shown = cfg.amass.join(row.amass_file());
+    let opened = resolve(&roots.amass, &row.amass_file(), AMASS)
+        .and_then(|file| open_checked(&roots.amass, &file, AMASS).map(|f| (f, file)));
+    let read = match opened {
+        Ok((f, file)) => source::read_amass(f, &file).map_err(|e| with_path(&shown, e)),
+        Err(PathProblem::Invalid(why)) => {
+            let detail = format!("source_path {}: {why}", row.source_path);
+            out.rejects
+                .push(reject(row, &name, Reason::BadPath, detail));
+            return out;
+        }
+        Err(PathProblem::Absent) => {
+            let dataset = cfg.amass.join(row.dataset());
+            let detail = if dataset.is_dir() {
+                format!("no file {}", shown.display())
+            } else {
+                format!("no dataset folder {} in --amass", dataset.display())
+            };
+            out.rejects
+                .push(reject(row, &name, Reason::MissingSource, detail));
+            return out;
+        }
+        Err(PathProblem::Unusable(why)) => Err(with_path(&shown, why)),
+    };
+    let src = match read {
         Ok(s) => s,
         Err(e) => {
-            out.rejects.push(reject(
-                row,
-                &name,
-                Reason::UnreadableSource,
-                with_path(&file, e),
-            ));
+            out.rejects
+                .push(reject(row, &name, Reason::UnreadableSource, e));
             return out;
         }
     };
@@ -465,14 +537,30 @@ fn import_row(
         .collect();
     let fps = (src.fps / stride as f64) as f32;
     let texts = cfg.humanml3d.join("texts");
-    let Some(lines) = captions_of(row, &texts.join(format!("{name}.txt")), &mut out) else {
-        out.rejects.push(reject(
-            row,
-            &name,
-            Reason::MissingText,
-            format!("no {}", texts.join(format!("{name}.txt")).display()),
-        ));
-        return out;
+    let lines = match captions_of(row, roots, &name, &mut out) {
+        TextFile::Lines(lines) => lines,
+        TextFile::Absent => {
+            out.rejects.push(reject(
+                row,
+                &name,
+                Reason::MissingText,
+                format!("no {}", texts.join(format!("{name}.txt")).display()),
+            ));
+            return out;
+        }
+        TextFile::Outside(why) => {
+            out.rejects.push(reject(
+                row,
+                &name,
+                Reason::BadPath,
+                format!("new_name {name}: {why}"),
+            ));
+            return out;
+        }
+        TextFile::Bad(why) => {
+            out.rejects.push(reject(row, &name, Reason::BadText, why));
+            return out;
+        }
     };
     if lines.is_empty() {
         out.rejects.push(reject(
@@ -495,9 +583,10 @@ fn import_row(
         &mut out,
     );
     let mname = format!("M{name}");
-    let mlines = captions_of(row, &texts.join(format!("{mname}.txt")), &mut out)
-        .filter(|l| !l.is_empty())
-        .unwrap_or_else(|| lines.iter().map(text::mirror).collect());
+    let mlines = match captions_of(row, roots, &mname, &mut out) {
+        TextFile::Lines(l) if !l.is_empty() => l,
+        _ => lines.iter().map(text::mirror).collect(),
+    };
     let msplit = splits
         .get(mname.as_str())
         .map(|s| s.to_string())
@@ -522,7 +611,10 @@ fn import_gta(cfg: &ImportConfig, root: &Path, file: &Path) -> Outcome {
         end: 0,
         name: format!("gta/{}", rel.strip_suffix(".npz").unwrap_or(&rel)),
     };
-    let src = match source::read_gta(file, cfg.gta_fps) {
+    let read = dataset::paths::open_checked(root, file, GTA)
+        .map_err(|p| p.detail().to_string())
+        .and_then(|f| source::read_gta(f, file, cfg.gta_fps));
+    let src = match read {
         Ok(s) => s,
         Err(e) => {
             out.rejects.push(reject(
@@ -576,8 +668,12 @@ fn npz_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).map_err(io("list", &d))? {
-            let p = e.map_err(io("list", &d))?.path();
-            if p.is_dir() {
+            let e = e.map_err(io("list", &d))?;
+            let p = e.path();
+            // The entry's own type: a link to a folder is not followed (a loop cannot hang the
+            // walk), a link to a file is opened inside the folder or refused by name.
+            let kind = e.file_type().map_err(io("list", &d))?;
+            if kind.is_dir() {
                 stack.push(p);
             } else if p.extension().is_some_and(|x| x == "npz") {
                 out.push(p);
@@ -660,10 +756,17 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
     let started = Instant::now();
     cfg.validate()?;
     let index_path = cfg.humanml3d.join("index.csv");
-    let index_bytes = std::fs::read(&index_path).map_err(io("read", &index_path))?;
-    let index = humanml3d::read_index(&index_path).map_err(Error::User)?;
-    let splits = humanml3d::read_splits(&cfg.humanml3d).map_err(Error::User)?;
-    let gta_files = match &cfg.gta {
+    let roots = Roots::of(cfg)?;
+    let index_bytes = dataset::paths::read_inside(
+        &roots.humanml3d,
+        "index.csv",
+        "--humanml3d folder",
+        humanml3d::MAX_INDEX_BYTES,
+    )
+    .map_err(|p| Error::User(format!("{}: {}", index_path.display(), p.detail())))?;
+    let index = humanml3d::read_index(&index_bytes, &index_path).map_err(Error::User)?;
+    let splits = humanml3d::read_splits(&roots.humanml3d).map_err(Error::User)?;
+    let gta_files = match &roots.gta {
         Some(d) => npz_files(d)?,
         None => Vec::new(),
     };
@@ -732,7 +835,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
         let outcomes: Vec<Outcome> = chunk
             .par_iter()
             .map(|r| match r {
-                Ok(row) => import_row(cfg, &splits, row),
+                Ok(row) => import_row(cfg, &roots, &splits, row),
                 Err((n, why)) => {
                     let row = IndexRow {
                         row: *n,
@@ -758,7 +861,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
             examples: counts.examples,
         });
     }
-    if let Some(root) = &cfg.gta {
+    if let Some(root) = &roots.gta {
         for chunk in gta_files.chunks(ImportConfig::CHUNK) {
             let outcomes: Vec<Outcome> =
                 chunk.par_iter().map(|f| import_gta(cfg, root, f)).collect();

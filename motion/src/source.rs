@@ -4,6 +4,7 @@
 //! `betas` [n, 10]) by `scripts/gta_to_npz.py`.
 
 use std::collections::BTreeMap;
+use std::fs::File;
 use std::path::Path;
 
 use dataset::npz::NpyArray;
@@ -67,9 +68,10 @@ fn check_finite(frames: &[SmplFrame]) -> Result<(), String> {
     Ok(())
 }
 
-/// Reads an AMASS `.npz`.
-pub fn read_amass(path: &Path) -> Result<Source, String> {
-    let a = dataset::npz::read(path, MAX_SOURCE_BYTES).map_err(|e| dataset::error_chain(&e))?;
+/// Reads an AMASS `.npz`, opened as `file` (`path` names it).
+pub fn read_amass(file: File, path: &Path) -> Result<Source, String> {
+    let a = dataset::npz::read_file(file, path, MAX_SOURCE_BYTES)
+        .map_err(|e| dataset::error_chain(&e))?;
     let (_, poses) = need(&a, &["poses"])?;
     let (t, c, poses) = matrix(poses, "poses", 3 * JOINTS)?;
     let (_, trans) = need(&a, &["trans"])?;
@@ -105,10 +107,11 @@ pub fn read_amass(path: &Path) -> Result<Source, String> {
     })
 }
 
-/// Reads a GTA-Human sequence converted to `.npz`; `fps` is its capture rate (not recorded in
+/// Reads a GTA-Human sequence converted to `.npz`, opened as `file`; `fps` is its capture rate (not recorded in
 /// the files).
-pub fn read_gta(path: &Path, fps: f64) -> Result<Source, String> {
-    let a = dataset::npz::read(path, MAX_SOURCE_BYTES).map_err(|e| dataset::error_chain(&e))?;
+pub fn read_gta(file: File, path: &Path, fps: f64) -> Result<Source, String> {
+    let a = dataset::npz::read_file(file, path, MAX_SOURCE_BYTES)
+        .map_err(|e| dataset::error_chain(&e))?;
     let (_, go) = need(&a, &["global_orient"])?;
     let (t, gc, go) = matrix(go, "global_orient", 3)?;
     let (_, bp) = need(&a, &["body_pose"])?;

@@ -16,7 +16,6 @@ pub mod merge;
 pub mod models;
 pub mod ortlib;
 pub mod partition;
-pub mod paths;
 pub mod scale;
 pub mod state;
 

@@ -63,10 +63,10 @@ fn every_index_row_is_imported_or_rejected_and_every_example_matches_an_independ
     let out = t.p("motions");
     let s = expect_code(&t.import(&out, &[]), 0);
     let c = &s["counts"];
-    assert_eq!(c["index_rows"], 18, "{s}");
+    assert_eq!(c["index_rows"], 23, "{s}");
     assert_eq!(
         c["rows_imported"].as_u64().expect("n") + c["rows_rejected"].as_u64().expect("n"),
-        18
+        23
     );
     // Each row that gave no example is in rejected.parquet with the reason the generator meant.
     let expected: serde_json::Value = serde_json::from_str(

@@ -14,6 +14,7 @@ SMPL flip permutation, translation x negated); GTA-Human is resampled to 20 fps 
 
 import csv
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -94,11 +95,21 @@ def example(root, body, trans, f, t, mirrored):
     return frames_to_6d(r, b, tr)
 
 
+def inside(root, rel):
+    """Whether root/rel lies inside root once every link is followed (tpp reads nothing else)."""
+    real, top = os.path.realpath(root / rel), os.path.realpath(root)
+    return real.startswith(top + os.sep)
+
+
 def parse_text(path):
     lines = []
-    if not path.exists():
+    if not path.is_file():  # tpp reads regular files only (a FIFO is never waited on)
         return None
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    for line in text.splitlines():
         if not line.strip():
             continue
         parts = line.split("#")
@@ -134,6 +145,8 @@ def expected(amass, hml, gta):
             if "humanact12" in src:
                 continue
             path = amass / rel
+            if not inside(amass, rel) or not inside(hml / "texts", name + ".txt"):
+                continue
             try:
                 d = np.load(path)
                 poses = d["poses"][:, :66]

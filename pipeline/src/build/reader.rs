@@ -14,8 +14,11 @@ use rayon::prelude::*;
 use crate::Result;
 use crate::captions::{Captions, Row};
 use crate::decode::{self, DecodeProblem};
-use crate::paths::{PathProblem, open_checked, resolve};
 use crate::scale::{self, DecodePolicy};
+use dataset::paths::{PathProblem, open_checked, resolve};
+
+/// How messages name `--images`.
+const IMAGES: &str = "images folder";
 
 /// A row after reading, checking and decoding.
 pub(super) enum Item {
@@ -113,18 +116,19 @@ fn check_row(
             "caption is empty or whitespace",
         ));
     }
-    resolve(root, &row.image).map_err(|p| path_reject(row, p))
+    resolve(root, &row.image, IMAGES).map_err(|p| path_reject(row, p))
 }
 
 fn path_reject(row: &Row, p: PathProblem) -> RejectRecord {
     match p {
         PathProblem::Invalid(d) => reject(row, Reason::InvalidPath, d),
-        PathProblem::Missing(d) => reject(row, Reason::MissingImage, d),
+        PathProblem::Unusable(d) => reject(row, Reason::MissingImage, d),
+        PathProblem::Absent => reject(row, Reason::MissingImage, "no such file"),
     }
 }
 
 fn decode_row(row: Row, path: &Path, plan: &ReadPlan<'_>) -> Item {
-    let file = match open_checked(&plan.root, path) {
+    let file = match open_checked(&plan.root, path, IMAGES) {
         Ok(f) => f,
         Err(p) => return Item::Rejected(path_reject(&row, p)),
     };

@@ -1,5 +1,8 @@
-//! Image paths from the CSV: never absolute, never outside the images folder, symlinks included;
-//! and opening them so that what is read is what was checked.
+//! Paths that an input names (an image in the captions CSV, a source or text file in
+//! HumanML3D's `index.csv`, a file found under `--gta`): never absolute, never outside their
+//! folder, symlinks included; opened so that what is read is what was checked, and read with a
+//! bound. Every command that reads a file an input names goes through here. Messages name the
+//! folder as the caller calls it (`what`: "images folder", "--amass folder", ...).
 
 use std::fs::File;
 use std::os::unix::fs::OpenOptionsExt;
@@ -8,14 +11,27 @@ use std::path::{Component, Path, PathBuf};
 /// Why a path was not accepted.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum PathProblem {
-    /// Absolute, empty, or escaping the images folder.
+    /// Absolute, empty, or escaping its folder.
     Invalid(String),
-    /// Inside the folder, but no such file.
-    Missing(String),
+    /// No such file (inside the folder).
+    Absent,
+    /// Inside the folder, but not a regular file, larger than its bound, or it cannot be
+    /// opened or read.
+    Unusable(String),
 }
 
-/// Resolves `rel` under `root` (already canonical). The file is not opened.
-pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
+impl PathProblem {
+    /// What is wrong, in words.
+    pub fn detail(&self) -> &str {
+        match self {
+            PathProblem::Invalid(d) | PathProblem::Unusable(d) => d,
+            PathProblem::Absent => "no such file",
+        }
+    }
+}
+
+/// Resolves `rel` under `root` (already canonical), the `what`. The file is not opened.
+pub fn resolve(root: &Path, rel: &str, what: &str) -> Result<PathBuf, PathProblem> {
     if rel.is_empty() {
         return Err(PathProblem::Invalid("empty path".into()));
     }
@@ -32,9 +48,7 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
             Component::ParentDir => {
                 depth -= 1;
                 if depth < 0 {
-                    return Err(PathProblem::Invalid(
-                        "path escapes the images folder".into(),
-                    ));
+                    return Err(PathProblem::Invalid(format!("path escapes the {what}")));
                 }
             }
             Component::RootDir | Component::Prefix(_) => {
@@ -48,17 +62,15 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
             if real.is_file() {
                 Ok(real)
             } else {
-                Err(PathProblem::Missing("not a regular file".into()))
+                Err(PathProblem::Unusable("not a regular file".into()))
             }
         }
         Ok(real) => Err(PathProblem::Invalid(format!(
-            "resolves outside the images folder (to {})",
+            "resolves outside the {what} (to {})",
             real.display()
         ))),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            Err(PathProblem::Missing("no such file".into()))
-        }
-        Err(e) => Err(PathProblem::Missing(format!("cannot resolve: {e}"))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Err(PathProblem::Absent),
+        Err(e) => Err(PathProblem::Unusable(format!("cannot resolve: {e}"))),
     }
 }
 
@@ -67,7 +79,7 @@ pub fn resolve(root: &Path, rel: &str) -> Result<PathBuf, PathProblem> {
 /// block the open (`O_NONBLOCK`), the descriptor must be a regular file, and the file it names
 /// must still lie inside `root` (checked through `/proc/self/fd`, which catches a swapped folder
 /// on the way too).
-pub fn open_checked(root: &Path, path: &Path) -> Result<File, PathProblem> {
+pub fn open_checked(root: &Path, path: &Path, what: &str) -> Result<File, PathProblem> {
     let file = std::fs::OpenOptions::new()
         .read(true)
         .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
@@ -76,25 +88,53 @@ pub fn open_checked(root: &Path, path: &Path) -> Result<File, PathProblem> {
             Some(libc::ELOOP) => {
                 PathProblem::Invalid("became a symbolic link after it was checked".into())
             }
-            _ if e.kind() == std::io::ErrorKind::NotFound => {
-                PathProblem::Missing("no such file".into())
-            }
-            _ => PathProblem::Missing(format!("cannot open: {e}")),
+            _ if e.kind() == std::io::ErrorKind::NotFound => PathProblem::Absent,
+            _ => PathProblem::Unusable(format!("cannot open: {e}")),
         })?;
     let meta = file
         .metadata()
-        .map_err(|e| PathProblem::Missing(format!("cannot stat: {e}")))?;
+        .map_err(|e| PathProblem::Unusable(format!("cannot stat: {e}")))?;
     if !meta.is_file() {
-        return Err(PathProblem::Missing("not a regular file".into()));
+        return Err(PathProblem::Unusable("not a regular file".into()));
     }
     let fd = format!("/proc/self/fd/{}", std::os::fd::AsRawFd::as_raw_fd(&file));
     match std::fs::read_link(fd) {
         Ok(real) if !real.starts_with(root) => Err(PathProblem::Invalid(format!(
-            "resolves outside the images folder (to {})",
+            "resolves outside the {what} (to {})",
             real.display()
         ))),
         _ => Ok(file),
     }
+}
+
+/// Reads `rel` inside `root` (the `what`) through [`resolve`], [`open_checked`] and
+/// [`read_bounded`]: what every input a command reads whole (a CSV, a text or split file) goes
+/// through.
+pub fn read_inside(
+    root: &Path,
+    rel: &str,
+    what: &str,
+    max_bytes: u64,
+) -> Result<Vec<u8>, PathProblem> {
+    let path = resolve(root, rel, what)?;
+    read_bounded(open_checked(root, &path, what)?, max_bytes)
+}
+
+/// Reads all of `file` (from [`open_checked`]) if it holds at most `max_bytes`, else says so:
+/// a file's size decides nothing before it is read, so that a file that grows (or lies in its
+/// size) cannot make the reader allocate more than `max_bytes + 1`.
+pub fn read_bounded(file: File, max_bytes: u64) -> Result<Vec<u8>, PathProblem> {
+    use std::io::Read;
+    let mut out = Vec::new();
+    file.take(max_bytes + 1)
+        .read_to_end(&mut out)
+        .map_err(|e| PathProblem::Unusable(format!("cannot read: {e}")))?;
+    if out.len() as u64 > max_bytes {
+        return Err(PathProblem::Unusable(format!(
+            "larger than the {max_bytes} bytes such a file may have"
+        )));
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -109,38 +149,41 @@ mod tests {
         std::fs::write(root.join("sub/a.jpg"), b"x").expect("write");
         std::fs::write(dir.path().join("secret.jpg"), b"x").expect("write");
         let root = root.canonicalize().expect("canon");
-        assert!(resolve(&root, "sub/a.jpg").is_ok());
-        assert!(resolve(&root, "./sub/../sub/a.jpg").is_ok());
+        assert!(resolve(&root, "sub/a.jpg", "images folder").is_ok());
+        assert!(resolve(&root, "./sub/../sub/a.jpg", "images folder").is_ok());
         assert!(matches!(
-            resolve(&root, "/etc/passwd"),
+            resolve(&root, "/etc/passwd", "images folder"),
             Err(PathProblem::Invalid(_))
         ));
         assert!(matches!(
-            resolve(&root, "../secret.jpg"),
+            resolve(&root, "../secret.jpg", "images folder"),
             Err(PathProblem::Invalid(_))
         ));
         assert!(matches!(
-            resolve(&root, "sub/../../nothere.jpg"),
+            resolve(&root, "sub/../../nothere.jpg", "images folder"),
             Err(PathProblem::Invalid(_))
         ));
         assert!(matches!(
-            resolve(&root, "nothere.jpg"),
-            Err(PathProblem::Missing(_))
+            resolve(&root, "nothere.jpg", "images folder"),
+            Err(PathProblem::Absent)
         ));
         assert!(matches!(
-            resolve(&root, "sub"),
-            Err(PathProblem::Missing(_))
+            resolve(&root, "sub", "images folder"),
+            Err(PathProblem::Unusable(_))
         ));
-        assert!(matches!(resolve(&root, ""), Err(PathProblem::Invalid(_))));
+        assert!(matches!(
+            resolve(&root, "", "images folder"),
+            Err(PathProblem::Invalid(_))
+        ));
         std::os::unix::fs::symlink(dir.path().join("secret.jpg"), root.join("link.jpg"))
             .expect("symlink");
         assert!(matches!(
-            resolve(&root, "link.jpg"),
+            resolve(&root, "link.jpg", "images folder"),
             Err(PathProblem::Invalid(_))
         ));
         std::os::unix::fs::symlink(root.join("sub/a.jpg"), root.join("inside.jpg"))
             .expect("symlink");
-        assert!(resolve(&root, "inside.jpg").is_ok());
+        assert!(resolve(&root, "inside.jpg", "images folder").is_ok());
     }
 
     #[test]
@@ -151,13 +194,13 @@ mod tests {
         std::fs::write(root.join("sub/a.jpg"), b"inside").expect("write");
         std::fs::write(dir.path().join("secret.jpg"), b"secret").expect("write");
         let root = root.canonicalize().expect("canon");
-        let checked = resolve(&root, "sub/a.jpg").expect("inside");
-        assert!(open_checked(&root, &checked).is_ok());
+        let checked = resolve(&root, "sub/a.jpg", "images folder").expect("inside");
+        assert!(open_checked(&root, &checked, "images folder").is_ok());
         // The file swapped for a symlink to a file outside, after the check.
         std::fs::remove_file(&checked).expect("rm");
         std::os::unix::fs::symlink(dir.path().join("secret.jpg"), &checked).expect("symlink");
         assert!(matches!(
-            open_checked(&root, &checked),
+            open_checked(&root, &checked, "images folder"),
             Err(PathProblem::Invalid(_))
         ));
         // Its folder swapped for a symlink to a folder outside.
@@ -166,7 +209,7 @@ mod tests {
         std::fs::create_dir(dir.path().join("elsewhere")).expect("mkdir");
         std::fs::write(dir.path().join("elsewhere/a.jpg"), b"outside").expect("write");
         std::os::unix::fs::symlink(dir.path().join("elsewhere"), root.join("sub")).expect("ln");
-        match open_checked(&root, &checked) {
+        match open_checked(&root, &checked, "images folder") {
             Err(PathProblem::Invalid(d)) => assert!(d.contains("outside"), "{d}"),
             other => panic!("{other:?}"),
         }
@@ -177,8 +220,8 @@ mod tests {
             .status()
             .expect("mkfifo");
         assert!(made.success());
-        match open_checked(&root, &fifo) {
-            Err(PathProblem::Missing(d)) => assert!(d.contains("not a regular file"), "{d}"),
+        match open_checked(&root, &fifo, "images folder") {
+            Err(PathProblem::Unusable(d)) => assert!(d.contains("not a regular file"), "{d}"),
             other => panic!("{other:?}"),
         }
     }
