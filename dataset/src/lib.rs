@@ -34,8 +34,8 @@ pub use schema::{
     shard_schema,
 };
 pub use writer::{
-    RejectWriter, ShardConfig, ShardWriter, check_file, encode_shard, folder_of, hash_file, hex,
-    peak_rss_mib, write_atomically,
+    RejectWriter, ShardConfig, ShardWriter, check_file, create_temporary, encode_shard, folder_of,
+    hash_file, hex, peak_rss_mib, write_atomically,
 };
 
 use std::path::PathBuf;

@@ -63,6 +63,30 @@ fn tmp_name(path: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// Creates the temporary file `tmp` for writing, exclusively: whatever already sits at that
+/// name (a stale one of tpp's from a killed run, or a link or FIFO put there) is unlinked, not
+/// followed or waited on, and the new file is created with `O_EXCL | O_NOFOLLOW`, so that the
+/// bytes written go into a file this call made. A folder there is an error.
+pub fn create_temporary(tmp: &Path) -> Result<File, Error> {
+    use std::os::unix::fs::OpenOptionsExt;
+    match fs::symlink_metadata(tmp) {
+        Ok(m) if m.is_dir() => {
+            return Err(Error::Invalid {
+                path: tmp.to_path_buf(),
+                detail: "a folder sits at the temporary file's name".into(),
+            });
+        }
+        Ok(_) => fs::remove_file(tmp).map_err(io("remove the stale", tmp))?,
+        Err(_) => {}
+    }
+    fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+        .open(tmp)
+        .map_err(io("create", tmp))
+}
+
 /// Makes a rename in `dir` durable.
 /// The folder a file is in; `.` for a bare file name (whose `parent()` is the empty path).
 pub fn folder_of(path: &Path) -> &Path {
@@ -81,7 +105,7 @@ fn sync_dir(dir: &Path) -> Result<(), Error> {
 /// Writes `bytes` to `path` through a temporary file: write, fsync, rename, fsync the folder.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     let tmp = tmp_name(path);
-    let mut f = File::create(&tmp).map_err(io("create", &tmp))?;
+    let mut f = create_temporary(&tmp)?;
     f.write_all(bytes).map_err(io("write", &tmp))?;
     f.sync_all().map_err(io("fsync", &tmp))?;
     drop(f);
@@ -357,7 +381,7 @@ impl RejectWriter {
     ) -> Result<Self, Error> {
         let path = path.to_path_buf();
         let tmp = tmp_name(&path);
-        let file = File::create(&tmp).map_err(io("create", &tmp))?;
+        let file = create_temporary(&tmp)?;
         let pq = |op| {
             let path = tmp.clone();
             move |source| Error::Parquet { op, path, source }
@@ -437,5 +461,36 @@ impl RejectWriter {
             bytes,
             sha256,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn what_sits_at_the_temporary_name_is_neither_followed_nor_waited_on() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let out = dir.path().join("manifest.json");
+        let victim = dir.path().join("victim");
+        fs::write(&victim, b"mine").expect("write");
+        // A link at the temporary name: the victim keeps its bytes.
+        std::os::unix::fs::symlink(&victim, dir.path().join("manifest.json.tmp")).expect("ln");
+        write_atomically(&out, b"one").expect("write");
+        assert_eq!(fs::read(&victim).expect("read"), b"mine");
+        assert_eq!(fs::read(&out).expect("read"), b"one");
+        // A FIFO there: no wait (a plain create would block until a reader came).
+        let made = std::process::Command::new("mkfifo")
+            .arg(dir.path().join("manifest.json.tmp"))
+            .status()
+            .expect("mkfifo");
+        assert!(made.success());
+        write_atomically(&out, b"two").expect("write");
+        assert_eq!(fs::read(&out).expect("read"), b"two");
+        // A folder there is an error naming it, and the file keeps its bytes.
+        fs::create_dir(dir.path().join("manifest.json.tmp")).expect("mkdir");
+        let e = write_atomically(&out, b"three").expect_err("a folder");
+        assert!(e.to_string().contains("manifest.json.tmp"), "{e}");
+        assert_eq!(fs::read(&out).expect("read"), b"two");
     }
 }

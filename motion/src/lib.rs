@@ -702,6 +702,26 @@ fn claim(out: &Path) -> Result<()> {
             out.display()
         )));
     };
+    // A file named like a shard this import may write, that the earlier import does not list,
+    // is someone else's: refused, never overwritten.
+    let listed: std::collections::HashSet<&str> = m
+        .shards
+        .iter()
+        .chain(std::iter::once(&m.rejected))
+        .map(|f| f.path.as_str())
+        .collect();
+    if let Ok(entries) = std::fs::read_dir(out.join("shards")) {
+        for e in entries.flatten() {
+            let rel = format!("shards/{}", e.file_name().to_string_lossy());
+            if MotionManifest::is_own_file(&rel) && !listed.contains(rel.as_str()) {
+                return Err(Error::User(format!(
+                    "--out {}: {rel} is not one of the files its manifest lists, and an import \
+                     would write over it; move it away or use a new folder",
+                    out.display()
+                )));
+            }
+        }
+    }
     // Only what the earlier import lists and an import names so (never a path out of the
     // folder, whatever the manifest says), then its manifest.
     for f in m.shards.iter().chain(std::iter::once(&m.rejected)) {

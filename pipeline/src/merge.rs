@@ -358,10 +358,12 @@ fn move_file(m: &Move) -> Result<()> {
         Ok(()) => Ok(()),
         Err(e) if e.kind() == std::io::ErrorKind::CrossesDevices => {
             let tmp = m.to.with_extension("parquet.tmp");
-            std::fs::copy(&m.from, &tmp).map_err(Error::io("copy", &m.from))?;
-            std::fs::File::open(&tmp)
-                .and_then(|f| f.sync_all())
-                .map_err(Error::io("sync", &tmp))?;
+            let mut out = dataset::create_temporary(&tmp)?;
+            std::fs::File::open(&m.from)
+                .and_then(|mut from| std::io::copy(&mut from, &mut out))
+                .and_then(|_| out.sync_all())
+                .map_err(Error::io("copy", &m.from))?;
+            drop(out);
             std::fs::rename(&tmp, &m.to).map_err(Error::io("rename", &tmp))?;
             std::fs::remove_file(&m.from).map_err(Error::io("remove", &m.from))
         }

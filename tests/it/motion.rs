@@ -202,12 +202,28 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
     let manifest = out.join("manifest.json");
     let mut m: serde_json::Value = serde_json::from_slice(&read(&manifest)).expect("json");
     std::fs::create_dir(out.join("shards/motions-x")).expect("mkdir");
-    m["shards"][0]["path"] = "shards/motions-x/../../../victim.parquet".into();
+    let mut attack = m["shards"][0].clone();
+    attack["path"] = "shards/motions-x/../../../victim.parquet".into();
+    m["shards"].as_array_mut().expect("shards").push(attack);
     m["rejected"]["path"] = "shards/mine.parquet".into();
     std::fs::write(&manifest, serde_json::to_vec(&m).expect("json")).expect("write");
     expect_code(&t.import(&out, &[]), 0);
     assert_eq!(read(&victim), b"keep");
     assert_eq!(read(&out.join("shards/mine.parquet")), b"mine");
+
+    // A file named like a shard the import would write, not listed: refused, kept.
+    std::fs::write(out.join("shards/motions-00007.parquet"), b"not tpp's").expect("write");
+    let o = t.import(&out, &["--shard-rows", "2"]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("shards/motions-00007.parquet is not one of"),
+        "{err}"
+    );
+    assert_eq!(
+        read(&out.join("shards/motions-00007.parquet")),
+        b"not tpp's"
+    );
 }
 
 #[test]

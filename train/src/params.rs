@@ -31,6 +31,15 @@ pub enum ParamsError {
         /// What is wrong.
         detail: String,
     },
+    /// Writing the file (through its temporary name, then renamed into place) failed.
+    #[error("failed to write {path}")]
+    Write {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What failed.
+        #[source]
+        source: dataset::Error,
+    },
     /// A parameter could not be read back from the device (a backend failure).
     #[error("the tensor backend failed to read parameter {name} back as f32 ({detail})")]
     Device {
@@ -150,14 +159,9 @@ pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
         path: path.to_path_buf(),
         detail: e.to_string(),
     })?;
-    let tmp = path.with_extension("safetensors.tmp");
-    std::fs::write(&tmp, data).map_err(|source| ParamsError::Io {
-        op: "write",
-        path: tmp.clone(),
-        source,
-    })?;
-    std::fs::rename(&tmp, path).map_err(|source| ParamsError::Io {
-        op: "rename",
+    // Exclusive temporary file, fsync, rename, fsync the folder: a checkpoint killed half-way
+    // leaves the old weights, and nothing at the temporary name is followed.
+    dataset::write_atomically(path, &data).map_err(|source| ParamsError::Write {
         path: path.to_path_buf(),
         source,
     })
