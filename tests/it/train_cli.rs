@@ -638,6 +638,23 @@ fn bad_input_is_named() {
     let out = sample(&run, &f.path("no/such/dir/x.npz"), &["--prompt", "fine"]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
+
+    // An --out that holds someone's files is refused before anything is written (a run never
+    // writes over, or prunes, what it did not write).
+    let theirs = f.path("theirs");
+    std::fs::create_dir_all(theirs.join("checkpoints/keep")).expect("mkdir");
+    std::fs::write(theirs.join("config.json"), b"their config").expect("write");
+    std::fs::write(theirs.join("notes.txt"), b"mine").expect("write");
+    let out = train(&f.out(), &theirs, &["--steps", "2"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("checkpoints/keep, notes.txt") && err.contains("use another --out"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(theirs.join("config.json")).expect("read"), b"their config");
+    assert!(theirs.join("checkpoints/keep").is_dir());
+    assert_eq!(std::fs::read_dir(&theirs).expect("ls").count(), 3, "nothing added");
 }
 
 /// Steps and losses of a run's metrics log.

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use crate::collective::World;
 use crate::data::{Normalization, ShardRows, ShardStream, SkippedRow};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
-use crate::error::{TrainError, io};
+use crate::error::TrainError;
 use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::params;
 use crate::pose::model::PoseUNetConfig;
@@ -454,6 +454,7 @@ fn open_run(
         config: mcfg.clone(),
         unconditional: !data.unconditional.is_empty(),
     };
+    crate::run::files::claim_run(run)?;
     let ckpt_path = run.join("checkpoint.json");
     let all: Vec<PathBuf> = data
         .shards
@@ -485,7 +486,6 @@ fn open_run(
             mcfg.frames,
         )?;
         let norm = scan.norm;
-        std::fs::create_dir_all(run).map_err(io("create", run))?;
         write_json(&run.join("text_encoder.json"), &text_record)?;
         write_json(&run.join("normalization.json"), &norm)?;
         write_json(&run.join("config.json"), &model_cfg)?;

@@ -22,7 +22,7 @@ use pose::POSE_DIM;
 use crate::collective::World;
 use crate::data::{Normalization, PoseRow, ShardStream};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
-use crate::error::{TrainError, io};
+use crate::error::TrainError;
 use crate::params;
 use crate::pose::model::{PoseUNet, PoseUNetConfig};
 use crate::rng::Rng;
@@ -58,7 +58,7 @@ fn open_run(
     text_dir: &Path,
     device: &Device,
 ) -> Result<(RunState<PoseUNet>, Held), TrainError> {
-    std::fs::create_dir_all(run).map_err(io("create", run))?;
+    crate::run::files::claim_run(run)?;
     let text_record = TextEncoderRecord::of(text_dir, encoder)?;
     let text_path = run.join("text_encoder.json");
     if text_path.exists() {

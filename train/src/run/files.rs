@@ -39,6 +39,77 @@ fn one() -> usize {
 /// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
 /// pointing at it, then the older folders go and the run's top-level copies are refreshed. A
 /// kill at any point leaves a `checkpoint.json` whose folder is complete.
+/// Every name a run folder's top level may hold: what the trainers and `tpp train` write.
+pub const RUN_FILES: &[&str] = &[
+    "checkpoint.json",
+    "checkpoints",
+    "config.json",
+    "data.json",
+    "ema.safetensors",
+    "loss.png",
+    "metrics.jsonl",
+    "model.safetensors",
+    "motion.json",
+    "normalization.json",
+    "skipped_rows.jsonl",
+    "text_encoder.json",
+    "train.json",
+];
+
+/// Whether `name` is a checkpoint folder's (`step-NNNNNNNN`).
+fn is_step_folder(name: &str) -> bool {
+    name.strip_prefix("step-")
+        .is_some_and(|n| n.len() == 8 && n.bytes().all(|b| b.is_ascii_digit()))
+}
+
+/// Claims `run` for a run: a new or empty folder (made here), or one that holds only a run's
+/// files ([`RUN_FILES`], their `.tmp`s, `checkpoints/step-NNNNNNNN`), which the caller then
+/// resumes or, without a checkpoint, starts over. A folder with anything else in it is
+/// refused, naming what is there, before anything is written: a run never writes over or
+/// deletes a file it did not write.
+pub(crate) fn claim_run(run: &Path) -> Result<(), TrainError> {
+    let entries = match std::fs::read_dir(run) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return std::fs::create_dir_all(run).map_err(io("create", run));
+        }
+        Err(e) => return Err(io("list", run)(e)),
+    };
+    let mut foreign = Vec::new();
+    for e in entries {
+        let name = e.map_err(io("list", run))?.file_name();
+        let name = name.to_string_lossy();
+        let base = name.strip_suffix(".tmp").unwrap_or(&name);
+        if !RUN_FILES.contains(&base) {
+            foreign.push(name.into_owned());
+        }
+    }
+    if let Ok(steps) = std::fs::read_dir(run.join("checkpoints")) {
+        for e in steps.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if !is_step_folder(&name) {
+                foreign.push(format!("checkpoints/{name}"));
+            }
+        }
+    }
+    if foreign.is_empty() {
+        return Ok(());
+    }
+    foreign.sort();
+    let shown: Vec<&str> = foreign.iter().take(5).map(String::as_str).collect();
+    Err(TrainError::Config(format!(
+        "--out {} holds files a tpp run does not write ({}{}): a run folder is new, empty, or \
+         a tpp run's; use another --out",
+        run.display(),
+        shown.join(", "),
+        if foreign.len() > shown.len() {
+            format!(" and {} more", foreign.len() - shown.len())
+        } else {
+            String::new()
+        }
+    )))
+}
+
 pub(crate) fn write_checkpoint<M: burn::module::Module>(
     run: &Path,
     ck: &Checkpoint,
@@ -56,8 +127,9 @@ pub(crate) fn write_checkpoint<M: burn::module::Module>(
     save_optimizer(&dir.join("optimizer.bin"))?;
     dataset::write_json(&run.join("checkpoint.json"), ck, "checkpoint")?;
     let all = run.join("checkpoints");
+    // Older checkpoint folders go; nothing else under checkpoints/ is the run's to delete.
     for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
-        if e.path() != dir {
+        if e.path() != dir && is_step_folder(&e.file_name().to_string_lossy()) {
             std::fs::remove_dir_all(e.path()).map_err(io("remove", &e.path()))?;
         }
     }
