@@ -378,7 +378,11 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
                 .map_err(|_| format!("bad shape {shape_text}"))
         })
         .collect::<Result<_, _>>()?;
-    let n: usize = shape.iter().product();
+    // Checked: a crafted shape must not wrap to a small count.
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| format!("shape {shape_text} has more elements than memory can address"))?;
     let body = &b[start + len..];
     let (order, kind, width) = {
         let mut c = descr.chars();
@@ -388,9 +392,17 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         (order, kind, width)
     };
     let big = order == '>';
-    let need = n
-        .checked_mul(if kind == 'U' { 4 * width } else { width })
-        .ok_or("array too large")?;
+    if width == 0 {
+        return Err(format!("dtype {descr} has zero-width items"));
+    }
+    let item = if kind == 'U' {
+        width
+            .checked_mul(4)
+            .ok_or_else(|| format!("dtype {descr} is too wide"))?
+    } else {
+        width
+    };
+    let need = n.checked_mul(item).ok_or("array too large")?;
     if !matches!(kind, 'f' | 'i' | 'u' | 'b' | 'U' | 'S') {
         return Ok(NpyArray {
             shape,
@@ -403,7 +415,7 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
             body.len()
         ));
     }
-    let chunks = || body[..need].chunks_exact(if kind == 'U' { 4 * width } else { width });
+    let chunks = || body[..need].chunks_exact(item);
     macro_rules! nums {
         ($t:ty, $w:expr) => {
             chunks()
@@ -464,6 +476,72 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A small fuzz harness over the `.npy` header: crafted headers (degenerate dtypes,
+    /// overflowing shapes, truncations) and many random mutations of a valid file are errors
+    /// or arrays, never a panic. Deterministic (a fixed generator), bounded (a few thousand
+    /// cases, milliseconds).
+    #[test]
+    fn no_npy_header_makes_the_reader_panic() {
+        let npy_with = |header: &str, body: &[u8]| {
+            let mut h = header.to_string();
+            while (10 + h.len() + 1) % 64 != 0 {
+                h.push(' ');
+            }
+            h.push('\n');
+            let mut b = b"\x93NUMPY\x01\x00".to_vec();
+            b.extend((h.len() as u16).to_le_bytes());
+            b.extend(h.as_bytes());
+            b.extend(body);
+            b
+        };
+        let crafted = [
+            "{'descr': '<f0', 'fortran_order': False, 'shape': (3,), }",
+            "{'descr': '|S0', 'fortran_order': False, 'shape': (3,), }",
+            "{'descr': '<U0', 'fortran_order': False, 'shape': (3,), }",
+            "{'descr': '<U9223372036854775807', 'fortran_order': False, 'shape': (3,), }",
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (4294967296, 4294967296, 16), }",
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (18446744073709551615,), }",
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (-1,), }",
+            "{'descr': '', 'fortran_order': False, 'shape': (1,), }",
+            "{'descr': '<', 'fortran_order': False, 'shape': (1,), }",
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 3), }",
+        ];
+        for h in crafted {
+            let _ = parse_npy(&npy_with(h, &[0u8; 16]));
+        }
+        for h in &crafted[..5] {
+            assert!(parse_npy(&npy_with(h, &[0u8; 16])).is_err(), "{h}");
+        }
+        let valid = npy_with(
+            "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 2), }",
+            &[0u8; 16],
+        );
+        assert!(parse_npy(&valid).is_ok());
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for _ in 0..5000 {
+            let mut b = valid.clone();
+            for _ in 0..(next() % 4 + 1) {
+                let i = (next() as usize) % b.len();
+                b[i] = match next() % 4 {
+                    0 => next() as u8,
+                    1 => b"0123456789(),'<>|fiuUSb "[(next() % 24) as usize],
+                    2 => 0xff,
+                    _ => 0,
+                };
+            }
+            if next() % 5 == 0 {
+                b.truncate((next() as usize) % b.len());
+            }
+            let _ = parse_npy(&b);
+        }
+    }
 
     #[test]
     fn what_the_writer_writes_the_reader_reads() {

@@ -652,9 +652,16 @@ fn bad_input_is_named() {
         err.contains("checkpoints/keep, notes.txt") && err.contains("use another --out"),
         "{err}"
     );
-    assert_eq!(std::fs::read(theirs.join("config.json")).expect("read"), b"their config");
+    assert_eq!(
+        std::fs::read(theirs.join("config.json")).expect("read"),
+        b"their config"
+    );
     assert!(theirs.join("checkpoints/keep").is_dir());
-    assert_eq!(std::fs::read_dir(&theirs).expect("ls").count(), 3, "nothing added");
+    assert_eq!(
+        std::fs::read_dir(&theirs).expect("ls").count(),
+        3,
+        "nothing added"
+    );
 }
 
 /// Steps and losses of a run's metrics log.
