@@ -58,9 +58,17 @@ impl InspectArgs {
     }
 }
 
+/// Checks an output of `--render`/`--plot` before any drawing: never the inspected data (or
+/// inside it), nor the images folder ([`crate::outputs::check`]).
+fn check_out(args: &InspectArgs, flag: &str, out: &std::path::Path) -> Result<()> {
+    let mut inputs: Vec<(&str, &std::path::Path)> = vec![("the inspected data", &args.path)];
+    inputs.extend(args.images.as_deref().map(|p| ("the images folder", p)));
+    crate::outputs::check(&[(flag, out)], &inputs)
+}
+
 fn write_png(path: &std::path::Path, img: &opencv::core::Mat) -> Result<()> {
     let bytes = report::draw::png(img).context("encoding the PNG")?;
-    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+    dataset::write_atomically(path, &bytes).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs `tpp inspect`; returns the exit code (3 when `--verify` finds problems).
@@ -74,6 +82,7 @@ pub fn run(args: &InspectArgs) -> Result<u8> {
             .out
             .as_ref()
             .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
+        check_out(args, "--out", out)?;
         render(&d, key, args.images.as_deref(), args.max_pixels(), out)?;
         if !args.quiet {
             eprintln!("tpp: drew `{key}` into {}", out.display());
@@ -81,6 +90,7 @@ pub fn run(args: &InspectArgs) -> Result<u8> {
         return Ok(0);
     }
     if let Some(out) = &args.plot {
+        check_out(args, "--plot", out)?;
         let n = plot(&d, out)?;
         if !args.quiet {
             eprintln!("tpp: plotted {n} rows into {}", out.display());
@@ -205,6 +215,7 @@ fn motions(args: &InspectArgs) -> Result<u8> {
             .out
             .as_ref()
             .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
+        check_out(args, "--out", out)?;
         let r = report::motions::find_motion(&m, key)?;
         let title = match r.captions.first() {
             Some(c) => format!("{key}: {c}"),

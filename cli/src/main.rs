@@ -10,6 +10,7 @@ mod exit;
 mod inspect;
 mod merge;
 mod motion;
+mod outputs;
 mod progress;
 mod sample;
 mod sample_motion;

@@ -163,20 +163,6 @@ pub struct SampleSummary {
     pub frame: &'static str,
 }
 
-/// Refuses an output path whose folder does not exist, naming the flag.
-pub(crate) fn check_writable(path: &Path, what: &str) -> Result<()> {
-    let parent = dataset::folder_of(path);
-    if !parent.is_dir() {
-        return Err(UserError(format!(
-            "{what} {}: folder {} does not exist",
-            path.display(),
-            parent.display()
-        ))
-        .into());
-    }
-    Ok(())
-}
-
 /// Samples and writes.
 pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
     if req.prompts.is_empty() {
@@ -186,10 +172,11 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
         return Err(UserError("--num and --steps must be at least 1".into()).into());
     }
     check_run(&req.run, "tpp train pose --data DATA --out RUN")?;
-    check_writable(&req.out, "--out")?;
-    if let Some(p) = &req.png {
-        check_writable(p, "--png")?;
-    }
+    let mut outs: Vec<(&str, &Path)> = vec![("--out", &req.out)];
+    outs.extend(req.png.as_deref().map(|p| ("--png", p)));
+    let mut ins: Vec<(&str, &Path)> = vec![("the run folder", &req.run)];
+    ins.extend(req.text_encoder.as_deref().map(|p| ("the text encoder", p)));
+    crate::outputs::check(&outs, &ins)?;
     let device = crate::train::device()?;
     let run = Run::load(&req.run, req.text_encoder.as_deref(), &device)?;
     let prompts: Vec<&str> = req.prompts.iter().map(String::as_str).collect();

@@ -20,7 +20,7 @@ use train::motion::MotionRun;
 use train::sampling::SampleConfig;
 
 use crate::exit::UserError;
-use crate::sample::{SamplerArg, check_writable};
+use crate::sample::SamplerArg;
 
 /// The rate of every stage-2 motion (HumanML3D's).
 pub const FPS: f64 = 20.0;
@@ -130,16 +130,18 @@ fn numbered(path: &Path, i: usize, total: usize) -> PathBuf {
 
 /// Runs `tpp sample motion`.
 pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
-    for (p, flag) in [
-        (Some(&a.out), "--out"),
-        (a.bvh.as_ref(), "--bvh"),
-        (a.gif.as_ref(), "--gif"),
-        (a.png.as_ref(), "--png"),
-    ] {
-        if let Some(p) = p {
-            check_writable(p, flag)?;
-        }
-    }
+    let outs: Vec<(&str, &Path)> = [
+        ("--out", Some(a.out.as_path())),
+        ("--bvh", a.bvh.as_deref()),
+        ("--gif", a.gif.as_deref()),
+        ("--png", a.png.as_deref()),
+    ]
+    .into_iter()
+    .filter_map(|(flag, p)| p.map(|p| (flag, p)))
+    .collect();
+    let mut ins: Vec<(&str, &Path)> = vec![("the run folder", &a.run)];
+    ins.extend(a.text_encoder.as_deref().map(|p| ("the text encoder", p)));
+    crate::outputs::check(&outs, &ins)?;
     if a.prompts.iter().any(|p| p.trim().is_empty()) {
         return Err(UserError(
             "--prompt is empty (an unconditional sample is --guidance 0 with any prompt)".into(),

@@ -263,6 +263,19 @@ fn plot_draws_bars_in_the_bins_that_hold_the_data() {
     ]));
     let img = decode_png(&png);
     assert_eq!((img.cols(), img.rows()), PlotLayout::size());
+    // Never onto the inspected data: its manifest keeps its bytes.
+    let manifest = std::fs::read(out.join("manifest.json")).expect("read");
+    let o = inspect(&[
+        out.to_str().expect("utf8"),
+        "--plot",
+        out.join("manifest.json").to_str().expect("utf8"),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("outputs never land on inputs"));
+    assert_eq!(
+        std::fs::read(out.join("manifest.json")).expect("read"),
+        manifest
+    );
     let rows = read_shards(&out);
     let area = PlotLayout::bars(PlotLayout::panel(Panel::Score));
     let mut counts = [0u32; PlotLayout::BINS];

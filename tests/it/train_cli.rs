@@ -662,6 +662,20 @@ fn bad_input_is_named() {
         3,
         "nothing added"
     );
+
+    // Outputs never land on inputs or on what is not a regular file, checked before sampling.
+    let weights = std::fs::read(run.join("ema.safetensors")).expect("read");
+    let out = sample(&run, &run.join("ema.safetensors"), &["--prompt", "fine"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("outputs never land on inputs"), "{err}");
+    assert_eq!(
+        std::fs::read(run.join("ema.safetensors")).expect("read"),
+        weights
+    );
+    let out = sample(&run, Path::new("/dev/null"), &["--prompt", "fine"]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("is a device"));
 }
 
 /// Steps and losses of a run's metrics log.
