@@ -103,7 +103,7 @@ pub struct BuildArgs {
     /// zstd level of the shards.
     #[arg(long, default_value_t = ShardConfig::ZSTD_LEVEL)]
     zstd_level: i32,
-    /// Build only part I of N (0-based): the rows whose key hashes to I (see the README); or
+    /// Build only part I of N (0-based): the rows whose key hashes to I (see docs/build.md); or
     /// `auto`, from Slurm array or Kubernetes indexed-job variables.
     #[arg(long, value_name = "I/N|auto")]
     part: Option<String>,

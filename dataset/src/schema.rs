@@ -115,7 +115,7 @@ pub struct PoseRecord {
     pub height: i32,
 }
 
-/// Why a CSV row did not become a sample (a closed set; the README lists each code).
+/// Why a CSV row did not become a sample (a closed set; docs/inspect.md lists each code).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum Reason {
     /// The CSV record lacks a required column or is not valid UTF-8.

@@ -96,7 +96,7 @@ impl Default for FilterConfig {
     }
 }
 
-/// Why the filter turned an image down (a closed set; see the reason codes in the README).
+/// Why the filter turned an image down (a closed set; docs/inspect.md lists the reason codes).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rejection {
     /// No detection at the person score.
