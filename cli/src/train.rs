@@ -51,8 +51,12 @@ pub struct TrainMotionArgs {
     /// null text); repeat for several.
     #[arg(long)]
     unconditional: Vec<PathBuf>,
-    /// Share of each batch drawn from --unconditional.
-    #[arg(long, default_value_t = train::motion::MotionTrainConfig::UNCONDITIONAL_SHARE)]
+    /// Share of each batch drawn from --unconditional (refused without it).
+    #[arg(
+        long,
+        requires = "unconditional",
+        default_value_t = train::motion::MotionTrainConfig::UNCONDITIONAL_SHARE
+    )]
     unconditional_share: f64,
     /// The longest window of an example, in frames at 20 fps (HumanML3D's 196 by default).
     #[arg(long, default_value_t = train::motion::MotionTrainConfig::FRAMES)]

@@ -48,6 +48,32 @@ pub fn joint_6d(pose: &Pose, j: usize) -> [f32; 6] {
     out
 }
 
+/// The largest translation component a pose may have, metres: a person is never 10 km from the
+/// origin of its own capture (or of the camera that saw it).
+pub const MAX_TRANSLATION_M: f32 = 1.0e4;
+
+/// What makes `pose` unusable for training, if anything: a value that is not finite, a joint
+/// whose 6D rotation is not orthonormal or not a proper rotation (within
+/// [`rotation::ROTATION_TOLERANCE`], the rule of `tpp inspect --verify`), or a translation
+/// beyond [`MAX_TRANSLATION_M`].
+pub fn pose_problem(pose: &Pose) -> Option<String> {
+    if let Some(k) = pose.iter().position(|v| !v.is_finite()) {
+        return Some(format!("channel {k} is {}", pose[k]));
+    }
+    for j in 0..JOINTS {
+        if let Some(why) = rotation::sixd_problem(&joint_6d(pose, j)) {
+            return Some(format!("joint {j}: {why}"));
+        }
+    }
+    let t = &pose[TRANSLATION];
+    if t.iter().any(|v| v.abs() > MAX_TRANSLATION_M) {
+        return Some(format!(
+            "translation {t:?} is more than {MAX_TRANSLATION_M} m from the origin"
+        ));
+    }
+    None
+}
+
 /// A frame's translation.
 pub fn translation(pose: &Pose) -> [f32; 3] {
     [
@@ -87,6 +113,27 @@ pub fn body_angle(a: &Pose, b: &Pose) -> Option<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pose_that_is_not_one_is_named() {
+        let rest = skeleton::rest_pose();
+        assert_eq!(pose_problem(&rest), None);
+        let mut p = rest;
+        p[3] = f32::NAN;
+        assert_eq!(pose_problem(&p).as_deref(), Some("channel 3 is NaN"));
+        let mut p = rest;
+        p[6 * 4..6 * 5].fill(0.0);
+        assert!(pose_problem(&p).is_some_and(|w| w.starts_with("joint 4:")));
+        let mut p = rest;
+        p[TRANSLATION.start + 1] = 1e30;
+        assert!(pose_problem(&p).is_some_and(|w| w.contains("from the origin")));
+        // Scaled columns are not a rotation, however finite.
+        let mut p = rest;
+        for v in &mut p[..6] {
+            *v *= 1e15;
+        }
+        assert!(pose_problem(&p).is_some_and(|w| w.starts_with("joint 0:")));
+    }
 
     #[test]
     fn the_ranges_tile_the_frame_in_order() {

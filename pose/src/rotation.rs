@@ -126,6 +126,29 @@ pub fn rotation_error(m: &Mat3) -> f32 {
     err.max((det - 1.0).abs())
 }
 
+/// Tolerance for the 6D columns' norms and dot product, and for decoded rotations.
+pub const ROTATION_TOLERANCE: f32 = 1e-3;
+
+/// What is wrong with a 6D rotation, if anything: columns not orthonormal (within
+/// [`ROTATION_TOLERANCE`]), or not decoding to a proper rotation.
+pub fn sixd_problem(d: &[f32; 6]) -> Option<String> {
+    let n1 = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    let n2 = (d[3] * d[3] + d[4] * d[4] + d[5] * d[5]).sqrt();
+    let dot = d[0] * d[3] + d[1] * d[4] + d[2] * d[5];
+    if (n1 - 1.0).abs() > ROTATION_TOLERANCE
+        || (n2 - 1.0).abs() > ROTATION_TOLERANCE
+        || dot.abs() > ROTATION_TOLERANCE
+    {
+        return Some(format!(
+            "6D columns are not orthonormal (|c1| {n1:.4}, |c2| {n2:.4}, c1·c2 {dot:.4})"
+        ));
+    }
+    match sixd_to_matrix(d) {
+        Some(m) if rotation_error(&m) <= ROTATION_TOLERANCE => None,
+        _ => Some("6D does not decode to a proper rotation".into()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

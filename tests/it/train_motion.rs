@@ -261,6 +261,11 @@ fn bad_input_is_named_and_writes_nothing() {
         train(&st.motions, &st.root.join("nowhere"), &[]),
         "no such run folder",
     );
+    // A setting that would be ignored is refused instead.
+    refused(
+        train(&st.motions, &st.stage1, &["--unconditional-share", "0.5"]),
+        "--unconditional <UNCONDITIONAL>",
+    );
     refused(
         train(&st.root.join("no-motions"), &st.stage1, &[]),
         "no-motions: no such file or folder (give a `tpp motion import --out` folder",

@@ -120,8 +120,9 @@ pub struct SkippedRow {
     pub row: usize,
     /// The row's key.
     pub key: String,
-    /// `caption_without_tokens`, `non_finite_pose`, or `malformed_row` (a list of the wrong
-    /// length, a null).
+    /// `caption_without_tokens`, `non_finite_pose`, `implausible_pose` (a 6D rotation that is
+    /// not one, a translation beyond `pose::MAX_TRANSLATION_M`: `pose::pose_problem`),
+    /// `malformed_row` (a list of the wrong length, a null); stage 2 also `empty_motion`.
     pub reason: String,
 }
 
@@ -233,6 +234,9 @@ fn read(path: &Path, enc: &TextEncoder, frame: Frame) -> Result<ShardRows<PoseRo
             "caption_without_tokens"
         } else if r.pose.iter().any(|v| !v.is_finite()) {
             "non_finite_pose"
+        } else if pose::pose_problem(&r.pose).is_some() {
+            // The rule of `inspect --verify`: a row it flags never sets the normalisation.
+            "implausible_pose"
         } else {
             keep.push(PoseRow {
                 key: r.key,

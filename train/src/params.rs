@@ -220,18 +220,33 @@ pub fn load<M: Module>(m: M, path: &Path, device: &Device) -> Result<M, ParamsEr
         path: path.to_path_buf(),
         detail: e.to_string(),
     })?;
+    // Every tensor f32 and finite: a file of another dtype is not reinterpreted, and weights
+    // that hold NaN or inf (a diverged run) are refused by name rather than trained or sampled
+    // from (every step would be skipped, every sample NaN).
+    let invalid = |detail: String| ParamsError::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    };
     let values = st
         .tensors()
         .into_iter()
         .map(|(n, v)| {
+            if v.dtype() != safetensors::Dtype::F32 {
+                return Err(invalid(format!("{n} is {:?}, not F32", v.dtype())));
+            }
             let d: Vec<f32> = v
                 .data()
                 .chunks_exact(4)
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect();
-            (n, (v.shape().to_vec(), d))
+            if let Some(x) = d.iter().find(|x| !x.is_finite()) {
+                return Err(invalid(format!(
+                    "{n} holds {x}: the weights are not finite (a diverged run?)"
+                )));
+            }
+            Ok((n, (v.shape().to_vec(), d)))
         })
-        .collect();
+        .collect::<Result<_, ParamsError>>()?;
     let ids = st_ids(&bytes);
     let mut l = Load {
         path: Vec::new(),
@@ -402,6 +417,14 @@ mod tests {
             .with_groups(8);
         let err = load(other.init(&device).expect("valid"), &file, &device).expect_err("must fail");
         assert!(err.to_string().contains("has shape"), "{err}");
+        // Weights that are not finite are refused, naming the tensor: a diverged run is not
+        // trained on or sampled from.
+        let mut bytes = std::fs::read(&file).expect("read");
+        let n = bytes.len();
+        bytes[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
+        std::fs::write(&file, &bytes).expect("write");
+        let err = load(cfg().init(&device).expect("valid"), &file, &device).expect_err("NaN");
+        assert!(err.to_string().contains("holds NaN"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
     }
 

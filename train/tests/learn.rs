@@ -300,14 +300,18 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         posed(&[(16, [0.0, 0.0, 1.4])]),
         posed(&[(4, [1.6, 0.0, 0.0])]),
     ];
-    // Two rows the trainer must leave out and record: a caption of spaces (no tokens) and a
-    // pose holding a NaN.
+    // Three rows the trainer must leave out and record: a caption of spaces (no tokens), a
+    // pose holding a NaN, and a finite pose whose root rotation is all zeros (which
+    // `inspect --verify` flags: it would otherwise set the normalisation).
     let shards = shards_of(
         dir.path(),
         (0..30).map(|i| {
             let mut pose = poses[i % 2];
             if i == 13 {
                 pose[40] = f32::NAN;
+            }
+            if i == 21 {
+                pose[..6].fill(0.0);
             }
             let caption = if i == 7 { "   " } else { captions[i % 2] };
             (caption.to_string(), pose)
@@ -372,7 +376,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
     assert_eq!(s.resumed_at, 4);
     // Each left-out row once, though 32 draws from 28 rows read the shards twice, and the
     // resumed run read them again.
-    assert_eq!(s.rows_skipped, 2);
+    assert_eq!(s.rows_skipped, 3);
     for run in [&whole, &split] {
         let text = std::fs::read_to_string(run.join("skipped_rows.jsonl")).expect("recorded");
         let mut got: Vec<(String, u64, String)> = text
@@ -391,6 +395,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
             got,
             [
                 ("k13".to_string(), 3, "non_finite_pose".to_string()),
+                ("k21".to_string(), 1, "implausible_pose".to_string()),
                 ("k7".to_string(), 7, "caption_without_tokens".to_string()),
             ]
         );

@@ -168,6 +168,10 @@ fn read_with(
             skip("non_finite_pose");
             continue;
         }
+        if r.pose.iter().any(|p| pose::pose_problem(p).is_some()) {
+            skip("implausible_pose");
+            continue;
+        }
         let captions: Vec<String> = if conditional && !r.captions.is_empty() {
             let refs: Vec<&str> = r.captions.iter().map(String::as_str).collect();
             let counts = enc.content_tokens(&refs)?;

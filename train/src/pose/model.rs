@@ -66,6 +66,11 @@ impl PoseUNetConfig {
             .with_text_dim(text_dim)
     }
 
+    /// The most levels a U-Net may have.
+    pub const MAX_LEVELS: usize = 8;
+    /// The widest level (the paper preset's is 1280).
+    pub const MAX_WIDTH: usize = 8192;
+
     /// The peak learning rate a run of this network takes unless told, by its widest level
     /// ([`TrainConfig::default_lr_for`]).
     pub fn default_lr(&self) -> f64 {
@@ -144,8 +149,39 @@ impl PoseUNetConfig {
 
     /// Checks the sizes fit together.
     pub fn validate(&self) -> Result<(), String> {
-        if self.widths.is_empty() {
-            return Err("widths must name at least one level".into());
+        // Bounds first (a config.json given to `--init` or `sample` is input): a zero divides,
+        // an absurd width allocates before anything else could refuse it.
+        if self.widths.is_empty() || self.widths.len() > Self::MAX_LEVELS {
+            return Err(format!(
+                "widths must name 1 to {} levels (has {})",
+                Self::MAX_LEVELS,
+                self.widths.len()
+            ));
+        }
+        for (name, v, max) in [
+            ("heads", self.heads, 256),
+            ("groups", self.groups, 1024),
+            ("blocks_per_level", self.blocks_per_level, 16),
+            ("text_dim", self.text_dim, 16_384),
+        ] {
+            if !(1..=max).contains(&v) {
+                return Err(format!("{name} = {v}: must be in 1..={max}"));
+            }
+        }
+        if self.pose_dim != pose::POSE_DIM {
+            return Err(format!(
+                "pose_dim = {}: tpp's poses have {} channels",
+                self.pose_dim,
+                pose::POSE_DIM
+            ));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(format!("dropout = {}: must be in [0, 1)", self.dropout));
+        }
+        for &w in &self.widths {
+            if !(1..=Self::MAX_WIDTH).contains(&w) {
+                return Err(format!("width {w}: must be in 1..={}", Self::MAX_WIDTH));
+            }
         }
         for &w in &self.widths {
             if w % self.groups != 0 {
@@ -662,6 +698,63 @@ mod tests {
             PoseUNetConfig::base(384).validate().is_ok()
                 && PoseUNetConfig::tiny(384).validate().is_ok()
         );
+        // A config.json from elsewhere: zeros and absurd sizes are refused by name before any
+        // division or allocation.
+        let t = PoseUNetConfig::tiny(384);
+        for (cfg, want) in [
+            (
+                PoseUNetConfig {
+                    groups: 0,
+                    ..t.clone()
+                },
+                "groups = 0",
+            ),
+            (
+                PoseUNetConfig {
+                    heads: 0,
+                    ..t.clone()
+                },
+                "heads = 0",
+            ),
+            (
+                PoseUNetConfig {
+                    widths: vec![1 << 40],
+                    ..t.clone()
+                },
+                "width 1099511627776",
+            ),
+            (
+                PoseUNetConfig {
+                    widths: vec![128; 9],
+                    ..t.clone()
+                },
+                "1 to 8 levels",
+            ),
+            (
+                PoseUNetConfig {
+                    text_dim: 0,
+                    ..t.clone()
+                },
+                "text_dim = 0",
+            ),
+            (
+                PoseUNetConfig {
+                    pose_dim: 7,
+                    ..t.clone()
+                },
+                "pose_dim = 7",
+            ),
+            (
+                PoseUNetConfig {
+                    dropout: f64::NAN,
+                    ..t.clone()
+                },
+                "dropout = NaN",
+            ),
+        ] {
+            let e = cfg.validate().expect_err(want);
+            assert!(e.contains(want), "{e}");
+        }
     }
 
     /// The MAC count against the network's actual weights: every weight matrix counted once
