@@ -43,9 +43,18 @@ fn seconds(s: &str) -> Option<f64> {
 pub fn parse(text: &str) -> (Vec<Caption>, Vec<BadLine>) {
     let mut good = Vec::new();
     let mut bad = Vec::new();
+    // A byte-order mark (editors on Windows write one) is not part of the first caption.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     for (i, line) in text.lines().enumerate() {
         let line = line.trim_end_matches('\r');
         if line.trim().is_empty() {
+            continue;
+        }
+        if line.contains('\0') {
+            bad.push(BadLine {
+                line: i + 1,
+                detail: "holds a NUL character (not a text line)".into(),
+            });
             continue;
         }
         let parts: Vec<&str> = line.split('#').collect();
@@ -175,6 +184,19 @@ mod tests {
         );
         assert!(good[2].whole(), "NaN is read as 0");
         assert_eq!(bad.iter().map(|b| b.line).collect::<Vec<_>>(), vec![3, 5]);
+    }
+
+    #[test]
+    fn a_byte_order_mark_is_dropped_and_a_line_with_a_nul_is_bad() {
+        let (good, bad) = parse(
+            "\u{feff}a man walks.#a/DET man/NOUN walk/VERB#0.0#0.0\n\
+             a man\0 runs.#a/DET man/NOUN run/VERB#0.0#0.0\n",
+        );
+        assert_eq!(good.len(), 1);
+        assert_eq!(good[0].caption, "a man walks.");
+        assert_eq!(bad.len(), 1);
+        assert_eq!(bad[0].line, 2);
+        assert!(bad[0].detail.contains("NUL"), "{}", bad[0].detail);
     }
 
     #[test]
