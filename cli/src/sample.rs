@@ -1,4 +1,4 @@
-//! `tpp sample pose` (and the dispatch of `tpp sample motion`, in [`crate::sample_motion`]): poses from a trained stage-1 run ([`train::sampling::Run`]), written as an
+//! `tpp sample pose` (and the dispatch of `tpp sample motion`, in [`crate::sample_motion`]): poses from a trained stage-1 run ([`train::pose::Run`]), written as an
 //! `.npz` in the shard layout and in the layout SMPL tools read, and optionally drawn as stick
 //! figures. The sampling itself is the train crate's; this module converts and writes.
 

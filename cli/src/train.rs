@@ -1,6 +1,6 @@
 //! `tpp train pose` and `tpp train motion`: the command-line side of stage-1 and stage-2
 //! training — presets, the TOML config, the default text encoder, the device, a progress bar,
-//! Ctrl-C, `loss.png` — around [`train::run::train`] and
+//! Ctrl-C, `loss.png` — around [`train::pose::train`] and
 //! [`train::motion::train_motion`].
 
 use std::ops::ControlFlow;

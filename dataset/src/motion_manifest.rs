@@ -133,12 +133,24 @@ impl MotionManifest {
             .is_some_and(|n| n.len() >= 5 && n.bytes().all(|b| b.is_ascii_digit()))
     }
 
+    /// Whether a manifest, as JSON, is a motion import's (its `kind`).
+    fn is_motions(value: &serde_json::Value) -> bool {
+        value.get("kind").and_then(|k| k.as_str()) == Some(MOTIONS_KIND)
+    }
+
+    /// Whether `dir` holds a motion import's manifest (readable JSON of that kind; its other
+    /// fields are [`MotionManifest::read`]'s to check).
+    pub fn is_in(dir: &Path) -> bool {
+        read_json::<serde_json::Value>(&Self::path_in(dir), "manifest")
+            .is_ok_and(|v| Self::is_motions(&v))
+    }
+
     /// Reads `dir`'s manifest; an error when it is missing, unreadable, or not a motion
     /// import's (another kind, or a format this version does not know).
     pub fn read(dir: &Path) -> Result<Self, Error> {
         let path = Self::path_in(dir);
         let value: serde_json::Value = read_json(&path, "manifest")?;
-        if value.get("kind").and_then(|k| k.as_str()) != Some(MOTIONS_KIND) {
+        if !Self::is_motions(&value) {
             return Err(Error::Invalid {
                 path,
                 detail: "not a motion import's manifest (no \"kind\": \"motions\")".into(),

@@ -384,6 +384,8 @@ fn examples_of(
 struct Roots {
     amass: PathBuf,
     humanml3d: PathBuf,
+    /// `humanml3d/texts`.
+    texts: PathBuf,
     gta: Option<PathBuf>,
 }
 
@@ -395,44 +397,34 @@ const GTA: &str = "--gta folder";
 impl Roots {
     fn of(cfg: &ImportConfig) -> Result<Self> {
         let canon = |p: &Path| p.canonicalize().map_err(io("resolve", p));
+        let humanml3d = canon(&cfg.humanml3d)?;
         Ok(Self {
             amass: canon(&cfg.amass)?,
-            humanml3d: canon(&cfg.humanml3d)?,
+            texts: humanml3d.join("texts"),
+            humanml3d,
             gta: cfg.gta.as_deref().map(canon).transpose()?,
         })
     }
 }
 
-/// What a caption file gave.
-enum TextFile {
-    /// Its good lines (its bad ones recorded).
-    Lines(Vec<Caption>),
-    /// No such file.
-    Absent,
-    /// A file outside the texts folder.
-    Outside(String),
-    /// A file that cannot be used.
-    Bad(String),
-}
-
-/// Reads `texts/<name>.txt` of the HumanML3D folder, recording its bad lines.
-fn captions_of(row: &IndexRow, roots: &Roots, name: &str, out: &mut Outcome) -> TextFile {
+/// Reads `texts/<name>.txt` of the HumanML3D folder, recording its bad lines; a file that
+/// cannot be used is `Unusable` with its path in the detail (not UTF-8 included).
+fn captions_of(
+    row: &IndexRow,
+    roots: &Roots,
+    name: &str,
+    out: &mut Outcome,
+) -> std::result::Result<Vec<Caption>, dataset::paths::PathProblem> {
     use dataset::paths::{PathProblem, read_inside};
-    let texts = roots.humanml3d.join("texts");
     let rel = format!("{name}.txt");
-    let path = texts.join(&rel);
-    let bytes = match read_inside(&texts, &rel, TEXTS, humanml3d::MAX_TEXT_BYTES) {
-        Ok(b) => b,
-        Err(PathProblem::Absent) => return TextFile::Absent,
-        Err(PathProblem::Invalid(why)) => return TextFile::Outside(why),
-        Err(PathProblem::Unusable(why)) => {
-            return TextFile::Bad(format!("{}: {why}", path.display()));
-        }
-    };
-    let text = match String::from_utf8(bytes) {
-        Ok(t) => t,
-        Err(e) => return TextFile::Bad(format!("{}: not UTF-8 ({e})", path.display())),
-    };
+    let path = roots.texts.join(&rel);
+    let unusable = |why: String| PathProblem::Unusable(format!("{}: {why}", path.display()));
+    let bytes =
+        read_inside(&roots.texts, &rel, TEXTS, humanml3d::MAX_TEXT_BYTES).map_err(|p| match p {
+            PathProblem::Unusable(why) => unusable(why),
+            other => other,
+        })?;
+    let text = String::from_utf8(bytes).map_err(|e| unusable(format!("not UTF-8 ({e})")))?;
     let (good, bad) = text::parse(&text);
     for b in bad {
         let key = format!(
@@ -449,7 +441,7 @@ fn captions_of(row: &IndexRow, roots: &Roots, name: &str, out: &mut Outcome) -> 
             format!("{} line {}: {}", path.display(), b.line, b.detail),
         ));
     }
-    TextFile::Lines(good)
+    Ok(good)
 }
 
 /// Everything one `index.csv` row gives.
@@ -538,8 +530,8 @@ fn import_row(
     let fps = (src.fps / stride as f64) as f32;
     let texts = cfg.humanml3d.join("texts");
     let lines = match captions_of(row, roots, &name, &mut out) {
-        TextFile::Lines(lines) => lines,
-        TextFile::Absent => {
+        Ok(lines) => lines,
+        Err(PathProblem::Absent) => {
             out.rejects.push(reject(
                 row,
                 &name,
@@ -548,7 +540,7 @@ fn import_row(
             ));
             return out;
         }
-        TextFile::Outside(why) => {
+        Err(PathProblem::Invalid(why)) => {
             out.rejects.push(reject(
                 row,
                 &name,
@@ -557,7 +549,7 @@ fn import_row(
             ));
             return out;
         }
-        TextFile::Bad(why) => {
+        Err(PathProblem::Unusable(why)) => {
             out.rejects.push(reject(row, &name, Reason::BadText, why));
             return out;
         }
@@ -584,7 +576,7 @@ fn import_row(
     );
     let mname = format!("M{name}");
     let mlines = match captions_of(row, roots, &mname, &mut out) {
-        TextFile::Lines(l) if !l.is_empty() => l,
+        Ok(l) if !l.is_empty() => l,
         _ => lines.iter().map(text::mirror).collect(),
     };
     let msplit = splits
@@ -724,9 +716,9 @@ fn claim(out: &Path) -> Result<()> {
     }
     // Only what the earlier import lists and an import names so (never a path out of the
     // folder, whatever the manifest says), then its manifest.
-    for f in m.shards.iter().chain(std::iter::once(&m.rejected)) {
-        if MotionManifest::is_own_file(&f.path) {
-            let p = out.join(&f.path);
+    for rel in listed {
+        if MotionManifest::is_own_file(rel) {
+            let p = out.join(rel);
             if let Err(e) = std::fs::remove_file(&p)
                 && e.kind() != std::io::ErrorKind::NotFound
             {

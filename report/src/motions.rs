@@ -28,8 +28,7 @@ pub struct Motions {
 /// motion shard.
 pub fn is_motions(path: &Path) -> bool {
     if path.is_dir() {
-        dataset::read_json::<serde_json::Value>(&MotionManifest::path_in(path), "manifest")
-            .is_ok_and(|m| m["kind"] == dataset::MOTIONS_KIND)
+        MotionManifest::is_in(path)
     } else {
         dataset::motion::is_motion_shard(path)
     }

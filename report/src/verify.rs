@@ -8,7 +8,6 @@ use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use dataset::{Dataset, FileInfo, PoseRecord};
-
 use pose::skeleton::JOINTS;
 use serde::Serialize;
 

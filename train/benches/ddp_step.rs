@@ -1,4 +1,4 @@
-//! Data-parallel training cost on this machine: the stage-1 loop (`train::run::train`) at a
+//! Data-parallel training cost on this machine: the stage-1 loop (`train::pose::train`) at a
 //! global batch of 256 for the tiny and base U-Nets, as one process and as two MPI ranks
 //! (`mpirun -np 2`, 128 rows each, on the same cores), with the time per step of the gradient
 //! exchange (to the host, one all-reduce, back) and of the MPI all-reduce alone, as the run's

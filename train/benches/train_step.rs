@@ -1,5 +1,5 @@
 //! Stage-1 training and sampling speed on this machine's CPU (burn `flex`), through the real
-//! training loop (`train::run::train`: batching, cached text embeddings, hybrid loss,
+//! training loop (`train::pose::train`: batching, cached text embeddings, hybrid loss,
 //! backward, AdamW, EMA) at batch 256 with captions of exactly 16 tokens (all-MiniLM-L6-v2,
 //! 384 wide), for two sizes: widths 128,256 with one residual + attention block per level, and
 //! widths 256,512,1024 with two. Reports samples/s, model FLOP/s and MFU (against the CPU's
