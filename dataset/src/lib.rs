@@ -28,14 +28,17 @@ pub use motion_manifest::{
     MOTION_MANIFEST_FORMAT_VERSION, MOTIONS_KIND, MotionCounts, MotionInputs, MotionManifest,
     MotionRunStats, MotionSettings,
 };
-pub use reader::{FRAME_KEY, RowProblem, read_rejected, read_shard, read_shard_rows, shard_frame};
+pub use reader::{
+    FRAME_KEY, MAX_CAPTION_BYTES, MAX_ROW_GROUP_BYTES, RowProblem, read_rejected, read_shard,
+    read_shard_rows, shard_frame,
+};
 pub use schema::{
     POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc,
     shard_schema,
 };
 pub use writer::{
     RejectWriter, ShardConfig, ShardWriter, check_file, create_temporary, encode_shard, folder_of,
-    hash_file, hex, peak_rss_mib, write_atomically,
+    hash_file, hex, peak_rss_mib, sha256_hex, write_atomically,
 };
 
 use std::path::PathBuf;

@@ -462,7 +462,15 @@ fn motion_at(b: &RecordBatch, r: usize) -> Result<MotionRecord, String> {
         let v = list_at(col(name), r)
             .map_err(|e| format!("`{name}` {e}"))?
             .ok_or_else(|| format!("`{name}` is null"))?;
-        all_strings(v.as_ref()).map_err(|e| format!("`{name}` {e}"))
+        let v = all_strings(v.as_ref()).map_err(|e| format!("`{name}` {e}"))?;
+        let cap = crate::reader::MAX_CAPTION_BYTES;
+        match v.iter().position(|s| s.len() > cap) {
+            Some(i) => Err(format!(
+                "`{name}` {i} is {} bytes, over the {cap}-byte cap",
+                v[i].len()
+            )),
+            None => Ok(v),
+        }
     };
     Ok(MotionRecord {
         split: text("split")?,
@@ -494,10 +502,9 @@ fn motion_at(b: &RecordBatch, r: usize) -> Result<MotionRecord, String> {
 pub fn read_motion_rows(
     path: &Path,
 ) -> Result<Vec<Result<MotionRecord, crate::RowProblem>>, Error> {
-    let batches = crate::reader::open(path, None)?;
+    let names: Vec<&str> = MOTION_COLUMNS.iter().map(|(n, _, _)| *n).collect();
     let mut out = Vec::new();
-    let mut base = 0usize;
-    for b in &batches {
+    crate::reader::for_each_batch(path, None, Some(&names), crate::MAX_ROW_GROUP_BYTES, |b| {
         for (name, _, _) in MOTION_COLUMNS {
             if b.column_by_name(name).is_none() {
                 return Err(Error::Invalid {
@@ -506,6 +513,7 @@ pub fn read_motion_rows(
                 });
             }
         }
+        let base = out.len();
         for r in 0..b.num_rows() {
             out.push(motion_at(b, r).map_err(|detail| crate::RowProblem {
                 row: base + r,
@@ -516,8 +524,8 @@ pub fn read_motion_rows(
                 detail,
             }));
         }
-        base += b.num_rows();
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -530,20 +538,29 @@ pub fn read_motion_shard(path: &Path) -> Result<Vec<MotionRecord>, Error> {
 /// Reads a motion import's rejected rows.
 pub fn read_motion_rejected(path: &Path) -> Result<Vec<MotionReject>, Error> {
     let mut out = Vec::new();
-    for b in crate::reader::open(path, Some(&motion_rejected_schema()))? {
-        let row = b.column(0).as_primitive::<Int64Type>().clone();
-        let s = |i: usize| b.column(i).as_string::<i32>().clone();
-        let (key, source, reason, detail) = (s(1), s(2), s(3), s(4));
-        for r in 0..b.num_rows() {
-            out.push(MotionReject {
-                row: row.value(r),
-                key: key.value(r).to_string(),
-                source: source.value(r).to_string(),
-                reason: reason.value(r).to_string(),
-                detail: detail.value(r).to_string(),
-            });
-        }
-    }
+    let schema = motion_rejected_schema();
+    let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+    crate::reader::for_each_batch(
+        path,
+        Some(&schema),
+        Some(&names),
+        crate::MAX_ROW_GROUP_BYTES,
+        |b| {
+            let row = b.column(0).as_primitive::<Int64Type>().clone();
+            let s = |i: usize| b.column(i).as_string::<i32>().clone();
+            let (key, source, reason, detail) = (s(1), s(2), s(3), s(4));
+            for r in 0..b.num_rows() {
+                out.push(MotionReject {
+                    row: row.value(r),
+                    key: key.value(r).to_string(),
+                    source: source.value(r).to_string(),
+                    reason: reason.value(r).to_string(),
+                    detail: detail.value(r).to_string(),
+                });
+            }
+            Ok(())
+        },
+    )?;
     Ok(out)
 }
 

@@ -10,12 +10,27 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use crate::Error;
 use crate::schema::{POSE_DIM, PoseRecord, Reason, RejectRecord, rejected_schema};
 
-/// Opens a Parquet file and reads it; with `want`, its leading columns must be `want`'s (names
-/// and types), checked before any row is read.
-pub(crate) fn open(
+/// Most bytes the columns tpp reads of one row group may declare, decoded (a shard tpp writes
+/// declares about 1 KiB a row: 100,000 rows are ~100 MiB). A file whose footer declares more is
+/// refused before anything is decoded.
+pub const MAX_ROW_GROUP_BYTES: u64 = 1 << 30;
+
+/// The longest caption a shard row may hold, in bytes (what `tpp build` stores at most); a
+/// longer one is a row problem, not a row.
+pub const MAX_CAPTION_BYTES: usize = 16 << 10;
+
+/// Reads a Parquet file batch by batch, handing each to `each`: only the root columns named by
+/// `columns` (all with `None`; the ones the file lacks are left for `each` to name), each row
+/// group's declared size of those columns checked against `cap` ([`MAX_ROW_GROUP_BYTES`]) first, so that
+/// a column tpp ignores costs nothing and memory is one batch, not the file. With `want`, the
+/// file's leading columns must be `want`'s (names and types), checked before any row is read.
+pub(crate) fn for_each_batch(
     path: &Path,
     want: Option<&arrow::datatypes::Schema>,
-) -> Result<Vec<RecordBatch>, Error> {
+    columns: Option<&[&str]>,
+    cap: u64,
+    mut each: impl FnMut(&RecordBatch) -> Result<(), Error>,
+) -> Result<(), Error> {
     let file = File::open(path).map_err(|source| Error::Io {
         op: "open",
         path: path.to_path_buf(),
@@ -26,38 +41,56 @@ pub(crate) fn open(
         path: path.to_path_buf(),
         source,
     };
+    let invalid = |detail: String| Error::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    };
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(pq)?;
-    let got = builder.schema();
+    let got = builder.schema().clone();
     for (i, w) in want.iter().flat_map(|w| w.fields().iter()).enumerate() {
         match got.fields().get(i) {
             Some(g) if g.name() == w.name() && g.data_type() == w.data_type() => {}
             Some(g) => {
-                return Err(Error::Invalid {
-                    path: path.to_path_buf(),
-                    detail: format!(
-                        "column {i} is `{}` {}, expected `{}` {}",
-                        g.name(),
-                        g.data_type(),
-                        w.name(),
-                        w.data_type()
-                    ),
-                });
+                return Err(invalid(format!(
+                    "column {i} is `{}` {}, expected `{}` {}",
+                    g.name(),
+                    g.data_type(),
+                    w.name(),
+                    w.data_type()
+                )));
             }
-            None => {
-                return Err(Error::Invalid {
-                    path: path.to_path_buf(),
-                    detail: format!("missing column `{}`", w.name()),
-                });
-            }
+            None => return Err(invalid(format!("missing column `{}`", w.name()))),
         }
     }
-    let reader = builder.build().map_err(pq)?;
-    reader
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|source| Error::Arrow {
+    let roots: Vec<usize> = match columns {
+        None => (0..got.fields().len()).collect(),
+        Some(names) => (0..got.fields().len())
+            .filter(|&i| names.contains(&got.field(i).name().as_str()))
+            .collect(),
+    };
+    let descr = builder.parquet_schema().clone();
+    for (g, rg) in builder.metadata().row_groups().iter().enumerate() {
+        let declared: u64 = (0..rg.num_columns())
+            .filter(|&c| roots.contains(&descr.get_column_root_idx(c)))
+            .map(|c| rg.column(c).uncompressed_size().max(0) as u64)
+            .sum();
+        if declared > cap {
+            return Err(invalid(format!(
+                "row group {g} declares {declared} bytes of the columns tpp reads, over the \
+                 {cap}-byte cap (rewrite it with smaller row groups)"
+            )));
+        }
+    }
+    let mask = parquet::arrow::ProjectionMask::roots(&descr, roots);
+    let reader = builder.with_projection(mask).build().map_err(pq)?;
+    for batch in reader {
+        let batch = batch.map_err(|source| Error::Arrow {
             path: path.to_path_buf(),
             source,
-        })
+        })?;
+        each(&batch)?;
+    }
+    Ok(())
 }
 
 /// A shard row that cannot be read: its 0-based row, its key (when readable) and why.
@@ -180,14 +213,12 @@ fn column<'a>(b: &'a RecordBatch, name: &str, want: &str) -> Result<Col<'a>, Str
 /// in any order, extra columns ignored, tpp's metadata not required. A row of the wrong length
 /// or with a null is an `Err` in its place, naming the column.
 pub fn read_shard_rows(path: &Path) -> Result<Vec<Result<PoseRecord, RowProblem>>, Error> {
-    let batches = open(path, None)?;
     let invalid = |detail: String| Error::Invalid {
         path: path.to_path_buf(),
         detail,
     };
     let mut out = Vec::new();
-    let mut base = 0usize;
-    for b in &batches {
+    for_each_batch(path, None, Some(&SHARD_COLUMNS), MAX_ROW_GROUP_BYTES, |b| {
         let get = |name, want| column(b, name, want).map_err(invalid);
         let (key, caption, image) = (
             get("key", "str")?,
@@ -210,6 +241,7 @@ pub fn read_shard_rows(path: &Path) -> Result<Vec<Result<PoseRecord, RowProblem>
             get("width", "int")?,
             get("height", "int")?,
         );
+        let base = out.len();
         for r in 0..b.num_rows() {
             out.push(row_of(
                 r,
@@ -223,10 +255,25 @@ pub fn read_shard_rows(path: &Path) -> Result<Vec<Result<PoseRecord, RowProblem>
                 &height,
             ));
         }
-        base += b.num_rows();
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
+
+/// The columns of a pose shard that tpp reads (any others are not decoded).
+const SHARD_COLUMNS: [&str; 11] = [
+    "key",
+    "caption",
+    "image",
+    "pose",
+    "betas",
+    "camera",
+    "bbox",
+    "keypoints",
+    "det_score",
+    "width",
+    "height",
+];
 
 #[allow(clippy::too_many_arguments)]
 fn row_of(
@@ -255,6 +302,12 @@ fn row_of(
     };
     let key = text(key, "key")?;
     let (caption, image) = (text(caption, "caption")?, text(image, "image")?);
+    if caption.len() > MAX_CAPTION_BYTES {
+        return Err(fail(format!(
+            "`caption` is {} bytes, over the {MAX_CAPTION_BYTES}-byte cap",
+            caption.len()
+        )));
+    }
     let mut got: Vec<Vec<f32>> = Vec::with_capacity(lists.len());
     for (name, len, c) in lists {
         let v = match c {
@@ -314,24 +367,33 @@ pub fn read_shard(path: &Path) -> Result<Vec<PoseRecord>, Error> {
 /// Reads every row of a rejected-rows file.
 pub fn read_rejected(path: &Path) -> Result<Vec<RejectRecord>, Error> {
     let mut out = Vec::new();
-    for b in open(path, Some(&rejected_schema()))? {
-        let s = |i: usize| b.column(i).as_string::<i32>();
-        for r in 0..b.num_rows() {
-            let code = s(4).value(r);
-            let reason = Reason::parse(code).ok_or_else(|| Error::Invalid {
-                path: path.to_path_buf(),
-                detail: format!("row {r}: unknown reason code `{code}`"),
-            })?;
-            out.push(RejectRecord {
-                row: b.column(0).as_primitive::<Int64Type>().value(r),
-                key: s(1).value(r).to_string(),
-                image: s(2).value(r).to_string(),
-                caption: s(3).value(r).to_string(),
-                reason,
-                detail: s(5).value(r).to_string(),
-            });
-        }
-    }
+    let schema = rejected_schema();
+    let names: Vec<&str> = schema.fields().iter().map(|f| f.name().as_str()).collect();
+    for_each_batch(
+        path,
+        Some(&schema),
+        Some(&names),
+        MAX_ROW_GROUP_BYTES,
+        |b| {
+            let s = |i: usize| b.column(i).as_string::<i32>();
+            for r in 0..b.num_rows() {
+                let code = s(4).value(r);
+                let reason = Reason::parse(code).ok_or_else(|| Error::Invalid {
+                    path: path.to_path_buf(),
+                    detail: format!("row {}: unknown reason code `{code}`", out.len()),
+                })?;
+                out.push(RejectRecord {
+                    row: b.column(0).as_primitive::<Int64Type>().value(r),
+                    key: s(1).value(r).to_string(),
+                    image: s(2).value(r).to_string(),
+                    caption: s(3).value(r).to_string(),
+                    reason,
+                    detail: s(5).value(r).to_string(),
+                });
+            }
+            Ok(())
+        },
+    )?;
     Ok(out)
 }
 
@@ -419,6 +481,71 @@ mod tests {
         }
         assert_eq!(all, (0..7).map(rec).collect::<Vec<_>>());
         assert!(!dir.path().join("shards/shard-00000.parquet.tmp").exists());
+    }
+
+    /// A shard of `rows` with one more string column, `name`, holding `value` and the row's
+    /// number in every row (distinct, so that no dictionary shrinks them).
+    fn with_extra_column(path: &Path, rows: &[PoseRecord], name: &str, value: &str) {
+        use arrow::array::{ArrayRef, StringArray};
+        use arrow::datatypes::{DataType, Field, Schema};
+        let b = crate::writer::shard_batch(rows).expect("batch");
+        let mut fields: Vec<Field> = b.schema().fields().iter().map(|f| (**f).clone()).collect();
+        fields.push(Field::new(name, DataType::Utf8, false));
+        let mut cols: Vec<ArrayRef> = b.columns().to_vec();
+        let values: Vec<String> = (0..rows.len()).map(|i| format!("{value}{i}")).collect();
+        cols.push(std::sync::Arc::new(StringArray::from(values)));
+        let b = RecordBatch::try_new(std::sync::Arc::new(Schema::new(fields)), cols).expect("b");
+        let mut w = parquet::arrow::ArrowWriter::try_new(
+            File::create(path).expect("create"),
+            b.schema(),
+            None,
+        )
+        .expect("writer");
+        w.write(&b).expect("write");
+        w.close().expect("close");
+    }
+
+    #[test]
+    fn a_column_tpp_ignores_is_neither_decoded_nor_counted_against_the_cap() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("extra.parquet");
+        let rows: Vec<PoseRecord> = (0..3).map(rec).collect();
+        // 3 × 64 KiB declared by the extra column, a few KiB by the shard's own columns.
+        with_extra_column(&path, &rows, "junk", &"x".repeat(64 << 10));
+        let cap = 100_000;
+        let mut seen = Vec::new();
+        for_each_batch(&path, None, Some(&SHARD_COLUMNS), cap, |b| {
+            seen.push(b.num_columns());
+            Ok(())
+        })
+        .expect("the shard's columns fit the cap");
+        assert_eq!(seen, vec![SHARD_COLUMNS.len()], "junk was not decoded");
+        let e = for_each_batch(&path, None, None, cap, |_| Ok(())).expect_err("over the cap");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("extra.parquet") && msg.contains("row group 0 declares"),
+            "{msg}"
+        );
+        assert_eq!(read_shard(&path).expect("read"), rows);
+    }
+
+    #[test]
+    fn a_caption_over_the_cap_is_a_row_problem_naming_it() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("long.parquet");
+        let mut rows: Vec<PoseRecord> = (0..3).map(rec).collect();
+        rows[1].caption = "c".repeat(MAX_CAPTION_BYTES + 1);
+        std::fs::write(&path, crate::encode_shard(&rows, 3, &[]).expect("encode")).expect("write");
+        let got = read_shard_rows(&path).expect("read");
+        assert_eq!(got[0].as_ref().expect("row 0"), &rows[0]);
+        let p = got[1].as_ref().expect_err("row 1");
+        assert_eq!((p.row, p.key.as_str()), (1, "k1"));
+        assert!(
+            p.detail.contains("`caption` is 16385 bytes"),
+            "{}",
+            p.detail
+        );
+        assert_eq!(got[2].as_ref().expect("row 2"), &rows[2]);
     }
 
     #[test]

@@ -146,7 +146,7 @@ fn fixed_list<const N: usize>(
 }
 
 /// The record batch of a shard.
-fn shard_batch(rows: &[PoseRecord]) -> Result<RecordBatch, arrow::error::ArrowError> {
+pub(crate) fn shard_batch(rows: &[PoseRecord]) -> Result<RecordBatch, arrow::error::ArrowError> {
     let s = |f: fn(&PoseRecord) -> &str| {
         Arc::new(StringArray::from_iter_values(rows.iter().map(f))) as ArrayRef
     };
@@ -321,6 +321,11 @@ pub fn check_file(path: &Path, info: &FileInfo) -> Result<(), Error> {
         });
     }
     Ok(())
+}
+
+/// The sha256 of `bytes`, lower-case hex.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
 }
 
 /// Lower-case hex (of a digest, for manifests).

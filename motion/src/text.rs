@@ -80,6 +80,18 @@ pub fn parse(text: &str) -> (Vec<Caption>, Vec<BadLine>) {
             bad.push(fail("the caption is empty".into()));
             continue;
         }
+        // The mirrored caption too: "clockwise" → "counterclockwise" grows it.
+        let cap = dataset::MAX_CAPTION_BYTES;
+        let caption = parts[0].len().max(mirror_caption(parts[0]).len());
+        if let Some((what, n)) = [("caption", caption), ("tokens", parts[1].len())]
+            .into_iter()
+            .find(|&(_, n)| n > cap)
+        {
+            bad.push(fail(format!(
+                "the {what} is {n} bytes, over the {cap}-byte cap"
+            )));
+            continue;
+        }
         if start < 0.0 || (end < start && !(start == 0.0 && end == 0.0)) {
             bad.push(fail(format!(
                 "the range {start}–{end} s is empty or negative"
@@ -197,6 +209,25 @@ mod tests {
         assert_eq!(bad.len(), 1);
         assert_eq!(bad[0].line, 2);
         assert!(bad[0].detail.contains("NUL"), "{}", bad[0].detail);
+    }
+
+    #[test]
+    fn a_caption_over_the_shard_cap_is_bad_mirrored_or_not() {
+        let cap = dataset::MAX_CAPTION_BYTES;
+        let fits = "a".repeat(cap);
+        // 10 bytes a word, 17 mirrored: under the cap as written, over it mirrored.
+        let grows = "clockwise ".repeat(cap / 10 - 1);
+        let long = "b".repeat(cap + 1);
+        let text = format!("{fits}#x/X#0#0\n{grows}#x/X#0#0\n{long}#x/X#0#0\nok#{long}#0#0\n");
+        let (good, bad) = parse(&text);
+        assert_eq!(good.len(), 1);
+        assert_eq!(good[0].caption.len(), cap);
+        assert_eq!(
+            bad.iter().map(|b| b.line).collect::<Vec<_>>(),
+            vec![2, 3, 4]
+        );
+        assert!(bad[0].detail.contains("caption is"), "{}", bad[0].detail);
+        assert!(bad[2].detail.contains("tokens is"), "{}", bad[2].detail);
     }
 
     #[test]

@@ -13,8 +13,9 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-/// The longest caption kept, in bytes; a longer one makes a `bad_row`.
-pub const MAX_CAPTION_BYTES: usize = 16 << 10;
+/// The longest caption kept, in bytes (the cap shard readers hold it to); a longer one makes a
+/// `bad_row`.
+pub use dataset::MAX_CAPTION_BYTES;
 /// The longest key or image path kept, in bytes; a longer one makes a `bad_row`.
 pub const MAX_FIELD_BYTES: usize = 4 << 10;
 
