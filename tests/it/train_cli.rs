@@ -676,6 +676,35 @@ fn bad_input_is_named() {
     let out = sample(&run, Path::new("/dev/null"), &["--prompt", "fine"]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("is a device"));
+
+    // Weights changed after the run wrote them (one bit of one value) are refused by the
+    // digest checkpoint.json records, by sampling and by a resume.
+    let mut flipped = weights.clone();
+    let last = flipped.len() - 2;
+    flipped[last] ^= 1;
+    std::fs::write(run.join("ema.safetensors"), &flipped).expect("write");
+    let out = sample(&run, &f.path("flipped.npz"), &["--prompt", "fine"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("sha256") && err.contains("ema.safetensors"),
+        "{err}"
+    );
+    assert!(!f.path("flipped.npz").exists());
+    std::fs::write(run.join("ema.safetensors"), &weights).expect("restore");
+    let ck: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("checkpoint.json")).expect("read"))
+            .expect("json");
+    let step_ema = run
+        .join(ck["dir"].as_str().expect("dir"))
+        .join("ema.safetensors");
+    let good = std::fs::read(&step_ema).expect("read");
+    std::fs::write(&step_ema, &flipped).expect("write");
+    let steps = (ck["step"].as_u64().expect("step") + 1).to_string();
+    let out = train(&f.out(), &run, &["--steps", &steps]);
+    expect_code(&out, 1);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("sha256"));
+    std::fs::write(&step_ema, &good).expect("restore");
 }
 
 /// Steps and losses of a run's metrics log.

@@ -209,13 +209,28 @@ impl ModuleMapper for Load {
     }
 }
 
-/// Loads parameters saved by [`save`] into `m` (same architecture).
-pub fn load<M: Module>(m: M, path: &Path, device: &Device) -> Result<M, ParamsError> {
-    let bytes = std::fs::read(path).map_err(|source| ParamsError::Io {
-        op: "read",
-        path: path.to_path_buf(),
-        source,
-    })?;
+/// Loads parameters saved by [`save`] into `m` (same architecture); with `sha256`, the file
+/// must have that digest (what the run's `checkpoint.json` records of it).
+pub fn load<M: Module>(
+    m: M,
+    path: &Path,
+    sha256: Option<&str>,
+    device: &Device,
+) -> Result<M, ParamsError> {
+    let bytes = read_checked(&m, path)?;
+    if let Some(want) = sha256 {
+        let got = dataset::sha256_hex(&bytes);
+        if got != want {
+            return Err(ParamsError::Invalid {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "sha256 {got}, but the run's checkpoint.json records {want}: the weights \
+                     changed after the run wrote them (altered, damaged, or the run was killed \
+                     while it refreshed its copies: resume it to finish the checkpoint)"
+                ),
+            });
+        }
+    }
     let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| ParamsError::Invalid {
         path: path.to_path_buf(),
         detail: e.to_string(),
@@ -263,6 +278,134 @@ pub fn load<M: Module>(m: M, path: &Path, device: &Device) -> Result<M, ParamsEr
         });
     }
     Ok(m)
+}
+
+/// The most bytes a weights file's header may take (the ids of a paper-size U-Net take
+/// ~100 KiB; the safetensors crate's own limit is 100 MB).
+pub const MAX_HEADER_BYTES: u64 = 16 << 20;
+
+/// Every float parameter's name and shape, without reading any value.
+fn shapes<M: Module>(m: &M) -> HashMap<String, Vec<usize>> {
+    struct Shapes {
+        path: Vec<String>,
+        out: HashMap<String, Vec<usize>>,
+    }
+    impl ModuleVisitor for Shapes {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.out
+                .insert(self.path.join("."), param.val().dims().to_vec());
+        }
+    }
+    let mut v = Shapes {
+        path: Vec::new(),
+        out: HashMap::new(),
+    };
+    m.visit(&mut v);
+    v.out
+}
+
+/// The bytes of weights file `path` for `m`, read only after its header has been checked
+/// against `m`: at most [`MAX_HEADER_BYTES`] of header, every tensor one of `m`'s parameters
+/// with its shape, in F32, and the file exactly as long as the header says. So a file cannot make
+/// the reader allocate more than the model's own parameters (plus the header), and a file of
+/// another model is refused by name before any value is read. Opened as inputs are
+/// ([`dataset::paths::open_checked`]): a link, FIFO or device is refused.
+fn read_checked<M: Module>(m: &M, path: &Path) -> Result<Vec<u8>, ParamsError> {
+    use dataset::paths::{PathProblem, open_checked};
+    use std::io::{Read, Seek};
+    let invalid = |detail: String| ParamsError::Invalid {
+        path: path.to_path_buf(),
+        detail,
+    };
+    let io = |op, source| ParamsError::Io {
+        op,
+        path: path.to_path_buf(),
+        source,
+    };
+    let name = path
+        .file_name()
+        .ok_or_else(|| invalid("not a file name".into()))?;
+    let folder = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let root = folder.canonicalize().map_err(|e| io("read", e))?;
+    let mut file = open_checked(&root, &root.join(name), "run folder").map_err(|p| match p {
+        PathProblem::Absent => io(
+            "read",
+            std::io::Error::new(std::io::ErrorKind::NotFound, "no such file"),
+        ),
+        other => invalid(other.detail().to_string()),
+    })?;
+    let len = file.metadata().map_err(|e| io("stat", e))?.len();
+    let mut head = [0u8; 8];
+    file.read_exact(&mut head)
+        .map_err(|_| invalid(format!("{len} bytes: too short for a safetensors header")))?;
+    let n = u64::from_le_bytes(head);
+    if n > MAX_HEADER_BYTES || n > len.saturating_sub(8) {
+        return Err(invalid(format!(
+            "its header says {n} bytes, over the {MAX_HEADER_BYTES}-byte cap or the file's {len}"
+        )));
+    }
+    let mut header = vec![0u8; n as usize];
+    file.read_exact(&mut header).map_err(|e| io("read", e))?;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&header)
+        .map_err(|e| invalid(format!("its header is not a safetensors header ({e})")))?;
+    let want = shapes(m);
+    let mut end = 0u64;
+    for (name, t) in header.iter().filter(|(k, _)| *k != "__metadata__") {
+        let dtype = t.get("dtype").and_then(|d| d.as_str()).unwrap_or("?");
+        if dtype != "F32" {
+            return Err(invalid(format!("{name} is {dtype}, not F32")));
+        }
+        let shape: Option<Vec<usize>> = t.get("shape").and_then(|s| {
+            s.as_array()?
+                .iter()
+                .map(|d| d.as_u64().map(|d| d as usize))
+                .collect()
+        });
+        match (want.get(name), shape) {
+            (None, _) => {
+                return Err(invalid(format!(
+                    "holds `{name}`, which the model has no parameter for (another model's weights?)"
+                )));
+            }
+            (Some(w), Some(s)) if *w != s => {
+                return Err(invalid(format!(
+                    "`{name}` has shape {s:?}, the model {w:?}"
+                )));
+            }
+            (Some(_), None) => return Err(invalid(format!("`{name}` has no valid shape"))),
+            _ => {}
+        }
+        let stop = t
+            .get("data_offsets")
+            .and_then(|o| o.get(1))
+            .and_then(|o| o.as_u64())
+            .ok_or_else(|| invalid(format!("`{name}` has no data offsets")))?;
+        end = end.max(stop);
+    }
+    if 8 + n + end != len {
+        return Err(invalid(format!(
+            "{len} bytes, but its header describes {} (truncated, or not what tpp wrote)",
+            8 + n + end
+        )));
+    }
+    // The values come next; the safetensors crate checks the offsets themselves.
+    let mut bytes = Vec::with_capacity(len as usize);
+    bytes.extend_from_slice(&head);
+    file.seek(std::io::SeekFrom::Start(8))
+        .map_err(|e| io("read", e))?;
+    file.take(len.saturating_sub(8))
+        .read_to_end(&mut bytes)
+        .map_err(|e| io("read", e))?;
+    Ok(bytes)
 }
 
 /// The parameter ids stored in a file's metadata (empty when there are none).
@@ -395,7 +538,7 @@ mod tests {
         save(&a, &file).expect("save");
         let pa = collect(&a).expect("read back");
         assert_ne!(pa, collect(&b).expect("read back"), "two inits differ");
-        let b = load(b, &file, &device).expect("load");
+        let b = load(b, &file, None, &device).expect("load");
         assert_eq!(pa, collect(&b).expect("read back"));
         // The ids come back too (optimiser state is keyed by them).
         let ids = |m: &crate::pose::model::PoseUNet| {
@@ -415,7 +558,8 @@ mod tests {
             .with_heads(4)
             .with_text_dim(16)
             .with_groups(8);
-        let err = load(other.init(&device).expect("valid"), &file, &device).expect_err("must fail");
+        let err =
+            load(other.init(&device).expect("valid"), &file, None, &device).expect_err("must fail");
         assert!(err.to_string().contains("has shape"), "{err}");
         // Weights that are not finite are refused, naming the tensor: a diverged run is not
         // trained on or sampled from.
@@ -423,9 +567,73 @@ mod tests {
         let n = bytes.len();
         bytes[n - 4..].copy_from_slice(&f32::NAN.to_le_bytes());
         std::fs::write(&file, &bytes).expect("write");
-        let err = load(cfg().init(&device).expect("valid"), &file, &device).expect_err("NaN");
+        let err = load(cfg().init(&device).expect("valid"), &file, None, &device).expect_err("NaN");
         assert!(err.to_string().contains("holds NaN"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_header_that_does_not_fit_the_model_is_refused_before_any_value_is_read() {
+        let device = Device::flex();
+        let dir = tempfile::tempdir().expect("tmp");
+        let file = dir.path().join("w.safetensors");
+        let fresh = || cfg().init(&device).expect("valid");
+        // Another model's weights (two levels where the model has one): named, not ignored.
+        let two = PoseUNetConfig::new(vec![32, 32])
+            .with_blocks_per_level(1)
+            .with_heads(4)
+            .with_text_dim(16)
+            .with_groups(8);
+        save(&two.init(&device).expect("valid"), &file).expect("save");
+        let err = load(fresh(), &file, None, &device).expect_err("extra tensors");
+        assert!(err.to_string().contains("no parameter for"), "{err}");
+        save(&fresh(), &file).expect("save");
+        let good = std::fs::read(&file).expect("read");
+        let head = |n: u64, rest: &[u8]| [&n.to_le_bytes()[..], rest].concat();
+        let n = u64::from_le_bytes(good[..8].try_into().expect("8 bytes"));
+        let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+            // A header length of 1 TiB: refused from its 8 bytes, nothing allocated.
+            ("huge header", head(1 << 40, &good[8..]), "over the"),
+            ("empty", Vec::new(), "too short"),
+            (
+                "trailing bytes",
+                [&good[..], &[0u8; 64][..]].concat(),
+                "its header describes",
+            ),
+            (
+                "truncated",
+                good[..good.len() - 4].to_vec(),
+                "its header describes",
+            ),
+            (
+                "not JSON",
+                head(n, &vec![b'x'; n as usize])
+                    .into_iter()
+                    .chain(good[8 + n as usize..].iter().copied())
+                    .collect(),
+                "not a safetensors header",
+            ),
+        ];
+        for (what, bytes, says) in cases {
+            std::fs::write(&file, &bytes).expect("write");
+            let err = load(fresh(), &file, None, &device).expect_err(what);
+            assert!(err.is_user(), "{what}: {err}");
+            assert!(err.to_string().contains(says), "{what}: {err}");
+        }
+        // A FIFO at the name is refused, not waited on; a link is not followed.
+        std::fs::remove_file(&file).expect("rm");
+        let made = std::process::Command::new("mkfifo").arg(&file).status();
+        assert!(made.expect("mkfifo").success());
+        let err = load(fresh(), &file, None, &device).expect_err("fifo");
+        assert!(err.to_string().contains("not a regular file"), "{err}");
+        std::fs::remove_file(&file).expect("rm");
+        let real = dir.path().join("real.safetensors");
+        std::fs::write(&real, &good).expect("write");
+        std::os::unix::fs::symlink(&real, &file).expect("link");
+        assert!(
+            load(fresh(), &file, None, &device).is_err(),
+            "a link is not followed"
+        );
     }
 
     #[test]

@@ -233,6 +233,7 @@ fn the_validation_split_is_stable_held_out_and_its_losses_are_the_hybrid_loss() 
     let net = train::params::load(
         one_level(32).init(&device).expect("valid"),
         &run.join("ema.safetensors"),
+        None,
         &device,
     )
     .expect("EMA");

@@ -294,12 +294,13 @@ fn eval_loss(stage1: &Path, run: &Path, trained: bool) -> f64 {
     let spatial = train::params::load(
         spatial_cfg.init(&device).expect("valid"),
         &stage1.join("ema.safetensors"),
+        None,
         &device,
     )
     .expect("stage-1 weights");
     let net = MotionUNet::new(spatial, &MotionUNetConfig::of(spatial_cfg), &device).expect("valid");
     let net = if trained {
-        train::params::load(net, &run.join("ema.safetensors"), &device).expect("weights")
+        train::params::load(net, &run.join("ema.safetensors"), None, &device).expect("weights")
     } else {
         net
     };
@@ -363,6 +364,7 @@ fn on_real_stage_1_weights_the_motion_model_starts_as_stage_1_on_every_frame() {
     let spatial = train::params::load(
         small().init(&device).expect("valid"),
         &d.stage1.join("ema.safetensors"),
+        None,
         &device,
     )
     .expect("stage-1 weights");

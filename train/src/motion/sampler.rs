@@ -49,7 +49,12 @@ impl MotionRun {
         let cfg: MotionUNetConfig = read_json(&run.join("config.json"))?;
         cfg.validate().map_err(TrainError::Config)?;
         let (norm, schedule) = run_settings(run)?;
-        let model = params::load(build(&cfg, device)?, &run.join("ema.safetensors"), device)?;
+        let model = params::load(
+            build(&cfg, device)?,
+            &run.join("ema.safetensors"),
+            crate::run::files::recorded_sha256(run, "ema.safetensors")?.as_deref(),
+            device,
+        )?;
         Ok(Self {
             model,
             cfg,

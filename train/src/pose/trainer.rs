@@ -116,7 +116,8 @@ fn open_run(
             let scan = crate::data::scan_poses(shards, encoder, norm.frame()?, split.share)?;
             if scan.split.keys != split.keys {
                 return Err(TrainError::Config(format!(
-                    "{}: the data no longer gives the validation split its data.json records;                      resume it with the same data, or use another --out",
+                    "{}: the data no longer gives the validation split its data.json records; \
+                     resume it with the same data, or use another --out",
                     run.display()
                 )));
             }
@@ -125,8 +126,19 @@ fn open_run(
     };
     let net = model_cfg.init(device).map_err(TrainError::Config)?;
     let dir = run.join(&ck.dir);
-    let model = params::load(net.clone(), &dir.join("model.safetensors"), device)?;
-    let ema = params::load(net, &dir.join("ema.safetensors"), device)?;
+    let sha = ck.sha256.as_ref();
+    let model = params::load(
+        net.clone(),
+        &dir.join("model.safetensors"),
+        sha.map(|s| s.model.as_str()),
+        device,
+    )?;
+    let ema = params::load(
+        net,
+        &dir.join("ema.safetensors"),
+        sha.map(|s| s.ema.as_str()),
+        device,
+    )?;
     let optim = load_optimizer(optim, &dir)?;
     let st = RunState {
         norm,

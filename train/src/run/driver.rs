@@ -529,6 +529,7 @@ fn checkpoint<M: Module>(
         skipped: st.skipped,
         dir: PathBuf::from(format!("checkpoints/step-{done:08}")),
         world_size,
+        sha256: None,
     };
     write_checkpoint(run, &ck, &st.model, &st.ema, |p| {
         st.optim.save(p).map_err(|e| TrainError::Optimizer {

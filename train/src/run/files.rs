@@ -30,6 +30,29 @@ pub struct Checkpoint {
     /// Processes that trained up to this step (1 for checkpoints written before the field).
     #[serde(default = "one")]
     pub world_size: usize,
+    /// sha256 of this step's weights (the run's top-level copies are the same bytes); absent
+    /// in runs written before the field, whose weights are then loaded unchecked.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sha256: Option<WeightsSha256>,
+}
+
+/// The digests of a checkpoint's two weight files.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WeightsSha256 {
+    /// `model.safetensors`.
+    pub model: String,
+    /// `ema.safetensors`.
+    pub ema: String,
+}
+
+/// The digest `checkpoint.json` in `run` records for `file` (`model.safetensors` or
+/// `ema.safetensors`), for [`params::load`]; `None` for a run written before digests were.
+pub(crate) fn recorded_sha256(run: &Path, file: &str) -> Result<Option<String>, TrainError> {
+    let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
+    Ok(ck.sha256.map(|s| match file {
+        "model.safetensors" => s.model,
+        _ => s.ema,
+    }))
 }
 
 fn one() -> usize {
@@ -125,7 +148,15 @@ pub(crate) fn write_checkpoint<M: burn::module::Module>(
     params::save(model, &dir.join("model.safetensors"))?;
     params::save(ema, &dir.join("ema.safetensors"))?;
     save_optimizer(&dir.join("optimizer.bin"))?;
-    dataset::write_json(&run.join("checkpoint.json"), ck, "checkpoint")?;
+    let digest = |f: &str| dataset::hash_file(&dir.join(f)).map(|(_, h)| h);
+    let ck = Checkpoint {
+        sha256: Some(WeightsSha256 {
+            model: digest("model.safetensors")?,
+            ema: digest("ema.safetensors")?,
+        }),
+        ..ck.clone()
+    };
+    dataset::write_json(&run.join("checkpoint.json"), &ck, "checkpoint")?;
     let all = run.join("checkpoints");
     // Older checkpoint folders go; nothing else under checkpoints/ is the run's to delete.
     for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
