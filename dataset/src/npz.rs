@@ -269,8 +269,8 @@ pub enum ReadError {
     },
 }
 
-/// Reads every array of the `.npz` at `path`; its uncompressed contents may hold at most
-/// `max_bytes`.
+/// Reads every array of the `.npz` at `path`; its arrays may take at most `max_bytes` at any
+/// time, inflated and decoded together (see [`parse_npy_within`]).
 pub fn read(
     path: &Path,
     max_bytes: u64,
@@ -328,7 +328,10 @@ pub fn read_file(
             )));
         }
         budget -= bytes.len() as u64;
-        out.insert(name.clone(), parse_npy(&bytes).map_err(bad)?);
+        // The decoded values count too (the raw bytes are dropped after each array).
+        let (array, decoded) = parse_npy_within(&bytes, budget).map_err(bad)?;
+        budget = (budget + bytes.len() as u64).saturating_sub(decoded);
+        out.insert(name.clone(), array);
     }
     Ok(out)
 }
@@ -349,6 +352,18 @@ fn header_field<'a>(header: &'a str, key: &str) -> Option<&'a str> {
 
 /// Parses one `.npy` (versions 1–3).
 pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
+    parse_npy_within(b, u64::MAX).map(|(a, _)| a)
+}
+
+/// The most elements a string array may have to be decoded (tpp reads only 0-d strings, such
+/// as AMASS's `gender`); a longer one is [`Values::Unsupported`], so that a file of a billion
+/// one-byte strings cannot ask for a billion `String`s.
+pub const MAX_STRINGS: usize = 4096;
+
+/// [`parse_npy`], refusing an array whose decoded values would take more than `budget` bytes
+/// (integers are widened to i64: a `u1` array takes 8 bytes an element); also returns what
+/// they take.
+pub fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String> {
     if b.len() < 10 || !b.starts_with(b"\x93NUMPY") {
         return Err("not an .npy (no \\x93NUMPY magic)".into());
     }
@@ -403,11 +418,32 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         width
     };
     let need = n.checked_mul(item).ok_or("array too large")?;
-    if !matches!(kind, 'f' | 'i' | 'u' | 'b' | 'U' | 'S') {
-        return Ok(NpyArray {
-            shape,
-            values: Values::Unsupported(descr.to_string()),
-        });
+    let strings = matches!(kind, 'U' | 'S');
+    if !matches!(kind, 'f' | 'i' | 'u' | 'b' | 'U' | 'S') || (strings && n > MAX_STRINGS) {
+        let why = match strings {
+            true => format!("{descr}, {n} strings (more than {MAX_STRINGS}: not decoded)"),
+            false => descr.to_string(),
+        };
+        return Ok((
+            NpyArray {
+                shape,
+                values: Values::Unsupported(why),
+            },
+            0,
+        ));
+    }
+    let per = match (kind, width) {
+        ('f', w) => w as u64,
+        ('b', _) => 1,
+        ('U' | 'S', _) => (std::mem::size_of::<String>() + item) as u64,
+        _ => 8,
+    };
+    let decoded = (n as u64).saturating_mul(per);
+    if decoded > budget {
+        return Err(format!(
+            "{n} elements of {descr} take {decoded} bytes decoded, more than the {budget} left \
+             of what an .npz may take here"
+        ));
     }
     if body.len() < need {
         return Err(format!(
@@ -470,7 +506,7 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
         ),
         _ => Values::Unsupported(descr.to_string()),
     };
-    Ok(NpyArray { shape, values })
+    Ok((NpyArray { shape, values }, decoded))
 }
 
 #[cfg(test)]
@@ -541,6 +577,55 @@ mod tests {
             }
             let _ = parse_npy(&b);
         }
+    }
+
+    /// An `.npy` of `n` elements of `descr` (all zero bytes), shape `(n,)`.
+    fn zeros(descr: &str, n: usize, item: usize) -> Vec<u8> {
+        let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({n},), }}");
+        while (10 + header.len() + 1) % 64 != 0 {
+            header.push(' ');
+        }
+        header.push('\n');
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        b.extend_from_slice(header.as_bytes());
+        b.resize(b.len() + n * item, 0);
+        b
+    }
+
+    #[test]
+    fn decoded_values_count_against_the_budget_and_long_string_arrays_are_not_decoded() {
+        // A u1 array is widened to i64: 8 bytes an element, counted before decoding.
+        let b = zeros("|u1", 1000, 1);
+        assert!(parse_npy_within(&b, 7999).expect_err("over").contains("8000 bytes decoded"));
+        let (a, used) = parse_npy_within(&b, 8000).expect("fits");
+        assert_eq!((a.len(), used), (1000, 8000));
+        // A billion-string file would ask for a billion Strings: past MAX_STRINGS, none.
+        let b = zeros("|S1", MAX_STRINGS + 1, 1);
+        let (a, used) = parse_npy_within(&b, u64::MAX).expect("read");
+        assert_eq!(used, 0);
+        assert!(
+            matches!(&a.values, Values::Unsupported(d) if d.contains("not decoded")),
+            "{:?}",
+            a.values
+        );
+        let (a, _) = parse_npy_within(&zeros("|S1", MAX_STRINGS, 1), u64::MAX).expect("read");
+        assert!(matches!(a.values, Values::Str(ref v) if v.len() == MAX_STRINGS));
+        // Across an archive: two arrays that fit one by one but not together.
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("two.npz");
+        let data = vec![0f64; 1000];
+        let a = Array::F64 {
+            shape: &[1000],
+            data: &data,
+        };
+        write(&path, &[("a", a), ("b", a)]).expect("write");
+        // Each array needs its inflated bytes and its 8,000 decoded at once; a's decoded
+        // values stay while b is read.
+        let peak = 8000 + npy(&a).len() as u64 + 8000;
+        let e = read(&path, peak - 1).expect_err("over");
+        assert!(e.to_string().contains("array `b`"), "{e}");
+        assert_eq!(read(&path, peak).expect("fits").len(), 2);
     }
 
     #[test]
