@@ -29,8 +29,8 @@ pub use motion_manifest::{
     MotionRunStats, MotionSettings,
 };
 pub use reader::{
-    FRAME_KEY, MAX_CAPTION_BYTES, MAX_ROW_GROUP_BYTES, RowProblem, read_rejected, read_shard,
-    read_shard_rows, shard_frame,
+    FRAME_KEY, MAX_CAPTION_BYTES, MAX_ROW_GROUP_BYTES, RowProblem, guarded, read_rejected,
+    read_shard, read_shard_rows, shard_frame,
 };
 pub use schema::{
     POSE_DIM, PoseRecord, Reason, RejectRecord, SCHEMA_VERSION, rejected_schema, schema_doc,

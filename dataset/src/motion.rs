@@ -567,6 +567,10 @@ pub fn read_motion_rejected(path: &Path) -> Result<Vec<MotionReject>, Error> {
 /// Whether a Parquet file is a motion shard, by meaning and without reading rows: it has the
 /// motion columns, its `pose` a list of lists (a pose shard's is a flat list).
 pub fn is_motion_shard(path: &Path) -> bool {
+    crate::reader::guarded(path, || Ok::<_, Error>(motion_columns(path))).unwrap_or(false)
+}
+
+fn motion_columns(path: &Path) -> bool {
     let Ok(f) = std::fs::File::open(path) else {
         return false;
     };

@@ -579,9 +579,66 @@ mod tests {
         }
     }
 
+    /// The same over whole archives: random mutations of a valid `.npz`, most of them in its
+    /// zip directory (the end of the file), are errors or arrays, never a panic.
+    #[test]
+    fn no_npz_archive_makes_the_reader_panic() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("a.npz");
+        let poses = [0.5f64; 12];
+        let gender = ["neutral".to_string()];
+        let arrays = [
+            (
+                "poses",
+                Array::F64 {
+                    shape: &[3, 4],
+                    data: &poses,
+                },
+            ),
+            (
+                "gender",
+                Array::Str {
+                    data: &gender,
+                    scalar: true,
+                },
+            ),
+        ];
+        write(&path, &arrays).expect("write");
+        let valid = std::fs::read(&path).expect("read");
+        assert_eq!(read(&path, 1 << 20).expect("valid").len(), 2);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for _ in 0..2000 {
+            let mut b = valid.clone();
+            for _ in 0..(next() % 4 + 1) {
+                // Three in four in the last 200 bytes: the central directory and its end.
+                let i = match next() % 4 {
+                    0 => next() as usize % b.len(),
+                    _ => b.len() - 1 - next() as usize % 200.min(b.len()),
+                };
+                b[i] = match next() % 3 {
+                    0 => next() as u8,
+                    1 => 0xff,
+                    _ => 0,
+                };
+            }
+            if next() % 7 == 0 {
+                b.truncate(next() as usize % b.len());
+            }
+            std::fs::write(&path, &b).expect("write");
+            let _ = read(&path, 1 << 20);
+        }
+    }
+
     /// An `.npy` of `n` elements of `descr` (all zero bytes), shape `(n,)`.
     fn zeros(descr: &str, n: usize, item: usize) -> Vec<u8> {
-        let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({n},), }}");
+        let mut header =
+            format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({n},), }}");
         while (10 + header.len() + 1) % 64 != 0 {
             header.push(' ');
         }
@@ -597,7 +654,11 @@ mod tests {
     fn decoded_values_count_against_the_budget_and_long_string_arrays_are_not_decoded() {
         // A u1 array is widened to i64: 8 bytes an element, counted before decoding.
         let b = zeros("|u1", 1000, 1);
-        assert!(parse_npy_within(&b, 7999).expect_err("over").contains("8000 bytes decoded"));
+        assert!(
+            parse_npy_within(&b, 7999)
+                .expect_err("over")
+                .contains("8000 bytes decoded")
+        );
         let (a, used) = parse_npy_within(&b, 8000).expect("fits");
         assert_eq!((a.len(), used), (1000, 8000));
         // A billion-string file would ask for a billion Strings: past MAX_STRINGS, none.

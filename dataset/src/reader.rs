@@ -19,6 +19,46 @@ pub const MAX_ROW_GROUP_BYTES: u64 = 1 << 30;
 /// longer one is a row problem, not a row.
 pub const MAX_CAPTION_BYTES: usize = 16 << 10;
 
+thread_local! {
+    /// Whether this thread is inside [`guarded`].
+    static GUARDED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `read` on the Parquet file `path`, turning a panic of the Parquet reader (it asserts on
+/// some crafted footers, e.g. a negative column offset) into an error naming the file, so that
+/// no file makes a command exit 101. Every Parquet read of tpp goes through here.
+pub fn guarded<T, E: From<Error>>(
+    path: &Path,
+    read: impl FnOnce() -> Result<T, E>,
+) -> Result<T, E> {
+    // A caught panic is reported as the error below, not also as a panic message: the process's
+    // hook (installed once) stays silent for panics inside `guarded` on this thread only.
+    static QUIET: std::sync::Once = std::sync::Once::new();
+    QUIET.call_once(|| {
+        let default = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !GUARDED.with(|g| g.get()) {
+                default(info)
+            }
+        }));
+    });
+    let outer = GUARDED.with(|g| g.replace(true));
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(read));
+    GUARDED.with(|g| g.set(outer));
+    result.unwrap_or_else(|panic| {
+        let why = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        Err(Error::Invalid {
+            path: path.to_path_buf(),
+            detail: format!("a damaged Parquet file: the Parquet reader failed on it ({why})"),
+        }
+        .into())
+    })
+}
+
 /// Reads a Parquet file batch by batch, handing each to `each`: only the root columns named by
 /// `columns` (all with `None`; the ones the file lacks are left for `each` to name), each row
 /// group's declared size of those columns checked against `cap` ([`MAX_ROW_GROUP_BYTES`]) first, so that
@@ -30,6 +70,16 @@ pub(crate) fn for_each_batch(
     columns: Option<&[&str]>,
     cap: u64,
     mut each: impl FnMut(&RecordBatch) -> Result<(), Error>,
+) -> Result<(), Error> {
+    guarded(path, || batches(path, want, columns, cap, &mut each))
+}
+
+fn batches(
+    path: &Path,
+    want: Option<&arrow::datatypes::Schema>,
+    columns: Option<&[&str]>,
+    cap: u64,
+    each: &mut dyn FnMut(&RecordBatch) -> Result<(), Error>,
 ) -> Result<(), Error> {
     let file = File::open(path).map_err(|source| Error::Io {
         op: "open",
@@ -403,6 +453,10 @@ pub const FRAME_KEY: &str = "tpp.frame";
 /// The body frame of a pose shard's poses: its `tpp.frame` metadata, or the regressor's camera
 /// frame when it has none (every pose shard tpp has written comes from the regressor).
 pub fn shard_frame(path: &Path) -> Result<pose::frame::Frame, Error> {
+    guarded(path, || frame_of(path))
+}
+
+fn frame_of(path: &Path) -> Result<pose::frame::Frame, Error> {
     use parquet::file::reader::FileReader;
     let f = File::open(path).map_err(|source| Error::Io {
         op: "open",
@@ -527,6 +581,49 @@ mod tests {
             "{msg}"
         );
         assert_eq!(read_shard(&path).expect("read"), rows);
+    }
+
+    /// A small fuzz harness over Parquet footers: random mutations of a valid shard, most of
+    /// them in its footer (the Thrift metadata before the closing `PAR1`), read as pose and as
+    /// motion shards, are errors or rows, never a panic. Deterministic, bounded.
+    #[test]
+    fn no_parquet_footer_makes_the_readers_panic() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("f.parquet");
+        let rows: Vec<PoseRecord> = (0..3).map(rec).collect();
+        let valid = crate::encode_shard(&rows, 3, &[("tpp.frame".into(), "camera".into())])
+            .expect("encode");
+        let footer = u32::from_le_bytes(
+            valid[valid.len() - 8..valid.len() - 4]
+                .try_into()
+                .expect("4"),
+        ) as usize
+            + 8;
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for _ in 0..1500 {
+            let mut b = valid.clone();
+            for _ in 0..(next() % 3 + 1) {
+                let i = match next() % 4 {
+                    0 => next() as usize % b.len(),
+                    _ => b.len() - 1 - next() as usize % footer.min(b.len()),
+                };
+                b[i] = match next() % 3 {
+                    0 => next() as u8,
+                    1 => 0xff,
+                    _ => 0,
+                };
+            }
+            std::fs::write(&path, &b).expect("write");
+            let _ = read_shard_rows(&path);
+            let _ = crate::motion::read_motion_rows(&path);
+            let _ = shard_frame(&path);
+        }
     }
 
     #[test]

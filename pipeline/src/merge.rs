@@ -73,14 +73,20 @@ fn parquet_error<'a>(
 
 /// Rows of a Parquet file from its footer.
 fn parquet_rows(path: &Path) -> Result<u64> {
-    let f = std::fs::File::open(path).map_err(Error::io("open", path))?;
-    let b = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(parquet_error("read the footer of", path))?;
-    Ok(b.metadata().file_metadata().num_rows() as u64)
+    dataset::guarded(path, || {
+        let f = std::fs::File::open(path).map_err(Error::io("open", path))?;
+        let b = ParquetRecordBatchReaderBuilder::try_new(f)
+            .map_err(parquet_error("read the footer of", path))?;
+        Ok(b.metadata().file_metadata().num_rows() as u64)
+    })
 }
 
 /// Streams the `key` column of a shard.
 fn keys(path: &Path, mut each: impl FnMut(&str) -> Result<()>) -> Result<()> {
+    dataset::guarded(path, || keys_of(path, &mut each))
+}
+
+fn keys_of(path: &Path, each: &mut dyn FnMut(&str) -> Result<()>) -> Result<()> {
     let f = std::fs::File::open(path).map_err(Error::io("open", path))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(parquet_error("read", path))?;
     let mask = ProjectionMask::roots(b.parquet_schema(), [0]);
@@ -95,7 +101,16 @@ fn keys(path: &Path, mut each: impl FnMut(&str) -> Result<()>) -> Result<()> {
                 source,
             })
         })?;
-        for k in batch.column(0).as_string::<i32>().iter().flatten() {
+        let Some(keys) = batch.column(0).as_string_opt::<i32>() else {
+            return Err(Error::Dataset(dataset::Error::Invalid {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "column 0 is {}, not the string key",
+                    batch.column(0).data_type()
+                ),
+            }));
+        };
+        for k in keys.iter().flatten() {
             each(k)?;
         }
     }

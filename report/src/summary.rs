@@ -30,6 +30,10 @@ pub(crate) fn read(path: &Path) -> Result<Vec<PoseRecord>> {
 
 /// A shard's key-value metadata (without Arrow's own schema entry).
 pub(crate) fn shard_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
+    dataset::guarded(path, || metadata_of(path))
+}
+
+fn metadata_of(path: &Path) -> Result<BTreeMap<String, String>> {
     let f = std::fs::File::open(path).map_err(|source| dataset::Error::Io {
         op: "open",
         path: path.to_path_buf(),

@@ -636,6 +636,49 @@ mod tests {
         );
     }
 
+    /// A small fuzz harness over safetensors headers: random mutations of a valid file, most
+    /// of them in its header, are errors or weights, never a panic. Deterministic, bounded.
+    #[test]
+    fn no_weights_header_makes_the_loader_panic() {
+        let device = Device::flex();
+        let dir = tempfile::tempdir().expect("tmp");
+        let file = dir.path().join("w.safetensors");
+        let net = PoseUNetConfig::new(vec![8])
+            .with_blocks_per_level(1)
+            .with_heads(2)
+            .with_text_dim(8)
+            .with_groups(4)
+            .init(&device)
+            .expect("valid");
+        save(&net, &file).expect("save");
+        let valid = std::fs::read(&file).expect("read");
+        let header = 8 + u64::from_le_bytes(valid[..8].try_into().expect("8")) as usize;
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for _ in 0..300 {
+            let mut b = valid.clone();
+            for _ in 0..(next() % 3 + 1) {
+                let i = match next() % 4 {
+                    0 => next() as usize % b.len(),
+                    _ => next() as usize % header,
+                };
+                b[i] = match next() % 4 {
+                    0 => next() as u8,
+                    1 => b"0123456789[]{},:\"-"[(next() % 17) as usize],
+                    2 => 0xff,
+                    _ => 0,
+                };
+            }
+            std::fs::write(&file, &b).expect("write");
+            let _ = load(net.clone(), &file, None, &device);
+        }
+    }
+
     #[test]
     fn ema_moves_toward_the_model_by_one_minus_decay() {
         let device = Device::flex();
