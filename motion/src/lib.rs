@@ -676,23 +676,84 @@ fn npz_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// The output folder's files; an earlier import there is replaced, anything else refused.
-fn claim(out: &Path) -> Result<()> {
-    let Ok(entries) = std::fs::read_dir(out) else {
-        return std::fs::create_dir_all(out).map_err(io("create", out));
-    };
-    let names: Vec<String> = entries
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .collect();
-    if names.is_empty() {
-        return Ok(());
+/// The file that marks an import in progress in its `--out` and holds its lock: created when
+/// the folder is claimed, removed after the manifest is written. An `--out` holding it without
+/// a lock is an import that was killed; the next one starts it over.
+pub const IMPORT_MARKER: &str = ".tpp-import";
+/// Test hook: `TPP_FAULT_IMPORT_AFTER_SHARDS=N` aborts an import after its N-th shard, as a
+/// kill would.
+pub const FAULT_ENV: &str = "TPP_FAULT_IMPORT_AFTER_SHARDS";
+
+/// The held import lock (on [`IMPORT_MARKER`]); released on drop or when the process ends.
+#[derive(Debug)]
+pub struct ImportLock {
+    _file: std::fs::File,
+}
+
+/// Removes `rel` in `out` and its `.tmp`, if there.
+fn remove_own(out: &Path, rel: &str) -> Result<()> {
+    for p in [out.join(rel), out.join(format!("{rel}.tmp"))] {
+        if let Err(e) = std::fs::remove_file(&p)
+            && e.kind() != std::io::ErrorKind::NotFound
+        {
+            return Err(io("remove", &p)(e));
+        }
     }
-    let Ok(m) = MotionManifest::read(out) else {
-        return Err(Error::User(format!(
-            "--out {} is not empty and is not a tpp motion import; use a new or empty folder",
-            out.display()
-        )));
+    Ok(())
+}
+
+/// Claims `out` for an import and takes its lock: a new or empty folder, an earlier import's
+/// (whose listed files go), or an import that was killed (whose files, named as an import
+/// names them, go). Anything else is refused before a file is written; a file of another name
+/// is never deleted, and one named like a shard that no import of this folder wrote is refused.
+fn claim(out: &Path) -> Result<ImportLock> {
+    let names: Vec<String> = match std::fs::read_dir(out) {
+        Ok(entries) => entries
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect(),
+        Err(_) => {
+            std::fs::create_dir_all(out).map_err(io("create", out))?;
+            Vec::new()
+        }
+    };
+    let killed = names.iter().any(|n| n == IMPORT_MARKER);
+    let manifest = match (names.is_empty(), killed) {
+        (true, _) => None,
+        (false, true) => MotionManifest::read(out).ok(),
+        (false, false) => Some(MotionManifest::read(out).map_err(|_| {
+            Error::User(format!(
+                "--out {} is not empty and is not a tpp motion import; use a new or empty folder",
+                out.display()
+            ))
+        })?),
+    };
+    let lock = lock(out)?;
+    let own_in_shards = || -> Vec<String> {
+        std::fs::read_dir(out.join("shards"))
+            .map(|entries| {
+                entries
+                    .flatten()
+                    .map(|e| format!("shards/{}", e.file_name().to_string_lossy()))
+                    .filter(|rel| {
+                        MotionManifest::is_own_file(rel.strip_suffix(".tmp").unwrap_or(rel))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    if killed {
+        // Every file named as an import names them was written by the killed import: the
+        // folder was claimed (empty, or an import's with its files removed) before it wrote.
+        for rel in own_in_shards() {
+            remove_own(out, rel.strip_suffix(".tmp").unwrap_or(&rel))?;
+        }
+        remove_own(out, "rejected.parquet")?;
+        remove_own(out, "manifest.json")?;
+        return Ok(lock);
+    }
+    let Some(m) = manifest else {
+        return Ok(lock);
     };
     // A file named like a shard this import may write, that the earlier import does not list,
     // is someone else's: refused, never overwritten.
@@ -702,32 +763,49 @@ fn claim(out: &Path) -> Result<()> {
         .chain(std::iter::once(&m.rejected))
         .map(|f| f.path.as_str())
         .collect();
-    if let Ok(entries) = std::fs::read_dir(out.join("shards")) {
-        for e in entries.flatten() {
-            let rel = format!("shards/{}", e.file_name().to_string_lossy());
-            if MotionManifest::is_own_file(&rel) && !listed.contains(rel.as_str()) {
-                return Err(Error::User(format!(
-                    "--out {}: {rel} is not one of the files its manifest lists, and an import \
-                     would write over it; move it away or use a new folder",
-                    out.display()
-                )));
-            }
+    for rel in own_in_shards() {
+        if !rel.ends_with(".tmp") && !listed.contains(rel.as_str()) {
+            drop(lock);
+            let _ = std::fs::remove_file(out.join(IMPORT_MARKER));
+            return Err(Error::User(format!(
+                "--out {}: {rel} is not one of the files its manifest lists, and an import \
+                 would write over it; move it away or use a new folder",
+                out.display()
+            )));
         }
     }
     // Only what the earlier import lists and an import names so (never a path out of the
     // folder, whatever the manifest says), then its manifest.
     for rel in listed {
         if MotionManifest::is_own_file(rel) {
-            let p = out.join(rel);
-            if let Err(e) = std::fs::remove_file(&p)
-                && e.kind() != std::io::ErrorKind::NotFound
-            {
-                return Err(io("remove", &p)(e));
-            }
+            remove_own(out, rel)?;
         }
     }
-    std::fs::remove_file(out.join("manifest.json"))
-        .map_err(io("remove", &out.join("manifest.json")))
+    remove_own(out, "manifest.json")?;
+    Ok(lock)
+}
+
+/// Creates (or opens) `out`'s [`IMPORT_MARKER`] and locks it, or says another import holds it.
+fn lock(out: &Path) -> Result<ImportLock> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let path = out.join(IMPORT_MARKER);
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
+        .open(&path)
+        .map_err(io("create", &path))?;
+    match file.try_lock() {
+        Ok(()) => Ok(ImportLock { _file: file }),
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::User(format!(
+            "another tpp motion import is writing to {} (it holds {}); wait for it to finish or \
+             stop it",
+            out.display(),
+            path.display()
+        ))),
+        Err(std::fs::TryLockError::Error(e)) => Err(io("lock", &path)(e)),
+    }
 }
 
 /// Writes examples into shards of `shard_rows`.
@@ -759,6 +837,9 @@ impl Shards<'_> {
         self.written
             .push(FileInfo::of(rel, self.buf.len() as u64, &bytes));
         self.buf.clear();
+        if std::env::var(FAULT_ENV).is_ok_and(|n| n == self.written.len().to_string()) {
+            std::process::abort();
+        }
         Ok(())
     }
 }
@@ -782,7 +863,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
         Some(d) => npz_files(d)?,
         None => Vec::new(),
     };
-    claim(&cfg.out)?;
+    let _lock = claim(&cfg.out)?;
     std::fs::create_dir_all(cfg.out.join("shards"))
         .map_err(io("create", &cfg.out.join("shards")))?;
     let index_sha256 = dataset::hex(&Sha256::digest(&index_bytes));
@@ -930,6 +1011,9 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
         },
     };
     manifest.write(&cfg.out)?;
+    // Finished: the folder is an import by its manifest now, no longer an unfinished one.
+    let marker = cfg.out.join(IMPORT_MARKER);
+    std::fs::remove_file(&marker).map_err(io("remove", &marker))?;
     Ok(Summary {
         out: cfg.out.clone(),
         counts,

@@ -26,6 +26,15 @@ impl Tree {
     }
 
     fn import(&self, out: &Path, extra: &[&str]) -> std::process::Output {
+        self.import_with(out, extra, &[])
+    }
+
+    fn import_with(
+        &self,
+        out: &Path,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> std::process::Output {
         let mut args: Vec<String> = vec!["motion".into(), "import".into()];
         for (flag, rel) in [
             ("--amass", "amass"),
@@ -40,7 +49,11 @@ impl Tree {
         args.push("--json".into());
         args.push("-q".into());
         args.extend(extra.iter().map(|s| s.to_string()));
-        tpp(&args)
+        Command::new(env!("CARGO_BIN_EXE_tpp"))
+            .args(&args)
+            .envs(env.iter().copied())
+            .output_bounded()
+            .expect("run tpp")
     }
 }
 
@@ -224,6 +237,62 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
         read(&out.join("shards/motions-00007.parquet")),
         b"not tpp's"
     );
+}
+
+#[test]
+fn a_killed_import_is_started_over_and_two_imports_never_share_a_folder() {
+    let t = Tree::new();
+    let read = |p: &Path| std::fs::read(p).expect("read");
+    let clean = t.p("clean");
+    expect_code(&t.import(&clean, &["--shard-rows", "5"]), 0);
+    assert!(
+        !clean.join(".tpp-import").exists(),
+        "a finished import leaves no marker"
+    );
+    // Killed after its second shard (the fault hook aborts, as SIGKILL would).
+    let out = t.p("killed");
+    let o = t.import_with(
+        &out,
+        &["--shard-rows", "5"],
+        &[("TPP_FAULT_IMPORT_AFTER_SHARDS", "2")],
+    );
+    assert_eq!(o.status.code(), None, "aborted by the hook");
+    assert!(out.join("shards/motions-00001.parquet").exists());
+    assert!(!out.join("manifest.json").exists());
+    assert!(out.join(".tpp-import").exists());
+    std::fs::write(out.join("notes.txt"), b"mine").expect("write");
+    // The next import starts it over (was: refused forever) and ends as a clean one does.
+    expect_code(&t.import(&out, &["--shard-rows", "5"]), 0);
+    let mut names: Vec<String> = std::fs::read_dir(clean.join("shards"))
+        .expect("ls")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert!(names.len() >= 3, "{names:?}");
+    for n in &names {
+        let rel = format!("shards/{n}");
+        assert_eq!(read(&out.join(&rel)), read(&clean.join(&rel)), "{rel}");
+    }
+    assert_eq!(
+        std::fs::read_dir(out.join("shards")).expect("ls").count(),
+        names.len()
+    );
+    assert_eq!(read(&out.join("notes.txt")), b"mine");
+    assert!(!out.join(".tpp-import").exists());
+    // While an import holds the folder's lock, another is refused and changes nothing.
+    let held = std::fs::File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(out.join(".tpp-import"))
+        .expect("marker");
+    held.try_lock().expect("lock");
+    let before = read(&out.join("manifest.json"));
+    let o = t.import(&out, &[]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("another tpp motion import"), "{err}");
+    assert_eq!(read(&out.join("manifest.json")), before);
 }
 
 #[test]
