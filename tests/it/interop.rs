@@ -1,10 +1,9 @@
-//! tpp's shards through the tools people filter them with — DuckDB (`COPY … TO`), polars and a
-//! pandas round trip (`tests/oracle/interop_write.py`) — and back: each rewritten file passes
+//! tpp's shards through the tools people filter them with — DuckDB (`COPY … TO`), polars, a
+//! pandas round trip and Hugging Face `datasets` (`load_dataset("parquet", …)` then
+//! `to_parquet`; `tests/oracle/interop_write.py`) — and back: each rewritten file passes
 //! `tpp inspect --verify` and trains with `tpp train pose`, no row skipped; and datasets as
 //! people keep them — a plain folder of `.parquet` files, a glob, several `--data` — with the
-//! run's `data.json` naming exactly the files, and a resume with another set refused. (Hugging Face
-//! `datasets` is not tested: it pulls in fsspec, huggingface-hub, aiohttp, multiprocess and
-//! more, too heavy for the project's environment.)
+//! run's `data.json` naming exactly the files, and a resume with another set refused.
 
 use std::path::Path;
 use std::process::Command;
@@ -16,7 +15,7 @@ fn s(p: &Path) -> &str {
 }
 
 #[test]
-fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
+fn shards_rewritten_by_duckdb_polars_pandas_and_hf_datasets_verify_and_train() {
     let f = four_people("a person stands");
     let dir = tempfile::tempdir().expect("tmp");
     let o = Command::new(python())
@@ -37,7 +36,12 @@ fn shards_rewritten_by_duckdb_polars_and_pandas_verify_and_train() {
         "{}",
         r["pose_types"]
     );
-    for (name, want) in [("duckdb", 3u64), ("polars", 4), ("pandas", 4)] {
+    for (name, want) in [
+        ("duckdb", 3u64),
+        ("polars", 4),
+        ("pandas", 4),
+        ("datasets", 4),
+    ] {
         let file = dir.path().join(format!("{name}.parquet"));
         let v = expect_code(&tpp(&["inspect", s(&file), "--verify", "--json"]), 0);
         assert_eq!(

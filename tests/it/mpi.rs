@@ -313,6 +313,19 @@ fn a_failing_rank_ends_the_job_and_is_named() {
         "{err}"
     );
     assert!(!run.exists(), "a refused job wrote {}", run.display());
+    // So are ranks given different run folders (rank 1's would be ignored, its run lost).
+    let other = f.path("run-1");
+    let out = mpmd(
+        &pose_args(&data, &run, &["--steps", "2"]),
+        &pose_args(&data, &other, &["--steps", "2"]),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_ne!(out.status.code(), Some(0), "{err}");
+    assert!(err.contains("or --out"), "{err}");
+    assert!(
+        !run.exists() && !other.exists(),
+        "a refused job wrote a run folder"
+    );
 
     // A global batch that does not split over the ranks is refused by name.
     let out = mpirun(&pose_args(

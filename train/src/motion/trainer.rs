@@ -761,7 +761,7 @@ pub fn train_motion(
     let cfg = &cfg.with_default_lr(spatial.default_lr() / 3.0);
     check_inputs(data, init, cfg, mcfg)?;
     cfg.check_world(world)?;
-    agree(world, &(cfg, mcfg, data, init, text_dir))?;
+    agree(world, &(cfg, mcfg, data, init, text_dir, run))?;
     let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
     let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
     // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.

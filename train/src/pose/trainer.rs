@@ -233,7 +233,7 @@ pub fn train(
     let cfg = &cfg.with_default_lr(model_cfg.default_lr());
     check_inputs(&shards, cfg, run)?;
     cfg.check_world(world)?;
-    agree(world, &(cfg, model_cfg, &shards, text_dir))?;
+    agree(world, &(cfg, model_cfg, &shards, text_dir, run))?;
     let encoder = TextEncoder::load(text_dir, device)?;
     check_encoder(model_cfg.text_dim, &encoder, text_dir)?;
     let (root, held) = match world.is_root() {

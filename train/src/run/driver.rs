@@ -258,7 +258,7 @@ pub(crate) fn agree<T: Serialize>(world: &World, what: &T) -> Result<(), TrainEr
         let ranks: Vec<String> = differ.iter().map(usize::to_string).collect();
         return Err(TrainError::Parallel(format!(
             "rank(s) {} were started with other settings than rank 0 (training config, model, \
-             data or text encoder): every rank must run the same command",
+             data, text encoder or --out): every rank must run the same command",
             ranks.join(", ")
         )));
     }
