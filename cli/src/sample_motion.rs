@@ -130,6 +130,11 @@ fn numbered(path: &Path, i: usize, total: usize) -> PathBuf {
 
 /// Runs `tpp sample motion`.
 pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
+    // The run first, as `sample pose` does: a missing run is the first thing to fix.
+    crate::sample::check_run(
+        &a.run,
+        "tpp train motion --data MOTIONS --init STAGE1_RUN --out RUN",
+    )?;
     let outs: Vec<(&str, &Path)> = [
         ("--out", Some(a.out.as_path())),
         ("--bvh", a.bvh.as_deref()),
@@ -155,10 +160,7 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
         num: a.num,
         sampler: a.sampler.into(),
     };
-    crate::sample::check_run(
-        &a.run,
-        "tpp train motion --data MOTIONS --init STAGE1_RUN --out RUN",
-    )?;
+
     let device = crate::train::device()?;
     let run = MotionRun::load(&a.run, a.text_encoder.as_deref(), &device)?;
     let prompts: Vec<&str> = a.prompts.iter().map(String::as_str).collect();

@@ -506,6 +506,20 @@ fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
             ))
             .into());
         }
+        let motions = if d.is_file() {
+            dataset::motion::is_motion_shard(d)
+        } else {
+            dataset::MotionManifest::is_in(d)
+        };
+        if motions {
+            return Err(UserError(format!(
+                "--data {}: motion data (a `tpp motion import` output or motion shard), which \
+                 trains stage 2 (`tpp train motion --data MOTIONS --init RUN`); `tpp train pose` \
+                 takes pose shards (`tpp build --out`)",
+                d.display()
+            ))
+            .into());
+        }
     }
     let req = TrainRequest {
         data: a.data.clone(),

@@ -152,8 +152,22 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
     if std::fs::symlink_metadata(path).is_err() {
         return Err(invalid("no such file or folder".into()));
     }
+    // Motion data where pose data is expected: said so, not a parse error of its manifest.
+    let motions = || {
+        invalid(
+            "is motion data (a `tpp motion import` output or motion shard), which trains stage 2 \
+             (`tpp train motion --data MOTIONS --init RUN`); stage 1 takes pose shards (`tpp build`)"
+                .into(),
+        )
+    };
     if path.is_file() {
+        if crate::motion::is_motion_shard(path) {
+            return Err(motions());
+        }
         return Ok(Dataset::Shard(path.to_path_buf()));
+    }
+    if crate::MotionManifest::is_in(path) {
+        return Err(motions());
     }
     if path.join("dataset.json").is_file() {
         return Ok(Dataset::Merged(

@@ -6,6 +6,7 @@
 mod common;
 
 mod e2e;
+mod help;
 mod inspect;
 mod interop;
 mod motion;
