@@ -49,7 +49,10 @@ impl Error {
     /// while reading or writing (a full disk, a permission, a device error).
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Error::Invalid { .. } | Error::Json { op: "parse", .. } => true,
+            Error::Invalid { .. }
+            | Error::Json {
+                op: JsonOp::Parse, ..
+            } => true,
             Error::Io {
                 op: "read", source, ..
             } => source.kind() == std::io::ErrorKind::NotFound,
@@ -69,6 +72,24 @@ pub fn error_chain(e: &dyn std::error::Error) -> String {
         src = c.source();
     }
     s
+}
+
+/// What was being done to a JSON file when it failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JsonOp {
+    /// Reading it into a typed value: the file is not what tpp writes (the user's to fix).
+    Parse,
+    /// Writing a value out (a bug or a value JSON cannot hold).
+    Serialise,
+}
+
+impl std::fmt::Display for JsonOp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            JsonOp::Parse => "parse",
+            JsonOp::Serialise => "serialise",
+        })
+    }
 }
 
 /// Errors of this crate; each names the operation and the file.
@@ -116,8 +137,8 @@ pub enum Error {
     /// A JSON file (manifest, checkpoint, run file) could not be (de)serialised.
     #[error("failed to {op} {what} {path}")]
     Json {
-        /// "parse" or "serialise".
-        op: &'static str,
+        /// Parsing or serialising.
+        op: JsonOp,
         /// What the file is ("manifest", "checkpoint", "run file").
         what: &'static str,
         /// The file.

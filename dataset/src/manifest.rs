@@ -135,7 +135,7 @@ pub struct BuildManifest {
 /// ("manifest", "checkpoint", "run file").
 pub fn write_json<T: Serialize>(path: &Path, value: &T, what: &'static str) -> Result<(), Error> {
     let mut text = serde_json::to_vec_pretty(value).map_err(|source| Error::Json {
-        op: "serialise",
+        op: crate::JsonOp::Serialise,
         what,
         path: path.to_path_buf(),
         source,
@@ -235,7 +235,7 @@ pub fn read_json<T: serde::de::DeserializeOwned>(
 ) -> Result<T, Error> {
     let text = read_regular(path, MAX_JSON_BYTES)?;
     serde_json::from_slice(&text).map_err(|source| Error::Json {
-        op: "parse",
+        op: crate::JsonOp::Parse,
         what,
         path: path.to_path_buf(),
         source,

@@ -157,7 +157,7 @@ impl MotionManifest {
             });
         }
         let m: Self = serde_json::from_value(value).map_err(|source| Error::Json {
-            op: "parse",
+            op: crate::JsonOp::Parse,
             what: "motion manifest",
             path: path.clone(),
             source,
@@ -179,7 +179,7 @@ impl MotionManifest {
     pub fn write(&self, dir: &Path) -> Result<(), Error> {
         let path = Self::path_in(dir);
         let value = serde_json::to_value(self).map_err(|source| Error::Json {
-            op: "serialise",
+            op: crate::JsonOp::Serialise,
             what: "motion manifest",
             path: path.clone(),
             source,

@@ -37,8 +37,8 @@ pub enum TrainError {
     /// The optimiser's state could not be saved or loaded.
     #[error("failed to {op} the optimiser state {path}")]
     Optimizer {
-        /// "save" or "load".
-        op: &'static str,
+        /// Saving or loading.
+        op: OptimizerOp,
         /// The file.
         path: PathBuf,
         /// burn's error, as text (its record error is not `std::error::Error`).
@@ -90,8 +90,26 @@ impl TrainError {
             TrainError::Text(e) => e.is_user(),
             TrainError::Params(e) => e.is_user(),
             TrainError::RunFile(e) => e.is_bad_input(),
-            TrainError::Optimizer { op, .. } => *op == "load",
+            TrainError::Optimizer { op, .. } => *op == OptimizerOp::Load,
             TrainError::Serialize { .. } | TrainError::Io { .. } => false,
         }
+    }
+}
+
+/// What was being done to the optimiser's state when it failed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OptimizerOp {
+    /// Loading a checkpoint's state: a damaged file is the user's to fix.
+    Load,
+    /// Saving it.
+    Save,
+}
+
+impl std::fmt::Display for OptimizerOp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            OptimizerOp::Load => "load",
+            OptimizerOp::Save => "save",
+        })
     }
 }

@@ -27,4 +27,4 @@ pub mod sampling;
 pub mod text;
 pub mod validation;
 
-pub use error::TrainError;
+pub use error::{OptimizerOp, TrainError};

@@ -192,7 +192,7 @@ pub(crate) fn load_optimizer(
 ) -> Result<ModuleOptimizer, TrainError> {
     let opt_path = dir.join("optimizer.bin");
     optim.load(&opt_path).map_err(|e| TrainError::Optimizer {
-        op: "load",
+        op: crate::error::OptimizerOp::Load,
         path: opt_path.clone(),
         detail: e.to_string(),
     })
@@ -533,7 +533,7 @@ fn checkpoint<M: Module>(
     };
     write_checkpoint(run, &ck, &st.model, &st.ema, |p| {
         st.optim.save(p).map_err(|e| TrainError::Optimizer {
-            op: "save",
+            op: crate::error::OptimizerOp::Save,
             path: p.to_path_buf(),
             detail: e.to_string(),
         })
