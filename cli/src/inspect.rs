@@ -284,54 +284,36 @@ fn motions(args: &InspectArgs) -> Result<u8> {
         println!("{}", serde_json::to_string_pretty(&s)?);
         return Ok(0);
     }
-    println!(
-        "{} ({})",
-        args.path.display(),
-        s["kind"].as_str().unwrap_or("?")
-    );
+    println!("{} ({})", args.path.display(), s.kind);
     println!(
         "  examples {}  frames {}  hours {:.2}  shards {}",
-        s["examples"],
-        s["frames"],
-        s["hours"].as_f64().unwrap_or(0.0),
-        s["shards"]
+        s.examples, s.frames, s.hours, s.shards
     );
     println!(
         "  mirrored {} ({:.1} %)  without captions {}",
-        s["mirrored"],
-        100.0 * s["mirrored_share"].as_f64().unwrap_or(0.0),
-        s["unconditional"]
+        s.mirrored,
+        100.0 * s.mirrored_share,
+        s.unconditional
     );
-    let list = |v: &serde_json::Value| {
-        v.as_object()
-            .map(|o| {
-                o.iter()
-                    .map(|(k, n)| format!("{k} {n}"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            })
-            .unwrap_or_default()
+    let list = |m: &std::collections::BTreeMap<String, u64>| {
+        m.iter()
+            .map(|(k, n)| format!("{k} {n}"))
+            .collect::<Vec<_>>()
+            .join(", ")
     };
-    println!("  by split: {}", list(&s["by_split"]));
-    println!("  by source: {}", list(&s["by_source"]));
-    let f = &s["frames_per_example"];
-    if f["n"].as_u64().unwrap_or(0) > 0 {
-        println!(
-            "  frames per example  min {}  p50 {}  max {}",
-            f["min"], f["p50"], f["max"]
-        );
+    println!("  by split: {}", list(&s.by_split));
+    println!("  by source: {}", list(&s.by_source));
+    let f = s.frames_per_example;
+    if let (Some(min), Some(p50), Some(max)) = (f.min, f.p50, f.max) {
+        println!("  frames per example  min {min}  p50 {p50}  max {max}");
     }
-    if let Some(c) = s["counts"].as_object() {
+    if let Some(c) = &s.counts {
         println!(
             "  index rows {}  imported {}  rejected {}",
-            c.get("index_rows").unwrap_or(&serde_json::Value::Null),
-            c.get("rows_imported").unwrap_or(&serde_json::Value::Null),
-            c.get("rows_rejected").unwrap_or(&serde_json::Value::Null)
+            c.index_rows, c.rows_imported, c.rows_rejected
         );
-        if let Some(by) = c.get("rejected_by_reason").and_then(|v| v.as_object()) {
-            for (k, v) in by {
-                println!("    {k:<18} {v}");
-            }
+        for (k, v) in &c.rejected_by_reason {
+            println!("    {k:<18} {v}");
         }
     }
     Ok(0)

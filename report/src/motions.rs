@@ -76,7 +76,7 @@ pub fn find_motion(m: &Motions, key: &str) -> Result<MotionRecord> {
 }
 
 /// The summary, as JSON.
-pub fn motion_summary(m: &Motions) -> Result<serde_json::Value> {
+pub fn motion_summary(m: &Motions) -> Result<MotionSummary> {
     let mut examples = 0u64;
     let mut frames = 0u64;
     let mut seconds = 0f64;
@@ -102,21 +102,56 @@ pub fn motion_summary(m: &Motions) -> Result<serde_json::Value> {
     } else {
         0.0
     };
-    Ok(serde_json::json!({
-        "kind": if m.dir.is_some() { "motions" } else { "motion shard" },
-        "shards": m.shards.len(),
-        "examples": examples,
-        "frames": frames,
-        "hours": seconds / 3600.0,
-        "mirrored": mirrored,
-        "mirrored_share": share,
-        "unconditional": unconditional,
-        "by_split": by_split,
-        "by_source": by_source,
-        "frames_per_example": lengths.stats(),
-        "counts": m.manifest.as_ref().map(|x| &x.counts),
-        "frame": m.manifest.as_ref().map(|x| &x.frame),
-    }))
+    Ok(MotionSummary {
+        kind: if m.dir.is_some() {
+            "motions"
+        } else {
+            "motion shard"
+        },
+        shards: m.shards.len(),
+        examples,
+        frames,
+        hours: seconds / 3600.0,
+        mirrored,
+        mirrored_share: share,
+        unconditional,
+        by_split,
+        by_source,
+        frames_per_example: lengths.summary(),
+        counts: m.manifest.as_ref().map(|x| x.counts.clone()),
+        frame: m.manifest.as_ref().map(|x| x.frame.clone()),
+    })
+}
+
+/// What `tpp inspect` says of motion data (`--json` prints it as is).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MotionSummary {
+    /// `motions` (an import's folder) or `motion shard`.
+    pub kind: &'static str,
+    /// Shards read.
+    pub shards: usize,
+    /// Examples in them.
+    pub examples: u64,
+    /// Frames in all examples.
+    pub frames: u64,
+    /// Hours of motion (frames over each example's fps).
+    pub hours: f64,
+    /// Examples that are mirror images.
+    pub mirrored: u64,
+    /// `mirrored / examples` (0 when there are none).
+    pub mirrored_share: f64,
+    /// Examples without captions (GTA-Human).
+    pub unconditional: u64,
+    /// Examples per split (`none` for the unlisted).
+    pub by_split: BTreeMap<String, u64>,
+    /// Examples per source dataset (the first folder of `source`).
+    pub by_source: BTreeMap<String, u64>,
+    /// Frames per example.
+    pub frames_per_example: crate::Stats,
+    /// The import's counts, when there is a manifest.
+    pub counts: Option<dataset::MotionCounts>,
+    /// The body frame the manifest records.
+    pub frame: Option<String>,
 }
 
 fn check_example(file: &Path, i: usize, r: &MotionRecord, out: &mut Vec<Problem>) {

@@ -76,18 +76,53 @@ impl Histogram {
     }
 
     pub(crate) fn stats(&self) -> serde_json::Value {
-        if self.n == 0 {
-            return serde_json::json!({"n": 0});
-        }
-        // As f32, the precision of the data: f64 would print binning noise (0.8250000000000001).
-        let q = |p: f64| self.quantile(p).map(|v| v as f32);
-        let mut v = serde_json::json!({
-            "n": self.n, "min": self.min as f32, "p05": q(0.05), "p50": q(0.5),
-            "p95": q(0.95), "max": self.max as f32, "mean": (self.sum / self.n as f64) as f32,
-        });
+        let mut v = serde_json::to_value(self.summary()).unwrap_or_default();
         dataset::tidy_floats(&mut v);
         v
     }
+
+    /// Count, extremes, quantiles and mean; only `n` when empty.
+    pub fn summary(&self) -> Stats {
+        if self.n == 0 {
+            return Stats::default();
+        }
+        // As f32, the precision of the data: f64 would print binning noise (0.8250000000000001).
+        let q = |p: f64| self.quantile(p).map(|v| v as f32);
+        Stats {
+            n: self.n,
+            min: Some(self.min as f32),
+            p05: q(0.05),
+            p50: q(0.5),
+            p95: q(0.95),
+            max: Some(self.max as f32),
+            mean: Some((self.sum / self.n as f64) as f32),
+        }
+    }
+}
+
+/// A histogram's summary ([`Histogram::summary`]); the values are absent when it is empty.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Stats {
+    /// Values added.
+    pub n: u64,
+    /// Smallest value.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub min: Option<f32>,
+    /// 5th percentile (bin resolution).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p05: Option<f32>,
+    /// Median (bin resolution).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p50: Option<f32>,
+    /// 95th percentile (bin resolution).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p95: Option<f32>,
+    /// Largest value.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max: Option<f32>,
+    /// Mean.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean: Option<f32>,
 }
 
 /// Distributions over every row of a dataset.
