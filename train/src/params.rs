@@ -122,8 +122,8 @@ const IDS_KEY: &str = "tpp.param_ids";
 
 /// Writes the float parameters of `m` to a safetensors file (atomically). The parameters' ids
 /// go into the metadata, so that a loaded model keeps them and optimiser state still matches.
-/// The same parameters give the same bytes.
-pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
+/// The same parameters give the same bytes. Returns their sha256 (what a checkpoint records).
+pub fn save<M: Module>(m: &M, path: &Path) -> Result<String, ParamsError> {
     let mut c = Collect::default();
     m.visit(&mut c);
     let c = c.finish()?;
@@ -164,7 +164,8 @@ pub fn save<M: Module>(m: &M, path: &Path) -> Result<(), ParamsError> {
     dataset::write_atomically(path, &data).map_err(|source| ParamsError::Write {
         path: path.to_path_buf(),
         source,
-    })
+    })?;
+    Ok(dataset::sha256_hex(&data))
 }
 
 struct Load {

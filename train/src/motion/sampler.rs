@@ -52,7 +52,7 @@ impl MotionRun {
         let model = params::load(
             build(&cfg, device)?,
             &run.join("ema.safetensors"),
-            crate::run::files::recorded_sha256(run, "ema.safetensors")?.as_deref(),
+            crate::run::files::recorded_ema_sha256(run)?.as_deref(),
             device,
         )?;
         Ok(Self {

@@ -42,8 +42,8 @@ use crate::run::driver::{
     check_resumed_config, drive, load_optimizer, optimizer, share_split, share_state, update,
 };
 use crate::run::files::{
-    Checkpoint, SkippedLog, TextEncoderRecord, is_motion_run, read_json, recorded_sha256,
-    write_json,
+    Checkpoint, SkippedLog, TextEncoderRecord, is_motion_run, load_checkpoint_weights, read_json,
+    recorded_ema_sha256, write_json,
 };
 use crate::text::{TextBatch, TextEncoder};
 
@@ -500,7 +500,7 @@ fn open_run(
         let spatial = params::load(
             model_cfg.spatial.init(device).map_err(TrainError::Config)?,
             &init.join("ema.safetensors"),
-            recorded_sha256(init, "ema.safetensors")?.as_deref(),
+            recorded_ema_sha256(init)?.as_deref(),
             device,
         )?;
         device.seed(cfg.seed);
@@ -546,19 +546,7 @@ fn open_run(
     let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
     let net = build(&saved, device)?;
     let dir = run.join(&ck.dir);
-    let sha = ck.sha256.as_ref();
-    let model = params::load(
-        net.clone(),
-        &dir.join("model.safetensors"),
-        sha.map(|s| s.model.as_str()),
-        device,
-    )?;
-    let ema = params::load(
-        net,
-        &dir.join("ema.safetensors"),
-        sha.map(|s| s.ema.as_str()),
-        device,
-    )?;
+    let (model, ema) = load_checkpoint_weights(net, run, &ck, device)?;
     let held = match split.absent {
         Some(_) => (split, Vec::new()),
         None => {

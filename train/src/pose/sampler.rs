@@ -41,7 +41,7 @@ impl Run {
         let model = params::load(
             cfg.init(device).map_err(TrainError::Config)?,
             &run.join("ema.safetensors"),
-            crate::run::files::recorded_sha256(run, "ema.safetensors")?.as_deref(),
+            crate::run::files::recorded_ema_sha256(run)?.as_deref(),
             device,
         )?;
         Ok(Self {

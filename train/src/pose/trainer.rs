@@ -126,19 +126,7 @@ fn open_run(
     };
     let net = model_cfg.init(device).map_err(TrainError::Config)?;
     let dir = run.join(&ck.dir);
-    let sha = ck.sha256.as_ref();
-    let model = params::load(
-        net.clone(),
-        &dir.join("model.safetensors"),
-        sha.map(|s| s.model.as_str()),
-        device,
-    )?;
-    let ema = params::load(
-        net,
-        &dir.join("ema.safetensors"),
-        sha.map(|s| s.ema.as_str()),
-        device,
-    )?;
+    let (model, ema) = crate::run::files::load_checkpoint_weights(net, run, &ck, device)?;
     let optim = load_optimizer(optim, &dir)?;
     let st = RunState {
         norm,

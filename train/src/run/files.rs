@@ -45,14 +45,36 @@ pub struct WeightsSha256 {
     pub ema: String,
 }
 
-/// The digest `checkpoint.json` in `run` records for `file` (`model.safetensors` or
-/// `ema.safetensors`), for [`params::load`]; `None` for a run written before digests were.
-pub(crate) fn recorded_sha256(run: &Path, file: &str) -> Result<Option<String>, TrainError> {
+/// The digest `checkpoint.json` in `run` records for the EMA weights (what sampling and `--init`
+/// load), for [`params::load`]; `None` for a run written before digests were.
+pub(crate) fn recorded_ema_sha256(run: &Path) -> Result<Option<String>, TrainError> {
     let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
-    Ok(ck.sha256.map(|s| match file {
-        "model.safetensors" => s.model,
-        _ => s.ema,
-    }))
+    Ok(ck.sha256.map(|s| s.ema))
+}
+
+/// The model and EMA weights of checkpoint `ck` of `run`, loaded into copies of `net` and
+/// checked against the digests `ck` records.
+pub(crate) fn load_checkpoint_weights<M: burn::module::Module>(
+    net: M,
+    run: &Path,
+    ck: &Checkpoint,
+    device: &burn::prelude::Device,
+) -> Result<(M, M), TrainError> {
+    let dir = run.join(&ck.dir);
+    let sha = ck.sha256.as_ref();
+    let model = params::load(
+        net.clone(),
+        &dir.join("model.safetensors"),
+        sha.map(|s| s.model.as_str()),
+        device,
+    )?;
+    let ema = params::load(
+        net,
+        &dir.join("ema.safetensors"),
+        sha.map(|s| s.ema.as_str()),
+        device,
+    )?;
+    Ok((model, ema))
 }
 
 fn one() -> usize {
@@ -145,15 +167,11 @@ pub(crate) fn write_checkpoint<M: burn::module::Module>(
         std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
     }
     std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
-    params::save(model, &dir.join("model.safetensors"))?;
-    params::save(ema, &dir.join("ema.safetensors"))?;
+    let model = params::save(model, &dir.join("model.safetensors"))?;
+    let ema = params::save(ema, &dir.join("ema.safetensors"))?;
     save_optimizer(&dir.join("optimizer.bin"))?;
-    let digest = |f: &str| dataset::hash_file(&dir.join(f)).map(|(_, h)| h);
     let ck = Checkpoint {
-        sha256: Some(WeightsSha256 {
-            model: digest("model.safetensors")?,
-            ema: digest("ema.safetensors")?,
-        }),
+        sha256: Some(WeightsSha256 { model, ema }),
         ..ck.clone()
     };
     dataset::write_json(&run.join("checkpoint.json"), &ck, "checkpoint")?;
