@@ -506,20 +506,6 @@ fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
             ))
             .into());
         }
-        let motions = if d.is_file() {
-            dataset::motion::is_motion_shard(d)
-        } else {
-            dataset::MotionManifest::is_in(d)
-        };
-        if motions {
-            return Err(UserError(format!(
-                "--data {}: motion data (a `tpp motion import` output or motion shard), which \
-                 trains stage 2 (`tpp train motion --data MOTIONS --init RUN`); `tpp train pose` \
-                 takes pose shards (`tpp build --out`)",
-                d.display()
-            ))
-            .into());
-        }
     }
     let req = TrainRequest {
         data: a.data.clone(),
@@ -694,7 +680,9 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
     let mut seen = std::collections::HashSet::new();
     let mut demo_models = false;
     for data in &req.data {
-        let d = dataset::resolve(data).map_err(|e| UserError(dataset::error_chain(&e)))?;
+        // The error names the file; the flag is named here (e.g. motion data given to stage 1).
+        let d = dataset::resolve(data)
+            .map_err(|e| UserError(format!("--data {}", dataset::error_chain(&e))))?;
         if d.demo_models() && req.progress && world.is_root() {
             eprintln!(
                 "tpp: WARNING: {} was built with the synthetic demo models (they detect red regions, not people): this trains on a pipeline test, not on a dataset",

@@ -160,14 +160,11 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
                 .into(),
         )
     };
-    if path.is_file() {
-        if crate::motion::is_motion_shard(path) {
-            return Err(motions());
-        }
-        return Ok(Dataset::Shard(path.to_path_buf()));
-    }
-    if crate::MotionManifest::is_in(path) {
+    if crate::motion::is_motion_data(path) {
         return Err(motions());
+    }
+    if path.is_file() {
+        return Ok(Dataset::Shard(path.to_path_buf()));
     }
     if path.join("dataset.json").is_file() {
         return Ok(Dataset::Merged(

@@ -43,6 +43,18 @@ pub use writer::{
 
 use std::path::PathBuf;
 
+/// A xorshift64 generator from `state` (non-zero): the fuzz tests' fixed, dependency-free
+/// stream of mutations.
+#[cfg(test)]
+pub(crate) fn xorshift(mut state: u64) -> impl FnMut() -> u64 {
+    move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    }
+}
+
 impl Error {
     /// Whether the error is in a file the user gave (a schema, a manifest or a JSON file that is
     /// not what tpp writes, or a file to read that does not exist), as opposed to a failure

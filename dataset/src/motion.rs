@@ -564,6 +564,16 @@ pub fn read_motion_rejected(path: &Path) -> Result<Vec<MotionReject>, Error> {
     Ok(out)
 }
 
+/// Whether `path` is motion data: an import folder (`manifest.json` of kind `motions`) or a
+/// motion shard.
+pub fn is_motion_data(path: &Path) -> bool {
+    if path.is_dir() {
+        crate::MotionManifest::is_in(path)
+    } else {
+        is_motion_shard(path)
+    }
+}
+
 /// Whether a Parquet file is a motion shard, by meaning and without reading rows: it has the
 /// motion columns, its `pose` a list of lists (a pose shard's is a flat list).
 pub fn is_motion_shard(path: &Path) -> bool {

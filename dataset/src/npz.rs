@@ -554,13 +554,7 @@ mod tests {
             &[0u8; 16],
         );
         assert!(parse_npy(&valid).is_ok());
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::xorshift(0x2545_f491_4f6c_dd1du64);
         for _ in 0..5000 {
             let mut b = valid.clone();
             for _ in 0..(next() % 4 + 1) {
@@ -606,13 +600,7 @@ mod tests {
         write(&path, &arrays).expect("write");
         let valid = std::fs::read(&path).expect("read");
         assert_eq!(read(&path, 1 << 20).expect("valid").len(), 2);
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::xorshift(0x9e37_79b9_7f4a_7c15u64);
         for _ in 0..2000 {
             let mut b = valid.clone();
             for _ in 0..(next() % 4 + 1) {

@@ -599,13 +599,7 @@ mod tests {
                 .expect("4"),
         ) as usize
             + 8;
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = crate::xorshift(0x2545_f491_4f6c_dd1du64);
         for _ in 0..1500 {
             let mut b = valid.clone();
             for _ in 0..(next() % 3 + 1) {

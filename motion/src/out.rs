@@ -46,10 +46,10 @@ pub(crate) fn claim(out: &Path) -> Result<ImportLock> {
         }
     };
     let killed = names.iter().any(|n| n == IMPORT_MARKER);
-    let manifest = match (names.is_empty(), killed) {
-        (true, _) => None,
-        (false, true) => MotionManifest::read(out).ok(),
-        (false, false) => Some(MotionManifest::read(out).map_err(|_| {
+    // A killed import's files go by their names, whatever its manifest (if any) says.
+    let manifest = match names.is_empty() || killed {
+        true => None,
+        false => Some(MotionManifest::read(out).map_err(|_| {
             Error::User(format!(
                 "--out {} is not empty and is not a tpp motion import; use a new or empty folder",
                 out.display()

@@ -27,11 +27,7 @@ pub struct Motions {
 /// Whether `path` is motion data: an import folder (`manifest.json` of kind `motions`) or a
 /// motion shard.
 pub fn is_motions(path: &Path) -> bool {
-    if path.is_dir() {
-        MotionManifest::is_in(path)
-    } else {
-        dataset::motion::is_motion_shard(path)
-    }
+    dataset::motion::is_motion_data(path)
 }
 
 /// Opens an import folder or a motion shard.
