@@ -353,66 +353,54 @@ fn report_problems(args: &InspectArgs, rows: u64, what: &str, problems: &[report
     exit::VERIFY_FAILED
 }
 
-fn print_summary(path: &std::path::Path, s: &serde_json::Value) {
-    println!("{} ({})", path.display(), s["kind"].as_str().unwrap_or("?"));
-    if s["demo_models"] == true {
+fn print_summary(path: &std::path::Path, s: &report::Summary) {
+    println!("{} ({})", path.display(), s.kind);
+    if s.demo_models {
         println!(
             "  WARNING: built with the synthetic demo models (they detect red regions, not people): not a real dataset"
         );
     }
     println!(
         "  rows {}  shards {}  bytes {}",
-        s["rows"], s["shards"], s["bytes"]
+        s.rows, s.shards, s.bytes
     );
-    if s["counts"].is_object() {
-        let c = &s["counts"];
+    if let Some(c) = &s.counts {
         println!(
             "  CSV rows {}  accepted {}  rejected {}  acceptance {:.1} %",
-            c["rows_read"],
-            c["accepted"],
-            c["rejected"],
-            100.0 * s["acceptance_rate"].as_f64().unwrap_or(0.0)
+            c.rows_read,
+            c.accepted,
+            c.rejected,
+            100.0 * s.acceptance_rate.unwrap_or(0.0)
         );
-        if let Some(by) = c["rejected_by_reason"].as_object() {
-            for (k, v) in by {
-                println!("    {k:<18} {v}");
-            }
+        for (k, v) in &c.rejected_by_reason {
+            println!("    {k:<18} {v}");
         }
     }
-    for (name, label) in [
-        ("det_score", "det score"),
-        ("box_short_side", "box short side"),
-        ("box_long_side", "box long side"),
+    for (d, label) in [
+        (&s.det_score, "det score"),
+        (&s.box_short_side, "box short side"),
+        (&s.box_long_side, "box long side"),
     ] {
-        let d = &s[name];
-        if d["n"].as_u64().unwrap_or(0) > 0 {
+        if d.n > 0 {
+            let v = |x: Option<f32>| x.unwrap_or(0.0);
             println!(
                 "  {label:<15} min {:.3}  p05 {:.3}  p50 {:.3}  p95 {:.3}  max {:.3}",
-                d["min"].as_f64().unwrap_or(0.0),
-                d["p05"].as_f64().unwrap_or(0.0),
-                d["p50"].as_f64().unwrap_or(0.0),
-                d["p95"].as_f64().unwrap_or(0.0),
-                d["max"].as_f64().unwrap_or(0.0)
+                v(d.min),
+                v(d.p05),
+                v(d.p50),
+                v(d.p95),
+                v(d.max)
             );
         }
     }
-    println!(
-        "  schema: {}",
-        s["schema"]
-            .as_array()
-            .map(|a| a
-                .iter()
-                .map(|f| format!(
-                    "{} {}",
-                    f["name"].as_str().unwrap_or(""),
-                    f["type"].as_str().unwrap_or("")
-                ))
-                .collect::<Vec<_>>()
-                .join(", "))
-            .unwrap_or_default()
-    );
+    let columns: Vec<String> = s
+        .schema
+        .iter()
+        .map(|c| format!("{} {}", c.name, c.data_type))
+        .collect();
+    println!("  schema: {}", columns.join(", "));
     for m in ["detector", "lifter"] {
-        let v = &s["models"][m];
+        let v = &s.models[m];
         if v.is_object() {
             println!(
                 "  {m}: {} (sha256 {})",
@@ -421,8 +409,8 @@ fn print_summary(path: &std::path::Path, s: &serde_json::Value) {
             );
         }
     }
-    if let Some(filter) = s["config"]["filter"].as_object() {
-        let mut f = s["config"]["filter"].clone();
+    if let Some(filter) = s.config["filter"].as_object() {
+        let mut f = s.config["filter"].clone();
         dataset::tidy_floats(&mut f);
         let items: Vec<String> = filter.keys().map(|k| format!("{k} {}", f[k])).collect();
         println!("  filter: {}", items.join(", "));

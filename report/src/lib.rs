@@ -17,7 +17,7 @@ pub mod verify;
 
 pub use rows::{for_each_row, images_dir, row_json, select};
 pub use stats::{Distributions, Histogram, Stats};
-pub use summary::{open, summary};
+pub use summary::{Column, JointAngle, Summary, open, summary};
 pub use verify::{Problem, ROTATION_TOLERANCE, verify};
 
 /// Errors of inspection.

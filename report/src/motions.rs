@@ -151,14 +151,7 @@ pub struct MotionSummary {
 }
 
 fn check_example(file: &Path, i: usize, r: &MotionRecord, out: &mut Vec<Problem>) {
-    let mut bad = |message: String| {
-        out.push(Problem {
-            file: file.to_path_buf(),
-            row: Some(i),
-            key: Some(r.key.clone()),
-            message,
-        })
-    };
+    let mut bad = |message: String| out.push(Problem::row(file, i, Some(&r.key), message));
     if r.key.is_empty() {
         bad("the key is empty".into());
     }
@@ -217,112 +210,121 @@ pub fn verify_motions(m: &Motions) -> Result<(u64, Vec<Problem>)> {
     let mut problems = Vec::new();
     let mut seen = HashSet::new();
     let mut examples = 0u64;
-    let file_problem = |path: &Path, message: String| Problem {
-        file: path.to_path_buf(),
-        row: None,
-        key: None,
-        message,
-    };
     for (path, info) in &m.shards {
-        if let Some(info) = info
-            && let Err(e) = dataset::check_file(path, info)
-        {
-            problems.push(file_problem(path, dataset::error_chain(&e)));
-            continue;
-        }
-        let rows = match dataset::motion::read_motion_rows(path) {
-            Ok(r) => r,
-            Err(e) => {
-                problems.push(file_problem(path, dataset::error_chain(&e)));
-                continue;
-            }
-        };
-        // Rows that do not fit the schema are named; the others are checked.
-        let total = rows.len();
-        let rows: Vec<(usize, MotionRecord)> = rows
-            .into_iter()
-            .enumerate()
-            .filter_map(|(i, r)| match r {
-                Ok(r) => Some((i, r)),
-                Err(p) => {
-                    examples += 1;
-                    problems.push(Problem {
-                        file: path.clone(),
-                        row: Some(i),
-                        key: Some(p.key),
-                        message: p.detail,
-                    });
-                    None
-                }
-            })
-            .collect();
-        if let Some(info) = info
-            && total as u64 != info.rows
-        {
-            problems.push(file_problem(
-                path,
-                format!("{total} examples, the manifest says {}", info.rows),
-            ));
-        }
-        for (i, r) in rows.iter().map(|(i, r)| (*i, r)) {
-            examples += 1;
-            check_example(path, i, r, &mut problems);
-            if !seen.insert(r.key.clone()) {
-                problems.push(Problem {
-                    file: path.clone(),
-                    row: Some(i),
-                    key: Some(r.key.clone()),
-                    message: "key appears more than once".into(),
-                });
-            }
-        }
+        examples += check_motion_shard(path, info.as_ref(), &mut seen, &mut problems);
     }
     if let (Some(dir), Some(man)) = (&m.dir, &m.manifest) {
-        let file = MotionManifest::path_in(dir);
-        let c = &man.counts;
-        if c.examples != examples {
-            problems.push(file_problem(
-                &file,
-                format!(
-                    "counts.examples is {}, the shards hold {examples}",
-                    c.examples
-                ),
-            ));
-        }
-        if c.rows_imported + c.rows_rejected != c.index_rows {
-            problems.push(file_problem(
-                &file,
-                format!(
-                    "counts.index_rows is {}, but imported {} + rejected {} is {}",
-                    c.index_rows,
-                    c.rows_imported,
-                    c.rows_rejected,
-                    c.rows_imported + c.rows_rejected
-                ),
-            ));
-        }
-        let p = dir.join(&man.rejected.path);
-        match dataset::check_file(&p, &man.rejected).and_then(|()| read_motion_rejected(&p)) {
-            Ok(rej) => {
-                let mut by: BTreeMap<String, u64> = BTreeMap::new();
-                for r in &rej {
-                    *by.entry(r.reason.clone()).or_default() += 1;
-                }
-                if c.rejected_by_reason != by {
-                    problems.push(file_problem(
-                        &file,
-                        format!(
-                            "counts.rejected_by_reason disagrees with {} ({} entries there)",
-                            p.display(),
-                            rej.len()
-                        ),
-                    ));
-                }
-            }
-            Err(e) => problems.push(file_problem(&p, dataset::error_chain(&e))),
-        }
+        check_motion_counts(dir, man, examples, &mut problems);
     }
     Ok((examples, problems))
+}
+
+/// A motion shard's file, rows and keys (`seen`: the keys of the shards before it); returns
+/// the examples read.
+fn check_motion_shard(
+    path: &Path,
+    info: Option<&dataset::FileInfo>,
+    seen: &mut HashSet<String>,
+    problems: &mut Vec<Problem>,
+) -> u64 {
+    if let Some(info) = info
+        && let Err(e) = dataset::check_file(path, info)
+    {
+        problems.push(Problem::file(path, dataset::error_chain(&e)));
+        return 0;
+    }
+    let rows = match dataset::motion::read_motion_rows(path) {
+        Ok(r) => r,
+        Err(e) => {
+            problems.push(Problem::file(path, dataset::error_chain(&e)));
+            return 0;
+        }
+    };
+    // Rows that do not fit the schema are named; the others are checked.
+    let total = rows.len();
+    let rows: Vec<(usize, MotionRecord)> = rows
+        .into_iter()
+        .enumerate()
+        .filter_map(|(i, r)| match r {
+            Ok(r) => Some((i, r)),
+            Err(p) => {
+                problems.push(Problem::row(path, i, Some(&p.key), p.detail));
+                None
+            }
+        })
+        .collect();
+    if let Some(info) = info
+        && total as u64 != info.rows
+    {
+        problems.push(Problem::file(
+            path,
+            format!("{total} examples, the manifest says {}", info.rows),
+        ));
+    }
+    for (i, r) in &rows {
+        check_example(path, *i, r, problems);
+        if !seen.insert(r.key.clone()) {
+            problems.push(Problem::row(
+                path,
+                *i,
+                Some(&r.key),
+                "key appears more than once",
+            ));
+        }
+    }
+    total as u64
+}
+
+/// The manifest's counts against the `examples` the shards hold and its rejected-rows file.
+fn check_motion_counts(
+    dir: &Path,
+    man: &MotionManifest,
+    examples: u64,
+    problems: &mut Vec<Problem>,
+) {
+    let file = MotionManifest::path_in(dir);
+    let c = &man.counts;
+    if c.examples != examples {
+        problems.push(Problem::file(
+            &file,
+            format!(
+                "counts.examples is {}, the shards hold {examples}",
+                c.examples
+            ),
+        ));
+    }
+    if c.rows_imported + c.rows_rejected != c.index_rows {
+        problems.push(Problem::file(
+            &file,
+            format!(
+                "counts.index_rows is {}, but imported {} + rejected {} is {}",
+                c.index_rows,
+                c.rows_imported,
+                c.rows_rejected,
+                c.rows_imported + c.rows_rejected
+            ),
+        ));
+    }
+    let p = dir.join(&man.rejected.path);
+    match dataset::check_file(&p, &man.rejected).and_then(|()| read_motion_rejected(&p)) {
+        Ok(rej) => {
+            let mut by: BTreeMap<String, u64> = BTreeMap::new();
+            for r in &rej {
+                *by.entry(r.reason.clone()).or_default() += 1;
+            }
+            if c.rejected_by_reason != by {
+                problems.push(Problem::file(
+                    &file,
+                    format!(
+                        "counts.rejected_by_reason disagrees with {} ({} entries there)",
+                        p.display(),
+                        rej.len()
+                    ),
+                ));
+            }
+        }
+        Err(e) => problems.push(Problem::file(&p, dataset::error_chain(&e))),
+    }
 }
 
 #[cfg(test)]

@@ -75,12 +75,6 @@ impl Histogram {
         Some(self.max)
     }
 
-    pub(crate) fn stats(&self) -> serde_json::Value {
-        let mut v = serde_json::to_value(self.summary()).unwrap_or_default();
-        dataset::tidy_floats(&mut v);
-        v
-    }
-
     /// Count, extremes, quantiles and mean; only `n` when empty.
     pub fn summary(&self) -> Stats {
         if self.n == 0 {

@@ -6,7 +6,9 @@ use std::path::Path;
 
 use dataset::{Dataset, PoseRecord};
 
-use crate::stats::Distributions;
+use serde::Serialize;
+
+use crate::stats::{Distributions, Stats};
 use crate::{Error, Result};
 
 fn kind(d: &Dataset) -> &'static str {
@@ -58,8 +60,62 @@ fn metadata_of(path: &Path) -> Result<BTreeMap<String, String>> {
         .unwrap_or_default())
 }
 
+/// The summary of a dataset: what `tpp inspect` prints (as text, or as JSON with `--json`).
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// `shard`, `build`, `merged` or `files`.
+    pub kind: &'static str,
+    /// Whether the synthetic demo models made it.
+    pub demo_models: bool,
+    /// Rows in the shards.
+    pub rows: u64,
+    /// Shard files.
+    pub shards: usize,
+    /// Bytes of the shards.
+    pub bytes: u64,
+    /// The shard schema's columns.
+    pub schema: Vec<Column>,
+    /// The manifest's counts (`null` without a manifest).
+    pub counts: Option<dataset::Counts>,
+    /// accepted / rows read, when rows were read.
+    pub acceptance_rate: Option<f64>,
+    /// Person scores.
+    pub det_score: Stats,
+    /// Shorter side of the person box, pixels.
+    pub box_short_side: Stats,
+    /// Longer side of the person box, pixels.
+    pub box_long_side: Stats,
+    /// Each joint's local rotation angle (radians), by joint name.
+    pub joint_angle_rad: BTreeMap<&'static str, JointAngle>,
+    /// The models that made the data, as the manifest (or the shard's metadata) records them.
+    pub models: serde_json::Value,
+    /// The build's settings, as recorded.
+    pub config: serde_json::Value,
+}
+
+/// One column of the shard schema.
+#[derive(Debug, Clone, Serialize)]
+pub struct Column {
+    /// Its name.
+    pub name: String,
+    /// Its Arrow type.
+    #[serde(rename = "type")]
+    pub data_type: String,
+}
+
+/// A joint's rotation angles (radians; bin resolution).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct JointAngle {
+    /// Median, when any row was read.
+    pub p50: Option<f32>,
+    /// 95th percentile, when any row was read.
+    pub p95: Option<f32>,
+    /// Largest (0 when no row was read).
+    pub max: f32,
+}
+
 /// The summary of a dataset.
-pub fn summary(d: &Dataset) -> Result<serde_json::Value> {
+pub fn summary(d: &Dataset) -> Result<Summary> {
     let mut dist = Distributions::default();
     let mut rows = 0u64;
     let mut bytes = 0u64;
@@ -71,11 +127,6 @@ pub fn summary(d: &Dataset) -> Result<serde_json::Value> {
             dist.add(&r);
         }
     }
-    let schema: Vec<serde_json::Value> = dataset::shard_schema()
-        .fields()
-        .iter()
-        .map(|f| serde_json::json!({"name": f.name(), "type": f.data_type().to_string()}))
-        .collect();
     let (counts, models, config) = match d {
         Dataset::Shard(p) => {
             let meta = shard_metadata(p)?;
@@ -83,58 +134,55 @@ pub fn summary(d: &Dataset) -> Result<serde_json::Value> {
                 .get("tpp.build")
                 .and_then(|s| serde_json::from_str(s).ok())
                 .unwrap_or_default();
-            (
-                serde_json::Value::Null,
-                build.clone(),
-                build["settings"].clone(),
-            )
+            let settings = build["settings"].clone();
+            (None, build, settings)
         }
-        Dataset::Build(_, m) => (
-            serde_json::to_value(&m.counts).unwrap_or_default(),
-            m.models.clone(),
-            m.config.clone(),
-        ),
-        Dataset::Merged(_, m) => (
-            serde_json::to_value(&m.counts).unwrap_or_default(),
-            m.models.clone(),
-            m.config.clone(),
-        ),
+        Dataset::Build(_, m) => (Some(m.counts.clone()), m.models.clone(), m.config.clone()),
+        Dataset::Merged(_, m) => (Some(m.counts.clone()), m.models.clone(), m.config.clone()),
         // Files from other tools: no manifest, provenance unknown.
-        Dataset::Files(..) => (
-            serde_json::Value::Null,
-            serde_json::Value::Null,
-            serde_json::Value::Null,
-        ),
+        Dataset::Files(..) => (None, serde_json::Value::Null, serde_json::Value::Null),
     };
-    let acceptance = match (counts["accepted"].as_u64(), counts["rows_read"].as_u64()) {
-        (Some(a), Some(n)) if n > 0 => serde_json::json!(a as f64 / n as f64),
-        _ => serde_json::Value::Null,
-    };
-    let angles: BTreeMap<&str, serde_json::Value> = pose::skeleton::NAMES
+    let acceptance_rate = counts
+        .as_ref()
+        .filter(|c| c.rows_read > 0)
+        .map(|c| c.accepted as f64 / c.rows_read as f64);
+    let joint_angle_rad = pose::skeleton::NAMES
         .iter()
         .zip(&dist.joint_angle)
         .map(|(n, h)| {
-            let f = |v: Option<f64>| v.map(|v| v as f32);
-            let max = if h.n > 0 { h.max } else { 0.0 };
-            let mut v = serde_json::json!({"p50": f(h.quantile(0.5)), "p95": f(h.quantile(0.95)), "max": max as f32});
-            dataset::tidy_floats(&mut v);
-            (*n, v)
+            let q = |p: f64| h.quantile(p).map(|v| v as f32);
+            let max = if h.n > 0 { h.max as f32 } else { 0.0 };
+            (
+                *n,
+                JointAngle {
+                    p50: q(0.5),
+                    p95: q(0.95),
+                    max,
+                },
+            )
         })
         .collect();
-    Ok(serde_json::json!({
-        "kind": kind(d),
-        "demo_models": d.demo_models(),
-        "rows": rows,
-        "shards": shards.len(),
-        "bytes": bytes,
-        "schema": schema,
-        "counts": counts,
-        "acceptance_rate": acceptance,
-        "det_score": dist.det_score.stats(),
-        "box_short_side": dist.box_short_side.stats(),
-        "box_long_side": dist.box_long_side.stats(),
-        "joint_angle_rad": angles,
-        "models": models,
-        "config": config,
-    }))
+    Ok(Summary {
+        kind: kind(d),
+        demo_models: d.demo_models(),
+        rows,
+        shards: shards.len(),
+        bytes,
+        schema: dataset::shard_schema()
+            .fields()
+            .iter()
+            .map(|f| Column {
+                name: f.name().clone(),
+                data_type: f.data_type().to_string(),
+            })
+            .collect(),
+        counts,
+        acceptance_rate,
+        det_score: dist.det_score.summary(),
+        box_short_side: dist.box_short_side.summary(),
+        box_long_side: dist.box_long_side.summary(),
+        joint_angle_rad,
+        models,
+        config,
+    })
 }

@@ -27,6 +27,28 @@ pub struct Problem {
     pub message: String,
 }
 
+impl Problem {
+    /// A problem of a whole file.
+    pub fn file(file: &Path, message: impl Into<String>) -> Self {
+        Self {
+            file: file.to_path_buf(),
+            row: None,
+            key: None,
+            message: message.into(),
+        }
+    }
+
+    /// A problem of row `row` (key `key` when known) of a file.
+    pub fn row(file: &Path, row: usize, key: Option<&str>, message: impl Into<String>) -> Self {
+        Self {
+            file: file.to_path_buf(),
+            row: Some(row),
+            key: key.map(str::to_string),
+            message: message.into(),
+        }
+    }
+}
+
 impl std::fmt::Display for Problem {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}", self.file.display())?;
@@ -44,14 +66,7 @@ pub use pose::rotation::{ROTATION_TOLERANCE, sixd_problem};
 
 /// Checks one row; problems are pushed to `out`.
 fn check_row(file: &Path, i: usize, r: &PoseRecord, out: &mut Vec<Problem>) {
-    let mut bad = |m: String| {
-        out.push(Problem {
-            file: file.to_path_buf(),
-            row: Some(i),
-            key: Some(r.key.clone()),
-            message: m,
-        })
-    };
+    let mut bad = |m: String| out.push(Problem::row(file, i, Some(&r.key), m));
     let floats: [(&str, &[f32]); 6] = [
         ("pose", &r.pose),
         ("betas", &r.betas),
@@ -134,194 +149,193 @@ fn check_file(path: &Path, info: &FileInfo, out: &mut Vec<Problem>) -> bool {
                 dataset::Error::Invalid { detail, .. } => detail,
                 other => dataset::error_chain(&other),
             };
-            out.push(Problem {
-                file: path.to_path_buf(),
-                row: None,
-                key: None,
-                message,
-            });
+            out.push(Problem::file(path, message));
             false
         }
     }
 }
 
-/// Checks everything `--verify` promises; returns the problems found (empty when all is well).
+/// Checks everything `--verify` promises; returns the rows read and the problems found (empty
+/// when all is well).
 pub fn verify(d: &Dataset) -> Result<(u64, Vec<Problem>)> {
     let mut problems = Vec::new();
     let mut seen: HashSet<u128> = HashSet::new();
-    let mut rows = 0u64;
-    let mut manifest_rows = 0u64;
+    let (mut rows, mut manifest_rows) = (0u64, 0u64);
     for (path, info) in d.shards() {
         if let Some(info) = &info {
             check_file(&path, info, &mut problems);
             manifest_rows += info.rows;
         }
-        match shard_metadata(&path) {
-            // A shard written by another tool (DuckDB, polars, pyarrow) carries no tpp
-            // metadata: its provenance is unknown, which is not a problem; a tpp shard of
-            // another schema version is.
-            Ok(meta) => {
-                if let Some(v) = meta.get("tpp.schema_version") {
-                    if *v != dataset::SCHEMA_VERSION.to_string() {
-                        problems.push(Problem {
-                            file: path.clone(),
-                            row: None,
-                            key: None,
-                            message: format!(
-                                "metadata tpp.schema_version is `{v}`, expected {}",
-                                dataset::SCHEMA_VERSION
-                            ),
-                        });
-                    }
-                    if !meta.contains_key("tpp.schema") {
-                        problems.push(Problem {
-                            file: path.clone(),
-                            row: None,
-                            key: None,
-                            message: "metadata lacks tpp.schema".into(),
-                        });
-                    }
-                }
-            }
-            Err(e) => {
-                problems.push(Problem {
-                    file: path.clone(),
-                    row: None,
-                    key: None,
-                    message: e.to_string(),
-                });
-                continue;
-            }
-        }
-        let read = match dataset::read_shard_rows(&path) {
-            Ok(r) => r,
-            Err(e) => {
-                problems.push(Problem {
-                    file: path.clone(),
-                    row: None,
-                    key: None,
-                    message: format!("cannot read rows: {e}"),
-                });
-                continue;
-            }
-        };
-        let total = read.len();
-        let mut recs = Vec::with_capacity(total);
-        for (i, r) in read.into_iter().enumerate() {
-            match r {
-                Ok(rec) => recs.push((i, rec)),
-                Err(p) => {
-                    rows += 1;
-                    problems.push(Problem {
-                        file: path.clone(),
-                        row: Some(p.row),
-                        key: (!p.key.is_empty()).then_some(p.key),
-                        message: p.detail,
-                    });
-                }
-            }
-        }
-        if let Some(info) = &info
-            && total as u64 != info.rows
-        {
-            problems.push(Problem {
-                file: path.clone(),
-                row: None,
-                key: None,
-                message: format!("{total} rows, the manifest says {}", info.rows),
-            });
-        }
-        for (i, r) in recs.iter().map(|(i, r)| (*i, r)) {
-            rows += 1;
-            check_row(&path, i, r, &mut problems);
-            if !seen.insert(dataset::key_hash(&r.key)) {
-                problems.push(Problem {
-                    file: path.clone(),
-                    row: Some(i),
-                    key: Some(r.key.clone()),
-                    message: "key appears more than once".into(),
-                });
-            }
-        }
+        rows += check_shard(&path, info.as_ref(), &mut seen, &mut problems);
     }
-    let mut rejected_rows = 0u64;
-    let mut by_reason: BTreeMap<String, u64> = BTreeMap::new();
-    for (path, info) in d.rejected() {
-        if check_file(&path, &info, &mut problems) {
-            match dataset::read_rejected(&path) {
-                Ok(r) if r.len() as u64 == info.rows => {
-                    rejected_rows += info.rows;
-                    for x in &r {
-                        *by_reason.entry(x.reason.as_str().to_string()).or_default() += 1;
-                    }
-                }
-                Ok(r) => problems.push(Problem {
-                    file: path.clone(),
-                    row: None,
-                    key: None,
-                    message: format!("{} rows, the manifest says {}", r.len(), info.rows),
-                }),
-                Err(e) => problems.push(Problem {
-                    file: path.clone(),
-                    row: None,
-                    key: None,
-                    message: format!("{e}"),
-                }),
-            }
-        }
-    }
-    let counts = match d {
+    let rejected = check_rejected(d, &mut problems);
+    if let Some((file, c)) = match d {
         Dataset::Build(dir, m) => Some((dir.join("manifest.json"), &m.counts)),
         Dataset::Merged(dir, m) => Some((dir.join("dataset.json"), &m.counts)),
         Dataset::Shard(_) | Dataset::Files(..) => None,
+    } {
+        // The reasons only when every rejected file could be read (else its own problem says
+        // why).
+        let all_read = d.rejected().iter().map(|(_, i)| i.rows).sum::<u64>() == rejected.rows;
+        check_counts(c, manifest_rows, all_read.then_some(&rejected))
+            .into_iter()
+            .for_each(|m| problems.push(Problem::file(&file, m)));
+    }
+    Ok((rows, problems))
+}
+
+/// A shard's metadata, rows and keys (`seen` holds the keys of the shards before it); returns
+/// the rows read.
+fn check_shard(
+    path: &Path,
+    info: Option<&FileInfo>,
+    seen: &mut HashSet<u128>,
+    problems: &mut Vec<Problem>,
+) -> u64 {
+    match shard_metadata(path) {
+        // A shard written by another tool (DuckDB, polars, pyarrow) carries no tpp metadata:
+        // its provenance is unknown, which is not a problem; a tpp shard of another schema
+        // version is.
+        Ok(meta) => {
+            if let Some(v) = meta.get("tpp.schema_version") {
+                if *v != dataset::SCHEMA_VERSION.to_string() {
+                    problems.push(Problem::file(
+                        path,
+                        format!(
+                            "metadata tpp.schema_version is `{v}`, expected {}",
+                            dataset::SCHEMA_VERSION
+                        ),
+                    ));
+                }
+                if !meta.contains_key("tpp.schema") {
+                    problems.push(Problem::file(path, "metadata lacks tpp.schema"));
+                }
+            }
+        }
+        Err(e) => {
+            problems.push(Problem::file(path, e.to_string()));
+            return 0;
+        }
+    }
+    let read = match dataset::read_shard_rows(path) {
+        Ok(r) => r,
+        Err(e) => {
+            problems.push(Problem::file(path, format!("cannot read rows: {e}")));
+            return 0;
+        }
     };
-    if let Some((file, c)) = counts {
-        let mut bad = |message: String| {
-            problems.push(Problem {
-                file: file.clone(),
-                row: None,
-                key: None,
-                message,
-            })
-        };
-        if c.accepted != manifest_rows {
-            bad(format!(
-                "counts.accepted is {}, the shards listed hold {manifest_rows}",
-                c.accepted
-            ));
+    let total = read.len();
+    // Rows that do not decode, the row count, then the checks of the rows that decode.
+    let mut recs = Vec::with_capacity(total);
+    for (i, r) in read.into_iter().enumerate() {
+        match r {
+            Ok(rec) => recs.push((i, rec)),
+            Err(p) => problems.push(Problem::row(
+                path,
+                p.row,
+                (!p.key.is_empty()).then_some(p.key.as_str()),
+                p.detail,
+            )),
         }
-        if c.accepted + c.rejected != c.rows_read {
-            bad(format!(
-                "counts.rows_read is {}, but accepted {} + rejected {} is {}",
-                c.rows_read,
-                c.accepted,
-                c.rejected,
-                c.accepted + c.rejected
-            ));
-        }
-        // Only when every rejected file could be read (else its own problem says why).
-        let all_read = d.rejected().iter().map(|(_, i)| i.rows).sum::<u64>() == rejected_rows;
-        if all_read && c.rejected != rejected_rows {
-            bad(format!(
-                "counts.rejected is {}, the rejected-rows file(s) hold {rejected_rows}",
-                c.rejected
-            ));
-        }
-        let listed: BTreeMap<&String, &u64> = c
-            .rejected_by_reason
-            .iter()
-            .filter(|(_, n)| **n > 0)
-            .collect();
-        let found: BTreeMap<&String, &u64> = by_reason.iter().collect();
-        if all_read && listed != found {
-            bad(format!(
-                "counts.rejected_by_reason is {}, the rejected-rows file(s) hold {}",
-                reasons(&c.rejected_by_reason),
-                reasons(&by_reason)
+    }
+    if let Some(info) = info
+        && total as u64 != info.rows
+    {
+        problems.push(Problem::file(
+            path,
+            format!("{total} rows, the manifest says {}", info.rows),
+        ));
+    }
+    for (i, r) in &recs {
+        check_row(path, *i, r, problems);
+        if !seen.insert(dataset::key_hash(&r.key)) {
+            problems.push(Problem::row(
+                path,
+                *i,
+                Some(&r.key),
+                "key appears more than once",
             ));
         }
     }
-    Ok((rows, problems))
+    total as u64
+}
+
+/// What the rejected-rows files hold, where they could be read.
+struct Rejected {
+    rows: u64,
+    by_reason: BTreeMap<String, u64>,
+}
+
+fn check_rejected(d: &Dataset, problems: &mut Vec<Problem>) -> Rejected {
+    let mut out = Rejected {
+        rows: 0,
+        by_reason: BTreeMap::new(),
+    };
+    for (path, info) in d.rejected() {
+        if !check_file(&path, &info, problems) {
+            continue;
+        }
+        match dataset::read_rejected(&path) {
+            Ok(r) if r.len() as u64 == info.rows => {
+                out.rows += info.rows;
+                for x in &r {
+                    *out.by_reason.entry(x.reason.as_str().to_string()).or_default() += 1;
+                }
+            }
+            Ok(r) => problems.push(Problem::file(
+                &path,
+                format!("{} rows, the manifest says {}", r.len(), info.rows),
+            )),
+            Err(e) => problems.push(Problem::file(&path, format!("{e}"))),
+        }
+    }
+    out
+}
+
+/// The manifest's counts against the shards it lists (`manifest_rows`) and the rejected rows
+/// (`None` when not every rejected file could be read); one message per disagreement.
+fn check_counts(
+    c: &dataset::Counts,
+    manifest_rows: u64,
+    rejected: Option<&Rejected>,
+) -> Vec<String> {
+    let mut bad = Vec::new();
+    if c.accepted != manifest_rows {
+        bad.push(format!(
+            "counts.accepted is {}, the shards listed hold {manifest_rows}",
+            c.accepted
+        ));
+    }
+    if c.accepted + c.rejected != c.rows_read {
+        bad.push(format!(
+            "counts.rows_read is {}, but accepted {} + rejected {} is {}",
+            c.rows_read,
+            c.accepted,
+            c.rejected,
+            c.accepted + c.rejected
+        ));
+    }
+    let Some(rej) = rejected else { return bad };
+    if c.rejected != rej.rows {
+        bad.push(format!(
+            "counts.rejected is {}, the rejected-rows file(s) hold {}",
+            c.rejected, rej.rows
+        ));
+    }
+    let listed: BTreeMap<&String, &u64> = c
+        .rejected_by_reason
+        .iter()
+        .filter(|(_, n)| **n > 0)
+        .collect();
+    let found: BTreeMap<&String, &u64> = rej.by_reason.iter().collect();
+    if listed != found {
+        bad.push(format!(
+            "counts.rejected_by_reason is {}, the rejected-rows file(s) hold {}",
+            reasons(&c.rejected_by_reason),
+            reasons(&rej.by_reason)
+        ));
+    }
+    bad
 }
 
 /// `code n, code n` (plain words, not Rust's map syntax).
