@@ -360,10 +360,7 @@ fn print_summary(path: &std::path::Path, s: &report::Summary) {
             "  WARNING: built with the synthetic demo models (they detect red regions, not people): not a real dataset"
         );
     }
-    println!(
-        "  rows {}  shards {}  bytes {}",
-        s.rows, s.shards, s.bytes
-    );
+    println!("  rows {}  shards {}  bytes {}", s.rows, s.shards, s.bytes);
     if let Some(c) = &s.counts {
         println!(
             "  CSV rows {}  accepted {}  rejected {}  acceptance {:.1} %",

@@ -279,7 +279,9 @@ fn check_rejected(d: &Dataset, problems: &mut Vec<Problem>) -> Rejected {
             Ok(r) if r.len() as u64 == info.rows => {
                 out.rows += info.rows;
                 for x in &r {
-                    *out.by_reason.entry(x.reason.as_str().to_string()).or_default() += 1;
+                    *out.by_reason
+                        .entry(x.reason.as_str().to_string())
+                        .or_default() += 1;
                 }
             }
             Ok(r) => problems.push(Problem::file(

@@ -24,19 +24,19 @@ use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use pose::frame::Frame;
-use pose::{POSE_DIM, Pose, TRANSLATION};
+use pose::POSE_DIM;
 use serde::{Deserialize, Serialize};
 
 use crate::collective::World;
-use crate::data::{Normalization, ShardRows, ShardStream, SkippedRow};
+use crate::data::Normalization;
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::TrainError;
+use crate::motion::data::{Draw, MotionBatch, MotionData, MotionRow, scan_motions};
 use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::params;
 use crate::pose::model::PoseUNetConfig;
 use crate::rng::Rng;
-use crate::run::config::{TrainConfig, salt};
+use crate::run::config::TrainConfig;
 use crate::run::driver::{
     Advanced, Losses, RunState, StepEnv, StepLog, TextCache, TrainSummary, agree, check_encoder,
     check_resumed_config, drive, load_optimizer, optimizer, share_split, share_state, update,
@@ -105,283 +105,6 @@ pub struct MotionRunRecord {
     pub unconditional: bool,
 }
 
-/// What stage 2 trains on.
-#[derive(Debug, Clone, Serialize)]
-pub struct MotionData {
-    /// Text-conditional motion shards (`tpp motion import`).
-    pub shards: Vec<PathBuf>,
-    /// Unconditional motion shards (e.g. GTA-Human), possibly none.
-    pub unconditional: Vec<PathBuf>,
-}
-
-/// A motion example as training uses it.
-#[derive(Debug, Clone)]
-pub struct MotionRow {
-    /// The example's key.
-    pub key: String,
-    /// The clip it comes from ([`crate::validation::clip_of`]): the validation split holds
-    /// out whole clips, their mirror images and sub-ranges with them.
-    pub clip: String,
-    /// The captions that have tokens (none: the null text).
-    pub captions: Vec<String>,
-    /// The frames, in the run's frame.
-    pub frames: Vec<Pose>,
-}
-
-fn read_with(
-    path: &Path,
-    enc: &TextEncoder,
-    frame: Frame,
-    conditional: bool,
-) -> Result<ShardRows<MotionRow>, TrainError> {
-    let records = dataset::motion::read_motion_rows(path).map_err(|e| TrainError::Data {
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })?;
-    let (mut rows, mut skipped) = (Vec::with_capacity(records.len()), Vec::new());
-    for (i, r) in records.into_iter().enumerate() {
-        // A row that does not fit the schema (a frame of the wrong length, a null) is left out.
-        let r = match r {
-            Ok(r) => r,
-            Err(p) => {
-                skipped.push(SkippedRow {
-                    shard: path.to_path_buf(),
-                    row: i,
-                    key: p.key,
-                    reason: "malformed_row".into(),
-                });
-                continue;
-            }
-        };
-        let mut skip = |reason: &str| {
-            skipped.push(SkippedRow {
-                shard: path.to_path_buf(),
-                row: i,
-                key: r.key.clone(),
-                reason: reason.into(),
-            })
-        };
-        if r.pose.is_empty() {
-            skip("empty_motion");
-            continue;
-        }
-        if r.pose.iter().flatten().any(|v| !v.is_finite()) {
-            skip("non_finite_pose");
-            continue;
-        }
-        if r.pose.iter().any(|p| pose::pose_problem(p).is_some()) {
-            skip("implausible_pose");
-            continue;
-        }
-        let captions: Vec<String> = if conditional && !r.captions.is_empty() {
-            let refs: Vec<&str> = r.captions.iter().map(String::as_str).collect();
-            let counts = enc.content_tokens(&refs)?;
-            let kept: Vec<String> = r
-                .captions
-                .iter()
-                .zip(counts)
-                .filter(|(_, n)| *n > 0)
-                .map(|(c, _)| c.clone())
-                .collect();
-            if kept.is_empty() {
-                skip("caption_without_tokens");
-                continue;
-            }
-            kept
-        } else {
-            Vec::new()
-        };
-        let frames = r
-            .pose
-            .iter()
-            .map(|p| pose::frame::convert(p, Frame::Training, frame))
-            .collect();
-        let clip = crate::validation::clip_of(&r.key, r.mirrored).to_string();
-        rows.push(MotionRow {
-            key: r.key,
-            clip,
-            captions,
-            frames,
-        });
-    }
-    Ok((rows, skipped))
-}
-
-/// The conditional reader: captions without tokens are dropped, an example with captions but
-/// none usable is skipped (`caption_without_tokens`); one without any captions trains with the
-/// null text.
-pub fn read_motions(
-    path: &Path,
-    enc: &TextEncoder,
-    frame: Frame,
-) -> Result<ShardRows<MotionRow>, TrainError> {
-    read_with(path, enc, frame, true)
-}
-
-/// The unconditional reader: captions are ignored.
-pub fn read_unconditional(
-    path: &Path,
-    enc: &TextEncoder,
-    frame: Frame,
-) -> Result<ShardRows<MotionRow>, TrainError> {
-    read_with(path, enc, frame, false)
-}
-
-impl crate::data::Grouped for MotionRow {
-    fn group(&self) -> &str {
-        &self.clip
-    }
-}
-
-/// The motion data scanned before a run: the normalisation of the clips training sees, the
-/// validation split (by clip) and one held-out example of each of the first held-out clips
-/// (smallest hash first; the example of smallest key), at most `examples`.
-pub(crate) struct MotionScan {
-    pub(crate) norm: Normalization,
-    pub(crate) split: crate::validation::Split,
-    pub(crate) held_out: Vec<MotionRow>,
-}
-
-/// Two passes over the conditional shards: the clips (for the split), then the normalisation
-/// without the held-out clips and their examples.
-pub(crate) fn scan_motions(
-    stage1: &Normalization,
-    shards: &[PathBuf],
-    enc: &TextEncoder,
-    frame: Frame,
-    share: f64,
-    examples: usize,
-    window_len: usize,
-) -> Result<MotionScan, TrainError> {
-    let mut clips = std::collections::BTreeSet::new();
-    for s in shards {
-        clips.extend(read_motions(s, enc, frame)?.0.into_iter().map(|r| r.clip));
-    }
-    let mut select = crate::validation::Selector::<()>::default();
-    clips.iter().for_each(|c| select.offer(c, ()));
-    let (split, _) = select.finish(share, "clips");
-    let held = split.key_set();
-    let rank: std::collections::HashMap<&str, usize> = split
-        .keys
-        .iter()
-        .take(examples)
-        .enumerate()
-        .map(|(i, k)| (k.as_str(), i))
-        .collect();
-    let mut chosen: Vec<Option<MotionRow>> = vec![None; rank.len()];
-    let norm = motion_normalization(stage1, shards, enc, frame, window_len, |row| {
-        if let Some(&i) = rank.get(row.clip.as_str())
-            && chosen[i].as_ref().is_none_or(|c| row.key < c.key)
-            && !row.captions.is_empty()
-        {
-            chosen[i] = Some(row.clone());
-        }
-        held.contains(&row.clip)
-    })?;
-    Ok(MotionScan {
-        norm,
-        split,
-        held_out: chosen.into_iter().flatten().collect(),
-    })
-}
-
-/// Frames `start..start + len` of a motion, moved over the ground so that the window starts
-/// above the origin (x = z = 0 of the training frame; the height is kept), as HumanML3D's
-/// clips do: where a window was cut from a long walk says nothing about its text, and absolute
-/// positions metres along would swamp the translation channels.
-pub(crate) fn window(frames: &[Pose], start: usize, len: usize) -> Vec<Pose> {
-    let (x, z) = (TRANSLATION.start, TRANSLATION.start + 2);
-    let Some(first) = frames.get(start).filter(|_| len > 0) else {
-        return Vec::new();
-    };
-    let (x0, z0) = (first[x], first[z]);
-    frames[start..start + len]
-        .iter()
-        .map(|p| {
-            let mut p = *p;
-            p[x] -= x0;
-            p[z] -= z0;
-            p
-        })
-        .collect()
-}
-
-/// The stage-1 normalisation adapted to the motions: the translation channels' mean and std
-/// taken over every frame of the motions; each rotation channel keeps the stage-1 mean, and its
-/// std widens to the motions' RMS distance from that mean where that is larger, so that a
-/// channel the stage-1 poses barely varied, or where they sat elsewhere (a small or synthetic
-/// pose set), does not blow the motions' values up: they stay within a few units. Rows the
-/// reader skips are left out, and so are the clips `held_out` names (the validation set).
-fn motion_normalization(
-    stage1: &Normalization,
-    shards: &[PathBuf],
-    enc: &TextEncoder,
-    frame: Frame,
-    window_len: usize,
-    mut held_out: impl FnMut(&MotionRow) -> bool,
-) -> Result<Normalization, TrainError> {
-    let (mut sum, mut sq, mut n) = (vec![0f64; POSE_DIM], vec![0f64; POSE_DIM], 0f64);
-    for s in shards {
-        for row in read_motions(s, enc, frame)?.0 {
-            if held_out(&row) {
-                continue;
-            }
-            // Windows as training draws them (translation from each window's start), at up
-            // to eight evenly spaced starts per clip.
-            let len = row.frames.len().min(window_len.max(1));
-            let last = row.frames.len() - len;
-            let starts = (last + 1).min(8);
-            for i in 0..starts {
-                let start = if starts == 1 {
-                    0
-                } else {
-                    i * last / (starts - 1)
-                };
-                for p in window(&row.frames, start, len) {
-                    for (k, &v) in p.iter().enumerate() {
-                        sum[k] += v as f64;
-                        sq[k] += v as f64 * v as f64;
-                    }
-                    n += 1.0;
-                }
-            }
-        }
-    }
-    if n == 0.0 {
-        return Err(TrainError::Data {
-            path: shards.first().cloned().unwrap_or_default(),
-            detail: "the motion shards hold no trainable example (see skipped_rows.jsonl)".into(),
-        });
-    }
-    let mut norm = stage1.clone();
-    // Constant in the motions, not in stage 1's poses: decided again here.
-    norm.constant.clear();
-    for k in 0..POSE_DIM {
-        let mean = sum[k] / n;
-        let sd = (sq[k] / n - mean * mean).max(0.0).sqrt();
-        if TRANSLATION.contains(&k) {
-            norm.mean[k] = mean as f32;
-            norm.std[k] = if sd < 1e-6 { 1.0 } else { sd as f32 };
-            if sd < 1e-6 {
-                norm.constant.push(k);
-            }
-        } else {
-            // The motions' RMS distance from the stage-1 mean: their own spread and how far
-            // their mean sits from stage 1's.
-            let shift = mean - norm.mean[k] as f64;
-            let rms = (sd * sd + shift * shift).sqrt();
-            if rms > norm.std[k] as f64 {
-                norm.std[k] = rms as f32;
-            }
-            if rms < 1e-6 {
-                norm.constant.push(k);
-            }
-        }
-    }
-    norm.frame = frame.name().into();
-    Ok(norm)
-}
-
 /// The files of a stage-1 run that stage 2 starts from, checked to be there.
 fn check_init(init: &Path) -> Result<(), TrainError> {
     if !init.is_dir() {
@@ -436,6 +159,43 @@ fn check_inputs(
     check_init(init)
 }
 
+/// What opening a stage-2 run needs besides the run folder.
+struct Opening<'a> {
+    init: &'a Path,
+    data: &'a MotionData,
+    cfg: &'a TrainConfig,
+    mcfg: &'a MotionTrainConfig,
+    encoder: &'a TextEncoder,
+    device: &'a Device,
+    /// The model the stage-1 run gives.
+    model_cfg: MotionUNetConfig,
+    text_record: TextEncoderRecord,
+    record: MotionRunRecord,
+    /// The stage-1 run's normalisation.
+    stage1: Normalization,
+    /// Every shard, conditional first.
+    all: Vec<PathBuf>,
+}
+
+impl Opening<'_> {
+    /// The validation split and held-out examples of the data (`share` of its clips).
+    fn scan(&self, share: f64) -> Result<crate::motion::data::MotionScan, TrainError> {
+        let examples = self
+            .cfg
+            .eval_captions
+            .unwrap_or(crate::validation::MOTION_CAPTIONS);
+        scan_motions(
+            &self.stage1,
+            &self.data.shards,
+            self.encoder,
+            self.stage1.frame()?,
+            share,
+            examples,
+            self.mcfg.frames,
+        )
+    }
+}
+
 /// Opens (fresh or resumed) a stage-2 run.
 #[allow(clippy::too_many_arguments)]
 fn open_run(
@@ -452,87 +212,103 @@ fn open_run(
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
     model_cfg.validate().map_err(TrainError::Config)?;
     check_encoder(model_cfg.spatial.text_dim, encoder, text_dir)?;
-    let text_record = TextEncoderRecord::of(text_dir, encoder)?;
-    let record = MotionRunRecord {
-        init: std::path::absolute(init).unwrap_or_else(|_| init.to_path_buf()),
-        init_ema_sha256: dataset::hash_file(&init.join("ema.safetensors"))?.1,
-        config: mcfg.clone(),
-        unconditional: !data.unconditional.is_empty(),
+    let o = Opening {
+        init,
+        data,
+        cfg,
+        mcfg,
+        encoder,
+        device,
+        text_record: TextEncoderRecord::of(text_dir, encoder)?,
+        record: MotionRunRecord {
+            init: std::path::absolute(init).unwrap_or_else(|_| init.to_path_buf()),
+            init_ema_sha256: dataset::hash_file(&init.join("ema.safetensors"))?.1,
+            config: mcfg.clone(),
+            unconditional: !data.unconditional.is_empty(),
+        },
+        model_cfg,
+        stage1: read_json(&init.join("normalization.json"))?,
+        all: data
+            .shards
+            .iter()
+            .chain(&data.unconditional)
+            .cloned()
+            .collect(),
     };
     crate::run::files::claim_run(run)?;
-    let ckpt_path = run.join("checkpoint.json");
-    let all: Vec<PathBuf> = data
-        .shards
-        .iter()
-        .chain(&data.unconditional)
-        .cloned()
-        .collect();
-    if ckpt_path.exists() {
+    if run.join("checkpoint.json").exists() {
         if !is_motion_run(run) {
             return Err(TrainError::Config(format!(
                 "{} is a stage-1 run (it has a checkpoint but no motion.json): use another --out",
                 run.display()
             )));
         }
+        open_resumed(run, &o)
+    } else {
+        open_fresh(run, o)
     }
-    let examples = cfg
-        .eval_captions
-        .unwrap_or(crate::validation::MOTION_CAPTIONS);
-    let stage1: Normalization = read_json(&init.join("normalization.json"))?;
-    let frame = stage1.frame()?;
-    if !ckpt_path.exists() {
-        let scan = scan_motions(
-            &stage1,
-            &data.shards,
-            encoder,
-            frame,
-            cfg.val_share,
-            examples,
-            mcfg.frames,
-        )?;
-        let norm = scan.norm;
-        write_json(&run.join("text_encoder.json"), &text_record)?;
-        write_json(&run.join("normalization.json"), &norm)?;
-        write_json(&run.join("config.json"), &model_cfg)?;
-        write_json(&run.join("train.json"), cfg)?;
-        write_json(&run.join("motion.json"), &record)?;
-        crate::run::files::DataRecord::write(run, &all, &scan.split)?;
-        let spatial = params::load(
-            model_cfg.spatial.init(device).map_err(TrainError::Config)?,
-            &init.join("ema.safetensors"),
-            recorded_ema_sha256(init)?.as_deref(),
-            device,
-        )?;
-        device.seed(cfg.seed);
-        let model = params::name_ids(
-            MotionUNet::new(spatial, &model_cfg, device).map_err(TrainError::Config)?,
-        );
-        return Ok((
-            RunState {
-                norm,
-                ema: model.clone(),
-                model,
-                optim: optimizer(cfg),
-                rng: Rng(cfg.seed),
-                start: 0,
-                skipped: 0,
-            },
-            model_cfg,
-            (scan.split, scan.held_out),
-        ));
-    }
-    let split = crate::run::files::DataRecord::check(run, &all)?;
-    check_resumed_config(run, cfg)?;
+}
+
+/// A new run: its record files, the stage-1 weights inside fresh temporal layers.
+fn open_fresh(
+    run: &Path,
+    o: Opening<'_>,
+) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
+    let (cfg, device) = (o.cfg, o.device);
+    let scan = o.scan(cfg.val_share)?;
+    let norm = scan.norm;
+    write_json(&run.join("text_encoder.json"), &o.text_record)?;
+    write_json(&run.join("normalization.json"), &norm)?;
+    write_json(&run.join("config.json"), &o.model_cfg)?;
+    write_json(&run.join("train.json"), cfg)?;
+    write_json(&run.join("motion.json"), &o.record)?;
+    crate::run::files::DataRecord::write(run, &o.all, &scan.split)?;
+    let spatial = params::load(
+        o.model_cfg
+            .spatial
+            .init(device)
+            .map_err(TrainError::Config)?,
+        &o.init.join("ema.safetensors"),
+        recorded_ema_sha256(o.init)?.as_deref(),
+        device,
+    )?;
+    device.seed(cfg.seed);
+    let model = params::name_ids(
+        MotionUNet::new(spatial, &o.model_cfg, device).map_err(TrainError::Config)?,
+    );
+    Ok((
+        RunState {
+            norm,
+            ema: model.clone(),
+            model,
+            optim: optimizer(cfg),
+            rng: Rng(cfg.seed),
+            start: 0,
+            skipped: 0,
+        },
+        o.model_cfg,
+        (scan.split, scan.held_out),
+    ))
+}
+
+/// A run with a checkpoint: refused unless it was started with the same model, settings,
+/// encoder and data; the checkpoint's weights, optimiser and generator.
+fn open_resumed(
+    run: &Path,
+    o: &Opening<'_>,
+) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
+    let split = crate::run::files::DataRecord::check(run, &o.all)?;
+    check_resumed_config(run, o.cfg)?;
     let saved: MotionUNetConfig = read_json(&run.join("config.json"))?;
     let saved_record: MotionRunRecord = read_json(&run.join("motion.json"))?;
-    read_json::<TextEncoderRecord>(&run.join("text_encoder.json"))?.check(&text_record, run)?;
-    if saved != model_cfg || saved_record.config != record.config {
+    read_json::<TextEncoderRecord>(&run.join("text_encoder.json"))?.check(&o.text_record, run)?;
+    if saved != o.model_cfg || saved_record.config != o.record.config {
         return Err(TrainError::Config(format!(
             "{} was started with another model or stage-2 config (see its config.json and motion.json); use another --out",
             run.display()
         )));
     }
-    if saved_record.unconditional != record.unconditional {
+    if saved_record.unconditional != o.record.unconditional {
         return Err(TrainError::Config(format!(
             "{} was started {} an unconditional set; resume it the same way",
             run.display(),
@@ -543,23 +319,15 @@ fn open_run(
             }
         )));
     }
-    let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
-    let net = build(&saved, device)?;
+    let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
+    let net = build(&saved, o.device)?;
     let dir = run.join(&ck.dir);
-    let (model, ema) = load_checkpoint_weights(net, run, &ck, device)?;
+    let (model, ema) = load_checkpoint_weights(net, run, &ck, o.device)?;
     let held = match split.absent {
         Some(_) => (split, Vec::new()),
         None => {
             // The held-out examples again (the same by construction, on the recorded data).
-            let scan = scan_motions(
-                &stage1,
-                &data.shards,
-                encoder,
-                frame,
-                split.share,
-                examples,
-                mcfg.frames,
-            )?;
+            let scan = o.scan(split.share)?;
             if scan.split.keys != split.keys {
                 return Err(TrainError::Config(format!(
                     "{}: the data no longer gives the validation split its data.json records; \
@@ -575,7 +343,7 @@ fn open_run(
             norm: read_json(&run.join("normalization.json"))?,
             model,
             ema,
-            optim: load_optimizer(optimizer(cfg), &dir)?,
+            optim: load_optimizer(optimizer(o.cfg), &dir)?,
             rng: ck.rng,
             start: ck.step,
             skipped: ck.skipped,
@@ -594,90 +362,6 @@ pub(crate) fn build(cfg: &MotionUNetConfig, device: &Device) -> Result<MotionUNe
     Ok(params::name_ids(
         MotionUNet::new(spatial, cfg, device).map_err(TrainError::Config)?,
     ))
-}
-
-/// A batch of normalised motion windows, padded to the longest.
-struct MotionBatch {
-    /// `[B·F·135]`, padded frames 0.
-    x: Vec<f32>,
-    /// Real frames per motion.
-    lengths: Vec<usize>,
-    /// F.
-    frames: usize,
-    /// One caption per motion ("" = the null text).
-    captions: Vec<String>,
-}
-
-/// The data side of a run: the streams and the generator of every data choice (which set, which
-/// window, which caption, whether it is dropped). Not checkpointed: a resumed run replays it
-/// from the seed, as it does the streams.
-struct Draw {
-    cond: ShardStream<MotionRow>,
-    uncond: Option<ShardStream<MotionRow>>,
-    rng: Rng,
-}
-
-impl Draw {
-    fn batch(
-        &mut self,
-        enc: &TextEncoder,
-        norm: &Normalization,
-        cfg: &TrainConfig,
-        mcfg: &MotionTrainConfig,
-    ) -> Result<MotionBatch, TrainError> {
-        let mut windows: Vec<Vec<Pose>> = Vec::with_capacity(cfg.batch_size);
-        let mut captions = Vec::with_capacity(cfg.batch_size);
-        for _ in 0..cfg.batch_size {
-            let take_uncond =
-                self.uncond.is_some() && self.rng.uniform() < mcfg.unconditional_share;
-            let row = match (&mut self.uncond, take_uncond) {
-                (Some(u), true) => u.next_row(enc)?,
-                _ => self.cond.next_row(enc)?,
-            };
-            let caption = if row.captions.is_empty() {
-                String::new()
-            } else {
-                let c = row.captions[self.rng.below(row.captions.len())].clone();
-                if self.rng.uniform() < cfg.cond_drop {
-                    String::new()
-                } else {
-                    c
-                }
-            };
-            let n = row.frames.len();
-            let len = n.min(mcfg.frames);
-            let start = self.rng.below(n - len + 1);
-            windows.push(window(&row.frames, start, len));
-            captions.push(caption);
-        }
-        let frames = windows.iter().map(Vec::len).max().unwrap_or(1);
-        let mut x = vec![0f32; cfg.batch_size * frames * POSE_DIM];
-        for (b, w) in windows.iter().enumerate() {
-            for (f, p) in w.iter().enumerate() {
-                let at = (b * frames + f) * POSE_DIM;
-                x[at..at + POSE_DIM].copy_from_slice(&norm.apply(p));
-            }
-        }
-        Ok(MotionBatch {
-            x,
-            lengths: windows.iter().map(Vec::len).collect(),
-            frames,
-            captions,
-        })
-    }
-}
-
-impl MotionBatch {
-    /// The motions `part` of the batch (a rank's share), padded as the whole batch is.
-    fn share(self, part: std::ops::Range<usize>) -> MotionBatch {
-        let per = self.frames * POSE_DIM;
-        MotionBatch {
-            x: self.x[part.start * per..part.end * per].to_vec(),
-            lengths: self.lengths[part.clone()].to_vec(),
-            frames: self.frames,
-            captions: self.captions[part].to_vec(),
-        }
-    }
 }
 
 /// One optimiser step on this rank's share (`env.part`) of a motion batch; `None` when the
@@ -725,6 +409,37 @@ fn step(
     update(st, terms, done, env, n)
 }
 
+/// Everything checked before a run starts, on every rank: the inputs, the settings (stage 2's
+/// default lr), that all ranks agree; the stage-1 run's text encoder (from `text_dir` when
+/// given) and its folder.
+#[allow(clippy::too_many_arguments)]
+fn prepare(
+    data: &MotionData,
+    init: &Path,
+    run: &Path,
+    cfg: &TrainConfig,
+    mcfg: &MotionTrainConfig,
+    text_dir: Option<&Path>,
+    device: &Device,
+    world: &World,
+) -> Result<(TrainConfig, PathBuf, TextEncoder), TrainError> {
+    check_init(init)?;
+    let spatial: PoseUNetConfig = read_json(&init.join("config.json"))?;
+    // Unset, stage 2's lr is a third of stage 1's for its network (fine-tuning: at stage 1's
+    // 3e-3 the demo's tiny stage-2 run collapsed within 300 steps to an output that no longer
+    // depended on the timestep or the text; at 1e-3 it learns, and the stage-2 test's
+    // retrieval is R@1 1.0).
+    let cfg = cfg.with_default_lr(spatial.default_lr() / 3.0);
+    check_inputs(data, init, &cfg, mcfg)?;
+    cfg.check_world(world)?;
+    agree(world, &(&cfg, mcfg, data, init, text_dir, run))?;
+    let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
+    let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
+    // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
+    let encoder = crate::sampling::load_encoder(init, Some(&text_dir), device)?;
+    Ok((cfg, text_dir, encoder))
+}
+
 /// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on
 /// `data`. The text encoder is the stage-1 run's (from `text_dir` when given: refused if it is
 /// another). `on_log` sees every metrics line and may stop the run after a checkpoint.
@@ -740,20 +455,8 @@ pub fn train_motion(
     world: &World,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
-    check_init(init)?;
-    let spatial: PoseUNetConfig = read_json(&init.join("config.json"))?;
-    // Unset, stage 2's lr is a third of stage 1's for its network (fine-tuning: at stage 1's
-    // 3e-3 the demo's tiny stage-2 run collapsed within 300 steps to an output that no longer
-    // depended on the timestep or the text; at 1e-3 it learns, and the stage-2 test's
-    // retrieval is R@1 1.0).
-    let cfg = &cfg.with_default_lr(spatial.default_lr() / 3.0);
-    check_inputs(data, init, cfg, mcfg)?;
-    cfg.check_world(world)?;
-    agree(world, &(cfg, mcfg, data, init, text_dir, run))?;
-    let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
-    let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
-    // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
-    let encoder = crate::sampling::load_encoder(init, Some(&text_dir), device)?;
+    let (cfg, text_dir, encoder) = prepare(data, init, run, cfg, mcfg, text_dir, device, world)?;
+    let cfg = &cfg;
     let model_cfg = MotionUNetConfig::of(read_json(&init.join("config.json"))?);
     let (root, held) = match world.is_root() {
         true => {
@@ -767,35 +470,8 @@ pub fn train_motion(
     mcfg.validate(model_cfg.max_frames)?;
     let frame = st.norm.frame()?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
-    let stream = |shards: &[PathBuf], salt: u64, read| {
-        ShardStream::with_reader(
-            shards.to_vec(),
-            cfg.shuffle_buffer,
-            Rng(cfg.seed ^ salt),
-            frame,
-            read,
-        )
-    };
-    let mut draw = Draw {
-        cond: stream(&data.shards, salt::MOTION_STREAM, read_motions)
-            .holding_out(std::sync::Arc::new(split.key_set())),
-        uncond: (!data.unconditional.is_empty()).then(|| {
-            stream(
-                &data.unconditional,
-                salt::UNCONDITIONAL_STREAM,
-                read_unconditional,
-            )
-        }),
-        rng: Rng(cfg.seed ^ salt::MOTION_DRAW),
-    };
-    for _ in 0..st.start {
-        draw.batch(&encoder, &st.norm, cfg, mcfg)?;
-    }
-    // Rows skipped while replaying were recorded by the run that drew them first.
-    draw.cond.skipped.clear();
-    if let Some(u) = &mut draw.uncond {
-        u.skipped.clear();
-    }
+    let mut draw = Draw::new(data, cfg, frame, &split);
+    draw.replay(st.start, &encoder, &st.norm, cfg, mcfg)?;
     let mut cache = TextCache::new(cfg.text_cache);
     let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
@@ -821,11 +497,7 @@ pub fn train_motion(
             let text = cache.batch(&encoder, &batch.captions, device)?;
             let (next, terms) = step(st, &env, batch, text, done)?;
             *slot = Some(next);
-            let mut skipped = std::mem::take(&mut draw.cond.skipped);
-            if let Some(u) = &mut draw.uncond {
-                skipped.append(&mut u.skipped);
-            }
-            Ok((terms, skipped, env.sync.take()))
+            Ok((terms, draw.take_skipped(), env.sync.take()))
         };
     let evaluator = evaluate.as_mut().map(|e| {
         e as &mut dyn FnMut(
@@ -886,33 +558,5 @@ mod tests {
             let e = c.validate(1024).expect_err(want).to_string();
             assert!(e.contains(want), "{want}: {e}");
         }
-    }
-
-    #[test]
-    fn a_window_starts_above_the_origin_and_keeps_its_height_and_rotations() {
-        let frames: Vec<Pose> = (0..5)
-            .map(|i| {
-                let mut p = pose::skeleton::rest_pose();
-                p[7] = 0.1 * i as f32;
-                p[TRANSLATION].copy_from_slice(&[
-                    2.0 + i as f32,
-                    0.9 + 0.01 * i as f32,
-                    -3.0 - 0.5 * i as f32,
-                ]);
-                p
-            })
-            .collect();
-        let w = window(&frames, 2, 3);
-        assert_eq!(w.len(), 3);
-        for (k, p) in w.iter().enumerate() {
-            let src = &frames[2 + k];
-            assert_eq!(&p[..TRANSLATION.start], &src[..TRANSLATION.start]);
-            let t = &p[TRANSLATION];
-            assert!((t[0] - k as f32).abs() < 1e-6, "{t:?}");
-            assert_eq!(t[1], src[TRANSLATION.start + 1]);
-            assert!((t[2] + 0.5 * k as f32).abs() < 1e-6, "{t:?}");
-        }
-        assert!(window(&frames, 0, 0).is_empty());
-        assert!(window(&[], 0, 0).is_empty());
     }
 }

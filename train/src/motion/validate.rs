@@ -16,9 +16,10 @@ use pose::{POSE_DIM, Pose};
 use crate::TrainError;
 use crate::data::Normalization;
 use crate::diffusion::{Schedule, hybrid_terms};
+use crate::motion::data::MotionRow;
 use crate::motion::model::{FrameMask, MotionUNet};
 use crate::motion::sampler::{MotionRun, sample_motions};
-use crate::motion::trainer::{MotionRow, MotionTrainConfig};
+use crate::motion::trainer::MotionTrainConfig;
 use crate::params::to_host;
 use crate::pose::validate::to_device;
 use crate::rng::Rng;
@@ -61,7 +62,7 @@ impl MotionValidation {
         let inner = device.clone().without_autodiff();
         let motions: Vec<Vec<Pose>> = rows
             .iter()
-            .map(|r| crate::motion::trainer::window(&r.frames, 0, r.frames.len().min(mcfg.frames)))
+            .map(|r| crate::motion::data::window(&r.frames, 0, r.frames.len().min(mcfg.frames)))
             .collect();
         let frames = motions.iter().map(Vec::len).max().unwrap_or(1);
         let n = motions.len();
@@ -152,6 +153,48 @@ impl MotionValidation {
         Ok(out)
     }
 
+    /// One guided sample per held-out caption, of its motion's length (de-normalised).
+    fn samples(
+        &self,
+        ema: &MotionUNet,
+        schedule: &Schedule,
+        lengths: &[usize],
+    ) -> Result<Vec<Vec<Pose>>, TrainError> {
+        let sc = SampleConfig {
+            steps: validation::SAMPLE_STEPS,
+            ..SampleConfig::default()
+        };
+        let mut rng = Rng(sc.seed ^ salt::VALIDATION);
+        let mut samples: Vec<Vec<Pose>> = Vec::with_capacity(lengths.len());
+        for (c, (cond, null)) in self.text.iter().enumerate() {
+            let lens =
+                &lengths[c * MotionRun::BATCH..((c + 1) * MotionRun::BATCH).min(lengths.len())];
+            let f = lens.iter().copied().max().unwrap_or(1);
+            let x = sample_motions(
+                ema,
+                schedule,
+                cond.clone(),
+                null.clone(),
+                lens,
+                &sc,
+                &mut rng,
+                &self.device,
+            )?;
+            let x = self.norm.invert(&x);
+            for (i, &len) in lens.iter().enumerate() {
+                samples.push(
+                    (0..len)
+                        .map(|k| {
+                            let at = (i * f + k) * POSE_DIM;
+                            std::array::from_fn(|j| x[at + j])
+                        })
+                        .collect(),
+                );
+            }
+        }
+        Ok(samples)
+    }
+
     /// Validates the raw `model` and the `ema` weights.
     pub(crate) fn run(
         &mut self,
@@ -173,38 +216,7 @@ impl MotionValidation {
         let mut frame_step = None;
         let mut absent = self.absent.clone();
         if absent.is_none() {
-            let sc = SampleConfig {
-                steps: validation::SAMPLE_STEPS,
-                ..SampleConfig::default()
-            };
-            let mut rng = Rng(sc.seed ^ salt::VALIDATION);
-            let mut samples: Vec<Vec<Pose>> = Vec::with_capacity(lengths.len());
-            for (c, (cond, null)) in self.text.iter().enumerate() {
-                let lens =
-                    &lengths[c * MotionRun::BATCH..((c + 1) * MotionRun::BATCH).min(lengths.len())];
-                let f = lens.iter().copied().max().unwrap_or(1);
-                let x = sample_motions(
-                    &ema,
-                    schedule,
-                    cond.clone(),
-                    null.clone(),
-                    lens,
-                    &sc,
-                    &mut rng,
-                    &self.device,
-                )?;
-                let x = self.norm.invert(&x);
-                for (i, &len) in lens.iter().enumerate() {
-                    samples.push(
-                        (0..len)
-                            .map(|k| {
-                                let at = (i * f + k) * POSE_DIM;
-                                std::array::from_fn(|j| x[at + j])
-                            })
-                            .collect(),
-                    );
-                }
-            }
+            let samples = self.samples(&ema, schedule, &lengths)?;
             retrieval = validation::retrieve::<[Pose]>(
                 &samples,
                 &self.galleries,
