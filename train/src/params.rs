@@ -109,8 +109,11 @@ pub fn to_host<const D: usize>(t: Tensor<D>, what: &str) -> Result<Vec<f32>, cra
         .map_err(|e| crate::TrainError::Backend(format!("read {what} back as f32 ({e:?})")))
 }
 
-/// Every float parameter of `m`: (name, shape, values).
-pub fn collect<M: Module>(m: &M) -> Result<Vec<(String, Vec<usize>, Vec<f32>)>, ParamsError> {
+/// A parameter read back: (name, shape, values).
+pub type NamedValues = (String, Vec<usize>, Vec<f32>);
+
+/// Every float parameter of `m`.
+pub fn collect<M: Module>(m: &M) -> Result<Vec<NamedValues>, ParamsError> {
     let mut c = Collect::default();
     m.visit(&mut c);
     Ok(c.finish()?.out)

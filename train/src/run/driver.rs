@@ -561,6 +561,10 @@ pub(crate) fn share_split(world: &World, root: Option<&Split>) -> Result<Split, 
 /// rows its batch left out, and its gradient exchange's time.
 pub(crate) type Advanced = (Option<Losses>, Vec<crate::data::SkippedRow>, SyncTime);
 
+/// Validation of a run's state, every `eval_every` steps.
+pub(crate) type Evaluator<'a, M> =
+    &'a mut dyn FnMut(&RunState<M>) -> Result<Validation, TrainError>;
+
 /// The loop every training run shares: from `st.start` to `cfg.steps`, `advance` takes one
 /// step (drawing its batch); this records skipped rows and steps, writes metrics lines (seen by
 /// `on_log`, which may stop the run) and checkpoints, and returns the summary.
@@ -576,7 +580,7 @@ pub(crate) fn drive<M: Module>(
     mut skipped_rows: SkippedLog,
     world: &World,
     mut advance: impl FnMut(&mut Option<RunState<M>>, usize) -> Result<Advanced, TrainError>,
-    mut evaluate: Option<&mut dyn FnMut(&RunState<M>) -> Result<Validation, TrainError>>,
+    mut evaluate: Option<Evaluator<'_, M>>,
     split: &Split,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
