@@ -204,125 +204,54 @@ pub(crate) fn captions_of(
     Ok(good)
 }
 
-/// Everything one `index.csv` row gives.
+/// Why a row gives no example: its reason code and the detail for `rejected.parquet`.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct RowRejected {
+    pub(crate) reason: Reason,
+    pub(crate) detail: String,
+}
+
+fn rejected(reason: Reason, detail: impl Into<String>) -> RowRejected {
+    RowRejected {
+        reason,
+        detail: detail.into(),
+    }
+}
+
+/// Everything one `index.csv` row gives: its examples, or the reason it has none, and the
+/// lines and ranges rejected on the way.
 pub(crate) fn import_row(
     cfg: &ImportConfig,
     roots: &Roots,
     splits: &std::collections::HashMap<String, &'static str>,
     row: &IndexRow,
 ) -> Outcome {
-    use dataset::paths::{PathProblem, open_checked, resolve};
     let mut out = Outcome::default();
+    if let Err(r) = try_import_row(cfg, roots, splits, row, &mut out) {
+        out.rejects.push(reject(row, &row.name, r.reason, r.detail));
+    }
+    out
+}
+
+/// [`import_row`]'s work: `Err` for the reason the row gives nothing (its examples and the
+/// rejected lines or ranges already in `out` stay there).
+pub(crate) fn try_import_row(
+    cfg: &ImportConfig,
+    roots: &Roots,
+    splits: &std::collections::HashMap<String, &'static str>,
+    row: &IndexRow,
+    out: &mut Outcome,
+) -> std::result::Result<(), RowRejected> {
     let name = row.name.clone();
     if row.dataset() == "humanact12" || row.end < 0 {
-        out.rejects.push(reject(
-            row,
-            &name,
+        return Err(rejected(
             Reason::NoSmpl,
             "HumanAct12 ships joint positions only (no SMPL parameters)",
         ));
-        return out;
     }
-    let shown = cfg.amass.join(row.amass_file());
-    let opened = resolve(&roots.amass, &row.amass_file(), AMASS)
-        .and_then(|file| open_checked(&roots.amass, &file, AMASS).map(|f| (f, file)));
-    let read = match opened {
-        Ok((f, file)) => source::read_amass(f, &file).map_err(|e| with_path(&shown, e)),
-        Err(PathProblem::Invalid(why)) => {
-            let detail = format!("source_path {}: {why}", row.source_path);
-            out.rejects
-                .push(reject(row, &name, Reason::BadPath, detail));
-            return out;
-        }
-        Err(PathProblem::Absent) => {
-            let dataset = cfg.amass.join(row.dataset());
-            let detail = if dataset.is_dir() {
-                format!("no file {}", shown.display())
-            } else {
-                format!("no dataset folder {} in --amass", dataset.display())
-            };
-            out.rejects
-                .push(reject(row, &name, Reason::MissingSource, detail));
-            return out;
-        }
-        Err(PathProblem::Unusable(why)) => Err(with_path(&shown, why)),
-    };
-    let src = match read {
-        Ok(s) => s,
-        Err(e) => {
-            out.rejects
-                .push(reject(row, &name, Reason::UnreadableSource, e));
-            return out;
-        }
-    };
-    let stride = humanml3d::stride(src.fps);
-    if stride == 0 {
-        out.rejects.push(reject(
-            row,
-            &name,
-            Reason::LowFrameRate,
-            format!("{} fps, under {}", src.fps, humanml3d::FPS),
-        ));
-        return out;
-    }
-    let down: Vec<_> = src.frames.iter().step_by(stride).collect();
-    let trim = humanml3d::head_trim(&row.source_path);
-    let len = down.len().saturating_sub(trim);
-    if row.start < 0 || row.end as usize > len || row.start >= row.end {
-        out.rejects.push(reject(
-            row,
-            &name,
-            Reason::BadFrameRange,
-            format!(
-                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {} fps and trimming {trim})",
-                row.start,
-                row.end,
-                src.frames.len(),
-                src.fps
-            ),
-        ));
-        return out;
-    }
-    let clip: Vec<Pose> = down[trim + row.start as usize..trim + row.end as usize]
-        .iter()
-        .map(|f| smpl_to_pose(f, Frame::AmassZUp))
-        .collect();
-    let fps = (src.fps / stride as f64) as f32;
-    let texts = cfg.humanml3d.join("texts");
-    let lines = match captions_of(row, roots, &name, &mut out) {
-        Ok(lines) => lines,
-        Err(PathProblem::Absent) => {
-            out.rejects.push(reject(
-                row,
-                &name,
-                Reason::MissingText,
-                format!("no {}", texts.join(format!("{name}.txt")).display()),
-            ));
-            return out;
-        }
-        Err(PathProblem::Invalid(why)) => {
-            out.rejects.push(reject(
-                row,
-                &name,
-                Reason::BadPath,
-                format!("new_name {name}: {why}"),
-            ));
-            return out;
-        }
-        Err(PathProblem::Unusable(why)) => {
-            out.rejects.push(reject(row, &name, Reason::BadText, why));
-            return out;
-        }
-    };
-    if lines.is_empty() {
-        out.rejects.push(reject(
-            row,
-            &name,
-            Reason::NoCaption,
-            "no usable caption line",
-        ));
-        return out;
-    }
+    let src = read_source(cfg, roots, row)?;
+    let (clip, fps) = cut_clip(&src, row)?;
+    let lines = row_captions(cfg, roots, row, &name, out)?;
     let split = |id: &str| splits.get(id).copied().unwrap_or("").to_string();
     examples_of(
         row,
@@ -332,10 +261,10 @@ pub(crate) fn import_row(
         &split(&name),
         fps,
         src.betas,
-        &mut out,
+        out,
     );
     let mname = format!("M{name}");
-    let mlines = match captions_of(row, roots, &mname, &mut out) {
+    let mlines = match captions_of(row, roots, &mname, out) {
         Ok(l) if !l.is_empty() => l,
         _ => lines.iter().map(text::mirror).collect(),
     };
@@ -343,8 +272,104 @@ pub(crate) fn import_row(
         .get(mname.as_str())
         .map(|s| s.to_string())
         .unwrap_or_else(|| split(&name));
-    examples_of(row, &clip, &mlines, true, &msplit, fps, src.betas, &mut out);
-    out
+    examples_of(row, &clip, &mlines, true, &msplit, fps, src.betas, out);
+    Ok(())
+}
+
+/// The row's AMASS file, read inside `--amass`.
+fn read_source(
+    cfg: &ImportConfig,
+    roots: &Roots,
+    row: &IndexRow,
+) -> std::result::Result<source::Source, RowRejected> {
+    use dataset::paths::{PathProblem, open_checked, resolve};
+    let shown = cfg.amass.join(row.amass_file());
+    let opened = resolve(&roots.amass, &row.amass_file(), AMASS)
+        .and_then(|file| open_checked(&roots.amass, &file, AMASS).map(|f| (f, file)));
+    let read = match opened {
+        Ok((f, file)) => source::read_amass(f, &file).map_err(|e| with_path(&shown, e)),
+        Err(PathProblem::Invalid(why)) => {
+            return Err(rejected(
+                Reason::BadPath,
+                format!("source_path {}: {why}", row.source_path),
+            ));
+        }
+        Err(PathProblem::Absent) => {
+            let dataset = cfg.amass.join(row.dataset());
+            let detail = if dataset.is_dir() {
+                format!("no file {}", shown.display())
+            } else {
+                format!("no dataset folder {} in --amass", dataset.display())
+            };
+            return Err(rejected(Reason::MissingSource, detail));
+        }
+        Err(PathProblem::Unusable(why)) => Err(with_path(&shown, why)),
+    };
+    read.map_err(|e| rejected(Reason::UnreadableSource, e))
+}
+
+/// The row's frames as HumanML3D cuts them (every `stride`th frame to 20 fps, the dataset's
+/// head trim, `start..end`), in the training frame, and their frame rate.
+fn cut_clip(
+    src: &source::Source,
+    row: &IndexRow,
+) -> std::result::Result<(Vec<Pose>, f32), RowRejected> {
+    let stride = humanml3d::stride(src.fps);
+    if stride == 0 {
+        return Err(rejected(
+            Reason::LowFrameRate,
+            format!("{} fps, under {}", src.fps, humanml3d::FPS),
+        ));
+    }
+    let down: Vec<_> = src.frames.iter().step_by(stride).collect();
+    let trim = humanml3d::head_trim(&row.source_path);
+    let len = down.len().saturating_sub(trim);
+    if row.start < 0 || row.end as usize > len || row.start >= row.end {
+        return Err(rejected(
+            Reason::BadFrameRange,
+            format!(
+                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {} fps and trimming {trim})",
+                row.start,
+                row.end,
+                src.frames.len(),
+                src.fps
+            ),
+        ));
+    }
+    let clip = down[trim + row.start as usize..trim + row.end as usize]
+        .iter()
+        .map(|f| smpl_to_pose(f, Frame::AmassZUp))
+        .collect();
+    Ok((clip, (src.fps / stride as f64) as f32))
+}
+
+/// The caption lines of `texts/<name>.txt`, at least one.
+fn row_captions(
+    cfg: &ImportConfig,
+    roots: &Roots,
+    row: &IndexRow,
+    name: &str,
+    out: &mut Outcome,
+) -> std::result::Result<Vec<Caption>, RowRejected> {
+    use dataset::paths::PathProblem;
+    let lines = captions_of(row, roots, name, out).map_err(|p| match p {
+        PathProblem::Absent => rejected(
+            Reason::MissingText,
+            format!(
+                "no {}",
+                cfg.humanml3d
+                    .join("texts")
+                    .join(format!("{name}.txt"))
+                    .display()
+            ),
+        ),
+        PathProblem::Invalid(why) => rejected(Reason::BadPath, format!("new_name {name}: {why}")),
+        PathProblem::Unusable(why) => rejected(Reason::BadText, why),
+    })?;
+    if lines.is_empty() {
+        return Err(rejected(Reason::NoCaption, "no usable caption line"));
+    }
+    Ok(lines)
 }
 
 /// One GTA-Human file: resampled to 20 fps, in the training frame, no captions.
@@ -434,4 +459,181 @@ pub(crate) fn npz_files(dir: &Path) -> Result<Vec<PathBuf>> {
     }
     out.sort();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dataset::npz::{Array, npz};
+
+    /// An AMASS + HumanML3D tree with one SMPL+H file of `frames` frames at `fps`
+    /// (`KIT/1/walk_poses.npz`) and, when `caption` is given, `texts/000000.txt`.
+    fn tree(fps: f64, frames: usize, caption: Option<&str>) -> (tempfile::TempDir, ImportConfig) {
+        let dir = tempfile::tempdir().expect("tmp");
+        let amass = dir.path().join("amass");
+        let h = dir.path().join("humanml3d");
+        std::fs::create_dir_all(amass.join("KIT/1")).expect("mkdir");
+        std::fs::create_dir_all(h.join("texts")).expect("mkdir");
+        let poses = vec![0f64; frames * 156];
+        let bytes = npz(&[
+            (
+                "poses",
+                Array::F64 {
+                    shape: &[frames, 156],
+                    data: &poses,
+                },
+            ),
+            (
+                "trans",
+                Array::F64 {
+                    shape: &[frames, 3],
+                    data: &vec![0f64; frames * 3],
+                },
+            ),
+            (
+                "betas",
+                Array::F64 {
+                    shape: &[16],
+                    data: &[0f64; 16],
+                },
+            ),
+            (
+                "mocap_framerate",
+                Array::F64 {
+                    shape: &[],
+                    data: &[fps],
+                },
+            ),
+            (
+                "gender",
+                Array::Str {
+                    data: &["neutral".to_string()],
+                    scalar: true,
+                },
+            ),
+        ]);
+        std::fs::write(amass.join("KIT/1/walk_poses.npz"), bytes).expect("write");
+        if let Some(c) = caption {
+            std::fs::write(h.join("texts/000000.txt"), c).expect("write");
+        }
+        let cfg = ImportConfig {
+            amass,
+            humanml3d: h,
+            gta: None,
+            gta_fps: ImportConfig::GTA_FPS,
+            out: dir.path().join("out"),
+            shard_rows: ImportConfig::SHARD_ROWS,
+            zstd_level: ImportConfig::ZSTD_LEVEL,
+        };
+        (dir, cfg)
+    }
+
+    fn row(source: &str, start: i64, end: i64) -> IndexRow {
+        IndexRow {
+            row: 1,
+            source_path: source.into(),
+            start,
+            end,
+            name: "000000".into(),
+        }
+    }
+
+    const WALK: &str = "a person walks.#a/DET person/NOUN walk/VERB#0.0#0.0\n";
+
+    fn run(cfg: &ImportConfig, r: &IndexRow) -> (std::result::Result<(), RowRejected>, Outcome) {
+        let roots = Roots::of(cfg).expect("roots");
+        let mut out = Outcome::default();
+        let res = try_import_row(cfg, &roots, &Default::default(), r, &mut out);
+        (res, out)
+    }
+
+    #[test]
+    fn a_good_row_gives_its_clip_and_its_mirror() {
+        // 240 frames at 60 fps → 80 at 20 fps; KIT has no head trim.
+        let (_d, cfg) = tree(60.0, 240, Some(WALK));
+        let (res, out) = run(&cfg, &row("./pose_data/KIT/1/walk_poses.npy", 10, 60));
+        assert_eq!(res, Ok(()));
+        let keys: Vec<&str> = out.examples.iter().map(|e| e.key.as_str()).collect();
+        assert_eq!(keys, ["000000", "M000000"]);
+        assert_eq!(out.examples[0].pose.len(), 50);
+        assert_eq!(
+            (out.examples[0].start_frame, out.examples[0].end_frame),
+            (10, 60)
+        );
+        assert_eq!(out.examples[0].fps, 20.0);
+        assert!(out.imported && out.rejects.is_empty());
+    }
+
+    #[test]
+    fn each_reason_a_row_gives_nothing_is_its_own() {
+        let (_d, cfg) = tree(60.0, 240, Some(WALK));
+        let src = "./pose_data/KIT/1/walk_poses.npy";
+        let cases = [
+            (
+                row("./pose_data/humanact12/P1.npy", 0, 10),
+                Reason::NoSmpl,
+                "HumanAct12",
+            ),
+            (
+                row("./pose_data/KIT/../../x.npy", 0, 10),
+                Reason::BadPath,
+                "source_path",
+            ),
+            (
+                row("./pose_data/KIT/2/none_poses.npy", 0, 10),
+                Reason::MissingSource,
+                "no file",
+            ),
+            (
+                row("./pose_data/CMU/1/none_poses.npy", 0, 10),
+                Reason::MissingSource,
+                "no dataset folder",
+            ),
+            (row(src, 0, 81), Reason::BadFrameRange, "of a clip of 80"),
+            (row(src, 20, 20), Reason::BadFrameRange, "frames 20:20"),
+        ];
+        for (r, want, detail) in cases {
+            let (res, out) = run(&cfg, &r);
+            let got = res.expect_err(&r.source_path);
+            assert_eq!(got.reason, want, "{}: {}", r.source_path, got.detail);
+            assert!(
+                got.detail.contains(detail),
+                "{}: {}",
+                r.source_path,
+                got.detail
+            );
+            assert!(out.examples.is_empty());
+        }
+        let (_d, slow) = tree(10.0, 240, Some(WALK));
+        let (res, _) = run(&slow, &row(src, 0, 10));
+        assert_eq!(res.expect_err("10 fps").reason, Reason::LowFrameRate);
+        let (_d, mute) = tree(60.0, 240, None);
+        let (res, _) = run(&mute, &row(src, 0, 50));
+        assert_eq!(res.expect_err("no text").reason, Reason::MissingText);
+        let (_d, bad) = tree(60.0, 240, Some("no hashes here\n"));
+        let (res, out) = run(&bad, &row(src, 0, 50));
+        assert_eq!(res.expect_err("no caption").reason, Reason::NoCaption);
+        assert_eq!(
+            out.rejects[0].0,
+            Reason::BadTextLine,
+            "the bad line is recorded too"
+        );
+    }
+
+    #[test]
+    fn import_row_records_the_reason_under_the_rows_name() {
+        let (_d, cfg) = tree(60.0, 240, None);
+        let roots = Roots::of(&cfg).expect("roots");
+        let out = import_row(
+            &cfg,
+            &roots,
+            &Default::default(),
+            &row("./pose_data/KIT/1/walk_poses.npy", 0, 50),
+        );
+        assert_eq!(out.rejects.len(), 1);
+        let (reason, rec) = &out.rejects[0];
+        assert_eq!(*reason, Reason::MissingText);
+        assert_eq!((rec.key.as_str(), rec.row), ("000000", 1));
+        assert_eq!(rec.reason, "missing_text");
+    }
 }
