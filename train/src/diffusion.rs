@@ -168,7 +168,10 @@ impl Schedule {
 
     /// The ancestral step from a predicted x̂₀ (the posterior mean of x̂₀ and x_t, the learned
     /// variance, no noise at t = 0). A respaced sampler predicts x̂₀ on the full schedule and
-    /// steps on the respaced one.
+    /// steps on the respaced one. The variance output is clamped to its range [−1, 1] (between
+    /// β̃_t and β_t) here, not in training: off the data, at low t, an undertrained model's
+    /// output left that range and the extrapolated variance (e^11 and more) sent the sample to
+    /// infinity within three steps.
     pub fn ddpm_step_from_x0(
         &self,
         x0: Tensor<2>,
@@ -179,7 +182,7 @@ impl Schedule {
     ) -> Tensor<2> {
         let d = xt.device();
         let (mean, _) = self.posterior(x0, xt, t);
-        let log_var = self.model_log_variance(raw_var, t);
+        let log_var = self.model_log_variance(raw_var.clamp(-1.0, 1.0), t);
         let nonzero = self.column(t, &d, |i| if i > 0 { 1.0 } else { 0.0 });
         mean + nonzero * (log_var * 0.5).exp() * noise
     }
@@ -534,5 +537,30 @@ mod tests {
         let a = s.ddpm_step(xt0.clone(), v0.clone(), raw.clone(), &t0, noise.clone());
         let b = s.ddpm_step(xt0, v0, raw, &t0, noise.zeros_like());
         close(&vals(a), &vals(b), 1e-7, "t = 0 is noiseless");
+    }
+
+    #[test]
+    fn a_variance_output_outside_its_range_samples_at_the_ends_of_the_range() {
+        // Off the data, an undertrained model's variance output left [−1, 1] (seen: 130) and
+        // the extrapolated variance sent samples to infinity. A step clamps it: the noise it
+        // adds is that of r = ±1, i.e. σ² = β_t or β̃_t.
+        let s = Schedule::cosine(Schedule::STEPS);
+        let t = vec![40, 40];
+        let x0 = t2(&[vec![0.5, -1.0, 2.0], vec![0.0, 0.25, -0.75]]);
+        let xt = t2(&[vec![0.4, -0.9, 2.1], vec![0.1, 0.2, -0.8]]);
+        let noise = t2(&[vec![1.0, -1.0, 0.5], vec![-0.5, 2.0, 1.0]]);
+        let step = |r: f32| {
+            let raw = Tensor::<2>::full([2, 3], r, &dev());
+            let with = s.ddpm_step_from_x0(x0.clone(), xt.clone(), raw.clone(), &t, noise.clone());
+            let without = s.ddpm_step_from_x0(x0.clone(), xt.clone(), raw, &t, noise.zeros_like());
+            vals(with - without)
+        };
+        let n = vals(noise.clone());
+        let scaled = |var: f64| n.iter().map(|v| v * var.sqrt()).collect::<Vec<_>>();
+        close(&step(130.0), &scaled(s.betas[40]), 1e-6, "r = 130 is r = 1 (β)");
+        close(&step(1.0), &scaled(s.betas[40]), 1e-6, "r = 1 is β");
+        let tilde = s.posterior_log_variance_clipped[40].exp();
+        close(&step(-70.0), &scaled(tilde), 1e-6, "r = −70 is r = −1 (β̃)");
+        assert!(step(f32::MAX).iter().all(|v| v.is_finite()));
     }
 }
