@@ -85,54 +85,20 @@ fn io<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> Er
     }
 }
 
-/// Runs an import, reporting progress after every chunk of sources.
-pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result<Summary> {
-    let started = Instant::now();
-    cfg.validate()?;
-    let index_path = cfg.humanml3d.join("index.csv");
-    let roots = Roots::of(cfg)?;
-    let index_bytes = dataset::paths::read_inside(
-        &roots.humanml3d,
-        "index.csv",
-        "--humanml3d folder",
-        humanml3d::MAX_INDEX_BYTES,
-    )
-    .map_err(|p| Error::User(format!("{}: {}", index_path.display(), p.detail())))?;
-    let index = humanml3d::read_index(&index_bytes, &index_path).map_err(Error::User)?;
-    let splits = humanml3d::read_splits(&roots.humanml3d).map_err(Error::User)?;
-    let gta_files = match &roots.gta {
-        Some(d) => npz_files(d)?,
-        None => Vec::new(),
-    };
-    let _lock = claim(&cfg.out)?;
-    std::fs::create_dir_all(cfg.out.join("shards"))
-        .map_err(io("create", &cfg.out.join("shards")))?;
-    let index_sha256 = dataset::hex(&Sha256::digest(&index_bytes));
-    let provenance = serde_json::json!({
-        "index_sha256": index_sha256,
-        "frame": Frame::Training.name(),
-    });
-    let mut shards = Shards {
-        out: &cfg.out,
-        cfg,
-        metadata: vec![("tpp.motion_import".into(), provenance.to_string())],
-        buf: Vec::new(),
-        written: Vec::new(),
-    };
-    let mut counts = Counts {
-        index_rows: index.len() as u64,
-        ..Counts::default()
-    };
-    let mut rejected: Vec<MotionReject> = Vec::new();
-    let total = (index.len() + gta_files.len()) as u64;
-    let mut done = 0u64;
-    let mut fps_of_frames = 0f64;
-    let mut take = |o: Outcome,
-                    from_index: bool,
-                    counts: &mut Counts,
-                    shards: &mut Shards<'_>,
-                    rejected: &mut Vec<MotionReject>|
-     -> Result<()> {
+/// What an import has counted so far, and the rows it rejected.
+#[derive(Default)]
+struct Tally {
+    counts: Counts,
+    rejected: Vec<MotionReject>,
+    /// Seconds of motion imported (frames / fps summed).
+    seconds: f64,
+}
+
+impl Tally {
+    /// Counts one source's outcome (an `index.csv` row, or a GTA-Human file) and hands its
+    /// examples to the shard writer.
+    fn take(&mut self, o: Outcome, from_index: bool, shards: &mut Shards<'_>) -> Result<()> {
+        let counts = &mut self.counts;
         if from_index {
             if o.imported {
                 counts.rows_imported += 1;
@@ -147,7 +113,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
                 .rejected_by_reason
                 .entry(reason.as_str().to_string())
                 .or_default() += 1;
-            rejected.push(r);
+            self.rejected.push(r);
         }
         for e in o.examples {
             counts.examples += 1;
@@ -160,66 +126,170 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
             };
             *counts.by_split.entry(split.to_string()).or_default() += 1;
             counts.frames += e.pose.len() as u64;
-            fps_of_frames += e.pose.len() as f64 / e.fps as f64;
+            self.seconds += e.pose.len() as f64 / e.fps as f64;
             shards.push(e)?;
         }
         Ok(())
-    };
-    for chunk in index.chunks(ImportConfig::CHUNK) {
-        let outcomes: Vec<Outcome> = chunk
-            .par_iter()
-            .map(|r| match r {
-                Ok(row) => import_row(cfg, &roots, &splits, row),
-                Err((n, why)) => {
-                    let row = IndexRow {
-                        row: *n,
-                        source_path: String::new(),
-                        start: 0,
-                        end: 0,
-                        name: format!("row {n}"),
-                    };
-                    let mut o = Outcome::default();
-                    o.rejects
-                        .push(reject(&row, &row.name, Reason::BadIndexRow, why.clone()));
-                    o
-                }
-            })
-            .collect();
-        for o in outcomes {
-            take(o, true, &mut counts, &mut shards, &mut rejected)?;
+    }
+}
+
+/// An `index.csv` record's outcome: its row's, or a `bad_index_row` for a record that does
+/// not parse.
+fn index_outcome(
+    cfg: &ImportConfig,
+    roots: &Roots,
+    splits: &std::collections::HashMap<String, &'static str>,
+    r: &humanml3d::IndexRecord,
+) -> Outcome {
+    match r {
+        Ok(row) => import_row(cfg, roots, splits, row),
+        Err((n, why)) => {
+            let row = IndexRow {
+                row: *n,
+                source_path: String::new(),
+                start: 0,
+                end: 0,
+                name: format!("row {n}"),
+            };
+            let mut o = Outcome::default();
+            o.rejects
+                .push(reject(&row, &row.name, Reason::BadIndexRow, why.clone()));
+            o
         }
-        done += chunk.len() as u64;
+    }
+}
+
+/// The inputs, read and checked before the output folder is touched: `index.csv` (its bytes
+/// and records), the split files, the GTA-Human files.
+struct Inputs {
+    index_bytes: Vec<u8>,
+    index: Vec<humanml3d::IndexRecord>,
+    splits: std::collections::HashMap<String, &'static str>,
+    gta_files: Vec<PathBuf>,
+}
+
+fn read_inputs(cfg: &ImportConfig, roots: &Roots) -> Result<Inputs> {
+    let index_path = cfg.humanml3d.join("index.csv");
+    let index_bytes = dataset::paths::read_inside(
+        &roots.humanml3d,
+        "index.csv",
+        "--humanml3d folder",
+        humanml3d::MAX_INDEX_BYTES,
+    )
+    .map_err(|p| Error::User(format!("{}: {}", index_path.display(), p.detail())))?;
+    let index = humanml3d::read_index(&index_bytes, &index_path).map_err(Error::User)?;
+    Ok(Inputs {
+        index,
+        index_bytes,
+        splits: humanml3d::read_splits(&roots.humanml3d).map_err(Error::User)?,
+        gta_files: match &roots.gta {
+            Some(d) => npz_files(d)?,
+            None => Vec::new(),
+        },
+    })
+}
+
+/// Runs an import, reporting progress after every chunk of sources.
+pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result<Summary> {
+    let started = Instant::now();
+    cfg.validate()?;
+    let roots = Roots::of(cfg)?;
+    let inputs = read_inputs(cfg, &roots)?;
+    let _lock = claim(&cfg.out)?;
+    std::fs::create_dir_all(cfg.out.join("shards"))
+        .map_err(io("create", &cfg.out.join("shards")))?;
+    let index_sha256 = dataset::hex(&Sha256::digest(&inputs.index_bytes));
+    let provenance = serde_json::json!({
+        "index_sha256": index_sha256,
+        "frame": Frame::Training.name(),
+    });
+    let mut shards = Shards {
+        out: &cfg.out,
+        cfg,
+        metadata: vec![("tpp.motion_import".into(), provenance.to_string())],
+        buf: Vec::new(),
+        written: Vec::new(),
+    };
+    let mut tally = Tally::default();
+    tally.counts.index_rows = inputs.index.len() as u64;
+    let total = (inputs.index.len() + inputs.gta_files.len()) as u64;
+    let mut done = 0u64;
+    let report = |done: u64, tally: &Tally| {
         on_progress(&Progress {
             done,
             total,
-            examples: counts.examples,
+            examples: tally.counts.examples,
         });
+    };
+    for chunk in inputs.index.chunks(ImportConfig::CHUNK) {
+        let outcomes: Vec<Outcome> = chunk
+            .par_iter()
+            .map(|r| index_outcome(cfg, &roots, &inputs.splits, r))
+            .collect();
+        for o in outcomes {
+            tally.take(o, true, &mut shards)?;
+        }
+        done += chunk.len() as u64;
+        report(done, &tally);
     }
     if let Some(root) = &roots.gta {
-        for chunk in gta_files.chunks(ImportConfig::CHUNK) {
+        for chunk in inputs.gta_files.chunks(ImportConfig::CHUNK) {
             let outcomes: Vec<Outcome> =
                 chunk.par_iter().map(|f| import_gta(cfg, root, f)).collect();
             for o in outcomes {
-                take(o, false, &mut counts, &mut shards, &mut rejected)?;
+                tally.take(o, false, &mut shards)?;
             }
             done += chunk.len() as u64;
-            on_progress(&Progress {
-                done,
-                total,
-                examples: counts.examples,
-            });
+            report(done, &tally);
         }
     }
     shards.flush()?;
-    counts.hours = fps_of_frames / 3600.0;
-    let rej_bytes = encode_motion_rejected(&rejected, cfg.zstd_level, &shards.metadata)?;
+    let mut counts = tally.counts;
+    counts.hours = tally.seconds / 3600.0;
+    let rej_bytes = encode_motion_rejected(&tally.rejected, cfg.zstd_level, &shards.metadata)?;
     let rej_path = cfg.out.join("rejected.parquet");
     dataset::write_atomically(&rej_path, &rej_bytes)?;
-    let rejected_info = FileInfo::of("rejected.parquet".into(), rejected.len() as u64, &rej_bytes);
-    let elapsed = started.elapsed().as_secs_f64();
-    let peak = dataset::peak_rss_mib();
+    let rejected_info = FileInfo::of(
+        "rejected.parquet".into(),
+        tally.rejected.len() as u64,
+        &rej_bytes,
+    );
+    let run = dataset::MotionRunStats {
+        elapsed_s: started.elapsed().as_secs_f64(),
+        peak_rss_mib: dataset::peak_rss_mib(),
+    };
+    let manifest = manifest_of(
+        cfg,
+        index_sha256,
+        &counts,
+        &shards.written,
+        rejected_info,
+        &run,
+    );
+    manifest.write(&cfg.out)?;
+    // Finished: the folder is an import by its manifest now, no longer an unfinished one.
+    let marker = cfg.out.join(IMPORT_MARKER);
+    std::fs::remove_file(&marker).map_err(io("remove", &marker))?;
+    Ok(Summary {
+        out: cfg.out.clone(),
+        counts,
+        shards: shards.written.len(),
+        elapsed_s: run.elapsed_s,
+        peak_rss_mib: run.peak_rss_mib,
+    })
+}
+
+/// The manifest of a finished import.
+fn manifest_of(
+    cfg: &ImportConfig,
+    index_sha256: String,
+    counts: &Counts,
+    shards: &[FileInfo],
+    rejected: FileInfo,
+    run: &dataset::MotionRunStats,
+) -> MotionManifest {
     let absolute = |p: &Path| std::path::absolute(p).unwrap_or(p.to_path_buf());
-    let manifest = MotionManifest {
+    MotionManifest {
         format_version: dataset::MOTION_MANIFEST_FORMAT_VERSION,
         kind: dataset::MOTIONS_KIND.into(),
         tool: dataset::ToolInfo {
@@ -244,22 +314,8 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
             zstd_level: cfg.zstd_level,
         },
         counts: counts.clone(),
-        shards: shards.written.clone(),
-        rejected: rejected_info,
-        run: dataset::MotionRunStats {
-            elapsed_s: elapsed,
-            peak_rss_mib: peak,
-        },
-    };
-    manifest.write(&cfg.out)?;
-    // Finished: the folder is an import by its manifest now, no longer an unfinished one.
-    let marker = cfg.out.join(IMPORT_MARKER);
-    std::fs::remove_file(&marker).map_err(io("remove", &marker))?;
-    Ok(Summary {
-        out: cfg.out.clone(),
-        counts,
-        shards: shards.written.len(),
-        elapsed_s: elapsed,
-        peak_rss_mib: peak,
-    })
+        shards: shards.to_vec(),
+        rejected,
+        run: run.clone(),
+    }
 }
