@@ -128,8 +128,9 @@ fn numbered(path: &Path, i: usize, total: usize) -> PathBuf {
     path.with_file_name(name)
 }
 
-/// Runs `tpp sample motion`.
-pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
+/// The request checked before the run is loaded (the run folder, the outputs, the prompts),
+/// as sampling settings.
+fn check_request(a: &SampleMotionArgs) -> Result<SampleConfig> {
     // The run first, as `sample pose` does: a missing run is the first thing to fix.
     crate::sample::check_run(
         &a.run,
@@ -153,14 +154,18 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
         )
         .into());
     }
-    let cfg = SampleConfig {
+    Ok(SampleConfig {
         guidance: a.guidance,
         steps: a.steps,
         seed: a.seed,
         num: a.num,
         sampler: a.sampler.into(),
-    };
+    })
+}
 
+/// Runs `tpp sample motion`.
+pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
+    let cfg = check_request(a)?;
     let device = crate::train::device()?;
     let run = MotionRun::load(&a.run, a.text_encoder.as_deref(), &device)?;
     let prompts: Vec<&str> = a.prompts.iter().map(String::as_str).collect();
@@ -168,69 +173,11 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
     let motions = run.sample(&prompts, a.frames, &cfg, &device)?;
     let seconds = clock.elapsed().as_secs_f64();
     let total = motions.len();
-    let mut samples = Vec::with_capacity(total);
-    for (i, m) in motions.iter().enumerate() {
-        let prompt = prompts[i / cfg.num];
-        let npz_path = numbered(&a.out, i, total);
-        let settings = serde_json::to_string(&serde_json::json!({
-            "run": std::path::absolute(&a.run).unwrap_or_else(|_| a.run.clone()),
-            "sample": cfg,
-            "index": i,
-            "frames": a.frames,
-            "fps": FPS,
-            "frame_of_poses": Frame::AmassZUp.name(),
-            "frame_of_pose6d": run.frame().name(),
-        }))
-        .context("serialising the settings")?;
-        let undecodable = write_amass(&npz_path, m, run.frame(), prompt, &settings)?;
-        let training: Vec<Pose> = m
-            .iter()
-            .map(|p| pose::frame::convert(p, run.frame(), Frame::Training))
-            .collect();
-        let bvh = match &a.bvh {
-            Some(p) => {
-                let p = numbered(p, i, total);
-                let text = pose::bvh::bvh(&training, FPS as f32).map_err(|f| {
-                    anyhow::anyhow!("sample {i} ({prompt}): frame {f} has a rotation that does not decode; no BVH")
-                })?;
-                dataset::write_atomically(&p, text.as_bytes())
-                    .with_context(|| format!("writing {}", p.display()))?;
-                Some(p)
-            }
-            None => None,
-        };
-        let gif = match &a.gif {
-            Some(p) => {
-                let p = numbered(p, i, total);
-                let bytes = report::draw::animation(prompt, &training, FPS as f32)
-                    .context("drawing the animation")?;
-                dataset::write_atomically(&p, &bytes)
-                    .with_context(|| format!("writing {}", p.display()))?;
-                Some(p)
-            }
-            None => None,
-        };
-        let png = match &a.png {
-            Some(p) => {
-                let p = numbered(p, i, total);
-                let (img, _) = report::draw::filmstrip(prompt, &training, FPS as f32)
-                    .context("drawing the filmstrip")?;
-                let bytes = report::draw::png(&img).context("encoding the PNG")?;
-                dataset::write_atomically(&p, &bytes)
-                    .with_context(|| format!("writing {}", p.display()))?;
-                Some(p)
-            }
-            None => None,
-        };
-        samples.push(MotionFiles {
-            prompt: prompt.to_string(),
-            npz: npz_path,
-            bvh,
-            gif,
-            png,
-            undecodable_frames: undecodable,
-        });
-    }
+    let samples = motions
+        .iter()
+        .enumerate()
+        .map(|(i, m)| write_sample(a, &cfg, run.frame(), prompts[i / cfg.num], (i, total), m))
+        .collect::<Result<Vec<_>>>()?;
     let bad: usize = samples.iter().map(|s| s.undecodable_frames).sum();
     if bad > 0 {
         eprintln!(
@@ -260,14 +207,70 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
     Ok(())
 }
 
-/// Writes one motion as an AMASS `.npz`; returns the frames that do not decode.
-fn write_amass(
-    path: &Path,
-    frames: &[Pose],
+/// Writes sample `i` of `total` (frames in the run's body frame `frame`): its `.npz` and the
+/// BVH, GIF and PNG that were asked for.
+fn write_sample(
+    a: &SampleMotionArgs,
+    cfg: &SampleConfig,
     frame: Frame,
     prompt: &str,
-    settings: &str,
-) -> Result<usize> {
+    (i, total): (usize, usize),
+    m: &[Pose],
+) -> Result<MotionFiles> {
+    let npz_path = numbered(&a.out, i, total);
+    let settings = serde_json::to_string(&serde_json::json!({
+        "run": std::path::absolute(&a.run).unwrap_or_else(|_| a.run.clone()),
+        "sample": cfg,
+        "index": i,
+        "frames": a.frames,
+        "fps": FPS,
+        "frame_of_poses": Frame::AmassZUp.name(),
+        "frame_of_pose6d": frame.name(),
+    }))
+    .context("serialising the settings")?;
+    let undecodable = write_amass(&npz_path, m, frame, prompt, &settings)?;
+    let training: Vec<Pose> = m
+        .iter()
+        .map(|p| pose::frame::convert(p, frame, Frame::Training))
+        .collect();
+    // Each picture asked for: drawn, then written atomically under its numbered name.
+    let write = |flag: &Option<PathBuf>, draw: &dyn Fn() -> Result<Vec<u8>>| -> Result<_> {
+        let Some(p) = flag else { return Ok(None) };
+        let p = numbered(p, i, total);
+        dataset::write_atomically(&p, &draw()?)
+            .with_context(|| format!("writing {}", p.display()))?;
+        Ok(Some(p))
+    };
+    let bvh = write(&a.bvh, &|| {
+        let text = pose::bvh::bvh(&training, FPS as f32).map_err(|f| {
+            anyhow::anyhow!(
+                "sample {i} ({prompt}): frame {f} has a rotation that does not decode; no BVH"
+            )
+        })?;
+        Ok(text.into_bytes())
+    })?;
+    let gif = write(&a.gif, &|| {
+        report::draw::animation(prompt, &training, FPS as f32).context("drawing the animation")
+    })?;
+    let png = write(&a.png, &|| {
+        let (img, _) = report::draw::filmstrip(prompt, &training, FPS as f32)
+            .context("drawing the filmstrip")?;
+        report::draw::png(&img).context("encoding the PNG")
+    })?;
+    Ok(MotionFiles {
+        prompt: prompt.to_string(),
+        npz: npz_path,
+        bvh,
+        gif,
+        png,
+        undecodable_frames: undecodable,
+    })
+}
+
+/// AMASS's SMPL+H `poses` [T, 156] (root and 21 body joints as axis-angle, hands 0) and
+/// `trans` [T, 3], z up, of frames in the body frame `frame`; a frame whose rotations do not
+/// decode is NaN in `poses` (its translation kept). Also returns how many did not.
+fn smplh_rows(frames: &[Pose], frame: Frame) -> (Vec<f64>, Vec<f64>, usize) {
     let n = frames.len();
     let mut poses = vec![0f64; n * 156];
     let mut trans = vec![0f64; n * 3];
@@ -293,6 +296,19 @@ fn write_amass(
             }
         }
     }
+    (poses, trans, undecodable)
+}
+
+/// Writes one motion as an AMASS `.npz`; returns the frames that do not decode.
+fn write_amass(
+    path: &Path,
+    frames: &[Pose],
+    frame: Frame,
+    prompt: &str,
+    settings: &str,
+) -> Result<usize> {
+    let n = frames.len();
+    let (poses, trans, undecodable) = smplh_rows(frames, frame);
     let pose6d: Vec<f32> = frames.iter().flatten().copied().collect();
     let strs = |s: &str| vec![s.to_string()];
     let (gender, prompt, settings) = (strs("neutral"), strs(prompt), strs(settings));
