@@ -211,80 +211,95 @@ fn verify(d: &dataset::Dataset, args: &InspectArgs) -> Result<u8> {
 fn motions(args: &InspectArgs) -> Result<u8> {
     let m = report::motions::open_motions(&args.path)?;
     if let Some(key) = &args.render {
-        let out = args
-            .out
-            .as_ref()
-            .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
-        check_out(args, "--out", out)?;
-        let r = report::motions::find_motion(&m, key)?;
-        let title = match r.captions.first() {
-            Some(c) => format!("{key}: {c}"),
-            None => format!("{key} (no caption)"),
-        };
-        let (img, _) = report::draw::filmstrip(&title, &r.pose, r.fps).context("drawing")?;
-        write_png(out, &img)?;
-        if !args.quiet {
-            eprintln!(
-                "tpp: drew `{key}` ({} frames) into {}",
-                r.pose.len(),
-                out.display()
-            );
-        }
-        return Ok(0);
+        return render_motion(args, &m, key);
     }
     if args.verify {
         let (n, problems) = report::motions::verify_motions(&m)?;
         return Ok(report_problems(args, n, "examples", &problems));
     }
     if args.rows.is_some() || args.key.is_some() {
-        let mut shown = 0usize;
-        let mut found = false;
-        report::motions::for_each_motion(&m, |_, _, r| {
-            let wanted = match (&args.key, args.rows) {
-                (Some(k), _) => *k == r.key,
-                (None, Some(n)) => shown < n,
-                (None, None) => false,
-            };
-            if !wanted {
-                return;
-            }
-            shown += 1;
-            found = true;
-            if args.json {
-                let j = serde_json::json!({
-                    "key": r.key, "split": r.split, "source": r.source,
-                    "start_frame": r.start_frame, "end_frame": r.end_frame, "mirrored": r.mirrored,
-                    "fps": r.fps, "frames": r.pose.len(), "captions": r.captions, "tokens": r.tokens,
-                });
-                let mut j = j;
-                dataset::tidy_floats(&mut j);
-                println!("{j}");
-            } else {
-                println!(
-                    "{}	{}	{} frames at {:.1} fps	{}{}",
-                    r.key,
-                    if r.split.is_empty() { "-" } else { &r.split },
-                    r.pose.len(),
-                    r.fps,
-                    r.source,
-                    if r.mirrored { " (mirrored)" } else { "" }
-                );
-                for c in &r.captions {
-                    println!("  caption: {c}");
-                }
-            }
-        })?;
-        if let (Some(k), false) = (&args.key, found) {
-            return Err(UserError(format!("no example with key `{k}`")).into());
-        }
-        return Ok(0);
+        return print_motions(args, &m);
     }
     let s = report::motions::motion_summary(&m)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
-        return Ok(0);
+    } else {
+        print_motion_summary(&args.path, &s);
     }
-    println!("{} ({})", args.path.display(), s.kind);
+    Ok(0)
+}
+
+/// `--render KEY --out FILE.png`: the example's filmstrip.
+fn render_motion(args: &InspectArgs, m: &report::motions::Motions, key: &str) -> Result<u8> {
+    let out = args
+        .out
+        .as_ref()
+        .ok_or_else(|| UserError("--render needs --out FILE.png".into()))?;
+    check_out(args, "--out", out)?;
+    let r = report::motions::find_motion(m, key)?;
+    let title = match r.captions.first() {
+        Some(c) => format!("{key}: {c}"),
+        None => format!("{key} (no caption)"),
+    };
+    let (img, _) = report::draw::filmstrip(&title, &r.pose, r.fps).context("drawing")?;
+    write_png(out, &img)?;
+    if !args.quiet {
+        eprintln!(
+            "tpp: drew `{key}` ({} frames) into {}",
+            r.pose.len(),
+            out.display()
+        );
+    }
+    Ok(0)
+}
+
+/// `--rows N` / `--key KEY`: examples as text or JSON lines.
+fn print_motions(args: &InspectArgs, m: &report::motions::Motions) -> Result<u8> {
+    let mut shown = 0usize;
+    let mut found = false;
+    report::motions::for_each_motion(m, |_, _, r| {
+        let wanted = match (&args.key, args.rows) {
+            (Some(k), _) => *k == r.key,
+            (None, Some(n)) => shown < n,
+            (None, None) => false,
+        };
+        if !wanted {
+            return;
+        }
+        shown += 1;
+        found = true;
+        if args.json {
+            let j = serde_json::json!({
+                "key": r.key, "split": r.split, "source": r.source,
+                "start_frame": r.start_frame, "end_frame": r.end_frame, "mirrored": r.mirrored,
+                "fps": r.fps, "frames": r.pose.len(), "captions": r.captions, "tokens": r.tokens,
+            });
+            let mut j = j;
+            dataset::tidy_floats(&mut j);
+            println!("{j}");
+        } else {
+            println!(
+                "{}	{}	{} frames at {:.1} fps	{}{}",
+                r.key,
+                if r.split.is_empty() { "-" } else { &r.split },
+                r.pose.len(),
+                r.fps,
+                r.source,
+                if r.mirrored { " (mirrored)" } else { "" }
+            );
+            for c in &r.captions {
+                println!("  caption: {c}");
+            }
+        }
+    })?;
+    if let (Some(k), false) = (&args.key, found) {
+        return Err(UserError(format!("no example with key `{k}`")).into());
+    }
+    Ok(0)
+}
+
+fn print_motion_summary(path: &std::path::Path, s: &report::motions::MotionSummary) {
+    println!("{} ({})", path.display(), s.kind);
     println!(
         "  examples {}  frames {}  hours {:.2}  shards {}",
         s.examples, s.frames, s.hours, s.shards
@@ -316,7 +331,6 @@ fn motions(args: &InspectArgs) -> Result<u8> {
             println!("    {k:<18} {v}");
         }
     }
-    Ok(0)
 }
 
 /// Prints `--verify`'s problems and returns the exit code (3 if any).
