@@ -3,7 +3,9 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
+use opencv::core::Mat;
 use train::run::StepLog;
+use train::validation::Validation;
 
 /// Draws `RUN/loss.png` from `RUN/metrics.jsonl`: the training loss, v MSE and bound term
 /// and the validation EMA's v MSE per timestep bucket against the step (log scale); below,
@@ -18,20 +20,31 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
         .lines()
         .filter_map(|l| serde_json::from_str(l).ok())
         .collect();
-    let series = |f: fn(&StepLog) -> f64| -> Vec<(f64, f64)> {
-        logs.iter().map(|l| (l.step as f64, f(l))).collect()
-    };
-    let validated: Vec<(f64, &train::validation::Validation)> = logs
+    let validated: Vec<(f64, &Validation)> = logs
         .iter()
         .filter_map(|l| l.validation.as_ref().map(|v| (l.step as f64, v)))
         .collect();
-    let mut curves: Vec<report::draw::Curve> = vec![
-        ("loss", (140, 60, 0), series(|l| l.loss)),
-        ("v mse", (0, 140, 255), series(|l| l.mse)),
-        ("vb term", (0, 160, 0), series(|l| l.vb)),
-    ];
-    // One validation curve per bucket (the EMA's v MSE), light to dark with the noise level.
-    let names: Vec<String> = validated
+    let names = bucket_names(&validated);
+    let curves = loss_curves(&logs, &validated, &names);
+    let title = format!("{} ({} log lines)", run.display(), logs.len());
+    let Some((img, _)) =
+        report::draw::loss_curve(&title, &curves).context("drawing the loss curve")?
+    else {
+        return Ok(None);
+    };
+    let mut panels = vec![img];
+    retrieval_panels(&validated, &mut panels)?;
+    let img = report::draw::stack(&panels).context("stacking the loss picture")?;
+    let out = run.join("loss.png");
+    let bytes = report::draw::png(&img).context("encoding the loss curve")?;
+    dataset::write_atomically(&out, &bytes)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(Some(out))
+}
+
+/// The validation buckets' curve names (`val t0-49`, ...), from the first validation.
+fn bucket_names(validated: &[(f64, &Validation)]) -> Vec<String> {
+    validated
         .first()
         .map(|(_, v)| {
             v.buckets
@@ -39,7 +52,24 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
                 .map(|b| format!("val t{}-{}", b.t_from, b.t_to - 1))
                 .collect()
         })
-        .unwrap_or_default();
+        .unwrap_or_default()
+}
+
+/// The training loss, v MSE and bound term, then one validation curve per bucket (the EMA's
+/// v MSE), light to dark with the noise level.
+fn loss_curves<'a>(
+    logs: &[StepLog],
+    validated: &[(f64, &Validation)],
+    names: &'a [String],
+) -> Vec<report::draw::Curve<'a>> {
+    let series = |f: fn(&StepLog) -> f64| -> Vec<(f64, f64)> {
+        logs.iter().map(|l| (l.step as f64, f(l))).collect()
+    };
+    let mut curves: Vec<report::draw::Curve> = vec![
+        ("loss", (140, 60, 0), series(|l| l.loss)),
+        ("v mse", (0, 140, 255), series(|l| l.mse)),
+        ("vb term", (0, 160, 0), series(|l| l.vb)),
+    ];
     const SHADES: [(u8, u8, u8); 4] = [
         (200, 160, 255),
         (150, 90, 230),
@@ -53,13 +83,12 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
             .collect();
         curves.push((name.as_str(), SHADES[k % SHADES.len()], points));
     }
-    let title = format!("{} ({} log lines)", run.display(), logs.len());
-    let Some((img, _)) =
-        report::draw::loss_curve(&title, &curves).context("drawing the loss curve")?
-    else {
-        return Ok(None);
-    };
-    let mut panels = vec![img];
+    curves
+}
+
+/// The retrieval panels (R@1 and R@3; the median angle to the caption's own pose), when the
+/// run validated with retrieval.
+fn retrieval_panels(validated: &[(f64, &Validation)], panels: &mut Vec<Mat>) -> Result<()> {
     let retrieval: Vec<(f64, &train::validation::Retrieval)> = validated
         .iter()
         .filter_map(|(s, v)| v.retrieval.as_ref().map(|r| (*s, r)))
@@ -97,10 +126,5 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
             }
         }
     }
-    let img = report::draw::stack(&panels).context("stacking the loss picture")?;
-    let out = run.join("loss.png");
-    let bytes = report::draw::png(&img).context("encoding the loss curve")?;
-    dataset::write_atomically(&out, &bytes)
-        .with_context(|| format!("writing {}", out.display()))?;
-    Ok(Some(out))
+    Ok(())
 }
