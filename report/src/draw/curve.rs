@@ -89,6 +89,33 @@ fn panel(
     scale: Scale,
     fixed: Option<(f64, f64)>,
 ) -> opencv::Result<Option<(Mat, CurveLayout)>> {
+    let Some(lay) = layout(curves, scale, fixed) else {
+        return Ok(None);
+    };
+    let (w, h) = CurveLayout::SIZE;
+    let (ax, ay, aw, ah) = CurveLayout::AREA;
+    let mut canvas = Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, sc(colors::BACKGROUND))?;
+    // The title above the plot area, the legend above the title (three columns, right).
+    text(&mut canvas, title, 8, 36, 0.5)?;
+    draw_ticks(&mut canvas, &lay)?;
+    imgproc::rectangle(
+        &mut canvas,
+        Rect::new(ax, ay, aw, ah),
+        sc((0, 0, 0)),
+        1,
+        imgproc::LINE_8,
+        0,
+    )?;
+    text(&mut canvas, "step", ax + aw / 2 - 16, h - 12, 0.45)?;
+    for (k, curve) in curves.iter().enumerate() {
+        draw_curve(&mut canvas, &lay, k, curve)?;
+    }
+    Ok(Some((canvas, lay)))
+}
+
+/// The axes that hold every shown point of `curves` (`fixed`, grown to hold them, or padded
+/// by 5 %); `None` when no point is shown.
+fn layout(curves: &[Curve], scale: Scale, fixed: Option<(f64, f64)>) -> Option<CurveLayout> {
     let probe = CurveLayout {
         steps: (0.0, 1.0),
         range: (0.0, 1.0),
@@ -100,9 +127,7 @@ fn panel(
             .flat_map(|c| c.2.iter())
             .filter(|p| probe.shows(p.1))
     };
-    let Some(first) = pts().next() else {
-        return Ok(None);
-    };
+    let first = pts().next()?;
     let (mut s0, mut s1) = (first.0, first.0);
     let (mut lo, mut hi) = (probe.height(first.1), probe.height(first.1));
     for p in pts() {
@@ -124,22 +149,23 @@ fn panel(
             (lo - pad, hi + pad)
         }
     };
-    let lay = CurveLayout {
+    Some(CurveLayout {
         steps: (s0, s1),
         range: (l0, l1),
         scale,
-    };
-    let (w, h) = CurveLayout::SIZE;
+    })
+}
+
+/// Grid lines and labels: five steps, and every power of ten (or five log-spaced values in a
+/// narrow range).
+fn draw_ticks(canvas: &mut Mat, lay: &CurveLayout) -> opencv::Result<()> {
     let (ax, ay, aw, ah) = CurveLayout::AREA;
-    let mut canvas = Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, sc(colors::BACKGROUND))?;
-    // The title above the plot area, the legend above the title (three columns, right).
-    text(&mut canvas, title, 8, 36, 0.5)?;
-    // Ticks: five steps, and every power of ten (or five log-spaced values in a narrow range).
+    let ((s0, s1), (l0, l1), scale) = (lay.steps, lay.range, lay.scale);
     for i in 0..=4 {
         let step = s0 + (s1 - s0) * i as f64 / 4.0;
         let (x, _) = lay.point(step, 1.0);
         imgproc::line(
-            &mut canvas,
+            canvas,
             Point::new(x, ay),
             Point::new(x, ay + ah),
             sc((235, 235, 235)),
@@ -147,13 +173,7 @@ fn panel(
             imgproc::LINE_8,
             0,
         )?;
-        text(
-            &mut canvas,
-            &format!("{step:.0}"),
-            x - 12,
-            ay + ah + 20,
-            0.42,
-        )?;
+        text(canvas, &format!("{step:.0}"), x - 12, ay + ah + 20, 0.42)?;
     }
     let decades: Vec<f64> = (l0.ceil() as i32..=l1.floor() as i32)
         .map(|e| e as f64)
@@ -168,7 +188,7 @@ fn panel(
     for v in ticks {
         let (_, y) = lay.point(s0, v);
         imgproc::line(
-            &mut canvas,
+            canvas,
             Point::new(ax, y),
             Point::new(ax + aw, y),
             sc((235, 235, 235)),
@@ -180,55 +200,55 @@ fn panel(
             Scale::Linear if l1 - l0 > 5.0 => format!("{v:.1}"),
             _ => format!("{v:.3}"),
         };
-        text(&mut canvas, &label, 8, y + 5, 0.42)?;
+        text(canvas, &label, 8, y + 5, 0.42)?;
     }
-    imgproc::rectangle(
-        &mut canvas,
-        Rect::new(ax, ay, aw, ah),
-        sc((0, 0, 0)),
-        1,
+    Ok(())
+}
+
+/// Curve `k`: its points joined, and its legend entry (three columns at the top right).
+fn draw_curve(
+    canvas: &mut Mat,
+    lay: &CurveLayout,
+    k: usize,
+    (name, colour, points): &Curve,
+) -> opencv::Result<()> {
+    let (ax, _, aw, _) = CurveLayout::AREA;
+    let ok: Vec<Point> = points
+        .iter()
+        .filter(|p| lay.shows(p.1))
+        .map(|p| {
+            let (x, y) = lay.point(p.0, p.1);
+            Point::new(x, y)
+        })
+        .collect();
+    for pair in ok.windows(2) {
+        imgproc::line(
+            canvas,
+            pair[0],
+            pair[1],
+            sc(*colour),
+            2,
+            imgproc::LINE_AA,
+            0,
+        )?;
+    }
+    for p in &ok {
+        imgproc::circle(canvas, *p, 3, sc(*colour), -1, imgproc::LINE_AA, 0)?;
+    }
+    // Legend: three columns at the top right, above the plot area.
+    let lx = ax + aw - 420 + 140 * (k as i32 % 3);
+    let ly = 6 + 10 * (k as i32 / 3);
+    imgproc::line(
+        canvas,
+        Point::new(lx, ly),
+        Point::new(lx + 20, ly),
+        sc(*colour),
+        2,
         imgproc::LINE_8,
         0,
     )?;
-    text(&mut canvas, "step", ax + aw / 2 - 16, h - 12, 0.45)?;
-    for (k, (name, colour, points)) in curves.iter().enumerate() {
-        let ok: Vec<Point> = points
-            .iter()
-            .filter(|p| lay.shows(p.1))
-            .map(|p| {
-                let (x, y) = lay.point(p.0, p.1);
-                Point::new(x, y)
-            })
-            .collect();
-        for pair in ok.windows(2) {
-            imgproc::line(
-                &mut canvas,
-                pair[0],
-                pair[1],
-                sc(*colour),
-                2,
-                imgproc::LINE_AA,
-                0,
-            )?;
-        }
-        for p in &ok {
-            imgproc::circle(&mut canvas, *p, 3, sc(*colour), -1, imgproc::LINE_AA, 0)?;
-        }
-        // Legend: three columns at the top right, above the plot area.
-        let lx = ax + aw - 420 + 140 * (k as i32 % 3);
-        let ly = 6 + 10 * (k as i32 / 3);
-        imgproc::line(
-            &mut canvas,
-            Point::new(lx, ly),
-            Point::new(lx + 20, ly),
-            sc(*colour),
-            2,
-            imgproc::LINE_8,
-            0,
-        )?;
-        text(&mut canvas, name, lx + 24, ly + 4, 0.38)?;
-    }
-    Ok(Some((canvas, lay)))
+    text(canvas, name, lx + 24, ly + 4, 0.38)?;
+    Ok(())
 }
 
 #[cfg(test)]
