@@ -557,7 +557,12 @@ mod tests {
         };
         let n = vals(noise.clone());
         let scaled = |var: f64| n.iter().map(|v| v * var.sqrt()).collect::<Vec<_>>();
-        close(&step(130.0), &scaled(s.betas[40]), 1e-6, "r = 130 is r = 1 (β)");
+        close(
+            &step(130.0),
+            &scaled(s.betas[40]),
+            1e-6,
+            "r = 130 is r = 1 (β)",
+        );
         close(&step(1.0), &scaled(s.betas[40]), 1e-6, "r = 1 is β");
         let tilde = s.posterior_log_variance_clipped[40].exp();
         close(&step(-70.0), &scaled(tilde), 1e-6, "r = −70 is r = −1 (β̃)");

@@ -220,8 +220,12 @@ pub(crate) fn window(frames: &[Pose], start: usize, len: usize) -> Vec<Pose> {
 /// taken over every frame of the motions; each rotation channel keeps the stage-1 mean, and its
 /// std widens to the motions' RMS distance from that mean where that is larger, so that a
 /// channel the stage-1 poses barely varied, or where they sat elsewhere (a small or synthetic
-/// pose set), does not blow the motions' values up: they stay within a few units. Rows the
-/// reader skips are left out, and so are the clips `held_out` names (the validation set).
+/// pose set), does not blow the motions' values up: they stay within a few units. A channel
+/// constant in the motions is constant in the samples, at its value (their mean; a joint the
+/// data never moves is not left to the model to reproduce: on the demo's motions, whose 99
+/// unmoving channels it was not, samples of "a person walks" scattered 18–21° per joint
+/// between frames at 300 steps, 11–13° with the rule). Rows the reader skips are left out, and
+/// so are the clips `held_out` names (the validation set).
 fn motion_normalization(
     stage1: &Normalization,
     shards: &[PathBuf],
@@ -263,6 +267,12 @@ fn motion_normalization(
             detail: "the motion shards hold no trainable example (see skipped_rows.jsonl)".into(),
         });
     }
+    Ok(adapt(stage1, &sum, &sq, n, frame))
+}
+
+/// [`motion_normalization`] from the motions' per-channel sums and sums of squares over `n`
+/// frames.
+fn adapt(stage1: &Normalization, sum: &[f64], sq: &[f64], n: f64, frame: Frame) -> Normalization {
     let mut norm = stage1.clone();
     // Constant in the motions, not in stage 1's poses: decided again here.
     norm.constant.clear();
@@ -275,6 +285,11 @@ fn motion_normalization(
             if sd < 1e-6 {
                 norm.constant.push(k);
             }
+        } else if sd < 1e-6 {
+            // The same in every frame of every motion (a joint the data never moves): that
+            // value, exactly, in every sample. The std stays stage 1's.
+            norm.mean[k] = mean as f32;
+            norm.constant.push(k);
         } else {
             // The motions' RMS distance from the stage-1 mean: their own spread and how far
             // their mean sits from stage 1's.
@@ -283,13 +298,10 @@ fn motion_normalization(
             if rms > norm.std[k] as f64 {
                 norm.std[k] = rms as f32;
             }
-            if rms < 1e-6 {
-                norm.constant.push(k);
-            }
         }
     }
     norm.frame = frame.name().into();
-    Ok(norm)
+    norm
 }
 
 /// A batch of normalised motion windows, padded to the longest.
@@ -466,5 +478,53 @@ mod tests {
         }
         assert!(window(&frames, 0, 0).is_empty());
         assert!(window(&[], 0, 0).is_empty());
+    }
+
+    #[test]
+    fn a_channel_the_motions_never_move_is_their_value_in_every_sample() {
+        let frame = Frame::Training;
+        let mut stage1 = Normalization {
+            mean: vec![0.5; POSE_DIM],
+            std: vec![0.2; POSE_DIM],
+            constant: vec![7],
+            frame: frame.name().into(),
+        };
+        stage1.mean[3] = 0.1;
+        // Two frames: channel 3 constant at 0.9, channel 4 at 0.4 and 0.6 (its mean 0.5 is
+        // stage 1's, rms 0.1 < 0.2: the std stays), channel 5 at 1.4 and 1.6 (rms from 0.5
+        // is √(0.1² + 1²): widened), the rest at stage 1's mean.
+        let frames: [[f64; 3]; 2] = [[0.9, 0.4, 1.4], [0.9, 0.6, 1.6]];
+        let (mut sum, mut sq) = (vec![0.0; POSE_DIM], vec![0.0; POSE_DIM]);
+        for f in &frames {
+            for (k, v) in
+                (0..POSE_DIM).map(|k| (k, if (3..6).contains(&k) { f[k - 3] } else { 0.5 }))
+            {
+                sum[k] += v;
+                sq[k] += v * v;
+            }
+        }
+        let norm = adapt(&stage1, &sum, &sq, 2.0, frame);
+        assert!(
+            (norm.mean[3] - 0.9).abs() < 1e-6 && norm.std[3] == 0.2,
+            "{} {}",
+            norm.mean[3],
+            norm.std[3]
+        );
+        assert!(norm.constant.contains(&3));
+        assert_eq!((norm.mean[4], norm.std[4]), (0.5, 0.2));
+        assert!(
+            (norm.std[5] as f64 - 1.01f64.sqrt()).abs() < 1e-5,
+            "{}",
+            norm.std[5]
+        );
+        assert!(!norm.constant.contains(&4) && !norm.constant.contains(&5));
+        // Stage 1's constant channel 7 is constant in these motions too (at stage 1's mean).
+        assert!(norm.constant.contains(&7));
+        // Whatever a sample holds there, it comes out as the motions' value.
+        let mut x = vec![3.0f32; POSE_DIM];
+        x[4] = 1.0;
+        let out = norm.invert(&x);
+        assert!((out[3] - 0.9).abs() < 1e-6, "{}", out[3]);
+        assert!((out[4] - 0.7).abs() < 1e-6, "{}", out[4]);
     }
 }
