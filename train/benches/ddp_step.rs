@@ -62,9 +62,11 @@ fn child() {
         &model,
         &cfg,
         &text,
-        &device,
-        &world,
-        &mut |_| ControlFlow::Continue(()),
+        train::run::Job {
+            device: &device,
+            world: &world,
+            on_log: &mut |_| ControlFlow::Continue(()),
+        },
     );
     if let Err(e) = trained {
         eprintln!("{}: {e}", world.describe());

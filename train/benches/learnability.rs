@@ -136,9 +136,11 @@ fn main() {
             &model,
             &cfg,
             &minilm,
-            &device,
-            &train::collective::World::single(),
-            &mut stop,
+            train::run::Job {
+                device: &device,
+                world: &train::collective::World::single(),
+                on_log: &mut stop,
+            },
         )
         .expect("trains");
         let secs = clock.elapsed().as_secs_f64();

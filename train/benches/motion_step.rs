@@ -123,9 +123,11 @@ fn main() {
             &spatial,
             &cfg1,
             &text,
-            &device.clone().autodiff(),
-            &train::collective::World::single(),
-            &mut |_| ControlFlow::Continue(()),
+            train::run::Job {
+                device: &device.clone().autodiff(),
+                world: &train::collective::World::single(),
+                on_log: &mut |_| ControlFlow::Continue(()),
+            },
         )
         .expect("stage 1");
         let mcfg = MotionUNetConfig::of(spatial.clone());
@@ -159,11 +161,13 @@ fn main() {
                     unconditional_share: 0.0,
                 },
                 Some(&text),
-                &device.clone().autodiff(),
-                &train::collective::World::single(),
-                &mut |l| {
-                    windows.push(l.samples_per_s);
-                    ControlFlow::Continue(())
+                train::run::Job {
+                    device: &device.clone().autodiff(),
+                    world: &train::collective::World::single(),
+                    on_log: &mut |l| {
+                        windows.push(l.samples_per_s);
+                        ControlFlow::Continue(())
+                    },
                 },
             )
             .expect("trains");

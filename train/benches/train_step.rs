@@ -118,11 +118,13 @@ fn main() {
             &model,
             &cfg,
             &text,
-            &device.clone().autodiff(),
-            &train::collective::World::single(),
-            &mut |l| {
-                windows.push(l.samples_per_s);
-                ControlFlow::Continue(())
+            train::run::Job {
+                device: &device.clone().autodiff(),
+                world: &train::collective::World::single(),
+                on_log: &mut |l| {
+                    windows.push(l.samples_per_s);
+                    ControlFlow::Continue(())
+                },
             },
         )
         .expect("trains");

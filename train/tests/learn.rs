@@ -50,11 +50,13 @@ fn train_logged(
         model,
         cfg,
         &minilm(),
-        &Device::flex().autodiff(),
-        &train::collective::World::single(),
-        &mut |l| {
-            logs.push(l.clone());
-            ControlFlow::Continue(())
+        train::run::Job {
+            device: &Device::flex().autodiff(),
+            world: &train::collective::World::single(),
+            on_log: &mut |l| {
+                logs.push(l.clone());
+                ControlFlow::Continue(())
+            },
         },
     )
     .expect("trains");
@@ -337,9 +339,11 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         &model,
         &cfg,
         &minilm(),
-        &device,
-        &train::collective::World::single(),
-        &mut |_| ControlFlow::Continue(()),
+        train::run::Job {
+            device: &device,
+            world: &train::collective::World::single(),
+            on_log: &mut |_| ControlFlow::Continue(()),
+        },
     )
     .expect("unbroken");
     // The same run stopped at step 4 (checkpointing on its way out), then started again.
@@ -357,9 +361,11 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         &model,
         &cfg,
         &minilm(),
-        &device,
-        &train::collective::World::single(),
-        &mut stop_at_4,
+        train::run::Job {
+            device: &device,
+            world: &train::collective::World::single(),
+            on_log: &mut stop_at_4,
+        },
     )
     .expect("first half");
     assert_eq!(first.steps, 4);
@@ -369,9 +375,11 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         &model,
         &cfg,
         &minilm(),
-        &device,
-        &train::collective::World::single(),
-        &mut |_| ControlFlow::Continue(()),
+        train::run::Job {
+            device: &device,
+            world: &train::collective::World::single(),
+            on_log: &mut |_| ControlFlow::Continue(()),
+        },
     )
     .expect("resumed");
     assert_eq!(s.resumed_at, 4);

@@ -212,9 +212,11 @@ fn data() -> &'static Data {
             &small(),
             &cfg,
             &minilm(),
-            &Device::flex().autodiff(),
-            &train::collective::World::single(),
-            &mut |_| ControlFlow::Continue(()),
+            train::run::Job {
+                device: &Device::flex().autodiff(),
+                world: &train::collective::World::single(),
+                on_log: &mut |_| ControlFlow::Continue(()),
+            },
         )
         .expect("stage 1 trains");
         Data {
@@ -269,15 +271,17 @@ fn stage2(
         cfg,
         &motion_cfg(),
         None,
-        &Device::flex().autodiff(),
-        &train::collective::World::single(),
-        &mut |l| {
-            logs.push(l.clone());
-            if stop_at.is_some_and(|s| l.step >= s) {
-                ControlFlow::Break(())
-            } else {
-                ControlFlow::Continue(())
-            }
+        train::run::Job {
+            device: &Device::flex().autodiff(),
+            world: &train::collective::World::single(),
+            on_log: &mut |l| {
+                logs.push(l.clone());
+                if stop_at.is_some_and(|s| l.step >= s) {
+                    ControlFlow::Break(())
+                } else {
+                    ControlFlow::Continue(())
+                }
+            },
         },
     )?;
     Ok((s, logs))
@@ -555,9 +559,11 @@ fn a_stopped_motion_run_resumed_from_its_checkpoint_ends_bit_identical() {
             ..TrainConfig::default()
         },
         &minilm(),
-        &Device::flex().autodiff(),
-        &train::collective::World::single(),
-        &mut |_| ControlFlow::Continue(()),
+        train::run::Job {
+            device: &Device::flex().autodiff(),
+            world: &train::collective::World::single(),
+            on_log: &mut |_| ControlFlow::Continue(()),
+        },
     )
     .map(|_| ())
     .expect_err("refused")
@@ -577,9 +583,11 @@ fn bad_input_is_refused_before_anything_is_written() {
             &stage2_cfg(5),
             &mcfg,
             None,
-            &Device::flex().autodiff(),
-            &train::collective::World::single(),
-            &mut |_| ControlFlow::Continue(()),
+            train::run::Job {
+                device: &Device::flex().autodiff(),
+                world: &train::collective::World::single(),
+                on_log: &mut |_| ControlFlow::Continue(()),
+            },
         )
         .map(|_| ())
         .expect_err("refused")
@@ -636,9 +644,11 @@ fn bad_input_is_refused_before_anything_is_written() {
         &stage2_cfg(5),
         &motion_cfg(),
         None,
-        &Device::flex().autodiff(),
-        &train::collective::World::single(),
-        &mut |_| ControlFlow::Continue(()),
+        train::run::Job {
+            device: &Device::flex().autodiff(),
+            world: &train::collective::World::single(),
+            on_log: &mut |_| ControlFlow::Continue(()),
+        },
     )
     .map(|_| ())
     .expect_err("refused")

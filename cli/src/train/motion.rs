@@ -176,9 +176,11 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
             &cfg,
             &mcfg,
             a.text_encoder.as_deref(),
-            &device,
-            world,
-            on_log,
+            train::run::Job {
+                device: &device,
+                world,
+                on_log,
+            },
         )
     })?;
     if !world.is_root() {

@@ -235,7 +235,16 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
     let device = base.clone().autodiff();
     let (s, interrupted) = with_progress(req.progress, cfg.steps, |on_log| {
         train::pose::train(
-            shards, &req.out, &model, &cfg, &text, &device, world, on_log,
+            shards,
+            &req.out,
+            &model,
+            &cfg,
+            &text,
+            train::run::Job {
+                device: &device,
+                world,
+                on_log,
+            },
         )
     })?;
     if !world.is_root() {

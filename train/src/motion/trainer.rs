@@ -38,7 +38,7 @@ use crate::pose::model::PoseUNetConfig;
 use crate::rng::Rng;
 use crate::run::config::TrainConfig;
 use crate::run::driver::{
-    Advanced, Losses, RunState, StepEnv, StepLog, TextCache, TrainSummary, agree, check_encoder,
+    Advanced, Job, Losses, RunState, StepEnv, TextCache, TrainSummary, agree, check_encoder,
     check_resumed_config, drive, load_optimizer, optimizer, share_split, share_state, update,
 };
 use crate::run::files::{
@@ -443,7 +443,6 @@ fn prepare(
 /// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on
 /// `data`. The text encoder is the stage-1 run's (from `text_dir` when given: refused if it is
 /// another). `on_log` sees every metrics line and may stop the run after a checkpoint.
-#[allow(clippy::too_many_arguments)]
 pub fn train_motion(
     data: &MotionData,
     init: &Path,
@@ -451,10 +450,13 @@ pub fn train_motion(
     cfg: &TrainConfig,
     mcfg: &MotionTrainConfig,
     text_dir: Option<&Path>,
-    device: &Device,
-    world: &World,
-    on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
+    job: Job<'_>,
 ) -> Result<TrainSummary, TrainError> {
+    let Job {
+        device,
+        world,
+        on_log,
+    } = job;
     let (cfg, text_dir, encoder) = prepare(data, init, run, cfg, mcfg, text_dir, device, world)?;
     let cfg = &cfg;
     let model_cfg = MotionUNetConfig::of(read_json(&init.join("config.json"))?);

@@ -19,7 +19,6 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use pose::POSE_DIM;
 
-use crate::collective::World;
 use crate::data::{Normalization, PoseRow, ShardStream};
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::TrainError;
@@ -28,7 +27,7 @@ use crate::pose::model::{PoseUNet, PoseUNetConfig};
 use crate::rng::Rng;
 use crate::run::config::{TrainConfig, salt};
 use crate::run::driver::{
-    Losses, RunState, StepEnv, StepLog, TextCache, TrainSummary, agree, check_encoder,
+    Job, Losses, RunState, StepEnv, TextCache, TrainSummary, agree, check_encoder,
     check_resumed_config, drive, load_optimizer, optimizer, share_split, share_state, update,
 };
 use crate::run::files::{Checkpoint, SkippedLog, TextEncoderRecord, read_json, write_json};
@@ -206,18 +205,20 @@ fn step(
 /// In a data-parallel `world` every rank calls this with the same arguments; `cfg.batch_size`
 /// is the global batch. Only rank 0 reads or writes `run`; a stop on any rank stops all of
 /// them at the same step. An error on one rank leaves the others waiting in a collective: the
-/// caller ends the job ([`World::abort`]).
-#[allow(clippy::too_many_arguments)]
+/// caller ends the job ([`crate::collective::World::abort`]).
 pub fn train(
     shards: Vec<PathBuf>,
     run: &Path,
     model_cfg: &PoseUNetConfig,
     cfg: &TrainConfig,
     text_dir: &Path,
-    device: &Device,
-    world: &World,
-    on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
+    job: Job<'_>,
 ) -> Result<TrainSummary, TrainError> {
+    let Job {
+        device,
+        world,
+        on_log,
+    } = job;
     let cfg = &cfg.with_default_lr(model_cfg.default_lr());
     check_inputs(&shards, cfg, run)?;
     cfg.check_world(world)?;
@@ -293,6 +294,7 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::collective::World;
     use burn::optim::AdamWConfig;
 
     #[test]

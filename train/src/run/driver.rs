@@ -561,6 +561,18 @@ pub(crate) fn share_split(world: &World, root: Option<&Split>) -> Result<Split, 
 /// rows its batch left out, and its gradient exchange's time.
 pub(crate) type Advanced = (Option<Losses>, Vec<crate::data::SkippedRow>, SyncTime);
 
+/// Where and how a training run runs, beside what it trains: the device, the data-parallel
+/// world, and the callback that sees every metrics line (and may stop the run after a
+/// checkpoint by returning `Break`).
+pub struct Job<'a> {
+    /// The autodiff device to train on.
+    pub device: &'a Device,
+    /// This process's place in the data-parallel job (one process: `World::single()`).
+    pub world: &'a World,
+    /// Sees every metrics line.
+    pub on_log: &'a mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
+}
+
 /// Validation of a run's state, every `eval_every` steps.
 pub(crate) type Evaluator<'a, M> =
     &'a mut dyn FnMut(&RunState<M>) -> Result<Validation, TrainError>;

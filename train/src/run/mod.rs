@@ -9,4 +9,4 @@ pub mod files;
 pub(crate) mod replicas;
 
 pub use config::{EmaSchedule, TrainConfig};
-pub use driver::{StepLog, TrainSummary};
+pub use driver::{Job, StepLog, TrainSummary};
