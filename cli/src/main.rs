@@ -5,6 +5,7 @@
 //! stdout carries only data (`--json`, `--rows`); progress and messages go to stderr. Exit codes
 //! are documented and decided in one place ([`exit`]).
 
+mod args;
 mod build;
 mod exit;
 mod inspect;

@@ -17,18 +17,14 @@ pub struct MergeArgs {
     /// Move the shards and rejected files into --out instead of referencing them in place.
     #[arg(long = "move")]
     move_files: bool,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-    /// Only errors and warnings on stderr: no progress bar, messages or summary.
-    #[arg(short, long)]
-    quiet: bool,
+    #[command(flatten)]
+    report: crate::args::Report,
 }
 
 /// Runs `tpp merge`.
 pub fn run(args: &MergeArgs) -> Result<()> {
     let s = pipeline::merge::run_merge(&args.parts, &args.out, args.move_files)?;
-    if !args.quiet {
+    if !args.report.quiet {
         eprintln!(
             "tpp: merged {} parts: {} shards, {} accepted, {} rejected rows, in {}",
             s.parts,
@@ -38,7 +34,7 @@ pub fn run(args: &MergeArgs) -> Result<()> {
             args.out.join("dataset.json").display()
         );
     }
-    if args.json {
+    if args.report.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
     Ok(())

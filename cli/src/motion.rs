@@ -41,12 +41,8 @@ pub struct ImportArgs {
     /// zstd level of the shards.
     #[arg(long, default_value_t = ImportConfig::ZSTD_LEVEL)]
     zstd_level: i32,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-    /// Only errors and warnings on stderr: no progress bar, messages or summary.
-    #[arg(short, long)]
-    quiet: bool,
+    #[command(flatten)]
+    report: crate::args::Report,
 }
 
 /// Runs `tpp motion import`.
@@ -61,7 +57,7 @@ pub fn import(a: &ImportArgs) -> Result<()> {
         zstd_level: a.zstd_level,
     };
     let pb = crate::progress::bar(
-        !a.quiet,
+        !a.report.quiet,
         0,
         "{spinner} [{elapsed_precise}] {wide_bar} {pos}/{len} sources · {per_sec} · ETA {eta} · {msg}",
     );
@@ -71,7 +67,7 @@ pub fn import(a: &ImportArgs) -> Result<()> {
         pb.set_message(format!("{} examples", p.examples));
     })?;
     pb.finish_and_clear();
-    if !a.quiet {
+    if !a.report.quiet {
         let c = &s.counts;
         eprintln!(
             "tpp: {} index rows: {} imported, {} rejected; {} examples ({} mirrored, {} without captions), {:.2} h, {} shard(s) in {} ({:.1} s)",
@@ -90,7 +86,7 @@ pub fn import(a: &ImportArgs) -> Result<()> {
             eprintln!("tpp:   {reason}: {n}");
         }
     }
-    if a.json {
+    if a.report.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
     Ok(())

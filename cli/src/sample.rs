@@ -65,12 +65,8 @@ pub struct SamplePoseArgs {
     /// Text encoder folder [default: the one recorded in RUN/text_encoder.json].
     #[arg(long)]
     text_encoder: Option<PathBuf>,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-    /// Only errors and warnings on stderr: no progress bar, messages or summary.
-    #[arg(short, long)]
-    quiet: bool,
+    #[command(flatten)]
+    report: crate::args::Report,
 }
 
 /// The sampler, as a flag.
@@ -106,7 +102,7 @@ pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
         },
     };
     let s = run(&req)?;
-    if !a.quiet {
+    if !a.report.quiet {
         eprintln!(
             "tpp: {} poses in {:.2} s ({:.1} ms per pose) → {}{}",
             s.poses,
@@ -119,7 +115,7 @@ pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
                 .unwrap_or_default()
         );
     }
-    if a.json {
+    if a.report.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
     Ok(())

@@ -70,12 +70,8 @@ pub struct SampleMotionArgs {
     /// Text encoder folder [default: the one recorded in RUN/text_encoder.json].
     #[arg(long)]
     text_encoder: Option<PathBuf>,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-    /// Only errors and warnings on stderr: no progress bar, messages or summary.
-    #[arg(short, long)]
-    quiet: bool,
+    #[command(flatten)]
+    report: crate::args::Report,
 }
 
 /// What was written for one sample.
@@ -192,7 +188,7 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
         seconds_per_motion: seconds / total.max(1) as f64,
         samples,
     };
-    if !a.quiet {
+    if !a.report.quiet {
         eprintln!(
             "tpp: {total} motion(s) of {} frames in {seconds:.2} s ({:.2} s per motion) → {}{}",
             a.frames,
@@ -201,7 +197,7 @@ pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
             if total > 1 { " …" } else { "" }
         );
     }
-    if a.json {
+    if a.report.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     }
     Ok(())

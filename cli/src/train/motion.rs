@@ -62,12 +62,8 @@ pub struct TrainMotionArgs {
     /// Text encoder folder [default: the stage-1 run's]; refused if it is another encoder.
     #[arg(long)]
     text_encoder: Option<PathBuf>,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-    /// Only errors and warnings on stderr: no progress bar, messages or summary.
-    #[arg(short, long)]
-    quiet: bool,
+    #[command(flatten)]
+    report: crate::args::Report,
 }
 
 /// Motions per step when neither the config nor a flag says: stage 2's batches hold up to
@@ -145,7 +141,7 @@ pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
 }
 
 fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
-    let quiet = a.quiet || !world.is_root();
+    let quiet = a.report.quiet || !world.is_root();
     let fresh = !a.out.join("checkpoint.json").exists();
     let data = train::motion::MotionData {
         shards: motion_shards(&a.data, fresh, "--data")?,
@@ -196,10 +192,10 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
         frames: a.frames,
         batch_size: cfg.batch_size,
     };
-    if !a.quiet {
+    if !a.report.quiet {
         print_summary(&report.summary, &report.device, &a.out);
     }
-    if a.json {
+    if a.report.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     }
     if interrupted {

@@ -46,12 +46,8 @@ pub struct TrainPoseArgs {
     /// all-MiniLM-L6-v2 that scripts/setup.sh installs].
     #[arg(long)]
     text_encoder: Option<PathBuf>,
-    /// Print the summary as JSON on stdout.
-    #[arg(long)]
-    json: bool,
-    /// Only errors and warnings on stderr: no progress bar, messages or summary.
-    #[arg(short, long)]
-    quiet: bool,
+    #[command(flatten)]
+    report: crate::args::Report,
 }
 
 /// Runs `tpp train pose` (on every rank of a data-parallel job).
@@ -79,15 +75,15 @@ fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
         steps: a.steps,
         batch_size: global_batch(a.batch_size, a.batch_per_rank, world),
         text_encoder: a.text_encoder.clone(),
-        progress: !a.quiet && world.is_root(),
+        progress: !a.report.quiet && world.is_root(),
     };
     let Some(s) = run(&req, world)? else {
         return Ok(());
     };
-    if !a.quiet {
+    if !a.report.quiet {
         print_summary(&s.summary, &s.device, &a.out);
     }
-    if a.json {
+    if a.report.json {
         println!("{}", serde_json::to_string_pretty(&s)?);
     }
     if s.interrupted {
