@@ -78,6 +78,11 @@ pub(crate) fn io<'a>(
 }
 
 impl TrainError {
+    /// [`TrainError::Config`] with `detail`.
+    pub fn config(detail: impl Into<String>) -> Self {
+        TrainError::Config(detail.into())
+    }
+
     /// Whether the user can fix it (a dataset, config, text encoder or run folder that is not
     /// what it should be) rather than a failure while running (a full disk, a backend error).
     pub fn is_user(&self) -> bool {

@@ -23,6 +23,8 @@ use burn::tensor::TensorData;
 use burn::tensor::activation::softmax;
 use serde::{Deserialize, Serialize};
 
+use crate::error::TrainError;
+
 use crate::pose::model::{PoseUNet, PoseUNetConfig, Site, TextContext};
 
 /// Sizes of the motion U-Net; saved as `config.json` of a stage-2 run.
@@ -65,21 +67,24 @@ impl MotionUNetConfig {
     }
 
     /// Checks the sizes (rotary pairs need even head widths).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), TrainError> {
         self.spatial.validate()?;
         for &w in &self.spatial.widths {
             if !(w / self.spatial.heads).is_multiple_of(2) {
-                return Err(format!(
+                return Err(TrainError::config(format!(
                     "width {w} / heads {} is odd: rotary positions pair the channels of a head",
                     self.spatial.heads
-                ));
+                )));
             }
         }
         if !(self.rope_base.is_finite() && self.rope_base > 1.0) {
-            return Err(format!("rope_base = {}: must be > 1", self.rope_base));
+            return Err(TrainError::config(format!(
+                "rope_base = {}: must be > 1",
+                self.rope_base
+            )));
         }
         if self.max_frames == 0 {
-            return Err("max_frames must be at least 1".into());
+            return Err(TrainError::config("max_frames must be at least 1"));
         }
         Ok(())
     }
@@ -347,7 +352,11 @@ pub struct MotionUNet {
 impl MotionUNet {
     /// The stage-1 network `spatial` (built from `cfg.spatial`) with fresh temporal layers, so
     /// that the result computes `spatial` on each frame.
-    pub fn new(spatial: PoseUNet, cfg: &MotionUNetConfig, device: &Device) -> Result<Self, String> {
+    pub fn new(
+        spatial: PoseUNet,
+        cfg: &MotionUNetConfig,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
         cfg.validate()?;
         let sites = Sites::of(&spatial, &cfg.spatial, device);
         Ok(Self {

@@ -47,7 +47,7 @@ impl MotionRun {
             )));
         }
         let cfg: MotionUNetConfig = read_json(&run.join("config.json"))?;
-        cfg.validate().map_err(TrainError::Config)?;
+        cfg.validate()?;
         let (norm, schedule) = run_settings(run)?;
         let model = params::load(
             build(&cfg, device)?,

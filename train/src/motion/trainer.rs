@@ -210,7 +210,7 @@ fn open_run(
 ) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
     let spatial_cfg: PoseUNetConfig = read_json(&init.join("config.json"))?;
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
-    model_cfg.validate().map_err(TrainError::Config)?;
+    model_cfg.validate()?;
     check_encoder(model_cfg.spatial.text_dim, encoder, text_dir)?;
     let o = Opening {
         init,
@@ -264,18 +264,13 @@ fn open_fresh(
     write_json(&run.join("motion.json"), &o.record)?;
     crate::run::files::DataRecord::write(run, &o.all, &scan.split)?;
     let spatial = params::load(
-        o.model_cfg
-            .spatial
-            .init(device)
-            .map_err(TrainError::Config)?,
+        o.model_cfg.spatial.init(device)?,
         &o.init.join("ema.safetensors"),
         recorded_ema_sha256(o.init)?.as_deref(),
         device,
     )?;
     device.seed(cfg.seed);
-    let model = params::name_ids(
-        MotionUNet::new(spatial, &o.model_cfg, device).map_err(TrainError::Config)?,
-    );
+    let model = params::name_ids(MotionUNet::new(spatial, &o.model_cfg, device)?);
     Ok((
         RunState {
             norm,
@@ -358,10 +353,8 @@ type HeldMotions = (crate::validation::Split, Vec<MotionRow>);
 
 /// A motion U-Net of `cfg`'s architecture (weights to be loaded).
 pub(crate) fn build(cfg: &MotionUNetConfig, device: &Device) -> Result<MotionUNet, TrainError> {
-    let spatial = cfg.spatial.init(device).map_err(TrainError::Config)?;
-    Ok(params::name_ids(
-        MotionUNet::new(spatial, cfg, device).map_err(TrainError::Config)?,
-    ))
+    let spatial = cfg.spatial.init(device)?;
+    Ok(params::name_ids(MotionUNet::new(spatial, cfg, device)?))
 }
 
 /// One optimiser step on this rank's share (`env.part`) of a motion batch; `None` when the

@@ -18,6 +18,8 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::activation::{silu, softmax};
 
+use crate::error::TrainError;
+
 use crate::run::TrainConfig;
 
 /// Sizes of the U-Net; saved as `config.json` beside the weights.
@@ -148,15 +150,15 @@ impl PoseUNetConfig {
     }
 
     /// Checks the sizes fit together.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), TrainError> {
         // Bounds first (a config.json given to `--init` or `sample` is input): a zero divides,
         // an absurd width allocates before anything else could refuse it.
         if self.widths.is_empty() || self.widths.len() > Self::MAX_LEVELS {
-            return Err(format!(
+            return Err(TrainError::config(format!(
                 "widths must name 1 to {} levels (has {})",
                 Self::MAX_LEVELS,
                 self.widths.len()
-            ));
+            )));
         }
         for (name, v, max) in [
             ("heads", self.heads, 256),
@@ -165,46 +167,54 @@ impl PoseUNetConfig {
             ("text_dim", self.text_dim, 16_384),
         ] {
             if !(1..=max).contains(&v) {
-                return Err(format!("{name} = {v}: must be in 1..={max}"));
+                return Err(TrainError::config(format!(
+                    "{name} = {v}: must be in 1..={max}"
+                )));
             }
         }
         if self.pose_dim != pose::POSE_DIM {
-            return Err(format!(
+            return Err(TrainError::config(format!(
                 "pose_dim = {}: tpp's poses have {} channels",
                 self.pose_dim,
                 pose::POSE_DIM
-            ));
+            )));
         }
         if !(0.0..1.0).contains(&self.dropout) {
-            return Err(format!("dropout = {}: must be in [0, 1)", self.dropout));
+            return Err(TrainError::config(format!(
+                "dropout = {}: must be in [0, 1)",
+                self.dropout
+            )));
         }
         for &w in &self.widths {
             if !(1..=Self::MAX_WIDTH).contains(&w) {
-                return Err(format!("width {w}: must be in 1..={}", Self::MAX_WIDTH));
+                return Err(TrainError::config(format!(
+                    "width {w}: must be in 1..={}",
+                    Self::MAX_WIDTH
+                )));
             }
         }
         for &w in &self.widths {
             if w % self.groups != 0 {
-                return Err(format!(
+                return Err(TrainError::config(format!(
                     "width {w} is not a multiple of groups = {}",
                     self.groups
-                ));
+                )));
             }
             if w % self.heads != 0 {
-                return Err(format!(
+                return Err(TrainError::config(format!(
                     "width {w} is not a multiple of heads = {}",
                     self.heads
-                ));
+                )));
             }
         }
         if self.blocks_per_level == 0 {
-            return Err("blocks_per_level must be at least 1".into());
+            return Err(TrainError::config("blocks_per_level must be at least 1"));
         }
         Ok(())
     }
 
     /// Builds the network on `device`.
-    pub fn init(&self, device: &Device) -> Result<PoseUNet, String> {
+    pub fn init(&self, device: &Device) -> Result<PoseUNet, TrainError> {
         self.validate()?;
         let temb = self.time_dim();
         let w0 = self.widths[0];
@@ -692,6 +702,7 @@ mod tests {
             }
             .init(&device)
             .expect_err("must fail")
+            .to_string()
             .contains("multiple of groups")
         );
         assert!(
@@ -752,7 +763,7 @@ mod tests {
                 "dropout = NaN",
             ),
         ] {
-            let e = cfg.validate().expect_err(want);
+            let e = cfg.validate().expect_err(want).to_string();
             assert!(e.contains(want), "{e}");
         }
     }

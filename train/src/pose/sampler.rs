@@ -39,7 +39,7 @@ impl Run {
         let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
         let (norm, schedule) = run_settings(run)?;
         let model = params::load(
-            cfg.init(device).map_err(TrainError::Config)?,
+            cfg.init(device)?,
             &run.join("ema.safetensors"),
             crate::run::files::recorded_ema_sha256(run)?.as_deref(),
             device,

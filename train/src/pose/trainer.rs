@@ -78,7 +78,7 @@ fn open_run(
         crate::run::files::DataRecord::write(run, shards, &scan.split)?;
         // The initial weights come from the seed too.
         device.seed(cfg.seed);
-        let model = params::name_ids(model_cfg.init(device).map_err(TrainError::Config)?);
+        let model = params::name_ids(model_cfg.init(device)?);
         let ema = model.clone();
         let st = RunState {
             norm: scan.norm,
@@ -123,7 +123,7 @@ fn open_run(
             (split, scan.held_out)
         }
     };
-    let net = model_cfg.init(device).map_err(TrainError::Config)?;
+    let net = model_cfg.init(device)?;
     let dir = run.join(&ck.dir);
     let (model, ema) = crate::run::files::load_checkpoint_weights(net, run, &ck, device)?;
     let optim = load_optimizer(optim, &dir)?;
@@ -233,9 +233,7 @@ pub fn train(
         false => (None, None),
     };
     let st = share_state(world, root, cfg, || {
-        Ok(params::name_ids(
-            model_cfg.init(device).map_err(TrainError::Config)?,
-        ))
+        Ok(params::name_ids(model_cfg.init(device)?))
     })?;
     let split = share_split(world, held.as_ref().map(|h| &h.0))?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
