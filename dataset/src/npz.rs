@@ -364,59 +364,9 @@ pub const MAX_STRINGS: usize = 4096;
 /// (integers are widened to i64: a `u1` array takes 8 bytes an element); also returns what
 /// they take.
 pub fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String> {
-    if b.len() < 10 || !b.starts_with(b"\x93NUMPY") {
-        return Err("not an .npy (no \\x93NUMPY magic)".into());
-    }
-    let (len, start) = match b[6] {
-        1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
-        2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
-        v => return Err(format!("unknown .npy version {v}")),
-    };
-    let header = b
-        .get(start..start + len)
-        .and_then(|h| std::str::from_utf8(h).ok())
-        .ok_or("truncated or non-text header")?;
-    let descr = header_field(header, "descr")
-        .and_then(|d| d.strip_prefix('\'')?.strip_suffix('\''))
-        .ok_or_else(|| format!("no descr in header {header}"))?;
-    if header_field(header, "fortran_order") == Some("True") {
-        return Err("Fortran-ordered arrays are not read".into());
-    }
-    let shape_text = header_field(header, "shape").ok_or("no shape in header")?;
-    let shape: Vec<usize> = shape_text
-        .trim_matches(|c| c == '(' || c == ')')
-        .split(',')
-        .map(str::trim)
-        .filter(|s| !s.is_empty())
-        .map(|s| {
-            s.parse::<usize>()
-                .map_err(|_| format!("bad shape {shape_text}"))
-        })
-        .collect::<Result<_, _>>()?;
-    // Checked: a crafted shape must not wrap to a small count.
-    let n = shape
-        .iter()
-        .try_fold(1usize, |a, &d| a.checked_mul(d))
-        .ok_or_else(|| format!("shape {shape_text} has more elements than memory can address"))?;
-    let body = &b[start + len..];
-    let (order, kind, width) = {
-        let mut c = descr.chars();
-        let order = c.next().ok_or("empty descr")?;
-        let kind = c.next().ok_or("short descr")?;
-        let width: usize = c.as_str().parse().map_err(|_| format!("dtype {descr}"))?;
-        (order, kind, width)
-    };
-    let big = order == '>';
-    if width == 0 {
-        return Err(format!("dtype {descr} has zero-width items"));
-    }
-    let item = if kind == 'U' {
-        width
-            .checked_mul(4)
-            .ok_or_else(|| format!("dtype {descr} is too wide"))?
-    } else {
-        width
-    };
+    let (descr, shape, n, body) = parse_header(b)?;
+    let t = Dtype::parse(descr)?;
+    let (kind, width, item) = (t.kind, t.width, t.item);
     let need = n.checked_mul(item).ok_or("array too large")?;
     let strings = matches!(kind, 'U' | 'S');
     if !matches!(kind, 'f' | 'i' | 'u' | 'b' | 'U' | 'S') || (strings && n > MAX_STRINGS) {
@@ -451,7 +401,100 @@ pub fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String
             body.len()
         ));
     }
-    let chunks = || body[..need].chunks_exact(item);
+    let values = decode(&body[..need], t, descr);
+    Ok((NpyArray { shape, values }, decoded))
+}
+
+/// The header of an `.npy`: its dtype string, shape, element count and the data after it.
+fn parse_header(b: &[u8]) -> Result<(&str, Vec<usize>, usize, &[u8]), String> {
+    if b.len() < 10 || !b.starts_with(b"\x93NUMPY") {
+        return Err("not an .npy (no \\x93NUMPY magic)".into());
+    }
+    let (len, start) = match b[6] {
+        1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
+        2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
+        v => return Err(format!("unknown .npy version {v}")),
+    };
+    let header = b
+        .get(start..start + len)
+        .and_then(|h| std::str::from_utf8(h).ok())
+        .ok_or("truncated or non-text header")?;
+    let descr = header_field(header, "descr")
+        .and_then(|d| d.strip_prefix('\'')?.strip_suffix('\''))
+        .ok_or_else(|| format!("no descr in header {header}"))?;
+    if header_field(header, "fortran_order") == Some("True") {
+        return Err("Fortran-ordered arrays are not read".into());
+    }
+    let shape_text = header_field(header, "shape").ok_or("no shape in header")?;
+    let shape: Vec<usize> = shape_text
+        .trim_matches(|c| c == '(' || c == ')')
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| format!("bad shape {shape_text}"))
+        })
+        .collect::<Result<_, _>>()?;
+    // Checked: a crafted shape must not wrap to a small count.
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| format!("shape {shape_text} has more elements than memory can address"))?;
+    Ok((descr, shape, n, &b[start + len..]))
+}
+
+/// A numpy dtype as `.npy` headers write it (`<f8`, `|u1`, `<U7`).
+#[derive(Clone, Copy)]
+struct Dtype {
+    /// Big-endian (`>`).
+    big: bool,
+    /// `f`, `i`, `u`, `b`, `U`, `S`, ...
+    kind: char,
+    /// The number after the kind: bytes, or characters for `U`.
+    width: usize,
+    /// Bytes per element.
+    item: usize,
+}
+
+impl Dtype {
+    fn parse(descr: &str) -> Result<Self, String> {
+        let (order, kind, width) = {
+            let mut c = descr.chars();
+            let order = c.next().ok_or("empty descr")?;
+            let kind = c.next().ok_or("short descr")?;
+            let width: usize = c.as_str().parse().map_err(|_| format!("dtype {descr}"))?;
+            (order, kind, width)
+        };
+        let big = order == '>';
+        if width == 0 {
+            return Err(format!("dtype {descr} has zero-width items"));
+        }
+        let item = if kind == 'U' {
+            width
+                .checked_mul(4)
+                .ok_or_else(|| format!("dtype {descr} is too wide"))?
+        } else {
+            width
+        };
+        Ok(Self {
+            big,
+            kind,
+            width,
+            item,
+        })
+    }
+}
+
+/// The elements of `data` (exactly `n × item` bytes) as `t` says.
+fn decode(data: &[u8], t: Dtype, descr: &str) -> Values {
+    let Dtype {
+        big,
+        kind,
+        width,
+        item,
+    } = t;
+    let chunks = || data.chunks_exact(item);
     macro_rules! nums {
         ($t:ty, $w:expr) => {
             chunks()
@@ -466,18 +509,18 @@ pub fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String
                 .collect::<Vec<$t>>()
         };
     }
-    let values = match (kind, width) {
+    match (kind, width) {
         ('f', 8) => Values::F64(nums!(f64, 8)),
         ('f', 4) => Values::F32(nums!(f32, 4)),
         ('i', 8) => Values::I64(nums!(i64, 8)),
         ('i', 4) => Values::I64(nums!(i32, 4).into_iter().map(i64::from).collect()),
         ('i', 2) => Values::I64(nums!(i16, 2).into_iter().map(i64::from).collect()),
-        ('i', 1) => Values::I64(body[..need].iter().map(|&x| i64::from(x as i8)).collect()),
+        ('i', 1) => Values::I64(data.iter().map(|&x| i64::from(x as i8)).collect()),
         ('u', 8) => Values::I64(nums!(u64, 8).into_iter().map(|x| x as i64).collect()),
         ('u', 4) => Values::I64(nums!(u32, 4).into_iter().map(i64::from).collect()),
         ('u', 2) => Values::I64(nums!(u16, 2).into_iter().map(i64::from).collect()),
-        ('u', 1) => Values::I64(body[..need].iter().map(|&x| i64::from(x)).collect()),
-        ('b', 1) => Values::Bool(body[..need].iter().map(|&x| x != 0).collect()),
+        ('u', 1) => Values::I64(data.iter().map(|&x| i64::from(x)).collect()),
+        ('b', 1) => Values::Bool(data.iter().map(|&x| x != 0).collect()),
         ('U', _) => Values::Str(
             chunks()
                 .map(|c| {
@@ -505,8 +548,7 @@ pub fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String
                 .collect(),
         ),
         _ => Values::Unsupported(descr.to_string()),
-    };
-    Ok((NpyArray { shape, values }, decoded))
+    }
 }
 
 #[cfg(test)]
