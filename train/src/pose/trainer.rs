@@ -65,31 +65,8 @@ fn open_run(
     } else {
         write_json(&text_path, &text_record)?;
     }
-    let optim = optimizer(cfg);
-    let ckpt_path = run.join("checkpoint.json");
-    let norm_path = run.join("normalization.json");
-    if !ckpt_path.exists() {
-        // New runs train in the training frame (y up, facing +z), as stage 2 does.
-        let frame = pose::frame::Frame::Training;
-        let scan = crate::data::scan_poses(shards, encoder, frame, cfg.val_share)?;
-        write_json(&norm_path, &scan.norm)?;
-        write_json(&run.join("config.json"), model_cfg)?;
-        write_json(&run.join("train.json"), cfg)?;
-        crate::run::files::DataRecord::write(run, shards, &scan.split)?;
-        // The initial weights come from the seed too.
-        device.seed(cfg.seed);
-        let model = params::name_ids(model_cfg.init(device)?);
-        let ema = model.clone();
-        let st = RunState {
-            norm: scan.norm,
-            model,
-            ema,
-            optim,
-            rng: Rng(cfg.seed),
-            start: 0,
-            skipped: 0,
-        };
-        return Ok((st, (scan.split, scan.held_out)));
+    if !run.join("checkpoint.json").exists() {
+        return open_fresh(run, shards, model_cfg, cfg, encoder, device);
     }
     if crate::run::files::is_motion_run(run) {
         return Err(TrainError::Config(format!(
@@ -97,9 +74,55 @@ fn open_run(
             run.display()
         )));
     }
+    open_resumed(run, shards, model_cfg, cfg, encoder, device)
+}
+
+/// A new run: the data scanned (normalisation, validation split), its record files, seeded
+/// initial weights.
+fn open_fresh(
+    run: &Path,
+    shards: &[PathBuf],
+    model_cfg: &PoseUNetConfig,
+    cfg: &TrainConfig,
+    encoder: &TextEncoder,
+    device: &Device,
+) -> Result<(RunState<PoseUNet>, Held), TrainError> {
+    // New runs train in the training frame (y up, facing +z), as stage 2 does.
+    let frame = pose::frame::Frame::Training;
+    let scan = crate::data::scan_poses(shards, encoder, frame, cfg.val_share)?;
+    write_json(&run.join("normalization.json"), &scan.norm)?;
+    write_json(&run.join("config.json"), model_cfg)?;
+    write_json(&run.join("train.json"), cfg)?;
+    crate::run::files::DataRecord::write(run, shards, &scan.split)?;
+    // The initial weights come from the seed too.
+    device.seed(cfg.seed);
+    let model = params::name_ids(model_cfg.init(device)?);
+    let ema = model.clone();
+    let st = RunState {
+        norm: scan.norm,
+        model,
+        ema,
+        optim: optimizer(cfg),
+        rng: Rng(cfg.seed),
+        start: 0,
+        skipped: 0,
+    };
+    Ok((st, (scan.split, scan.held_out)))
+}
+
+/// A run with a checkpoint, refused unless it was started with the same model, settings and
+/// data: the checkpoint's weights, optimiser and generator, and the held-out rows again.
+fn open_resumed(
+    run: &Path,
+    shards: &[PathBuf],
+    model_cfg: &PoseUNetConfig,
+    cfg: &TrainConfig,
+    encoder: &TextEncoder,
+    device: &Device,
+) -> Result<(RunState<PoseUNet>, Held), TrainError> {
     let split = crate::run::files::DataRecord::check(run, shards)?;
     check_resumed_config(run, cfg)?;
-    let ck: Checkpoint = dataset::read_json(&ckpt_path, "checkpoint")?;
+    let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
     let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
     if &saved != model_cfg {
         return Err(TrainError::Config(format!(
@@ -107,7 +130,7 @@ fn open_run(
             run.display()
         )));
     }
-    let norm = read_json::<Normalization>(&norm_path)?;
+    let norm = read_json::<Normalization>(&run.join("normalization.json"))?;
     // The held-out rows again (the same by construction: the data is the recorded data).
     let held = match split.absent {
         Some(_) => (split, Vec::new()),
@@ -126,7 +149,7 @@ fn open_run(
     let net = model_cfg.init(device)?;
     let dir = run.join(&ck.dir);
     let (model, ema) = crate::run::files::load_checkpoint_weights(net, run, &ck, device)?;
-    let optim = load_optimizer(optim, &dir)?;
+    let optim = load_optimizer(optimizer(cfg), &dir)?;
     let st = RunState {
         norm,
         model,
@@ -198,6 +221,29 @@ fn step(
     update(st, terms, done, env, b)
 }
 
+/// The stream of training rows (the held-out ones left out), advanced past what the steps
+/// before `st.start` drew: the data order replays from the seed, so a resumed run draws the
+/// batches it would have.
+fn pose_stream(
+    shards: Vec<PathBuf>,
+    cfg: &TrainConfig,
+    st: &RunState<PoseUNet>,
+    split: &Split,
+    encoder: &TextEncoder,
+) -> Result<ShardStream, TrainError> {
+    let mut stream = ShardStream::new(
+        shards,
+        cfg.shuffle_buffer,
+        Rng(cfg.seed ^ salt::POSE_STREAM),
+        st.norm.frame()?,
+    )
+    .holding_out(std::sync::Arc::new(split.key_set()));
+    for _ in 0..st.start * cfg.batch_size {
+        stream.next_row(encoder)?;
+    }
+    Ok(stream)
+}
+
 /// Trains (or resumes) a run in `run` on `shards` with the text encoder in `text_dir`.
 /// `on_log` sees every metrics line (for a progress bar); returning `Break` stops the run after
 /// a checkpoint (e.g. on Ctrl-C), and the next call resumes it.
@@ -237,18 +283,8 @@ pub fn train(
     })?;
     let split = share_split(world, held.as_ref().map(|h| &h.0))?;
     let schedule = Schedule::cosine(cfg.diffusion_steps);
-    // The data order replays from the seed, so a resumed run draws the batches it would have.
-    let mut stream = ShardStream::new(
-        shards,
-        cfg.shuffle_buffer,
-        Rng(cfg.seed ^ salt::POSE_STREAM),
-        st.norm.frame()?,
-    )
-    .holding_out(std::sync::Arc::new(split.key_set()));
+    let mut stream = pose_stream(shards, cfg, &st, &split, &encoder)?;
     let mut cache = TextCache::new(cfg.text_cache);
-    for _ in 0..st.start * cfg.batch_size {
-        stream.next_row(&encoder)?;
-    }
     let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
     let mut validate = match held {
