@@ -361,7 +361,31 @@ fn read_checked<M: Module>(m: &M, path: &Path) -> Result<Vec<u8>, ParamsError> {
     file.read_exact(&mut header).map_err(|e| io("read", e))?;
     let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&header)
         .map_err(|e| invalid(format!("its header is not a safetensors header ({e})")))?;
-    let want = shapes(m);
+    let end = check_header(&header, &shapes(m), &invalid)?;
+    if 8 + n + end != len {
+        return Err(invalid(format!(
+            "{len} bytes, but its header describes {} (truncated, or not what tpp wrote)",
+            8 + n + end
+        )));
+    }
+    // The values come next; the safetensors crate checks the offsets themselves.
+    let mut bytes = Vec::with_capacity(len as usize);
+    bytes.extend_from_slice(&head);
+    file.seek(std::io::SeekFrom::Start(8))
+        .map_err(|e| io("read", e))?;
+    file.take(len.saturating_sub(8))
+        .read_to_end(&mut bytes)
+        .map_err(|e| io("read", e))?;
+    Ok(bytes)
+}
+
+/// Checks a safetensors header against the model's parameter shapes `want`; returns where the
+/// data the header describes ends (relative to the data's start).
+fn check_header(
+    header: &serde_json::Map<String, serde_json::Value>,
+    want: &HashMap<String, Vec<usize>>,
+    invalid: &dyn Fn(String) -> ParamsError,
+) -> Result<u64, ParamsError> {
     let mut end = 0u64;
     for (name, t) in header.iter().filter(|(k, _)| *k != "__metadata__") {
         let dtype = t.get("dtype").and_then(|d| d.as_str()).unwrap_or("?");
@@ -395,21 +419,7 @@ fn read_checked<M: Module>(m: &M, path: &Path) -> Result<Vec<u8>, ParamsError> {
             .ok_or_else(|| invalid(format!("`{name}` has no data offsets")))?;
         end = end.max(stop);
     }
-    if 8 + n + end != len {
-        return Err(invalid(format!(
-            "{len} bytes, but its header describes {} (truncated, or not what tpp wrote)",
-            8 + n + end
-        )));
-    }
-    // The values come next; the safetensors crate checks the offsets themselves.
-    let mut bytes = Vec::with_capacity(len as usize);
-    bytes.extend_from_slice(&head);
-    file.seek(std::io::SeekFrom::Start(8))
-        .map_err(|e| io("read", e))?;
-    file.take(len.saturating_sub(8))
-        .read_to_end(&mut bytes)
-        .map_err(|e| io("read", e))?;
-    Ok(bytes)
+    Ok(end)
 }
 
 /// The parameter ids stored in a file's metadata (empty when there are none).

@@ -176,6 +176,22 @@ fn reduce<M: Module>(
     let Some(device) = f.device else {
         return Ok(None);
     };
+    Ok(Some((
+        unflatten(&params, &bucket, n_values, total, &device),
+        terms,
+    )))
+}
+
+/// The summed gradients in `bucket` (the flat values of `params` in order, then one presence
+/// flag per parameter from `n_values` on) divided by `total`, as burn's gradients; a parameter
+/// no rank had a gradient for is left out.
+fn unflatten(
+    params: &[(ParamId, Vec<usize>)],
+    bucket: &[f32],
+    n_values: usize,
+    total: f64,
+    device: &Device,
+) -> GradientsParams {
     let mut out = GradientsParams::new();
     let mut at = 0;
     for (i, (id, shape)) in params.iter().enumerate() {
@@ -185,11 +201,11 @@ fn reduce<M: Module>(
                 .iter()
                 .map(|g| (*g as f64 / total) as f32)
                 .collect();
-            register(&mut out, *id, v, shape, &device);
+            register(&mut out, *id, v, shape, device);
         }
         at += n;
     }
-    Ok(Some((out, terms)))
+    out
 }
 
 /// Registers a flat gradient under `id` with its rank (burn keys gradients by rank too).

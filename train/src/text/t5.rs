@@ -120,32 +120,39 @@ pub fn relative_bucket(relative: i64, num_buckets: usize, max_distance: usize) -
     bucket as usize
 }
 
+/// The feed-forward kind a config names (gated or not, its activation), refused with the
+/// config's path when tpp does not implement it or the bucket count is too small.
+fn check_config(config: &T5Config, cfg_path: std::path::PathBuf) -> Result<(bool, Act), TextError> {
+    let (gated, act) = match config.feed_forward_proj.as_str() {
+        "relu" => (false, Act::Relu),
+        "gelu" => (false, Act::Gelu),
+        "gated-relu" => (true, Act::Relu),
+        "gated-gelu" => (true, Act::GeluTanh),
+        other => {
+            return Err(TextError::Config {
+                path: cfg_path,
+                detail: format!(
+                    "feed_forward_proj `{other}` is not supported (relu, gelu, gated-relu, gated-gelu)"
+                ),
+            });
+        }
+    };
+    if config.relative_attention_num_buckets < 4 {
+        return Err(TextError::Config {
+            path: cfg_path,
+            detail: "relative_attention_num_buckets must be at least 4".into(),
+        });
+    }
+    Ok((gated, act))
+}
+
 impl T5Encoder {
     /// Loads `config.json`, the encoder's weights and `tokenizer.json` from `dir` onto `device`.
     // Long on purpose: one tensor name after another, in the Hugging Face layout's order, so it
     // reads against that layout line by line.
     pub fn load(dir: &Path, device: &Device) -> Result<Self, TextError> {
         let (cfg_path, config): (_, T5Config) = read_config(dir)?;
-        let (gated, act) = match config.feed_forward_proj.as_str() {
-            "relu" => (false, Act::Relu),
-            "gelu" => (false, Act::Gelu),
-            "gated-relu" => (true, Act::Relu),
-            "gated-gelu" => (true, Act::GeluTanh),
-            other => {
-                return Err(TextError::Config {
-                    path: cfg_path,
-                    detail: format!(
-                        "feed_forward_proj `{other}` is not supported (relu, gelu, gated-relu, gated-gelu)"
-                    ),
-                });
-            }
-        };
-        if config.relative_attention_num_buckets < 4 {
-            return Err(TextError::Config {
-                path: cfg_path,
-                detail: "relative_attention_num_buckets must be at least 4".into(),
-            });
-        }
+        let (gated, act) = check_config(&config, cfg_path)?;
         let (wpath, map) = read_weights(dir, &|name: &str| {
             name == "shared.weight" || name.starts_with("encoder.")
         })?;
