@@ -404,6 +404,29 @@ fn scalar_at(a: &dyn Array, r: usize, want: &str) -> Result<Scalar, String> {
     }
 }
 
+/// The frames of row `r` of the `pose` column (a list of lists of 135 floats).
+fn frames_at(col: &dyn Array, r: usize) -> Result<Vec<Pose>, String> {
+    let frames_of = list_at(col, r)
+        .map_err(|e| format!("`pose` {e}"))?
+        .ok_or("`pose` is null")?;
+    let mut pose = Vec::with_capacity(frames_of.len());
+    for f in 0..frames_of.len() {
+        let frame = list_at(frames_of.as_ref(), f)
+            .map_err(|e| format!("`pose` frame {f} {e}"))?
+            .ok_or_else(|| format!("`pose` frame {f} is null"))?;
+        let v =
+            crate::reader::floats(frame.as_ref()).map_err(|e| format!("`pose` frame {f} {e}"))?;
+        let p: Pose = v.try_into().map_err(|v: Vec<f32>| {
+            format!(
+                "`pose` frame {f} has {} values, expected {POSE_DIM}",
+                v.len()
+            )
+        })?;
+        pose.push(p);
+    }
+    Ok(pose)
+}
+
 /// One example from row `r` of a batch, or what is wrong with it (naming the column).
 fn motion_at(b: &RecordBatch, r: usize) -> Result<MotionRecord, String> {
     let col = |name: &str| {
@@ -426,24 +449,7 @@ fn motion_at(b: &RecordBatch, r: usize) -> Result<MotionRecord, String> {
         }
     };
     let key = text("key")?;
-    let frames_of = list_at(col("pose"), r)
-        .map_err(|e| format!("`pose` {e}"))?
-        .ok_or("`pose` is null")?;
-    let mut pose = Vec::with_capacity(frames_of.len());
-    for f in 0..frames_of.len() {
-        let frame = list_at(frames_of.as_ref(), f)
-            .map_err(|e| format!("`pose` frame {f} {e}"))?
-            .ok_or_else(|| format!("`pose` frame {f} is null"))?;
-        let v =
-            crate::reader::floats(frame.as_ref()).map_err(|e| format!("`pose` frame {f} {e}"))?;
-        let p: Pose = v.try_into().map_err(|v: Vec<f32>| {
-            format!(
-                "`pose` frame {f} has {} values, expected {POSE_DIM}",
-                v.len()
-            )
-        })?;
-        pose.push(p);
-    }
+    let pose = frames_at(col("pose"), r)?;
     let frames = int("frames")?;
     if frames as usize != pose.len() {
         return Err(format!(

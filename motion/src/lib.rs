@@ -199,17 +199,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
     std::fs::create_dir_all(cfg.out.join("shards"))
         .map_err(io("create", &cfg.out.join("shards")))?;
     let index_sha256 = dataset::hex(&Sha256::digest(&inputs.index_bytes));
-    let provenance = serde_json::json!({
-        "index_sha256": index_sha256,
-        "frame": Frame::Training.name(),
-    });
-    let mut shards = Shards {
-        out: &cfg.out,
-        cfg,
-        metadata: vec![("tpp.motion_import".into(), provenance.to_string())],
-        buf: Vec::new(),
-        written: Vec::new(),
-    };
+    let mut shards = Shards::new(cfg, &index_sha256);
     let mut tally = Tally::default();
     tally.counts.index_rows = inputs.index.len() as u64;
     let total = (inputs.index.len() + inputs.gta_files.len()) as u64;

@@ -145,7 +145,23 @@ pub(crate) struct Shards<'a> {
     pub(crate) written: Vec<FileInfo>,
 }
 
-impl Shards<'_> {
+impl<'a> Shards<'a> {
+    /// The writer of an import into `cfg.out`, its shards' metadata naming the `index.csv` they
+    /// come from and their body frame.
+    pub(crate) fn new(cfg: &'a ImportConfig, index_sha256: &str) -> Self {
+        let provenance = serde_json::json!({
+            "index_sha256": index_sha256,
+            "frame": Frame::Training.name(),
+        });
+        Shards {
+            out: &cfg.out,
+            cfg,
+            metadata: vec![("tpp.motion_import".into(), provenance.to_string())],
+            buf: Vec::new(),
+            written: Vec::new(),
+        }
+    }
+
     pub(crate) fn push(&mut self, r: MotionRecord) -> Result<()> {
         self.buf.push(r);
         if self.buf.len() >= self.cfg.shard_rows {

@@ -138,6 +138,23 @@ pub fn render(
         )?;
         scaled.copy_to(&mut roi)?;
     }
+    detections(&mut canvas, &lay, row, keypoint_score)?;
+
+    if let Some(rel) = root_relative_joints(&row.pose) {
+        figure(&mut canvas, &rel, lay.view(false), "front (camera view)")?;
+        figure(&mut canvas, &rel, lay.view(true), "side (z right, y down)")?;
+    }
+    Ok((canvas, lay))
+}
+
+/// The detector's view over the image: the COCO skeleton between keypoints scored at least
+/// `keypoint_score`, the person box, every keypoint (dimmer below the score).
+fn detections(
+    canvas: &mut Mat,
+    lay: &RenderLayout,
+    row: &dataset::PoseRecord,
+    keypoint_score: f32,
+) -> opencv::Result<()> {
     let p = |x: f32, y: f32| {
         let (a, b) = lay.image_point(x, y);
         Point::new(a, b)
@@ -153,7 +170,7 @@ pub fn render(
         let (ka, kb) = (kp(a), kp(b));
         if ka.2 >= keypoint_score && kb.2 >= keypoint_score {
             imgproc::line(
-                &mut canvas,
+                canvas,
                 p(ka.0, ka.1),
                 p(kb.0, kb.1),
                 sc((0, 220, 220)),
@@ -166,7 +183,7 @@ pub fn render(
     let (x1, y1) = lay.image_point(row.bbox[0], row.bbox[1]);
     let (x2, y2) = lay.image_point(row.bbox[2], row.bbox[3]);
     imgproc::rectangle(
-        &mut canvas,
+        canvas,
         Rect::new(x1, y1, (x2 - x1).max(1), (y2 - y1).max(1)),
         sc(colors::BOX),
         2,
@@ -180,12 +197,7 @@ pub fn render(
         } else {
             colors::KEYPOINT_LOW
         };
-        imgproc::circle(&mut canvas, p(x, y), 4, sc(c), -1, imgproc::LINE_AA, 0)?;
+        imgproc::circle(canvas, p(x, y), 4, sc(c), -1, imgproc::LINE_AA, 0)?;
     }
-
-    if let Some(rel) = root_relative_joints(&row.pose) {
-        figure(&mut canvas, &rel, lay.view(false), "front (camera view)")?;
-        figure(&mut canvas, &rel, lay.view(true), "side (z right, y down)")?;
-    }
-    Ok((canvas, lay))
+    Ok(())
 }
