@@ -311,7 +311,7 @@ pub(crate) fn check_run(run: &Path, make: &str) -> Result<()> {
         "no such run folder"
     } else if !run.is_dir() {
         "not a folder"
-    } else if !run.join("config.json").is_file() {
+    } else if !run.join(train::run::files::CONFIG).is_file() {
         "not a training run (no config.json)"
     } else {
         return Ok(());

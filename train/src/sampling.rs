@@ -98,7 +98,7 @@ pub(crate) fn load_encoder(
     text_dir: Option<&Path>,
     device: &Device,
 ) -> Result<TextEncoder, TrainError> {
-    let record: TextEncoderRecord = read_json(&run.join("text_encoder.json"))?;
+    let record: TextEncoderRecord = read_json(&run.join(crate::run::files::TEXT_ENCODER))?;
     let text_dir = text_dir.unwrap_or(&record.dir);
     if !text_dir.join("config.json").is_file() {
         return Err(TrainError::Config(format!(
@@ -114,8 +114,8 @@ pub(crate) fn load_encoder(
 
 /// A run's normalisation (its frame checked) and diffusion schedule.
 pub(crate) fn run_settings(run: &Path) -> Result<(Normalization, Schedule), TrainError> {
-    let train: TrainConfig = read_json(&run.join("train.json"))?;
-    let norm: Normalization = read_json(&run.join("normalization.json"))?;
+    let train: TrainConfig = read_json(&run.join(crate::run::files::TRAIN))?;
+    let norm: Normalization = read_json(&run.join(crate::run::files::NORMALIZATION))?;
     norm.frame()?;
     Ok((norm, Schedule::cosine(train.diffusion_steps)))
 }

@@ -54,7 +54,8 @@ pub(super) fn training_config(
     default_batch: usize,
     out: &Path,
 ) -> Result<(TrainConfig, Option<String>)> {
-    let resumed = out.join("checkpoint.json").exists() && out.join("train.json").is_file();
+    let resumed = out.join(train::run::files::CHECKPOINT).exists()
+        && out.join(train::run::files::TRAIN).is_file();
     let (base, note) = if resumed {
         let (saved, legacy) =
             TrainConfig::read_record(out).map_err(|e| UserError(dataset::error_chain(&e)))?;

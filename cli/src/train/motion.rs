@@ -142,7 +142,7 @@ pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
 
 fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
     let quiet = a.report.quiet || !world.is_root();
-    let fresh = !a.out.join("checkpoint.json").exists();
+    let fresh = !a.out.join(train::run::files::CHECKPOINT).exists();
     let data = train::motion::MotionData {
         shards: motion_shards(&a.data, fresh, "--data")?,
         unconditional: motion_shards(&a.unconditional, fresh, "--unconditional")?,

@@ -13,7 +13,7 @@ use train::validation::Validation;
 /// to their caption's own pose. Lines a kill cut short are left out. Returns the picture's
 /// path, or `None` when there is nothing to plot yet.
 pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
-    let metrics = run.join("metrics.jsonl");
+    let metrics = run.join(train::run::files::METRICS);
     let text = std::fs::read_to_string(&metrics)
         .with_context(|| format!("reading {}", metrics.display()))?;
     let logs: Vec<StepLog> = text
@@ -35,7 +35,7 @@ pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
     let mut panels = vec![img];
     retrieval_panels(&validated, &mut panels)?;
     let img = report::draw::stack(&panels).context("stacking the loss picture")?;
-    let out = run.join("loss.png");
+    let out = run.join(train::run::files::LOSS_PNG);
     let bytes = report::draw::png(&img).context("encoding the loss curve")?;
     dataset::write_atomically(&out, &bytes)
         .with_context(|| format!("writing {}", out.display()))?;

@@ -180,7 +180,7 @@ fn check_shards(data: &Path, d: &dataset::Dataset, fresh: bool) -> Result<Vec<Pa
 
 /// Runs (or resumes) a training run: the report on rank 0, `None` on the other ranks.
 pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
-    let fresh = !req.out.join("checkpoint.json").exists();
+    let fresh = !req.out.join(train::run::files::CHECKPOINT).exists();
     let mut shards: Vec<PathBuf> = Vec::new();
     let mut seen = std::collections::HashSet::new();
     let mut demo_models = false;

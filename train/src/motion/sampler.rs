@@ -39,19 +39,19 @@ impl MotionRun {
             return Err(TrainError::Config(format!(
                 "{} is not a stage-2 run (no motion.json){}",
                 run.display(),
-                if run.join("config.json").is_file() {
+                if run.join(crate::run::files::CONFIG).is_file() {
                     ": a stage-1 run samples poses (`tpp sample pose`); `tpp train motion --init` it for motions"
                 } else {
                     ""
                 }
             )));
         }
-        let cfg: MotionUNetConfig = read_json(&run.join("config.json"))?;
+        let cfg: MotionUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
         cfg.validate()?;
         let (norm, schedule) = run_settings(run)?;
         let model = params::load(
             build(&cfg, device)?,
-            &run.join("ema.safetensors"),
+            &run.join(crate::run::files::EMA),
             crate::run::files::recorded_ema_sha256(run)?.as_deref(),
             device,
         )?;

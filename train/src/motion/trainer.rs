@@ -120,11 +120,11 @@ fn check_init(init: &Path) -> Result<(), TrainError> {
         )));
     }
     for f in [
-        "config.json",
-        "normalization.json",
-        "text_encoder.json",
-        "checkpoint.json",
-        "ema.safetensors",
+        crate::run::files::CONFIG,
+        crate::run::files::NORMALIZATION,
+        crate::run::files::TEXT_ENCODER,
+        crate::run::files::CHECKPOINT,
+        crate::run::files::EMA,
     ] {
         if !init.join(f).is_file() {
             return Err(TrainError::Config(format!(
@@ -208,7 +208,7 @@ fn open_run(
     text_dir: &Path,
     device: &Device,
 ) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
-    let spatial_cfg: PoseUNetConfig = read_json(&init.join("config.json"))?;
+    let spatial_cfg: PoseUNetConfig = read_json(&init.join(crate::run::files::CONFIG))?;
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
     model_cfg.validate()?;
     check_encoder(model_cfg.spatial.text_dim, encoder, text_dir)?;
@@ -222,12 +222,12 @@ fn open_run(
         text_record: TextEncoderRecord::of(text_dir, encoder)?,
         record: MotionRunRecord {
             init: std::path::absolute(init).unwrap_or_else(|_| init.to_path_buf()),
-            init_ema_sha256: dataset::hash_file(&init.join("ema.safetensors"))?.1,
+            init_ema_sha256: dataset::hash_file(&init.join(crate::run::files::EMA))?.1,
             config: mcfg.clone(),
             unconditional: !data.unconditional.is_empty(),
         },
         model_cfg,
-        stage1: read_json(&init.join("normalization.json"))?,
+        stage1: read_json(&init.join(crate::run::files::NORMALIZATION))?,
         all: data
             .shards
             .iter()
@@ -236,7 +236,7 @@ fn open_run(
             .collect(),
     };
     crate::run::files::claim_run(run)?;
-    if run.join("checkpoint.json").exists() {
+    if run.join(crate::run::files::CHECKPOINT).exists() {
         if !is_motion_run(run) {
             return Err(TrainError::Config(format!(
                 "{} is a stage-1 run (it has a checkpoint but no motion.json): use another --out",
@@ -257,15 +257,15 @@ fn open_fresh(
     let (cfg, device) = (o.cfg, o.device);
     let scan = o.scan(cfg.val_share)?;
     let norm = scan.norm;
-    write_json(&run.join("text_encoder.json"), &o.text_record)?;
-    write_json(&run.join("normalization.json"), &norm)?;
-    write_json(&run.join("config.json"), &o.model_cfg)?;
-    write_json(&run.join("train.json"), cfg)?;
-    write_json(&run.join("motion.json"), &o.record)?;
+    write_json(&run.join(crate::run::files::TEXT_ENCODER), &o.text_record)?;
+    write_json(&run.join(crate::run::files::NORMALIZATION), &norm)?;
+    write_json(&run.join(crate::run::files::CONFIG), &o.model_cfg)?;
+    write_json(&run.join(crate::run::files::TRAIN), cfg)?;
+    write_json(&run.join(crate::run::files::MOTION), &o.record)?;
     crate::run::files::DataRecord::write(run, &o.all, &scan.split)?;
     let spatial = params::load(
         o.model_cfg.spatial.init(device)?,
-        &o.init.join("ema.safetensors"),
+        &o.init.join(crate::run::files::EMA),
         recorded_ema_sha256(o.init)?.as_deref(),
         device,
     )?;
@@ -294,9 +294,10 @@ fn open_resumed(
 ) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
     let split = crate::run::files::DataRecord::check(run, &o.all)?;
     check_resumed_config(run, o.cfg)?;
-    let saved: MotionUNetConfig = read_json(&run.join("config.json"))?;
-    let saved_record: MotionRunRecord = read_json(&run.join("motion.json"))?;
-    read_json::<TextEncoderRecord>(&run.join("text_encoder.json"))?.check(&o.text_record, run)?;
+    let saved: MotionUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
+    let saved_record: MotionRunRecord = read_json(&run.join(crate::run::files::MOTION))?;
+    read_json::<TextEncoderRecord>(&run.join(crate::run::files::TEXT_ENCODER))?
+        .check(&o.text_record, run)?;
     if saved != o.model_cfg || saved_record.config != o.record.config {
         return Err(TrainError::Config(format!(
             "{} was started with another model or stage-2 config (see its config.json and motion.json); use another --out",
@@ -314,7 +315,8 @@ fn open_resumed(
             }
         )));
     }
-    let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
+    let ck: Checkpoint =
+        dataset::read_json(&run.join(crate::run::files::CHECKPOINT), "checkpoint")?;
     let net = build(&saved, o.device)?;
     let dir = run.join(&ck.dir);
     let (model, ema) = load_checkpoint_weights(net, run, &ck, o.device)?;
@@ -335,7 +337,7 @@ fn open_resumed(
     };
     Ok((
         RunState {
-            norm: read_json(&run.join("normalization.json"))?,
+            norm: read_json(&run.join(crate::run::files::NORMALIZATION))?,
             model,
             ema,
             optim: load_optimizer(optimizer(o.cfg), &dir)?,
@@ -417,7 +419,7 @@ fn prepare(
     world: &World,
 ) -> Result<(TrainConfig, PathBuf, TextEncoder), TrainError> {
     check_init(init)?;
-    let spatial: PoseUNetConfig = read_json(&init.join("config.json"))?;
+    let spatial: PoseUNetConfig = read_json(&init.join(crate::run::files::CONFIG))?;
     // Unset, stage 2's lr is a third of stage 1's for its network (fine-tuning: at stage 1's
     // 3e-3 the demo's tiny stage-2 run collapsed within 300 steps to an output that no longer
     // depended on the timestep or the text; at 1e-3 it learns, and the stage-2 test's
@@ -426,7 +428,7 @@ fn prepare(
     check_inputs(data, init, &cfg, mcfg)?;
     cfg.check_world(world)?;
     agree(world, &(&cfg, mcfg, data, init, text_dir, run))?;
-    let recorded: TextEncoderRecord = read_json(&init.join("text_encoder.json"))?;
+    let recorded: TextEncoderRecord = read_json(&init.join(crate::run::files::TEXT_ENCODER))?;
     let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
     // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
     let encoder = crate::sampling::load_encoder(init, Some(&text_dir), device)?;
@@ -452,7 +454,7 @@ pub fn train_motion(
     } = job;
     let (cfg, text_dir, encoder) = prepare(data, init, run, cfg, mcfg, text_dir, device, world)?;
     let cfg = &cfg;
-    let model_cfg = MotionUNetConfig::of(read_json(&init.join("config.json"))?);
+    let model_cfg = MotionUNetConfig::of(read_json(&init.join(crate::run::files::CONFIG))?);
     let (root, held) = match world.is_root() {
         true => {
             let (st, _, held) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
@@ -468,7 +470,7 @@ pub fn train_motion(
     let mut draw = Draw::new(data, cfg, frame, &split);
     draw.replay(st.start, &encoder, &st.norm, cfg, mcfg)?;
     let mut cache = TextCache::new(cfg.text_cache);
-    let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
+    let skipped_rows = SkippedLog::for_rank(&run.join(crate::run::files::SKIPPED_ROWS), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
     let mut validate = match held {
         Some((split, rows)) if split.absent.is_none() => {

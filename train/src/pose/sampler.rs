@@ -36,11 +36,11 @@ impl Run {
             )));
         }
         let encoder = load_encoder(run, text_dir, device)?;
-        let cfg: PoseUNetConfig = read_json(&run.join("config.json"))?;
+        let cfg: PoseUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
         let (norm, schedule) = run_settings(run)?;
         let model = params::load(
             cfg.init(device)?,
-            &run.join("ema.safetensors"),
+            &run.join(crate::run::files::EMA),
             crate::run::files::recorded_ema_sha256(run)?.as_deref(),
             device,
         )?;

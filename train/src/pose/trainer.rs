@@ -59,13 +59,13 @@ fn open_run(
 ) -> Result<(RunState<PoseUNet>, Held), TrainError> {
     crate::run::files::claim_run(run)?;
     let text_record = TextEncoderRecord::of(text_dir, encoder)?;
-    let text_path = run.join("text_encoder.json");
+    let text_path = run.join(crate::run::files::TEXT_ENCODER);
     if text_path.exists() {
         read_json::<TextEncoderRecord>(&text_path)?.check(&text_record, run)?;
     } else {
         write_json(&text_path, &text_record)?;
     }
-    if !run.join("checkpoint.json").exists() {
+    if !run.join(crate::run::files::CHECKPOINT).exists() {
         return open_fresh(run, shards, model_cfg, cfg, encoder, device);
     }
     if crate::run::files::is_motion_run(run) {
@@ -90,9 +90,9 @@ fn open_fresh(
     // New runs train in the training frame (y up, facing +z), as stage 2 does.
     let frame = pose::frame::Frame::Training;
     let scan = crate::data::scan_poses(shards, encoder, frame, cfg.val_share)?;
-    write_json(&run.join("normalization.json"), &scan.norm)?;
-    write_json(&run.join("config.json"), model_cfg)?;
-    write_json(&run.join("train.json"), cfg)?;
+    write_json(&run.join(crate::run::files::NORMALIZATION), &scan.norm)?;
+    write_json(&run.join(crate::run::files::CONFIG), model_cfg)?;
+    write_json(&run.join(crate::run::files::TRAIN), cfg)?;
     crate::run::files::DataRecord::write(run, shards, &scan.split)?;
     // The initial weights come from the seed too.
     device.seed(cfg.seed);
@@ -122,15 +122,16 @@ fn open_resumed(
 ) -> Result<(RunState<PoseUNet>, Held), TrainError> {
     let split = crate::run::files::DataRecord::check(run, shards)?;
     check_resumed_config(run, cfg)?;
-    let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
-    let saved: PoseUNetConfig = read_json(&run.join("config.json"))?;
+    let ck: Checkpoint =
+        dataset::read_json(&run.join(crate::run::files::CHECKPOINT), "checkpoint")?;
+    let saved: PoseUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
     if &saved != model_cfg {
         return Err(TrainError::Config(format!(
             "{} was started with another model config; use another --out",
             run.display()
         )));
     }
-    let norm = read_json::<Normalization>(&run.join("normalization.json"))?;
+    let norm = read_json::<Normalization>(&run.join(crate::run::files::NORMALIZATION))?;
     // The held-out rows again (the same by construction: the data is the recorded data).
     let held = match split.absent {
         Some(_) => (split, Vec::new()),
@@ -285,7 +286,7 @@ pub fn train(
     let schedule = Schedule::cosine(cfg.diffusion_steps);
     let mut stream = pose_stream(shards, cfg, &st, &split, &encoder)?;
     let mut cache = TextCache::new(cfg.text_cache);
-    let skipped_rows = SkippedLog::for_rank(&run.join("skipped_rows.jsonl"), world)?;
+    let skipped_rows = SkippedLog::for_rank(&run.join(crate::run::files::SKIPPED_ROWS), world)?;
     let env = StepEnv::new(&schedule, cfg, device, world);
     let mut validate = match held {
         Some((split, rows)) if split.absent.is_none() => Some(

@@ -170,7 +170,7 @@ impl TrainConfig {
 
     /// Reads `train.json` of `run` ([`TrainConfig::from_record`]).
     pub fn read_record(run: &Path) -> Result<(Self, bool), TrainError> {
-        let path = run.join("train.json");
+        let path = run.join(crate::run::files::TRAIN);
         let text = std::fs::read_to_string(&path).map_err(io("read", &path))?;
         Self::from_record(&text, &path)
     }

@@ -22,6 +22,7 @@ use crate::error::{TrainError, io};
 use crate::params;
 use crate::rng::Rng;
 use crate::run::config::*;
+use crate::run::files;
 use crate::run::files::{Checkpoint, SkippedLog, truncate_metrics, write_checkpoint, write_json};
 use crate::run::replicas::{self, Share, SyncTime};
 use crate::text::{TextBatch, TextEncoder};
@@ -190,7 +191,7 @@ pub(crate) fn load_optimizer(
     optim: ModuleOptimizer,
     dir: &Path,
 ) -> Result<ModuleOptimizer, TrainError> {
-    let opt_path = dir.join("optimizer.bin");
+    let opt_path = dir.join(files::OPTIMIZER);
     optim.load(&opt_path).map_err(|e| TrainError::Optimizer {
         op: crate::error::OptimizerOp::Load,
         path: opt_path.clone(),
@@ -218,7 +219,7 @@ pub(crate) fn check_encoder(
 /// Refuses to resume `run` with settings that would change what it replays (see
 /// [`TrainConfig::resume_differences`]), naming each; the others are recorded in `train.json`.
 pub(crate) fn check_resumed_config(run: &Path, cfg: &TrainConfig) -> Result<(), TrainError> {
-    let path = run.join("train.json");
+    let path = run.join(files::TRAIN);
     let (saved, _) = TrainConfig::read_record(run)?;
     let diff = cfg.resume_differences(&saved);
     if !diff.is_empty() {
@@ -447,7 +448,7 @@ pub(crate) struct Metrics {
 impl Metrics {
     /// Opens `metrics.jsonl`, cut back to step `start` (when `write`).
     fn open(run: &Path, start: usize, write: bool) -> Result<Self, TrainError> {
-        let path = run.join("metrics.jsonl");
+        let path = run.join(files::METRICS);
         let file = if write {
             truncate_metrics(&path, start)?;
             let f = std::fs::OpenOptions::new()

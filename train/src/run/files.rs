@@ -48,7 +48,7 @@ pub struct WeightsSha256 {
 /// The digest `checkpoint.json` in `run` records for the EMA weights (what sampling and `--init`
 /// load), for [`params::load`]; `None` for a run written before digests were.
 pub(crate) fn recorded_ema_sha256(run: &Path) -> Result<Option<String>, TrainError> {
-    let ck: Checkpoint = dataset::read_json(&run.join("checkpoint.json"), "checkpoint")?;
+    let ck: Checkpoint = dataset::read_json(&run.join(CHECKPOINT), "checkpoint")?;
     Ok(ck.sha256.map(|s| s.ema))
 }
 
@@ -64,16 +64,11 @@ pub(crate) fn load_checkpoint_weights<M: burn::module::Module>(
     let sha = ck.sha256.as_ref();
     let model = params::load(
         net.clone(),
-        &dir.join("model.safetensors"),
+        &dir.join(MODEL),
         sha.map(|s| s.model.as_str()),
         device,
     )?;
-    let ema = params::load(
-        net,
-        &dir.join("ema.safetensors"),
-        sha.map(|s| s.ema.as_str()),
-        device,
-    )?;
+    let ema = params::load(net, &dir.join(EMA), sha.map(|s| s.ema.as_str()), device)?;
     Ok((model, ema))
 }
 
@@ -84,21 +79,50 @@ fn one() -> usize {
 /// Writes the checkpoint of step `ck.step`: its own folder first, then `checkpoint.json`
 /// pointing at it, then the older folders go and the run's top-level copies are refreshed. A
 /// kill at any point leaves a `checkpoint.json` whose folder is complete.
+/// Where the run stands ([`Checkpoint`]).
+pub const CHECKPOINT: &str = "checkpoint.json";
+/// The folder of step folders.
+pub const CHECKPOINTS: &str = "checkpoints";
+/// The model's config.
+pub const CONFIG: &str = "config.json";
+/// The data and the validation split ([`DataRecord`]).
+pub const DATA: &str = "data.json";
+/// The EMA weights (what sampling loads).
+pub const EMA: &str = "ema.safetensors";
+/// The loss and validation curves.
+pub const LOSS_PNG: &str = "loss.png";
+/// One JSON line per logged step.
+pub const METRICS: &str = "metrics.jsonl";
+/// The raw weights.
+pub const MODEL: &str = "model.safetensors";
+/// A stage-2 run's record (its presence makes a run stage 2).
+pub const MOTION: &str = "motion.json";
+/// The pose normalisation.
+pub const NORMALIZATION: &str = "normalization.json";
+/// A step folder's optimiser state.
+pub const OPTIMIZER: &str = "optimizer.bin";
+/// The rows training left out, with their reasons.
+pub const SKIPPED_ROWS: &str = "skipped_rows.jsonl";
+/// The text encoder the run trained with ([`TextEncoderRecord`]).
+pub const TEXT_ENCODER: &str = "text_encoder.json";
+/// The training settings.
+pub const TRAIN: &str = "train.json";
+
 /// Every name a run folder's top level may hold: what the trainers and `tpp train` write.
 pub const RUN_FILES: &[&str] = &[
-    "checkpoint.json",
-    "checkpoints",
-    "config.json",
-    "data.json",
-    "ema.safetensors",
-    "loss.png",
-    "metrics.jsonl",
-    "model.safetensors",
-    "motion.json",
-    "normalization.json",
-    "skipped_rows.jsonl",
-    "text_encoder.json",
-    "train.json",
+    CHECKPOINT,
+    CHECKPOINTS,
+    CONFIG,
+    DATA,
+    EMA,
+    LOSS_PNG,
+    METRICS,
+    MODEL,
+    MOTION,
+    NORMALIZATION,
+    SKIPPED_ROWS,
+    TEXT_ENCODER,
+    TRAIN,
 ];
 
 /// Whether `name` is a checkpoint folder's (`step-NNNNNNNN`).
@@ -129,7 +153,7 @@ pub(crate) fn claim_run(run: &Path) -> Result<(), TrainError> {
             foreign.push(name.into_owned());
         }
     }
-    if let Ok(steps) = std::fs::read_dir(run.join("checkpoints")) {
+    if let Ok(steps) = std::fs::read_dir(run.join(CHECKPOINTS)) {
         for e in steps.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
             if !is_step_folder(&name) {
@@ -167,22 +191,22 @@ pub(crate) fn write_checkpoint<M: burn::module::Module>(
         std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
     }
     std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
-    let model = params::save(model, &dir.join("model.safetensors"))?;
-    let ema = params::save(ema, &dir.join("ema.safetensors"))?;
-    save_optimizer(&dir.join("optimizer.bin"))?;
+    let model = params::save(model, &dir.join(MODEL))?;
+    let ema = params::save(ema, &dir.join(EMA))?;
+    save_optimizer(&dir.join(OPTIMIZER))?;
     let ck = Checkpoint {
         sha256: Some(WeightsSha256 { model, ema }),
         ..ck.clone()
     };
-    dataset::write_json(&run.join("checkpoint.json"), &ck, "checkpoint")?;
-    let all = run.join("checkpoints");
+    dataset::write_json(&run.join(CHECKPOINT), &ck, "checkpoint")?;
+    let all = run.join(CHECKPOINTS);
     // Older checkpoint folders go; nothing else under checkpoints/ is the run's to delete.
     for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
         if e.path() != dir && is_step_folder(&e.file_name().to_string_lossy()) {
             std::fs::remove_dir_all(e.path()).map_err(io("remove", &e.path()))?;
         }
     }
-    for f in ["model.safetensors", "ema.safetensors"] {
+    for f in [MODEL, EMA] {
         let bytes = std::fs::read(dir.join(f)).map_err(io("read", &dir.join(f)))?;
         dataset::write_atomically(&run.join(f), &bytes)?;
     }
@@ -231,7 +255,7 @@ impl TextEncoderRecord {
             dir: std::path::absolute(dir).unwrap_or_else(|_| dir.to_path_buf()),
             family: enc.family().into(),
             width: enc.width(),
-            config_sha256: hash("config.json")?,
+            config_sha256: hash(CONFIG)?,
             tokenizer_sha256: hash("tokenizer.json")?,
         })
     }
@@ -343,7 +367,7 @@ impl SkippedLog {
 
 /// Whether `dir` is a stage-2 run (it has `motion.json`).
 pub fn is_motion_run(dir: &Path) -> bool {
-    dir.join("motion.json").is_file()
+    dir.join(MOTION).is_file()
 }
 
 /// A run file, written atomically (`dataset`'s JSON writer).
@@ -409,14 +433,14 @@ impl DataRecord {
             files,
             validation: Some(split.clone()),
         };
-        write_json(&run.join("data.json"), &record)
+        write_json(&run.join(DATA), &record)
     }
 
     /// Checks a resumed run's files against its `data.json` (a run from before `data.json`
     /// existed gets one now) and returns its validation split ([`Split::before_validation`]
     /// for a run recorded without one).
     pub(crate) fn check(run: &Path, shards: &[PathBuf]) -> Result<Split, TrainError> {
-        let path = run.join("data.json");
+        let path = run.join(DATA);
         if !path.exists() {
             let split = Split::before_validation();
             Self::write(run, shards, &split)?;
