@@ -8,3 +8,7 @@ cd "$root"
 bash scripts/setup.sh
 bash scripts/check-boundaries.sh
 cargo test --workspace --locked "$@"
+# The GPU build must not rot: `--features wgpu` type-checks here (burn's wgpu backend builds
+# offline; about 3 minutes on 2 cores). burn's `cuda` feature cannot: its build script
+# downloads an LLVM bundle (../shared/DEPENDENCIES.md), which this machine may not.
+cargo check --workspace --locked --features cli/wgpu

@@ -13,5 +13,6 @@ mod motion;
 mod mpi;
 mod reliability;
 mod resume;
+mod slurm;
 mod train_cli;
 mod train_motion;
