@@ -502,3 +502,66 @@ fn a_corrupt_jpeg_prints_no_library_noise_and_quiet_prints_nothing_but_errors() 
     assert_eq!(r.status.code(), Some(1));
     assert!(stderr(&r).contains("/nonexistent.toml"), "{}", stderr(&r));
 }
+
+/// A fresh pids cgroup allowing `max` tasks (v1's `pids` hierarchy or v2's), removed on drop;
+/// `None` where this machine gives none to write (not root, or no pids controller).
+struct PidsLimit(std::path::PathBuf);
+
+impl PidsLimit {
+    fn new(max: usize) -> Option<Self> {
+        let roots = ["/sys/fs/cgroup/pids", "/sys/fs/cgroup"];
+        let name = format!("tpp-test-{}-{max}", std::process::id());
+        for r in roots {
+            let dir = Path::new(r).join(&name);
+            if std::fs::create_dir(&dir).is_ok() {
+                if std::fs::write(dir.join("pids.max"), max.to_string()).is_ok() {
+                    return Some(Self(dir));
+                }
+                let _ = std::fs::remove_dir(&dir);
+            }
+        }
+        None
+    }
+}
+
+impl Drop for PidsLimit {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir(&self.0);
+    }
+}
+
+#[test]
+fn a_build_the_system_refuses_threads_to_fails_with_the_limit_named_instead_of_hanging() {
+    // Before the check, ONNX Runtime waited forever inside session creation for a worker
+    // thread it could not finish starting (seen with pids.max 4 and --threads 4).
+    let f = two_rows();
+    let Some(limit) = PidsLimit::new(8) else {
+        eprintln!("skipped: no pids cgroup can be created here (needs root and a pids controller)");
+        return;
+    };
+    let mut cmd = std::process::Command::new("sh");
+    cmd.arg("-c")
+        .arg(format!(
+            "echo $$ > {}/cgroup.procs && exec \"$0\" \"$@\"",
+            limit.0.display()
+        ))
+        .arg(env!("CARGO_BIN_EXE_tpp"))
+        .args(["build", "--images"])
+        .arg(&f.images)
+        .arg("--captions")
+        .arg(f.path("captions.csv"))
+        .arg("--out")
+        .arg(f.out())
+        .args(["--threads", "4", "-q"]);
+    demo_models(&mut cmd, &[]);
+    let out = cmd.output_bounded().expect("run tpp");
+    let err = stderr(&out);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("threads at once")
+            && err.contains("lower --threads")
+            && err.contains("pids.max"),
+        "{err}"
+    );
+    assert!(!f.out().exists(), "nothing is written before the check");
+}

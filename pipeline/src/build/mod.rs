@@ -334,6 +334,12 @@ fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
         0 => share.max(1),
         n => n,
     };
+    // Every thread the build will hold at once: the decoding pool, the reader and the model
+    // thread, and ONNX Runtime's workers (intra − 1 per session). Checked before ONNX Runtime
+    // starts: where the OS refuses a thread inside it (a pids limit), its session creation
+    // waits forever on a worker it could not finish starting.
+    let needed = threads + 2 + sessions * (intra(threads / sessions) - 1) + (intra(threads) - 1);
+    check_threads(needed, threads)?;
     let opts = |intra_threads| SessionOptions {
         intra_threads,
         spin: false,
@@ -357,6 +363,57 @@ fn open_inputs(cfg: &BuildConfig) -> Result<Inputs> {
         lifter,
         lifter_info,
     })
+}
+
+/// Starts `n` threads at once (each parked until all are up) and ends them: an error naming
+/// the limit when the OS refuses one, instead of a build that cannot start its own.
+fn check_threads(n: usize, threads: usize) -> Result<()> {
+    let (release, wait) = std::sync::mpsc::channel::<()>();
+    let wait = std::sync::Arc::new(std::sync::Mutex::new(wait));
+    let mut started = Vec::with_capacity(n);
+    let mut refused = None;
+    for k in 0..n {
+        let wait = wait.clone();
+        let spawned = std::thread::Builder::new()
+            .name("tpp-thread-check".into())
+            .stack_size(64 * 1024)
+            .spawn(move || {
+                // Parked until the sender goes: every thread is alive at the same time.
+                let _ = wait.lock().map(|w| w.recv());
+            });
+        match spawned {
+            Ok(h) => started.push(h),
+            Err(e) => {
+                refused = Some((k, e));
+                break;
+            }
+        }
+    }
+    drop(release);
+    for h in started {
+        let _ = h.join();
+    }
+    match refused {
+        None => Ok(()),
+        Some((k, e)) => Err(Error::User(format!(
+            "this build needs {n} threads at once ({threads} decoding threads, the reader, the \
+             model thread and ONNX Runtime's workers) but the system refused the {} ({e}): \
+             lower --threads, or raise the limit on processes (ulimit -u, the container's or \
+             cgroup's pids.max)",
+            ordinal(k + 1)
+        ))),
+    }
+}
+
+/// `1st`, `2nd`, `3rd`, `4th`, ...
+fn ordinal(k: usize) -> String {
+    let suffix = match (k % 10, k % 100) {
+        (1, n) if n != 11 => "st",
+        (2, n) if n != 12 => "nd",
+        (3, n) if n != 13 => "rd",
+        _ => "th",
+    };
+    format!("{k}{suffix}")
 }
 
 /// The key-value metadata every shard and rejected file carries.
