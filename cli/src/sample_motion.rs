@@ -12,9 +12,9 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
-use dataset::npz::{self, Array};
+use dataset::npz::Array;
 use pose::frame::Frame;
-use pose::{BODY_AXIS_ANGLE, POSE_DIM, Pose};
+use pose::{POSE_DIM, Pose};
 use serde::Serialize;
 use train::motion::MotionRun;
 use train::sampling::SampleConfig;
@@ -263,39 +263,9 @@ fn write_sample(
     })
 }
 
-/// AMASS's SMPL+H `poses` [T, 156] (root and 21 body joints as axis-angle, hands 0) and
-/// `trans` [T, 3], z up, of frames in the body frame `frame`; a frame whose rotations do not
-/// decode is NaN in `poses` (its translation kept). Also returns how many did not.
-fn smplh_rows(frames: &[Pose], frame: Frame) -> (Vec<f64>, Vec<f64>, usize) {
-    let n = frames.len();
-    let mut poses = vec![0f64; n * 156];
-    let mut trans = vec![0f64; n * 3];
-    let mut undecodable = 0;
-    for (f, p) in frames.iter().enumerate() {
-        let z_up = pose::frame::convert(p, frame, Frame::AmassZUp);
-        let row = &mut poses[f * 156..(f + 1) * 156];
-        match pose::to_smpl_axis_angle(&z_up) {
-            Some((root, body, t)) => {
-                for (o, v) in row.iter_mut().zip(root.iter().chain(body.iter())) {
-                    *o = *v as f64;
-                }
-                for k in 0..3 {
-                    trans[f * 3 + k] = t[k] as f64;
-                }
-            }
-            None => {
-                undecodable += 1;
-                row[..3 + BODY_AXIS_ANGLE].fill(f64::NAN);
-                for k in 0..3 {
-                    trans[f * 3 + k] = z_up[pose::TRANSLATION.start + k] as f64;
-                }
-            }
-        }
-    }
-    (poses, trans, undecodable)
-}
-
-/// Writes one motion as an AMASS `.npz`; returns the frames that do not decode.
+/// Writes one motion as an AMASS `.npz` ([`motion::amass::write`]) with tpp's own arrays
+/// after AMASS's: `pose6d` (the frames as sampled), the prompt and the settings; returns the
+/// frames that do not decode.
 fn write_amass(
     path: &Path,
     frames: &[Pose],
@@ -304,43 +274,16 @@ fn write_amass(
     settings: &str,
 ) -> Result<usize> {
     let n = frames.len();
-    let (poses, trans, undecodable) = smplh_rows(frames, frame);
     let pose6d: Vec<f32> = frames.iter().flatten().copied().collect();
     let strs = |s: &str| vec![s.to_string()];
-    let (gender, prompt, settings) = (strs("neutral"), strs(prompt), strs(settings));
+    let (prompt, settings) = (strs(prompt), strs(settings));
     let scalar = |data| Array::Str { data, scalar: true };
-    npz::write(
+    motion::amass::write(
         path,
+        frames,
+        frame,
+        FPS,
         &[
-            (
-                "poses",
-                Array::F64 {
-                    shape: &[n, 156],
-                    data: &poses,
-                },
-            ),
-            (
-                "trans",
-                Array::F64 {
-                    shape: &[n, 3],
-                    data: &trans,
-                },
-            ),
-            (
-                "betas",
-                Array::F64 {
-                    shape: &[16],
-                    data: &[0.0; 16],
-                },
-            ),
-            ("gender", scalar(&gender)),
-            (
-                "mocap_framerate",
-                Array::F64 {
-                    shape: &[],
-                    data: &[FPS],
-                },
-            ),
             (
                 "pose6d",
                 Array::F32 {
@@ -352,8 +295,7 @@ fn write_amass(
             ("settings", scalar(&settings)),
         ],
     )
-    .with_context(|| format!("writing {}", path.display()))?;
-    Ok(undecodable)
+    .with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]

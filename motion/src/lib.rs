@@ -13,6 +13,7 @@
 //! [`Reason`]. This crate draws no progress bar (a callback reports progress), reads no
 //! images and knows nothing of training.
 
+pub mod amass;
 pub mod humanml3d;
 pub mod resample;
 pub mod source;

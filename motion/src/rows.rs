@@ -287,7 +287,7 @@ fn read_source(
     let opened = resolve(&roots.amass, &row.amass_file(), AMASS)
         .and_then(|file| open_checked(&roots.amass, &file, AMASS).map(|f| (f, file)));
     let read = match opened {
-        Ok((f, file)) => source::read_amass(f, &file).map_err(|e| with_path(&shown, e)),
+        Ok((f, file)) => amass::read(f, &file).map_err(|e| with_path(&shown, e)),
         Err(PathProblem::Invalid(why)) => {
             return Err(rejected(
                 Reason::BadPath,

@@ -1,6 +1,5 @@
-//! Reading one motion source into SMPL frames: an AMASS `.npz` (SMPL+H `poses` [T, 156] or
-//! SMPL-X [T, 165]; the root and 21 body joints are `poses[:, :66]` in both) or a GTA-Human
-//! sequence converted to `.npz` (`global_orient` [n, 3], `body_pose` [n, 69], `transl` [n, 3],
+//! Reading one motion source into SMPL frames: a GTA-Human sequence converted to `.npz` (AMASS's
+//! own files are [`crate::amass`]'s) (`global_orient` [n, 3], `body_pose` [n, 69], `transl` [n, 3],
 //! `betas` [n, 10]) by `scripts/gta_to_npz.py`.
 
 use std::collections::BTreeMap;
@@ -27,7 +26,7 @@ pub struct Source {
     pub gender: Option<String>,
 }
 
-fn need<'a>(
+pub(crate) fn need<'a>(
     a: &'a BTreeMap<String, NpyArray>,
     keys: &[&'a str],
 ) -> Result<(&'a str, &'a NpyArray), String> {
@@ -36,7 +35,11 @@ fn need<'a>(
         .ok_or_else(|| format!("no array `{}`", keys.join("` or `")))
 }
 
-fn matrix(a: &NpyArray, name: &str, min_cols: usize) -> Result<(usize, usize, Vec<f64>), String> {
+pub(crate) fn matrix(
+    a: &NpyArray,
+    name: &str,
+    min_cols: usize,
+) -> Result<(usize, usize, Vec<f64>), String> {
     let v = a
         .to_f64()
         .ok_or_else(|| format!("`{name}` is not numeric"))?;
@@ -48,7 +51,7 @@ fn matrix(a: &NpyArray, name: &str, min_cols: usize) -> Result<(usize, usize, Ve
     }
 }
 
-fn first10(v: &[f64]) -> Result<[f32; 10], String> {
+pub(crate) fn first10(v: &[f64]) -> Result<[f32; 10], String> {
     if v.len() < 10 {
         return Err(format!(
             "`betas` has {} values, expected at least 10",
@@ -58,7 +61,7 @@ fn first10(v: &[f64]) -> Result<[f32; 10], String> {
     Ok(std::array::from_fn(|k| v[k] as f32))
 }
 
-fn check_finite(frames: &[SmplFrame]) -> Result<(), String> {
+pub(crate) fn check_finite(frames: &[SmplFrame]) -> Result<(), String> {
     for (i, f) in frames.iter().enumerate() {
         let all = f.root.iter().chain(f.body.iter().flatten()).chain(&f.trans);
         if all.clone().any(|v| !v.is_finite()) {
@@ -66,45 +69,6 @@ fn check_finite(frames: &[SmplFrame]) -> Result<(), String> {
         }
     }
     Ok(())
-}
-
-/// Reads an AMASS `.npz`, opened as `file` (`path` names it).
-pub fn read_amass(file: File, path: &Path) -> Result<Source, String> {
-    let a = dataset::npz::read_file(file, path, MAX_SOURCE_BYTES)
-        .map_err(|e| dataset::error_chain(&e))?;
-    let (_, poses) = need(&a, &["poses"])?;
-    let (t, c, poses) = matrix(poses, "poses", 3 * JOINTS)?;
-    let (_, trans) = need(&a, &["trans"])?;
-    let (tt, tc, trans) = matrix(trans, "trans", 3)?;
-    if tt != t {
-        return Err(format!("`poses` has {t} frames, `trans` {tt}"));
-    }
-    let (name, fps) = need(&a, &["mocap_framerate", "mocap_frame_rate"])?;
-    let fps = fps
-        .to_f64()
-        .and_then(|v| v.first().copied())
-        .filter(|v| v.is_finite() && *v > 0.0)
-        .ok_or_else(|| format!("`{name}` is not a positive number"))?;
-    let (_, betas) = need(&a, &["betas"])?;
-    let betas = first10(&betas.to_f64().ok_or("`betas` is not numeric")?)?;
-    let gender = a.get("gender").and_then(|g| g.to_str()).map(str::to_string);
-    let frames: Vec<SmplFrame> = (0..t)
-        .map(|i| {
-            let row = &poses[i * c..i * c + 3 * JOINTS];
-            SmplFrame {
-                root: [row[0], row[1], row[2]],
-                body: std::array::from_fn(|j| [row[3 + 3 * j], row[4 + 3 * j], row[5 + 3 * j]]),
-                trans: [trans[i * tc], trans[i * tc + 1], trans[i * tc + 2]],
-            }
-        })
-        .collect();
-    check_finite(&frames)?;
-    Ok(Source {
-        fps,
-        frames,
-        betas,
-        gender,
-    })
 }
 
 /// Reads a GTA-Human sequence converted to `.npz`, opened as `file`; `fps` is its capture rate (not recorded in
