@@ -161,14 +161,22 @@ pub(crate) fn sample_motions(
 ) -> Result<Vec<f32>, TrainError> {
     let b = lengths.len();
     let frames = lengths.iter().copied().max().unwrap_or(1);
-    let cond_kv = model.text_context(cond.tokens, cond.mask);
-    let null_kv = model.text_context(null.tokens, null.mask);
-    let mask = FrameMask::new(lengths, frames, device);
-    denoise(schedule, cfg, b * frames, rng, device, |x, s| {
-        let t = vec![s; b];
-        (
-            model.forward(x.clone(), &mask, &t, &cond_kv, cond.pooled.clone()),
-            model.forward(x, &mask, &t, &null_kv, null.pooled.clone()),
-        )
+    // Both texts in one batch: each step is one forward pass of 2b motions (the conditional
+    // ones first), their rows `b·F + f` then those of the same motions again.
+    let both = cond.stack(null);
+    let kv = model.text_context(both.tokens, both.mask);
+    let twice: Vec<usize> = lengths.iter().chain(lengths).copied().collect();
+    let mask = FrameMask::new(&twice, frames, device);
+    let n = b * frames;
+    denoise(schedule, cfg, n, rng, device, |x, s| {
+        let out = model.forward(
+            Tensor::cat(vec![x.clone(), x], 0),
+            &mask,
+            &vec![s; 2 * b],
+            &kv,
+            both.pooled.clone(),
+        );
+        let w = out.dims()[1];
+        (out.clone().slice([0..n, 0..w]), out.slice([n..2 * n, 0..w]))
     })
 }

@@ -879,6 +879,52 @@ mod tests {
         );
     }
 
+    #[test]
+    fn texts_of_other_lengths_stacked_give_each_row_what_it_gave_alone() {
+        // Sampling runs the conditional and the null text as one batch (TextBatch::stack):
+        // the shorter is padded, and must be masked away exactly.
+        let device = Device::flex();
+        let mut net = small().init(&device).expect("valid");
+        net.out = Conv2dConfig::new([32, 270], [1, 1]).init(&device);
+        let normal = burn::tensor::Distribution::Normal(0.0, 1.0);
+        let batch = |n: usize, l: usize| crate::text::TextBatch {
+            tokens: Tensor::<3>::random([n, l, 32], normal, &device),
+            mask: Tensor::<2, Bool>::from_data(
+                TensorData::new(vec![false; n * l], [n, l]),
+                &device,
+            ),
+            pooled: Tensor::<2>::random([n, 32], normal, &device),
+        };
+        let (a, b) = (batch(2, 5), batch(2, 2));
+        let x = Tensor::<2>::random([2, 135], normal, &device);
+        let t = [30, 700];
+        let alone = |tb: &crate::text::TextBatch| {
+            let kv = net.text_context(tb.tokens.clone(), tb.mask.clone());
+            net.forward_with(x.clone(), &t, &kv, tb.pooled.clone())
+        };
+        let (ya, yb) = (alone(&a), alone(&b));
+        let both = a.stack(b);
+        assert_eq!(both.tokens.dims(), [4, 5, 32]);
+        let kv = net.text_context(both.tokens, both.mask);
+        let y = net.forward_with(
+            Tensor::cat(vec![x.clone(), x], 0),
+            &[30, 700, 30, 700],
+            &kv,
+            both.pooled,
+        );
+        let scale = ya.clone().abs().max().into_scalar::<f32>();
+        assert!(scale > 1e-3, "the output must depend on the text");
+        let d1 = (y.clone().slice([0..2, 0..270]) - ya)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        let d2 = (y.slice([2..4, 0..270]) - yb)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(d1 < 1e-5 && d2 < 1e-5, "stacked rows differ: {d1}, {d2}");
+    }
+
     /// Collects, for every float parameter, whether its gradient exists and is non-zero.
     struct GradCheck<'a> {
         grads: &'a GradientsParams,

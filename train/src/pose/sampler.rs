@@ -113,14 +113,18 @@ pub(crate) fn sample_guided(
     device: &Device,
 ) -> Result<Vec<f32>, TrainError> {
     let n = cond.pooled.dims()[0];
-    // The text's keys and values do not change between steps: projected once.
-    let cond_kv = model.text_context(cond.tokens, cond.mask);
-    let null_kv = model.text_context(null.tokens, null.mask);
+    // Both texts in one batch, so each step is one forward pass of 2n rows (the conditional
+    // ones first); their keys and values do not change between steps: projected once.
+    let both = cond.stack(null);
+    let kv = model.text_context(both.tokens, both.mask);
     denoise(schedule, cfg, n, rng, device, |x, s| {
-        let t = vec![s; n];
-        (
-            model.forward_with(x.clone(), &t, &cond_kv, cond.pooled.clone()),
-            model.forward_with(x, &t, &null_kv, null.pooled.clone()),
-        )
+        let out = model.forward_with(
+            Tensor::cat(vec![x.clone(), x], 0),
+            &vec![s; 2 * n],
+            &kv,
+            both.pooled.clone(),
+        );
+        let w = out.dims()[1];
+        (out.clone().slice([0..n, 0..w]), out.slice([n..2 * n, 0..w]))
     })
 }
