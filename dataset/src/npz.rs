@@ -405,8 +405,11 @@ pub fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String
     Ok((NpyArray { shape, values }, decoded))
 }
 
-/// The header of an `.npy`: its dtype string, shape, element count and the data after it.
-fn parse_header(b: &[u8]) -> Result<(&str, Vec<usize>, usize, &[u8]), String> {
+/// An `.npy` header: its dtype string, shape, element count and the data after it.
+type Header<'a> = (&'a str, Vec<usize>, usize, &'a [u8]);
+
+/// The header of an `.npy`.
+fn parse_header(b: &[u8]) -> Result<Header<'_>, String> {
     if b.len() < 10 || !b.starts_with(b"\x93NUMPY") {
         return Err("not an .npy (no \\x93NUMPY magic)".into());
     }
