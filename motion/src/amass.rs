@@ -141,7 +141,7 @@ pub fn write(
             },
         ),
     ];
-    arrays.extend(extra.iter().map(|(k, a)| (*k, a.clone())));
+    arrays.extend(extra.iter().copied());
     npz::write(path, &arrays)?;
     Ok(undecodable)
 }
