@@ -115,7 +115,7 @@ impl Detector {
         manifest: DetectorManifest,
         opts: SessionOptions,
     ) -> Result<Self, Error> {
-        manifest.validate().map_err(Error::Manifest)?;
+        manifest.validate()?;
         let mut model = Model::load(env, name, bytes, opts)?;
         let (w, h) = (manifest.input.width as i64, manifest.input.height as i64);
         model.check_input(

@@ -1,5 +1,6 @@
 //! The detector's model manifest (TOML), as documented in `manifests/README.md`.
 
+use crate::detector::Error;
 use runtime::{Color, Normalize};
 use serde::{Deserialize, Serialize};
 
@@ -74,18 +75,25 @@ fn default_pad() -> u8 {
 
 impl DetectorManifest {
     /// Checks what serde cannot: the kind, positive sizes, non-zero std.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Error> {
         if self.kind != "detector" {
-            return Err(format!("kind is \"{}\", expected \"detector\"", self.kind));
+            return Err(Error::Manifest(format!(
+                "kind is \"{}\", expected \"detector\"",
+                self.kind
+            )));
         }
         if self.input.width == 0 || self.input.height == 0 {
-            return Err("input width and height must be positive".into());
+            return Err(Error::Manifest(
+                "input width and height must be positive".into(),
+            ));
         }
         if self.input.std.iter().any(|s| *s == 0.0 || !s.is_finite()) {
-            return Err("input std must be finite and non-zero".into());
+            return Err(Error::Manifest(
+                "input std must be finite and non-zero".into(),
+            ));
         }
         if self.input.mean.iter().any(|m| !m.is_finite()) {
-            return Err("input mean must be finite".into());
+            return Err(Error::Manifest("input mean must be finite".into()));
         }
         Ok(())
     }
@@ -144,6 +152,7 @@ name = "output0"
         assert!(
             m.validate()
                 .expect_err("must fail")
+                .to_string()
                 .contains("expected \"detector\"")
         );
     }

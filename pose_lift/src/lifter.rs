@@ -57,7 +57,7 @@ impl Lifter {
         manifest: LifterManifest,
         opts: SessionOptions,
     ) -> Result<Self, Error> {
-        let outputs = manifest.validate().map_err(Error::Manifest)?;
+        let outputs = manifest.validate()?;
         let mut model = Model::load(env, name, bytes, opts)?;
         let (w, h) = (manifest.input.width as i64, manifest.input.height as i64);
         model.check_input(

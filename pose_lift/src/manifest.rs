@@ -1,5 +1,6 @@
 //! The lifter's model manifest (TOML), as documented in `manifests/README.md`.
 
+use crate::lifter::Error;
 use runtime::{Color, Normalize};
 use serde::{Deserialize, Serialize};
 
@@ -126,24 +127,31 @@ pub enum PoseOutputs {
 
 impl LifterManifest {
     /// Checks what serde cannot, and returns the pose output layout.
-    pub fn validate(&self) -> Result<PoseOutputs, String> {
+    pub fn validate(&self) -> Result<PoseOutputs, Error> {
         if self.kind != "lifter" {
-            return Err(format!("kind is \"{}\", expected \"lifter\"", self.kind));
+            return Err(Error::Manifest(format!(
+                "kind is \"{}\", expected \"lifter\"",
+                self.kind
+            )));
         }
         if self.input.width == 0 || self.input.height == 0 {
-            return Err("input width and height must be positive".into());
+            return Err(Error::Manifest(
+                "input width and height must be positive".into(),
+            ));
         }
         if self.input.std.iter().any(|s| *s == 0.0 || !s.is_finite()) {
-            return Err("input std must be finite and non-zero".into());
+            return Err(Error::Manifest(
+                "input std must be finite and non-zero".into(),
+            ));
         }
         if self.input.mean.iter().any(|m| !m.is_finite()) {
-            return Err("input mean must be finite".into());
+            return Err(Error::Manifest("input mean must be finite".into()));
         }
         if !(self.input.crop_scale > 0.0 && self.input.crop_scale <= MAX_CROP_SCALE) {
-            return Err(format!(
+            return Err(Error::Manifest(format!(
                 "crop_scale = {} must be in (0, {MAX_CROP_SCALE}] (a multiple of the box's longer side)",
                 self.input.crop_scale
-            ));
+            )));
         }
         let o = &self.outputs;
         match (&o.global_orient, &o.body_pose, &o.pose) {
@@ -152,9 +160,9 @@ impl LifterManifest {
                 body_pose: b.clone(),
             }),
             (None, None, Some(p)) => Ok(PoseOutputs::Joined(p.clone())),
-            _ => Err(
+            _ => Err(Error::Manifest(
                 "[outputs] must name either global_orient and body_pose, or pose (not both)".into(),
-            ),
+            )),
         }
     }
 
@@ -204,7 +212,12 @@ camera = "pred_cam"
     fn refuses_both_or_neither_layout() {
         let both = HMR2.replace("betas = \"betas\"", "pose = \"p\"\nbetas = \"betas\"");
         let m: LifterManifest = toml::from_str(&both).expect("parses");
-        assert!(m.validate().expect_err("must fail").contains("either"));
+        assert!(
+            m.validate()
+                .expect_err("must fail")
+                .to_string()
+                .contains("either")
+        );
         let neither = HMR2.replace("global_orient = \"global_orient\"\n", "");
         let m: LifterManifest = toml::from_str(&neither).expect("parses");
         assert!(m.validate().is_err());
