@@ -121,16 +121,19 @@ pub(crate) fn run_settings(run: &Path) -> Result<(Normalization, Schedule), Trai
 }
 
 /// The denoising loop of every sampler: `rows` rows of pose channels from noise, where
-/// `predict(x, s)` gives the model's conditional and unconditional outputs at step `s`;
-/// guided v, then a DDIM step or a DDPM step with the learned variances of the respaced
-/// schedule. Returns the rows, normalised.
+/// `predict(x2, s)` runs the model once at step `s` on `x2`, the rows twice over (`2 × rows`:
+/// the conditional text's rows first, then the null text's, as [`TextBatch::stack`] lays the
+/// texts out); guided v, then a DDIM step or a DDPM step with the learned variances of the
+/// respaced schedule. Returns the rows, normalised.
+///
+/// [`TextBatch::stack`]: crate::text::TextBatch::stack
 pub(crate) fn denoise(
     schedule: &Schedule,
     cfg: &SampleConfig,
     rows: usize,
     rng: &mut Rng,
     device: &Device,
-    predict: impl Fn(Tensor<2>, usize) -> (Tensor<2>, Tensor<2>),
+    predict: impl Fn(Tensor<2>, usize) -> Tensor<2>,
 ) -> Result<Vec<f32>, TrainError> {
     let seq = timesteps(cfg.steps, schedule.steps);
     let steps = seq.len();
@@ -143,7 +146,10 @@ pub(crate) fn denoise(
     let mut x = normal(n * POSE_DIM);
     for (i, &s) in seq.iter().enumerate() {
         let t = vec![s; n];
-        let (out_c, out_u) = predict(x.clone(), s);
+        // One forward pass for both texts.
+        let out = predict(Tensor::cat(vec![x.clone(), x.clone()], 0), s);
+        let w = out.dims()[1];
+        let (out_c, out_u) = (out.clone().slice([0..n, 0..w]), out.slice([n..2 * n, 0..w]));
         let v = guide(
             out_u.slice([0..n, 0..POSE_DIM]),
             out_c.clone().slice([0..n, 0..POSE_DIM]),

@@ -95,34 +95,25 @@ impl TextBatch {
     /// `self`'s rows, then `other`'s, as one batch: the shorter token axis padded (zero
     /// tokens, masked), so that attention over it gives each row what it gave alone.
     pub fn stack(self, other: TextBatch) -> TextBatch {
-        let pad = |b: TextBatch, len: usize| -> (Tensor<3>, Tensor<2, Bool>) {
-            let [n, l, d] = b.tokens.dims();
+        let len = self.tokens.dims()[1].max(other.tokens.dims()[1]);
+        let pad = |tokens: Tensor<3>, mask: Tensor<2, Bool>| -> (Tensor<3>, Tensor<2, Bool>) {
+            let [n, l, d] = tokens.dims();
             if l == len {
-                return (b.tokens, b.mask);
+                return (tokens, mask);
             }
-            let device = b.tokens.device();
+            let device = tokens.device();
+            let more = TensorData::new(vec![true; n * (len - l)], [n, len - l]);
             (
-                Tensor::cat(vec![b.tokens, Tensor::zeros([n, len - l, d], &device)], 1),
-                Tensor::cat(
-                    vec![
-                        b.mask,
-                        Tensor::<2, Bool>::from_data(
-                            TensorData::new(vec![true; n * (len - l)], [n, len - l]),
-                            &device,
-                        ),
-                    ],
-                    1,
-                ),
+                Tensor::cat(vec![tokens, Tensor::zeros([n, len - l, d], &device)], 1),
+                Tensor::cat(vec![mask, Tensor::from_data(more, &device)], 1),
             )
         };
-        let len = self.tokens.dims()[1].max(other.tokens.dims()[1]);
-        let pooled = Tensor::cat(vec![self.pooled.clone(), other.pooled.clone()], 0);
-        let (ta, ma) = pad(self, len);
-        let (tb, mb) = pad(other, len);
+        let (ta, ma) = pad(self.tokens, self.mask);
+        let (tb, mb) = pad(other.tokens, other.mask);
         TextBatch {
             tokens: Tensor::cat(vec![ta, tb], 0),
             mask: Tensor::cat(vec![ma, mb], 0),
-            pooled,
+            pooled: Tensor::cat(vec![self.pooled, other.pooled], 0),
         }
     }
 }

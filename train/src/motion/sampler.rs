@@ -167,16 +167,7 @@ pub(crate) fn sample_motions(
     let kv = model.text_context(both.tokens, both.mask);
     let twice: Vec<usize> = lengths.iter().chain(lengths).copied().collect();
     let mask = FrameMask::new(&twice, frames, device);
-    let n = b * frames;
-    denoise(schedule, cfg, n, rng, device, |x, s| {
-        let out = model.forward(
-            Tensor::cat(vec![x.clone(), x], 0),
-            &mask,
-            &vec![s; 2 * b],
-            &kv,
-            both.pooled.clone(),
-        );
-        let w = out.dims()[1];
-        (out.clone().slice([0..n, 0..w]), out.slice([n..2 * n, 0..w]))
+    denoise(schedule, cfg, b * frames, rng, device, |x2, s| {
+        model.forward(x2, &mask, &vec![s; 2 * b], &kv, both.pooled.clone())
     })
 }

@@ -117,14 +117,7 @@ pub(crate) fn sample_guided(
     // ones first); their keys and values do not change between steps: projected once.
     let both = cond.stack(null);
     let kv = model.text_context(both.tokens, both.mask);
-    denoise(schedule, cfg, n, rng, device, |x, s| {
-        let out = model.forward_with(
-            Tensor::cat(vec![x.clone(), x], 0),
-            &vec![s; 2 * n],
-            &kv,
-            both.pooled.clone(),
-        );
-        let w = out.dims()[1];
-        (out.clone().slice([0..n, 0..w]), out.slice([n..2 * n, 0..w]))
+    denoise(schedule, cfg, n, rng, device, |x2, s| {
+        model.forward_with(x2, &vec![s; 2 * n], &kv, both.pooled.clone())
     })
 }
