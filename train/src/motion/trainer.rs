@@ -207,7 +207,7 @@ fn open_run(
     encoder: &TextEncoder,
     text_dir: &Path,
     device: &Device,
-) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
+) -> Result<(RunState<MotionUNet>, HeldMotions), TrainError> {
     let spatial_cfg: PoseUNetConfig = read_json(&init.join(crate::run::files::CONFIG))?;
     let model_cfg = MotionUNetConfig::of(spatial_cfg);
     model_cfg.validate()?;
@@ -253,7 +253,7 @@ fn open_run(
 fn open_fresh(
     run: &Path,
     o: Opening<'_>,
-) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
+) -> Result<(RunState<MotionUNet>, HeldMotions), TrainError> {
     let (cfg, device) = (o.cfg, o.device);
     let scan = o.scan(cfg.val_share)?;
     let norm = scan.norm;
@@ -281,7 +281,6 @@ fn open_fresh(
             start: 0,
             skipped: 0,
         },
-        o.model_cfg,
         (scan.split, scan.held_out),
     ))
 }
@@ -291,7 +290,7 @@ fn open_fresh(
 fn open_resumed(
     run: &Path,
     o: &Opening<'_>,
-) -> Result<(RunState<MotionUNet>, MotionUNetConfig, HeldMotions), TrainError> {
+) -> Result<(RunState<MotionUNet>, HeldMotions), TrainError> {
     let split = crate::run::files::DataRecord::check(run, &o.all)?;
     check_resumed_config(run, o.cfg)?;
     let saved: MotionUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
@@ -345,7 +344,6 @@ fn open_resumed(
             start: ck.step,
             skipped: ck.skipped,
         },
-        saved,
         held,
     ))
 }
@@ -406,7 +404,7 @@ fn step(
 
 /// Everything checked before a run starts, on every rank: the inputs, the settings (stage 2's
 /// default lr), that all ranks agree; the stage-1 run's text encoder (from `text_dir` when
-/// given) and its folder.
+/// given) and its folder, and the motion model the stage-1 run's config gives.
 #[allow(clippy::too_many_arguments)]
 fn prepare(
     data: &MotionData,
@@ -417,7 +415,7 @@ fn prepare(
     text_dir: Option<&Path>,
     device: &Device,
     world: &World,
-) -> Result<(TrainConfig, PathBuf, TextEncoder), TrainError> {
+) -> Result<(TrainConfig, PathBuf, TextEncoder, MotionUNetConfig), TrainError> {
     check_init(init)?;
     let spatial: PoseUNetConfig = read_json(&init.join(crate::run::files::CONFIG))?;
     // Unset, stage 2's lr is a third of stage 1's for its network (fine-tuning: at stage 1's
@@ -432,7 +430,7 @@ fn prepare(
     let text_dir = text_dir.unwrap_or(&recorded.dir).to_path_buf();
     // Loaded as sampling loads a run's encoder: found by the record, refused if it is another.
     let encoder = crate::sampling::load_encoder(init, Some(&text_dir), device)?;
-    Ok((cfg, text_dir, encoder))
+    Ok((cfg, text_dir, encoder, MotionUNetConfig::of(spatial)))
 }
 
 /// Trains (or resumes) a stage-2 run in `run`, starting from the stage-1 run `init`, on
@@ -452,12 +450,12 @@ pub fn train_motion(
         world,
         on_log,
     } = job;
-    let (cfg, text_dir, encoder) = prepare(data, init, run, cfg, mcfg, text_dir, device, world)?;
+    let (cfg, text_dir, encoder, model_cfg) =
+        prepare(data, init, run, cfg, mcfg, text_dir, device, world)?;
     let cfg = &cfg;
-    let model_cfg = MotionUNetConfig::of(read_json(&init.join(crate::run::files::CONFIG))?);
     let (root, held) = match world.is_root() {
         true => {
-            let (st, _, held) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
+            let (st, held) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
             (Some(st), Some(held))
         }
         false => (None, None),
