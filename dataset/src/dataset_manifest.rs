@@ -137,13 +137,7 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
         detail,
     };
     if std::fs::symlink_metadata(path).is_err() && is_pattern(path) {
-        let pattern = path.to_string_lossy();
-        let mut files: Vec<PathBuf> = glob::glob(&pattern)
-            .map_err(|e| invalid(format!("not a valid glob pattern ({e})")))?
-            .filter_map(Result::ok)
-            .filter(|p| p.is_file())
-            .collect();
-        files.sort();
+        let files = expand_pattern(path).map_err(invalid)?;
         if files.is_empty() {
             return Err(invalid("the pattern matches no file".into()));
         }
@@ -189,8 +183,59 @@ pub fn resolve(path: &Path) -> Result<Dataset, Error> {
     Ok(Dataset::Files(path.to_path_buf(), files))
 }
 
-/// How deep [`parquet_files`] looks below the folder it is given.
+/// How deep [`parquet_files`] (and a `**` pattern) looks below the folder it is given.
 const MAX_DEPTH: usize = 16;
+
+/// The files a glob pattern matches, sorted. The walk starts at the pattern's literal
+/// folder, goes only as deep as the pattern does (16 levels for `**`) and does not follow
+/// links to folders, so that a link loop cannot make it run for ever (the glob crate's own
+/// walk follows them: two links to `..` took minutes); links to files match as files.
+fn expand_pattern(path: &Path) -> Result<Vec<PathBuf>, String> {
+    let text = path.to_string_lossy();
+    let pattern =
+        glob::Pattern::new(&text).map_err(|e| format!("not a valid glob pattern ({e})"))?;
+    let parts: Vec<&std::ffi::OsStr> = path.iter().collect();
+    let literal = parts
+        .iter()
+        .take_while(|c| !is_pattern(Path::new(c)))
+        .count();
+    // Empty for a pattern of bare names: read as `.`, joined as the pattern spells them.
+    let base: PathBuf = parts[..literal].iter().collect();
+    let deep = parts[literal..]
+        .iter()
+        .any(|c| c.to_string_lossy().contains("**"));
+    let levels = if deep {
+        MAX_DEPTH
+    } else {
+        parts.len() - literal
+    };
+    let options = glob::MatchOptions {
+        require_literal_separator: true,
+        ..glob::MatchOptions::new()
+    };
+    let mut files = Vec::new();
+    let mut stack = vec![(base, 1)];
+    while let Some((dir, level)) = stack.pop() {
+        let listed = match dir.as_os_str().is_empty() {
+            true => std::fs::read_dir("."),
+            false => std::fs::read_dir(&dir),
+        };
+        let Ok(entries) = listed else {
+            continue;
+        };
+        for e in entries.filter_map(Result::ok) {
+            let p = dir.join(e.file_name());
+            let is_dir = e.file_type().is_ok_and(|t| t.is_dir());
+            if is_dir && level < levels {
+                stack.push((p, level + 1));
+            } else if !is_dir && p.is_file() && pattern.matches_path_with(&p, options) {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    Ok(files)
+}
 
 /// The `.parquet` files under `dir`, as pyarrow's and DuckDB's dataset readers find them:
 /// in subfolders too, sorted by path within each folder (files before subfolders), names
@@ -233,6 +278,53 @@ fn parquet_files(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) -> Result<(),
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pattern_matches_as_glob_does_without_following_folder_links() {
+        let d = tempfile::tempdir().expect("tmp");
+        let root = d.path();
+        for rel in [
+            "a.parquet",
+            "x/b.parquet",
+            "x/y/c.parquet",
+            "x/notes.txt",
+            "z/d.parquet",
+        ] {
+            let p = root.join(rel);
+            std::fs::create_dir_all(p.parent().expect("parent")).expect("mkdir");
+            std::fs::write(&p, b"x").expect("write");
+        }
+        // Two links to `..` and one to `.`: glob's walk of `**` took minutes on these.
+        for (link, to) in [("x/l1", ".."), ("x/l2", ".."), ("x/y/l3", ".")] {
+            std::os::unix::fs::symlink(to, root.join(link)).expect("link");
+        }
+        std::os::unix::fs::symlink(root.join("z/d.parquet"), root.join("x/e.parquet"))
+            .expect("link");
+        let names = |pattern: &str| -> Vec<String> {
+            expand_pattern(&root.join(pattern))
+                .expect("pattern")
+                .iter()
+                .map(|p| p.strip_prefix(root).expect("inside").display().to_string())
+                .collect()
+        };
+        assert_eq!(
+            names("**/*.parquet"),
+            [
+                "a.parquet",
+                "x/b.parquet",
+                "x/e.parquet",
+                "x/y/c.parquet",
+                "z/d.parquet"
+            ]
+        );
+        assert_eq!(
+            names("*/*.parquet"),
+            ["x/b.parquet", "x/e.parquet", "z/d.parquet"]
+        );
+        assert_eq!(names("x/*/c.parquet"), ["x/y/c.parquet"]);
+        assert!(names("*.txt").is_empty());
+        assert!(expand_pattern(Path::new("[")).is_err());
+    }
 
     #[test]
     fn a_plain_folder_gives_its_parquet_files_in_subfolders_as_pyarrow_finds_them() {

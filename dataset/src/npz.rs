@@ -8,6 +8,32 @@
 
 use std::path::Path;
 
+impl Values {
+    /// Makes room for `n` elements in all (the decoded size is checked before).
+    fn reserve(&mut self, n: usize) {
+        match self {
+            Values::F64(v) => v.reserve(n),
+            Values::F32(v) => v.reserve(n),
+            Values::I64(v) => v.reserve(n),
+            Values::Bool(v) => v.reserve(n),
+            Values::Str(v) => v.reserve(n),
+            Values::Unsupported(_) => {}
+        }
+    }
+
+    /// Appends `more`, decoded as `self` was (the same dtype).
+    fn extend(&mut self, more: Values) {
+        match (self, more) {
+            (Values::F64(v), Values::F64(m)) => v.extend(m),
+            (Values::F32(v), Values::F32(m)) => v.extend(m),
+            (Values::I64(v), Values::I64(m)) => v.extend(m),
+            (Values::Bool(v), Values::Bool(m)) => v.extend(m),
+            (Values::Str(v), Values::Str(m)) => v.extend(m),
+            _ => {}
+        }
+    }
+}
+
 /// One array of an `.npz` file.
 #[derive(Debug, Clone, Copy)]
 pub enum Array<'a> {
@@ -206,13 +232,17 @@ pub struct NpyArray {
 }
 
 impl NpyArray {
-    /// The values as f64 (floats and integers), or `None`.
-    pub fn to_f64(&self) -> Option<Vec<f64>> {
+    /// The values as f64 (floats and integers), or `None`: borrowed when they are f64
+    /// already (AMASS's `poses` are), so reading a file does not hold its largest array twice.
+    pub fn to_f64(&self) -> Option<std::borrow::Cow<'_, [f64]>> {
+        use std::borrow::Cow;
         match &self.values {
-            Values::F64(v) => Some(v.clone()),
-            Values::F32(v) => Some(v.iter().map(|&x| x as f64).collect()),
-            Values::I64(v) => Some(v.iter().map(|&x| x as f64).collect()),
-            Values::Bool(v) => Some(v.iter().map(|&x| f64::from(u8::from(x))).collect()),
+            Values::F64(v) => Some(Cow::Borrowed(v)),
+            Values::F32(v) => Some(Cow::Owned(v.iter().map(|&x| x as f64).collect())),
+            Values::I64(v) => Some(Cow::Owned(v.iter().map(|&x| x as f64).collect())),
+            Values::Bool(v) => Some(Cow::Owned(
+                v.iter().map(|&x| f64::from(u8::from(x))).collect(),
+            )),
             _ => None,
         }
     }
@@ -269,8 +299,9 @@ pub enum ReadError {
     },
 }
 
-/// Reads every array of the `.npz` at `path`; its arrays may take at most `max_bytes` at any
-/// time, inflated and decoded together (see [`parse_npy_within`]).
+/// Reads every array of the `.npz` at `path`; their decoded values may take at most
+/// `max_bytes` together (see [`read_npy_within`]), and reading one costs only its values and
+/// a chunk of [`CHUNK_BYTES`] more.
 pub fn read(
     path: &Path,
     max_bytes: u64,
@@ -289,7 +320,6 @@ pub fn read_file(
     path: &Path,
     max_bytes: u64,
 ) -> Result<std::collections::BTreeMap<String, NpyArray>, ReadError> {
-    use std::io::Read;
     if !file.metadata().is_ok_and(|m| m.is_file()) {
         return Err(ReadError::Io {
             path: path.to_path_buf(),
@@ -311,26 +341,10 @@ pub fn read_file(
             name: name.clone(),
             detail,
         };
-        if entry.size() > budget {
-            return Err(bad(format!(
-                "{} bytes uncompressed, more than the {max_bytes} an .npz may hold here",
-                entry.size()
-            )));
-        }
-        let mut bytes = Vec::with_capacity(entry.size() as usize);
-        (&mut entry)
-            .take(budget + 1)
-            .read_to_end(&mut bytes)
-            .map_err(|e| bad(format!("cannot inflate: {e}")))?;
-        if bytes.len() as u64 > budget {
-            return Err(bad(format!(
-                "more than the {max_bytes} bytes an .npz may hold here"
-            )));
-        }
-        budget -= bytes.len() as u64;
-        // The decoded values count too (the raw bytes are dropped after each array).
-        let (array, decoded) = parse_npy_within(&bytes, budget).map_err(bad)?;
-        budget = (budget + bytes.len() as u64).saturating_sub(decoded);
+        // Streamed: the header first, then the data a chunk at a time straight into the
+        // decoded values, so an array is never held twice (inflated and decoded).
+        let (array, decoded) = read_npy_within(&mut entry, budget).map_err(bad)?;
+        budget -= decoded;
         out.insert(name.clone(), array);
     }
     Ok(out)
@@ -360,11 +374,27 @@ pub fn parse_npy(b: &[u8]) -> Result<NpyArray, String> {
 /// one-byte strings cannot ask for a billion `String`s.
 pub(crate) const MAX_STRINGS: usize = 4096;
 
-/// [`parse_npy`], refusing an array whose decoded values would take more than `budget` bytes
-/// (integers are widened to i64: a `u1` array takes 8 bytes an element); also returns what
-/// they take.
+/// [`parse_npy`], refusing an array whose decoded values would take more than `budget` bytes;
+/// also returns what they take.
 pub(crate) fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64), String> {
-    let (descr, shape, n, body) = parse_header(b)?;
+    read_npy_within(&mut &b[..], budget)
+}
+
+/// The bytes of data read (and decoded) at a time.
+pub const CHUNK_BYTES: usize = 1 << 20;
+/// The longest `.npy` header read (numpy writes well under 1 KiB).
+pub const MAX_NPY_HEADER_BYTES: usize = 64 << 10;
+
+/// Reads one `.npy` from `r`, refusing an array whose decoded values would take more than
+/// `budget` bytes (integers are widened to i64: a `u1` array takes 8 bytes an element); also
+/// returns what they take. The header is checked before any data is read; the data is read
+/// [`CHUNK_BYTES`] at a time into the values, so memory is the values and one chunk.
+pub(crate) fn read_npy_within(
+    r: &mut dyn std::io::Read,
+    budget: u64,
+) -> Result<(NpyArray, u64), String> {
+    let head = read_header_bytes(r)?;
+    let (descr, shape, n, _) = parse_header(&head)?;
     let t = Dtype::parse(descr)?;
     let (kind, width, item) = (t.kind, t.width, t.item);
     let need = n.checked_mul(item).ok_or("array too large")?;
@@ -374,13 +404,8 @@ pub(crate) fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64),
             true => format!("{descr}, {n} strings (more than {MAX_STRINGS}: not decoded)"),
             false => descr.to_string(),
         };
-        return Ok((
-            NpyArray {
-                shape,
-                values: Values::Unsupported(why),
-            },
-            0,
-        ));
+        let values = Values::Unsupported(why);
+        return Ok((NpyArray { shape, values }, 0));
     }
     let per = match (kind, width) {
         ('f', w) => w as u64,
@@ -395,14 +420,67 @@ pub(crate) fn parse_npy_within(b: &[u8], budget: u64) -> Result<(NpyArray, u64),
              of what an .npz may take here"
         ));
     }
-    if body.len() < need {
+    let mut values = decode(&[], t, descr);
+    values.reserve(n);
+    let step = (CHUNK_BYTES / item).max(1) * item;
+    let mut chunk = vec![0u8; step.min(need)];
+    let mut got = 0;
+    while got < need {
+        let len = step.min(need - got);
+        let filled = read_full(r, &mut chunk[..len]);
+        if filled < len {
+            return Err(format!(
+                "{} data bytes, the header needs {need}",
+                got + filled
+            ));
+        }
+        values.extend(decode(&chunk[..len], t, descr));
+        got += len;
+    }
+    Ok((NpyArray { shape, values }, decoded))
+}
+
+/// The magic, version, length and header dict of an `.npy`, read from `r` (at most
+/// [`MAX_NPY_HEADER_BYTES`] of header).
+fn read_header_bytes(r: &mut dyn std::io::Read) -> Result<Vec<u8>, String> {
+    let mut head = vec![0u8; 10];
+    if read_full(r, &mut head) < 10 || !head.starts_with(b"\x93NUMPY") {
+        return Err("not an .npy (no \\x93NUMPY magic)".into());
+    }
+    let len = match head[6] {
+        1 => u16::from_le_bytes([head[8], head[9]]) as usize,
+        2 | 3 => {
+            head.resize(12, 0);
+            if read_full(r, &mut head[10..]) < 2 {
+                return Err("truncated or non-text header".into());
+            }
+            u32::from_le_bytes([head[8], head[9], head[10], head[11]]) as usize
+        }
+        v => return Err(format!("unknown .npy version {v}")),
+    };
+    if len > MAX_NPY_HEADER_BYTES {
         return Err(format!(
-            "{} data bytes, the header needs {need}",
-            body.len()
+            "a header of {len} bytes, more than the {MAX_NPY_HEADER_BYTES} read"
         ));
     }
-    let values = decode(&body[..need], t, descr);
-    Ok((NpyArray { shape, values }, decoded))
+    let start = head.len();
+    head.resize(start + len, 0);
+    if read_full(r, &mut head[start..]) < len {
+        return Err("truncated or non-text header".into());
+    }
+    Ok(head)
+}
+
+/// Reads into `buf` until it is full or `r` ends (or fails); returns the bytes read.
+fn read_full(r: &mut dyn std::io::Read, buf: &mut [u8]) -> usize {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..]) {
+            Ok(0) | Err(_) => break,
+            Ok(k) => n += k,
+        }
+    }
+    n
 }
 
 /// An `.npy` header: its dtype string, shape, element count and the data after it.
@@ -714,12 +792,29 @@ mod tests {
             data: &data,
         };
         write(&path, &[("a", a), ("b", a)]).expect("write");
-        // Each array needs its inflated bytes and its 8,000 decoded at once; a's decoded
-        // values stay while b is read.
-        let peak = 8000 + npy(&a).len() as u64 + 8000;
+        // Streamed, an array costs only its 8,000 decoded bytes (never its inflated bytes
+        // too); a's values stay while b is read.
+        let peak = 8000 + 8000;
         let e = read(&path, peak - 1).expect_err("over");
         assert!(e.to_string().contains("array `b`"), "{e}");
         assert_eq!(read(&path, peak).expect("fits").len(), 2);
+    }
+
+    #[test]
+    fn arrays_larger_than_a_chunk_are_read_whole_and_in_order_and_truncations_are_named() {
+        // Several chunks of distinct f64 values, the last one short.
+        let n = CHUNK_BYTES * 7 / 16 + 3;
+        let f: Vec<f64> = (0..n).map(|i| i as f64 * 0.5 - 7.0).collect();
+        let arr = Array::F64 {
+            shape: &[n],
+            data: &f,
+        };
+        let (a, used) = parse_npy_within(&npy(&arr), u64::MAX).expect("read");
+        assert_eq!((&a.values, used), (&Values::F64(f.clone()), 8 * n as u64));
+        let mut b = npy(&arr);
+        b.truncate(b.len() - 9);
+        let e = parse_npy_within(&b, u64::MAX).expect_err("short");
+        assert!(e.contains(&format!("the header needs {}", 8 * n)), "{e}");
     }
 
     #[test]

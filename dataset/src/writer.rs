@@ -87,7 +87,6 @@ pub fn create_temporary(tmp: &Path) -> Result<File, Error> {
         .map_err(io("create", tmp))
 }
 
-/// Makes a rename in `dir` durable.
 /// The folder a file is in; `.` for a bare file name (whose `parent()` is the empty path).
 pub fn folder_of(path: &Path) -> &Path {
     match path.parent() {
@@ -96,6 +95,20 @@ pub fn folder_of(path: &Path) -> &Path {
     }
 }
 
+/// Why `out`, given as an output folder (`--out` of build, import or training), cannot be
+/// one: it is there and is not a folder ("a file", or "not a folder" for a device, a FIFO, a
+/// socket). `None` when it is a folder or is not there (the command creates it). Every
+/// command asks this before it writes, so that such an `--out` is a user error (exit 1),
+/// never an I/O failure.
+pub fn not_a_folder(out: &Path) -> Option<&'static str> {
+    match fs::metadata(out) {
+        Ok(m) if m.is_file() => Some("a file"),
+        Ok(m) if !m.is_dir() => Some("not a folder"),
+        _ => None,
+    }
+}
+
+/// Makes a rename in `dir` durable.
 fn sync_dir(dir: &Path) -> Result<(), Error> {
     File::open(dir)
         .and_then(|d| d.sync_all())

@@ -10,7 +10,10 @@ use eval::features::{self, FEET_THRESHOLD, Frame, JOINTS};
 fn load(path: &str) -> (Vec<usize>, Vec<f64>) {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{path}: {e}"));
     let a = dataset::npz::parse_npy(&bytes).unwrap_or_else(|e| panic!("{path}: {e}"));
-    (a.shape.clone(), a.to_f64().expect("a float array"))
+    (
+        a.shape.clone(),
+        a.to_f64().expect("a float array").into_owned(),
+    )
 }
 
 fn main() {

@@ -13,7 +13,7 @@ use eval::features::{self, FEET_THRESHOLD, Frame, JOINTS};
 fn load(path: &Path) -> (Vec<usize>, Vec<f64>) {
     let bytes = std::fs::read(path).expect("npy");
     let a = dataset::npz::parse_npy(&bytes).expect("parse");
-    (a.shape.clone(), a.to_f64().expect("floats"))
+    (a.shape.clone(), a.to_f64().expect("floats").into_owned())
 }
 
 fn frames(v: &[f64]) -> Vec<Frame> {

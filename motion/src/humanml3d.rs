@@ -53,6 +53,8 @@ pub(crate) type IndexRecord = Result<IndexRow, (u64, String)>;
 pub(crate) const MAX_INDEX_BYTES: u64 = 64 << 20;
 /// The largest split file read (`train.txt` is 160 KB).
 pub const MAX_SPLIT_BYTES: u64 = 16 << 20;
+/// The longest `source_path` or `new_name` taken (Linux's `PATH_MAX`).
+pub(crate) const MAX_FIELD_BYTES: usize = 4096;
 /// The largest caption file read (HumanML3D's are under 2 KB).
 pub const MAX_TEXT_BYTES: u64 = 1 << 20;
 
@@ -77,6 +79,7 @@ pub(crate) fn read_index(bytes: &[u8], path: &Path) -> Result<Vec<IndexRecord>, 
         col("new_name")?,
     );
     let mut out = Vec::new();
+    let mut names = HashMap::new();
     for (i, rec) in r.records().enumerate() {
         let row = i as u64 + 1;
         let rec = match rec {
@@ -88,15 +91,38 @@ pub(crate) fn read_index(bytes: &[u8], path: &Path) -> Result<Vec<IndexRecord>, 
         };
         let field = |k: usize| rec.get(k).map(str::trim);
         let parse = |k: usize| field(k).and_then(|v| v.parse::<i64>().ok());
+        // A path or name this long is no file's: refused before it reaches a message or a
+        // rejected row (which it would otherwise be copied into).
+        if let Some(long) = [src, name]
+            .into_iter()
+            .find(|&k| field(k).is_some_and(|v| v.len() > MAX_FIELD_BYTES))
+        {
+            let n = field(long).map_or(0, str::len);
+            out.push(Err((
+                row,
+                format!(
+                    "field {} holds {n} bytes, more than the {MAX_FIELD_BYTES} a path or name may",
+                    long + 1
+                ),
+            )));
+            continue;
+        }
         match (field(src), parse(start), parse(end), field(name)) {
             (Some(s), Some(a), Some(b), Some(n)) if !s.is_empty() && !n.is_empty() => {
-                out.push(Ok(IndexRow {
-                    row,
-                    source_path: s.to_string(),
-                    start: a,
-                    end: b,
-                    name: n.strip_suffix(".npy").unwrap_or(n).to_string(),
-                }))
+                let name = n.strip_suffix(".npy").unwrap_or(n).to_string();
+                match name_problem(&name, &names) {
+                    Some(why) => out.push(Err((row, why))),
+                    None => {
+                        names.insert(name.clone(), row);
+                        out.push(Ok(IndexRow {
+                            row,
+                            source_path: s.to_string(),
+                            start: a,
+                            end: b,
+                            name,
+                        }))
+                    }
+                }
             }
             _ => out.push(Err((
                 row,
@@ -105,6 +131,28 @@ pub(crate) fn read_index(bytes: &[u8], path: &Path) -> Result<Vec<IndexRecord>, 
         }
     }
     Ok(out)
+}
+
+/// Why `new_name` cannot name examples: keys are `<name>`, `M<name>` (the mirror), either
+/// with `@<from>-<to>`, and `gta/<file>`, so these rules make every key unique by
+/// construction (`names`: the names of the rows before, with their row).
+fn name_problem(name: &str, names: &HashMap<String, u64>) -> Option<String> {
+    if let Some(first) = names.get(name) {
+        return Some(format!(
+            "new_name {name} is also row {first}'s: keys must be unique"
+        ));
+    }
+    if name.starts_with('M') {
+        return Some(format!(
+            "new_name {name} starts with M, which names the mirrored examples"
+        ));
+    }
+    if name.starts_with("gta/") || name.contains(['@', '#']) {
+        return Some(format!(
+            "new_name {name} holds `@` or `#` or starts with gta/, which keys use for clips, text lines and GTA-Human"
+        ));
+    }
+    None
 }
 
 /// HumanML3D's down-sampling stride for a source rate: `int(fps / 20)` (59.99 → 2: its
@@ -182,14 +230,32 @@ mod tests {
             "source_path,start_frame,end_frame,new_name\n\
              ./pose_data/KIT/3/kick_high_left02_poses.npy,0,117,000000.npy\n\
              ./pose_data/humanact12/humanact12/P11.npy,0,-1,000001.npy\n\
-             ./pose_data/KIT/x.npy,zero,10,000002.npy\n",
+             ./pose_data/KIT/x.npy,zero,10,000002.npy\n\
+             ./pose_data/KIT/y.npy,0,10,000000.npy\n\
+             ./pose_data/KIT/y.npy,0,10,M000003.npy\n\
+             ./pose_data/KIT/y.npy,0,10,000004@0-10.npy\n\
+             ./pose_data/KIT/y.npy,0,10,gta/seq.npy\n",
         )
         .expect("write");
+        let mut bytes = std::fs::read(&p).expect("read");
+        bytes.extend(format!("./pose_data/KIT/y.npy,0,10,{}\n", "7".repeat(5000)).as_bytes());
+        std::fs::write(&p, bytes).expect("write");
         let rows = read_index(&std::fs::read(&p).expect("read"), &p).expect("index");
         let r = rows[0].as_ref().expect("row");
         assert_eq!((r.row, r.dataset(), r.name.as_str()), (1, "KIT", "000000"));
         assert_eq!(r.amass_file(), "KIT/3/kick_high_left02_poses.npz");
         assert_eq!(rows[1].as_ref().expect("row").dataset(), "humanact12");
         assert_eq!(rows[2].as_ref().expect_err("bad").0, 3);
+        // Names that would give a key another row's examples have: refused by row.
+        let why = |i: usize| rows[i].as_ref().expect_err("refused").1.clone();
+        assert!(why(3).contains("also row 1's"), "{}", why(3));
+        assert!(why(4).contains("starts with M"), "{}", why(4));
+        assert!(why(5).contains("`@`"), "{}", why(5));
+        assert!(why(6).contains("gta/"), "{}", why(6));
+        assert!(
+            why(7).contains("field 4 holds 5000 bytes") && why(7).len() < 200,
+            "{}",
+            why(7)
+        );
     }
 }

@@ -183,11 +183,24 @@ fn read_inputs(cfg: &ImportConfig, roots: &Roots) -> Result<Inputs> {
         index,
         index_bytes,
         splits: humanml3d::read_splits(&roots.humanml3d).map_err(Error::User)?,
-        gta_files: match &roots.gta {
-            Some(d) => npz_files(d)?,
-            None => Vec::new(),
+        gta_files: match (&roots.gta, &cfg.gta) {
+            (Some(d), Some(shown)) => gta_files(d, shown)?,
+            _ => Vec::new(),
         },
     })
+}
+
+/// The `.npz` files under `--gta`; none is an error, since an import that was asked for
+/// GTA-Human and silently took nothing of it (the raw pickles, say) looks like success.
+fn gta_files(root: &Path, shown: &Path) -> Result<Vec<PathBuf>> {
+    let files = npz_files(root)?;
+    if files.is_empty() {
+        return Err(Error::User(format!(
+            "--gta {}: no .npz file in it or below it (GTA-Human ships pickles: convert them with `python3 scripts/gta_to_npz.py` first)",
+            shown.display()
+        )));
+    }
+    Ok(files)
 }
 
 /// Runs an import, reporting progress after every chunk of sources.

@@ -35,6 +35,12 @@ pub(crate) fn remove_own(out: &Path, rel: &str) -> Result<()> {
 /// names them, go). Anything else is refused before a file is written; a file of another name
 /// is never deleted, and one named like a shard that no import of this folder wrote is refused.
 pub(crate) fn claim(out: &Path) -> Result<ImportLock> {
+    if let Some(kind) = dataset::not_a_folder(out) {
+        return Err(Error::User(format!(
+            "--out {} is {kind}; give a folder (it is created if missing)",
+            out.display()
+        )));
+    }
     let names: Vec<String> = match std::fs::read_dir(out) {
         Ok(entries) => entries
             .flatten()

@@ -243,10 +243,17 @@ pub(crate) fn try_import_row(
     out: &mut Outcome,
 ) -> std::result::Result<(), RowRejected> {
     let name = row.name.clone();
-    if row.dataset() == "humanact12" || row.end < 0 {
+    if row.dataset() == "humanact12" {
         return Err(rejected(
             Reason::NoSmpl,
             "HumanAct12 ships joint positions only (no SMPL parameters)",
+        ));
+    }
+    if row.start < 0 || row.end < 0 {
+        // Only HumanAct12's rows carry -1; elsewhere it is a broken row, not a missing body.
+        return Err(rejected(
+            Reason::BadFrameRange,
+            format!("frames {}:{}: a negative frame", row.start, row.end),
         ));
     }
     let src = read_source(cfg, roots, row)?;
@@ -318,7 +325,8 @@ fn cut_clip(
     if stride == 0 {
         return Err(rejected(
             Reason::LowFrameRate,
-            format!("{} fps, under {}", src.fps, humanml3d::FPS),
+            // `{:?}`: 1e300 is written "1e300", where `{}` writes 301 digits.
+            format!("{:?} fps, under {}", src.fps, humanml3d::FPS),
         ));
     }
     let down: Vec<_> = src.frames.iter().step_by(stride).collect();
@@ -328,7 +336,7 @@ fn cut_clip(
         return Err(rejected(
             Reason::BadFrameRange,
             format!(
-                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {} fps and trimming {trim})",
+                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {:?} fps and trimming {trim})",
                 row.start,
                 row.end,
                 src.frames.len(),
@@ -591,6 +599,7 @@ mod tests {
             ),
             (row(src, 0, 81), Reason::BadFrameRange, "of a clip of 80"),
             (row(src, 20, 20), Reason::BadFrameRange, "frames 20:20"),
+            (row(src, 0, -1), Reason::BadFrameRange, "a negative frame"),
         ];
         for (r, want, detail) in cases {
             let (res, out) = run(&cfg, &r);
@@ -607,6 +616,16 @@ mod tests {
         let (_d, slow) = tree(10.0, 240, Some(WALK));
         let (res, _) = run(&slow, &row(src, 0, 10));
         assert_eq!(res.expect_err("10 fps").reason, Reason::LowFrameRate);
+        // Extreme rates are written as numbers a reader can take in, not 300 digits.
+        for (fps, shown) in [(1e300, "1e300 fps"), (1e-300, "1e-300 fps")] {
+            let (_d, odd) = tree(fps, 240, Some(WALK));
+            let got = run(&odd, &row(src, 0, 10)).0.expect_err("odd fps");
+            assert!(
+                got.detail.contains(shown) && got.detail.len() < 200,
+                "{}",
+                got.detail
+            );
+        }
         let (_d, mute) = tree(60.0, 240, None);
         let (res, _) = run(&mute, &row(src, 0, 50));
         assert_eq!(res.expect_err("no text").reason, Reason::MissingText);

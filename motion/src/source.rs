@@ -35,11 +35,11 @@ pub(crate) fn need<'a>(
         .ok_or_else(|| format!("no array `{}`", keys.join("` or `")))
 }
 
-pub(crate) fn matrix(
-    a: &NpyArray,
+pub(crate) fn matrix<'a>(
+    a: &'a NpyArray,
     name: &str,
     min_cols: usize,
-) -> Result<(usize, usize, Vec<f64>), String> {
+) -> Result<(usize, usize, std::borrow::Cow<'a, [f64]>), String> {
     let v = a
         .to_f64()
         .ok_or_else(|| format!("`{name}` is not numeric"))?;

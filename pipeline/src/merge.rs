@@ -431,6 +431,22 @@ fn resume_journal(inputs: &[PathBuf], out: &Path) -> Result<Option<MergeSummary>
             path.display()
         )));
     }
+    // The journal decides nothing by itself: its moves must be the plan these
+    // parts' manifests give (the files it moves are theirs, to this folder's names), so a
+    // journal placed or edited by someone else cannot make `--move` take any other file.
+    let mut parts = read_parts(inputs)?;
+    let common = check_parts(&mut parts)?;
+    let out_abs = out.canonicalize().map_err(Error::io("resolve", out))?;
+    let (manifest, moves) = place_files(&parts, &out_abs, true, common);
+    if moves != j.moves {
+        return Err(Error::User(format!(
+            "{} is not the journal of a merge of these parts (its moves differ from what their \
+             manifests give): nothing was moved; remove it if it is not tpp's",
+            path.display()
+        )));
+    }
+    // The dataset.json written is the one the parts give, not the journal's copy.
+    let j = Journal { manifest, ..j };
     finish_journal(out, &j)?;
     Ok(Some(summary(out, &j.manifest, true)))
 }

@@ -487,7 +487,7 @@ fn embeddings(path: &Path) -> (Vec<String>, Vec<f64>) {
         dataset::npz::Values::Str(k) => k.clone(),
         v => panic!("keys: {v:?}"),
     };
-    (keys, a["motion"].to_f64().expect("motion"))
+    (keys, a["motion"].to_f64().expect("motion").into_owned())
 }
 
 #[test]

@@ -206,6 +206,13 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
     expect_code(&o, 1);
     assert!(String::from_utf8_lossy(&o.stderr).contains("not a tpp motion import"));
     assert_eq!(read(&foreign.join("data.parquet")), b"x");
+    // An --out that is a file or a device: the user's mistake (exit 1), nothing replaced.
+    for not_folder in [foreign.join("data.parquet"), PathBuf::from("/dev/null")] {
+        let o = t.import(&not_folder, &[]);
+        expect_code(&o, 1);
+        assert!(String::from_utf8_lossy(&o.stderr).contains("give a folder"));
+    }
+    assert_eq!(read(&foreign.join("data.parquet")), b"x");
 
     // A manifest that names files outside the folder (or not of an import's names) decides
     // nothing: the next import deletes only its own files.
@@ -236,6 +243,34 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
     assert_eq!(
         read(&out.join("shards/motions-00007.parquet")),
         b"not tpp's"
+    );
+}
+
+#[test]
+fn gta_given_as_raw_pickles_is_refused_with_what_to_do_instead_of_importing_none_of_it() {
+    let t = Tree::new();
+    let out = t.p("motions");
+    let o = Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args(["motion", "import", "--amass"])
+        .arg(t.p("amass"))
+        .arg("--humanml3d")
+        .arg(t.p("humanml3d"))
+        .arg("--gta")
+        .arg(t.p("gta/annotations"))
+        .arg("--out")
+        .arg(&out)
+        .arg("-q")
+        .output_bounded()
+        .expect("run tpp");
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no .npz file") && err.contains("gta_to_npz.py"),
+        "{err}"
+    );
+    assert!(
+        !out.exists(),
+        "nothing is written before the inputs are checked"
     );
 }
 

@@ -561,6 +561,25 @@ fn merge_move_killed_at_any_point_is_finished_by_running_it_again() {
             "{}",
             String::from_utf8_lossy(&other.stderr)
         );
+        if k == 0 {
+            // A journal edited to move someone's file decides nothing: refused, nothing moved.
+            let journal = out.join(pipeline::merge::JOURNAL);
+            let original = std::fs::read(&journal).expect("read");
+            let victim = f.path("victim.parquet");
+            std::fs::write(&victim, b"keep").expect("write");
+            let mut j: serde_json::Value = serde_json::from_slice(&original).expect("json");
+            j["moves"][0]["from"] = victim.display().to_string().into();
+            std::fs::write(&journal, serde_json::to_vec(&j).expect("json")).expect("write");
+            let forged = tpp(&args(&[]));
+            expect_code(&forged, 1);
+            let err = String::from_utf8_lossy(&forged.stderr);
+            assert!(
+                err.contains("is not the journal of a merge of these parts"),
+                "{err}"
+            );
+            assert_eq!(std::fs::read(&victim).expect("victim kept"), b"keep");
+            std::fs::write(&journal, original).expect("restore");
+        }
         let again = tpp(&args(&["--json"]));
         let s = expect_code(&again, 0);
         assert_eq!(s["moved"], true);

@@ -677,6 +677,17 @@ fn bad_input_is_named() {
         3,
         "nothing added"
     );
+    // An --out that is a file or a device is the user's mistake (exit 1), not an I/O failure.
+    for not_folder in [theirs.join("notes.txt"), PathBuf::from("/dev/null")] {
+        let out = train(&f.out(), &not_folder, &["--steps", "2"]);
+        expect_code(&out, 1);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("give a folder"), "{err}");
+    }
+    assert_eq!(
+        std::fs::read(theirs.join("notes.txt")).expect("read"),
+        b"mine"
+    );
 
     // Outputs never land on inputs or on what is not a regular file, checked before sampling.
     let weights = std::fs::read(run.join("ema.safetensors")).expect("read");

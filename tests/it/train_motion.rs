@@ -371,6 +371,55 @@ fn a_killed_motion_run_resumes_bit_identical_and_sigterm_stops_it_at_a_checkpoin
             "{f} differs from the unbroken run"
         );
     }
+    // Resumed with another stage-1 run as --init: refused, not silently ignored.
+    let other = st.root.join("other-stage1");
+    let data = std::fs::read_to_string(st.stage1.join("data.json")).expect("data.json");
+    let data: serde_json::Value = serde_json::from_str(&data).expect("json");
+    let shard = data["files"][0]["path"]
+        .as_str()
+        .expect("a shard path")
+        .to_string();
+    expect_code(
+        &tpp(&[
+            "train",
+            "pose",
+            "--data",
+            &shard,
+            "--out",
+            s(&other),
+            "--steps",
+            "4",
+            "--batch-size",
+            "4",
+            "--json",
+            "-q",
+        ]),
+        0,
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_tpp"))
+        .args([
+            "train",
+            "motion",
+            "--data",
+            s(&st.motions),
+            "--init",
+            s(&other),
+        ])
+        .args([
+            "--out",
+            s(&killed_run),
+            "--frames",
+            "16",
+            "--batch-size",
+            "2",
+            "-q",
+        ])
+        .args(["--config", s(&toml)])
+        .output_bounded()
+        .expect("run tpp");
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("is not the stage-1 run"), "{err}");
 
     let long = st.root.join("long.toml");
     std::fs::write(

@@ -25,7 +25,7 @@ fn amass_joints(dir: &Path, rel: &str) -> Result<Vec<eval::features::Frame>> {
     let stride = src.fps / FPS;
     if (stride - stride.round()).abs() > 1e-6 || stride < 1.0 {
         return Err(bad(format!(
-            "{} fps: motions are read at 20 fps or a multiple of it",
+            "{:?} fps: motions are read at 20 fps or a multiple of it",
             src.fps
         ))
         .into());
@@ -91,7 +91,7 @@ pub(super) fn truth_motions(
             let bad =
                 |d: String| UserError(format!("{}: example `{}`: {d}", shard.display(), r.key));
             if (f64::from(r.fps) - FPS).abs() > 1e-3 {
-                return Err(bad(format!("{} fps; HumanML3D's motions are at 20", r.fps)).into());
+                return Err(bad(format!("{:?} fps; HumanML3D's motions are at 20", r.fps)).into());
             }
             if found[i].is_none() {
                 found[i] = Some(

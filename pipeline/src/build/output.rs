@@ -82,17 +82,12 @@ pub(super) fn claim(out: &Path, images: &Path, allow_non_empty: bool) -> Result<
             images.display()
         )));
     }
-    let meta = match std::fs::symlink_metadata(out) {
+    match std::fs::symlink_metadata(out) {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
         Err(e) => return Err(Error::io("inspect", out)(e)),
-        Ok(m) => m,
+        Ok(_) => {}
     };
-    if !out.is_dir() {
-        let kind = if meta.file_type().is_file() {
-            "a file"
-        } else {
-            "not a folder"
-        };
+    if let Some(kind) = dataset::not_a_folder(out) {
         return Err(Error::User(format!(
             "--out {} is {kind}; give a folder (it is created if missing)",
             out.display()

@@ -303,6 +303,18 @@ fn open_resumed(
             run.display()
         )));
     }
+    if saved_record.init_ema_sha256 != o.record.init_ema_sha256 {
+        // --init is read at the start only, but its normalisation still shapes the held-out
+        // examples: another run here would be used without a word.
+        return Err(TrainError::Config(format!(
+            "--init {} is not the stage-1 run {} was started from ({}, whose ema.safetensors \
+             had sha256 {}; motion.json): resume with that --init, or use another --out",
+            o.record.init.display(),
+            run.display(),
+            saved_record.init.display(),
+            saved_record.init_ema_sha256
+        )));
+    }
     if saved_record.unconditional != o.record.unconditional {
         return Err(TrainError::Config(format!(
             "{} was started {} an unconditional set; resume it the same way",
