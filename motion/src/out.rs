@@ -35,22 +35,7 @@ pub(crate) fn remove_own(out: &Path, rel: &str) -> Result<()> {
 /// names them, go). Anything else is refused before a file is written; a file of another name
 /// is never deleted, and one named like a shard that no import of this folder wrote is refused.
 pub(crate) fn claim(out: &Path) -> Result<ImportLock> {
-    if let Some(kind) = dataset::not_a_folder(out) {
-        return Err(Error::User(format!(
-            "--out {} is {kind}; give a folder (it is created if missing)",
-            out.display()
-        )));
-    }
-    let names: Vec<String> = match std::fs::read_dir(out) {
-        Ok(entries) => entries
-            .flatten()
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .collect(),
-        Err(_) => {
-            std::fs::create_dir_all(out).map_err(io("create", out))?;
-            Vec::new()
-        }
-    };
+    let names = listed_or_created(out)?;
     let killed = names.iter().any(|n| n == IMPORT_MARKER);
     // A killed import's files go by their names, whatever its manifest (if any) says.
     let manifest = match names.is_empty() || killed {
@@ -117,6 +102,27 @@ pub(crate) fn claim(out: &Path) -> Result<ImportLock> {
     }
     remove_own(out, "manifest.json")?;
     Ok(lock)
+}
+
+/// The names in `out`, a folder (created, empty, when it is not there); a file or device as
+/// `--out` is the user's mistake.
+fn listed_or_created(out: &Path) -> Result<Vec<String>> {
+    if let Some(kind) = dataset::not_a_folder(out) {
+        return Err(Error::User(format!(
+            "--out {} is {kind}; give a folder (it is created if missing)",
+            out.display()
+        )));
+    }
+    match std::fs::read_dir(out) {
+        Ok(entries) => Ok(entries
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect()),
+        Err(_) => {
+            std::fs::create_dir_all(out).map_err(io("create", out))?;
+            Ok(Vec::new())
+        }
+    }
 }
 
 /// Creates (or opens) `out`'s [`IMPORT_MARKER`] and locks it, or says another import holds it.

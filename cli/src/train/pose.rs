@@ -183,11 +183,11 @@ fn check_shards(data: &Path, d: &dataset::Dataset, fresh: bool) -> Result<Vec<Pa
     Ok(shards.into_iter().map(|(p, _)| p).collect())
 }
 
-/// Runs (or resumes) a training run: the report on rank 0, `None` on the other ranks.
-pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
-    let fresh = !req.out.join(train::run::files::CHECKPOINT).exists();
+/// Every `--data`'s shards, checked, each file once; and whether any was built with the demo
+/// models (warned about on rank 0).
+fn shards_of(req: &TrainRequest, world: &World, fresh: bool) -> Result<(Vec<PathBuf>, bool)> {
     let mut shards: Vec<PathBuf> = Vec::new();
-    let mut seen = std::collections::HashSet::new();
+    let mut seen = std::collections::HashMap::new();
     let mut demo_models = false;
     for data in &req.data {
         // The error names the file; the flag is named here (e.g. motion data given to stage 1).
@@ -201,16 +201,26 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
         }
         demo_models |= d.demo_models();
         for s in check_shards(data, &d, fresh)? {
-            if !seen.insert(std::fs::canonicalize(&s).unwrap_or_else(|_| s.clone())) {
+            let real = std::fs::canonicalize(&s).unwrap_or_else(|_| s.clone());
+            if let Some(first) = seen.insert(real, s.clone()) {
+                // One file under two names (a link, two --data, or a glob that matches both).
                 return Err(UserError(format!(
-                    "{} is given twice (by more than one --data): each file trains once per epoch",
-                    s.display()
+                    "{} is given twice ({} is the same file): each file trains once per epoch",
+                    s.display(),
+                    first.display()
                 ))
                 .into());
             }
             shards.push(s);
         }
     }
+    Ok((shards, demo_models))
+}
+
+/// Runs (or resumes) a training run: the report on rank 0, `None` on the other ranks.
+pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
+    let fresh = !req.out.join(train::run::files::CHECKPOINT).exists();
+    let (shards, demo_models) = shards_of(req, world, fresh)?;
     let (cfg, note) = training_config(
         req.config.as_deref(),
         req.steps,
