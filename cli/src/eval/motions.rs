@@ -282,6 +282,6 @@ mod tests {
         assert!((j[0][0][1] - 0.9).abs() < 1e-6, "{:?}", j[0][0]);
         write_amass(&d, "b.npz", 30, 25.0);
         let e = amass_joints(&d, "b.npz").expect_err("25 fps").to_string();
-        assert!(e.contains("25 fps") && e.contains("b.npz"), "{e}");
+        assert!(e.contains("25.0 fps") && e.contains("b.npz"), "{e}");
     }
 }
