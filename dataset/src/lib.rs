@@ -39,7 +39,7 @@ pub use schema::{
 };
 pub use writer::{
     RejectWriter, ShardConfig, ShardWriter, check_file, create_temporary, encode_shard, folder_of,
-    hash_file, hex, not_a_folder, peak_rss_mib, sha256_hex, write_atomically,
+    hash_file, hex, not_a_folder, number, peak_rss_mib, sha256_hex, write_atomically,
 };
 
 use std::path::PathBuf;

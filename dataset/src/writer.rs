@@ -341,6 +341,20 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }
 
+/// A number for a message: as Rust writes it (`30`, `59.94`), or in exponent form where that
+/// would run to hundreds of digits (`1e300`, `1e-300`) or is not finite.
+pub fn number<T>(v: T) -> String
+where
+    T: Into<f64> + Copy + std::fmt::Display + std::fmt::LowerExp,
+{
+    let x: f64 = v.into();
+    if x == 0.0 || (x.is_finite() && (1e-6..1e15).contains(&x.abs())) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
 /// Lower-case hex (of a digest, for manifests).
 pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
@@ -484,6 +498,17 @@ impl RejectWriter {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn numbers_in_messages_stay_short() {
+        assert_eq!(number(30f32), "30");
+        assert_eq!(number(59.94f32), "59.94");
+        assert_eq!(number(1e300f64), "1e300");
+        assert_eq!(number(1e-300f64), "1e-300");
+        assert_eq!(number(f64::NAN), "NaN");
+        assert_eq!(number(0.0f64), "0");
+    }
+
     use super::*;
 
     #[test]

@@ -36,8 +36,8 @@ impl ImportConfig {
     pub(crate) fn validate(&self) -> Result<()> {
         if !(self.gta_fps.is_finite() && self.gta_fps > 0.0 && self.gta_fps <= 1000.0) {
             return Err(Error::User(format!(
-                "--gta-fps {:?} must be a frame rate in (0, 1000]",
-                self.gta_fps
+                "--gta-fps {} must be a frame rate in (0, 1000]",
+                dataset::number(self.gta_fps)
             )));
         }
         if self.shard_rows == 0 {

@@ -325,8 +325,8 @@ fn cut_clip(
     if stride == 0 {
         return Err(rejected(
             Reason::LowFrameRate,
-            // `{:?}`: 1e300 is written "1e300", where `{}` writes 301 digits.
-            format!("{:?} fps, under {}", src.fps, humanml3d::FPS),
+            // 1e300 is written "1e300", where `{}` writes 301 digits.
+            format!("{} fps, under {}", dataset::number(src.fps), humanml3d::FPS),
         ));
     }
     let down: Vec<_> = src.frames.iter().step_by(stride).collect();
@@ -336,11 +336,11 @@ fn cut_clip(
         return Err(rejected(
             Reason::BadFrameRange,
             format!(
-                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {:?} fps and trimming {trim})",
+                "frames {}:{} of a clip of {len} (after taking every {stride}th of {} frames at {} fps and trimming {trim})",
                 row.start,
                 row.end,
                 src.frames.len(),
-                src.fps
+                dataset::number(src.fps)
             ),
         ));
     }

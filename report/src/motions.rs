@@ -170,7 +170,10 @@ fn check_example(file: &Path, i: usize, r: &MotionRecord, out: &mut Vec<Problem>
         bad(format!("caption {c} is empty"));
     }
     if !(r.fps.is_finite() && r.fps > 0.0) {
-        bad(format!("fps {:?} is not a positive number", r.fps));
+        bad(format!(
+            "fps {} is not a positive number",
+            dataset::number(r.fps)
+        ));
     }
     if r.end_frame - r.start_frame != r.pose.len() as i32 {
         bad(format!(

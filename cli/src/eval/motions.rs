@@ -25,8 +25,8 @@ fn amass_joints(dir: &Path, rel: &str) -> Result<Vec<eval::features::Frame>> {
     let stride = src.fps / FPS;
     if (stride - stride.round()).abs() > 1e-6 || stride < 1.0 {
         return Err(bad(format!(
-            "{:?} fps: motions are read at 20 fps or a multiple of it",
-            src.fps
+            "{} fps: motions are read at 20 fps or a multiple of it",
+            dataset::number(src.fps)
         ))
         .into());
     }
@@ -91,7 +91,11 @@ pub(super) fn truth_motions(
             let bad =
                 |d: String| UserError(format!("{}: example `{}`: {d}", shard.display(), r.key));
             if (f64::from(r.fps) - FPS).abs() > 1e-3 {
-                return Err(bad(format!("{:?} fps; HumanML3D's motions are at 20", r.fps)).into());
+                return Err(bad(format!(
+                    "{} fps; HumanML3D's motions are at 20",
+                    dataset::number(r.fps)
+                ))
+                .into());
             }
             if found[i].is_none() {
                 found[i] = Some(
@@ -282,6 +286,6 @@ mod tests {
         assert!((j[0][0][1] - 0.9).abs() < 1e-6, "{:?}", j[0][0]);
         write_amass(&d, "b.npz", 30, 25.0);
         let e = amass_joints(&d, "b.npz").expect_err("25 fps").to_string();
-        assert!(e.contains("25.0 fps") && e.contains("b.npz"), "{e}");
+        assert!(e.contains("25 fps") && e.contains("b.npz"), "{e}");
     }
 }
