@@ -8,32 +8,6 @@
 
 use std::path::Path;
 
-impl Values {
-    /// Makes room for `n` elements in all (the decoded size is checked before).
-    fn reserve(&mut self, n: usize) {
-        match self {
-            Values::F64(v) => v.reserve(n),
-            Values::F32(v) => v.reserve(n),
-            Values::I64(v) => v.reserve(n),
-            Values::Bool(v) => v.reserve(n),
-            Values::Str(v) => v.reserve(n),
-            Values::Unsupported(_) => {}
-        }
-    }
-
-    /// Appends `more`, decoded as `self` was (the same dtype).
-    fn extend(&mut self, more: Values) {
-        match (self, more) {
-            (Values::F64(v), Values::F64(m)) => v.extend(m),
-            (Values::F32(v), Values::F32(m)) => v.extend(m),
-            (Values::I64(v), Values::I64(m)) => v.extend(m),
-            (Values::Bool(v), Values::Bool(m)) => v.extend(m),
-            (Values::Str(v), Values::Str(m)) => v.extend(m),
-            _ => {}
-        }
-    }
-}
-
 /// One array of an `.npz` file.
 #[derive(Debug, Clone, Copy)]
 pub enum Array<'a> {
@@ -222,6 +196,32 @@ pub enum Values {
     Unsupported(String),
 }
 
+impl Values {
+    /// Makes room for `n` elements in all (the decoded size is checked before).
+    fn reserve(&mut self, n: usize) {
+        match self {
+            Values::F64(v) => v.reserve(n),
+            Values::F32(v) => v.reserve(n),
+            Values::I64(v) => v.reserve(n),
+            Values::Bool(v) => v.reserve(n),
+            Values::Str(v) => v.reserve(n),
+            Values::Unsupported(_) => {}
+        }
+    }
+
+    /// Appends `more`, decoded as `self` was (the same dtype).
+    fn extend(&mut self, more: Values) {
+        match (self, more) {
+            (Values::F64(v), Values::F64(m)) => v.extend(m),
+            (Values::F32(v), Values::F32(m)) => v.extend(m),
+            (Values::I64(v), Values::I64(m)) => v.extend(m),
+            (Values::Bool(v), Values::Bool(m)) => v.extend(m),
+            (Values::Str(v), Values::Str(m)) => v.extend(m),
+            _ => {}
+        }
+    }
+}
+
 /// One array of an `.npz` file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NpyArray {
@@ -393,8 +393,8 @@ pub(crate) fn read_npy_within(
     r: &mut dyn std::io::Read,
     budget: u64,
 ) -> Result<(NpyArray, u64), String> {
-    let head = read_header_bytes(r)?;
-    let (descr, shape, n, _) = parse_header(&head)?;
+    let dict = read_header_bytes(r)?;
+    let (descr, shape, n) = parse_header(&dict)?;
     let t = Dtype::parse(descr)?;
     let (kind, width, item) = (t.kind, t.width, t.item);
     let need = n.checked_mul(item).ok_or("array too large")?;
@@ -440,8 +440,8 @@ pub(crate) fn read_npy_within(
     Ok((NpyArray { shape, values }, decoded))
 }
 
-/// The magic, version, length and header dict of an `.npy`, read from `r` (at most
-/// [`MAX_NPY_HEADER_BYTES`] of header).
+/// The header dict of an `.npy` (after its magic, version and length, checked here), read
+/// from `r`: at most [`MAX_NPY_HEADER_BYTES`].
 fn read_header_bytes(r: &mut dyn std::io::Read) -> Result<Vec<u8>, String> {
     let mut head = vec![0u8; 10];
     if read_full(r, &mut head) < 10 || !head.starts_with(b"\x93NUMPY") {
@@ -463,12 +463,11 @@ fn read_header_bytes(r: &mut dyn std::io::Read) -> Result<Vec<u8>, String> {
             "a header of {len} bytes, more than the {MAX_NPY_HEADER_BYTES} read"
         ));
     }
-    let start = head.len();
-    head.resize(start + len, 0);
-    if read_full(r, &mut head[start..]) < len {
+    let mut dict = vec![0u8; len];
+    if read_full(r, &mut dict) < len {
         return Err("truncated or non-text header".into());
     }
-    Ok(head)
+    Ok(dict)
 }
 
 /// Reads into `buf` until it is full or `r` ends (or fails); returns the bytes read.
@@ -483,23 +482,12 @@ fn read_full(r: &mut dyn std::io::Read, buf: &mut [u8]) -> usize {
     n
 }
 
-/// An `.npy` header: its dtype string, shape, element count and the data after it.
-type Header<'a> = (&'a str, Vec<usize>, usize, &'a [u8]);
+/// An `.npy` header: its dtype string, shape and element count.
+type Header<'a> = (&'a str, Vec<usize>, usize);
 
-/// The header of an `.npy`.
-fn parse_header(b: &[u8]) -> Result<Header<'_>, String> {
-    if b.len() < 10 || !b.starts_with(b"\x93NUMPY") {
-        return Err("not an .npy (no \\x93NUMPY magic)".into());
-    }
-    let (len, start) = match b[6] {
-        1 => (u16::from_le_bytes([b[8], b[9]]) as usize, 10),
-        2 | 3 if b.len() >= 12 => (u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize, 12),
-        v => return Err(format!("unknown .npy version {v}")),
-    };
-    let header = b
-        .get(start..start + len)
-        .and_then(|h| std::str::from_utf8(h).ok())
-        .ok_or("truncated or non-text header")?;
+/// The header dict of an `.npy` (from [`read_header_bytes`]).
+fn parse_header(dict: &[u8]) -> Result<Header<'_>, String> {
+    let header = std::str::from_utf8(dict).map_err(|_| "truncated or non-text header")?;
     let descr = header_field(header, "descr")
         .and_then(|d| d.strip_prefix('\'')?.strip_suffix('\''))
         .ok_or_else(|| format!("no descr in header {header}"))?;
@@ -522,7 +510,7 @@ fn parse_header(b: &[u8]) -> Result<Header<'_>, String> {
         .iter()
         .try_fold(1usize, |a, &d| a.checked_mul(d))
         .ok_or_else(|| format!("shape {shape_text} has more elements than memory can address"))?;
-    Ok((descr, shape, n, &b[start + len..]))
+    Ok((descr, shape, n))
 }
 
 /// A numpy dtype as `.npy` headers write it (`<f8`, `|u1`, `<U7`).

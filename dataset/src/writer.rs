@@ -96,16 +96,20 @@ pub fn folder_of(path: &Path) -> &Path {
 }
 
 /// Why `out`, given as an output folder (`--out` of build, import or training), cannot be
-/// one: it is there and is not a folder ("a file", or "not a folder" for a device, a FIFO, a
-/// socket). `None` when it is a folder or is not there (the command creates it). Every
-/// command asks this before it writes, so that such an `--out` is a user error (exit 1),
-/// never an I/O failure.
-pub fn not_a_folder(out: &Path) -> Option<&'static str> {
-    match fs::metadata(out) {
-        Ok(m) if m.is_file() => Some("a file"),
-        Ok(m) if !m.is_dir() => Some("not a folder"),
-        _ => None,
-    }
+/// one, in the words every command says it in: it is there and is a file, or not a folder (a
+/// device, a FIFO, a socket). `None` when it is a folder or is not there (the command creates
+/// it). Every command asks this before it writes, so that such an `--out` is a user error
+/// (exit 1), never an I/O failure.
+pub fn not_a_folder(out: &Path) -> Option<String> {
+    let kind = match fs::metadata(out) {
+        Ok(m) if m.is_file() => "a file",
+        Ok(m) if !m.is_dir() => "not a folder",
+        _ => return None,
+    };
+    Some(format!(
+        "--out {} is {kind}; give a folder (it is created if missing)",
+        out.display()
+    ))
 }
 
 /// Makes a rename in `dir` durable.
@@ -498,6 +502,7 @@ impl RejectWriter {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
 
     #[test]
     fn numbers_in_messages_stay_short() {
@@ -508,8 +513,6 @@ mod tests {
         assert_eq!(number(f64::NAN), "NaN");
         assert_eq!(number(0.0f64), "0");
     }
-
-    use super::*;
 
     #[test]
     fn what_sits_at_the_temporary_name_is_neither_followed_nor_waited_on() {

@@ -93,16 +93,15 @@ pub(crate) fn read_index(bytes: &[u8], path: &Path) -> Result<Vec<IndexRecord>, 
         let parse = |k: usize| field(k).and_then(|v| v.parse::<i64>().ok());
         // A path or name this long is no file's: refused before it reaches a message or a
         // rejected row (which it would otherwise be copied into).
-        if let Some(long) = [src, name]
+        let long = [src, name]
             .into_iter()
-            .find(|&k| field(k).is_some_and(|v| v.len() > MAX_FIELD_BYTES))
-        {
-            let n = field(long).map_or(0, str::len);
+            .find_map(|k| Some((k, field(k)?.len())).filter(|&(_, n)| n > MAX_FIELD_BYTES));
+        if let Some((k, n)) = long {
             out.push(Err((
                 row,
                 format!(
                     "field {} holds {n} bytes, more than the {MAX_FIELD_BYTES} a path or name may",
-                    long + 1
+                    k + 1
                 ),
             )));
             continue;

@@ -107,11 +107,8 @@ pub(crate) fn claim(out: &Path) -> Result<ImportLock> {
 /// The names in `out`, a folder (created, empty, when it is not there); a file or device as
 /// `--out` is the user's mistake.
 fn listed_or_created(out: &Path) -> Result<Vec<String>> {
-    if let Some(kind) = dataset::not_a_folder(out) {
-        return Err(Error::User(format!(
-            "--out {} is {kind}; give a folder (it is created if missing)",
-            out.display()
-        )));
+    if let Some(why) = dataset::not_a_folder(out) {
+        return Err(Error::User(why));
     }
     match std::fs::read_dir(out) {
         Ok(entries) => Ok(entries

@@ -87,11 +87,8 @@ pub(super) fn claim(out: &Path, images: &Path, allow_non_empty: bool) -> Result<
         Err(e) => return Err(Error::io("inspect", out)(e)),
         Ok(_) => {}
     };
-    if let Some(kind) = dataset::not_a_folder(out) {
-        return Err(Error::User(format!(
-            "--out {} is {kind}; give a folder (it is created if missing)",
-            out.display()
-        )));
+    if let Some(why) = dataset::not_a_folder(out) {
+        return Err(Error::User(why));
     }
     if is_ours(out) {
         return Ok(());

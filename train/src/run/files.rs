@@ -137,11 +137,8 @@ fn is_step_folder(name: &str) -> bool {
 /// refused, naming what is there, before anything is written: a run never writes over or
 /// deletes a file it did not write.
 pub(crate) fn claim_run(run: &Path) -> Result<(), TrainError> {
-    if let Some(kind) = dataset::not_a_folder(run) {
-        return Err(TrainError::Config(format!(
-            "--out {} is {kind}; give a folder (it is created if missing)",
-            run.display()
-        )));
+    if let Some(why) = dataset::not_a_folder(run) {
+        return Err(TrainError::Config(why));
     }
     let entries = match std::fs::read_dir(run) {
         Ok(e) => e,
