@@ -6,7 +6,8 @@
 # samples poses from it (example/samples.npz, example/samples.png). Then stage 2: generated
 # motion data in the AMASS + HumanML3D layouts (scripts/make_demo_motions.py: eight kinds of
 # captioned motion; AMASS itself may not be redistributed) imported into motion shards
-# (example/motions), a tiny stage-2 run from that stage-1 run (example/run2), and a sampled
+# (example/motions), a tiny stage-2 run of 1,000 steps from that stage-1 run (example/run2:
+# about 3.5 minutes; at 300 the figure shuffles in place, at 1,000 it walks), and a sampled
 # motion (example/motion.npz, .bvh, .gif, .png). The models are synthetic and the data drawn:
 # this shows the commands, the files and that training learns what the captions say, not a
 # useful model of people.
@@ -29,7 +30,7 @@ rm -rf example/motion-src example/motions example/run2
 $tpp motion import --amass example/motion-src/amass --humanml3d example/motion-src/humanml3d \
     --out example/motions
 $tpp train motion --data example/motions --init example/run --out example/run2 \
-    --frames 24 --steps 300 --batch-size 8
+    --frames 24 --steps 1000 --batch-size 8
 $tpp sample motion --run example/run2 --prompt "a person walks" --frames 48 \
     --out example/motion.npz --bvh example/motion.bvh --gif example/motion.gif --png example/motion.png
 echo "demo: motion data in example/motions, stage-2 run in example/run2, a sampled motion in example/motion.{npz,bvh,gif,png}" >&2

@@ -232,6 +232,7 @@ fn data() -> &'static Data {
 
 fn small() -> PoseUNetConfig {
     PoseUNetConfig::new(vec![64, 128])
+        .with_input_skip(Some(true))
         .with_blocks_per_level(1)
         .with_heads(4)
         .with_groups(2)
@@ -423,7 +424,8 @@ fn captions_that_decide_motions_are_learned() {
         eval_loss(&d.stage1, &run, true),
     );
     eprintln!("evaluation loss: {start:.4} at the start, {end:.4} after fine-tuning");
-    // Measured: 1.013 → 0.608. Fixed noise and steps: any fall is the training's.
+    // Measured: 0.911 → 0.299 (without the input skip, 1.013 → 0.608). Fixed noise and steps:
+    // any fall is the training's.
     assert!(end < 0.9 * start, "evaluation loss {start} → {end}");
     assert_eq!((summary.skipped, summary.rows_skipped), (0, 0));
     // The run's own validation: 64 held-out clips, their motions sampled at their length.
@@ -455,7 +457,7 @@ fn captions_that_decide_motions_are_learned() {
         "real clips of one caption: median {real:.1}° apart; samples {:.1}° from their own",
         r.median_angle_deg
     );
-    // Measured: R@1 1.0, 13.1° against 7.3° between real clips. With the EMA at 0.999 from
+    // Measured: 11.7° against 7.3° between real clips (13.1° without the input skip). With the EMA at 0.999 from
     // step 0 the evaluation loss above barely moves (1.013 → 0.981) and this test fails there.
     assert!(r.r1 >= 0.9, "R@1 {r:?}");
     assert!(
@@ -494,9 +496,12 @@ fn captions_that_decide_motions_are_learned() {
         (fs.real_deg - real_step).abs() < 1e-3,
         "{fs:?} vs {real_step}"
     );
-    // Measured: samples 10.4° per frame against 1.0°: the frames are not yet tied together
-    // (README, stage 2, "How well it learns"); finite, so the samples decode.
-    assert!(fs.samples_deg.is_finite(), "{fs:?}");
+    // Measured: samples 4.5° per frame against 1.0°. Without the input skip they moved 10.4°,
+    // the frames independent of each other (docs/motion.md, "A fifth look").
+    assert!(
+        fs.samples_deg.is_finite() && fs.samples_deg <= 6.0 * fs.real_deg,
+        "{fs:?}"
+    );
     let device = Device::flex();
     let r = MotionRun::load(&run, None, &device).expect("loads");
     let sc = SampleConfig {

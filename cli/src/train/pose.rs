@@ -115,7 +115,8 @@ impl Preset {
             Preset::Paper => PoseUNetConfig::new(vec![320, 640, 1280])
                 .with_blocks_per_level(3)
                 .with_heads(16)
-                .with_text_dim(text_dim),
+                .with_text_dim(text_dim)
+                .with_input_skip(Some(true)),
         }
     }
 }

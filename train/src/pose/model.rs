@@ -49,6 +49,11 @@ pub struct PoseUNetConfig {
     /// Output a variance interpolation beside v (learned-range variances).
     #[config(default = true)]
     pub learn_sigma: bool,
+    /// A gated linear path from the noised input to the head ([`InputSkip`]): `Some(true)` in
+    /// every preset. An `Option` so that a `config.json` without it (a run from before it
+    /// existed) reads as `None`, no path, and its weights still load.
+    #[config(default = "None")]
+    pub input_skip: Option<bool>,
 }
 
 impl PoseUNetConfig {
@@ -58,6 +63,7 @@ impl PoseUNetConfig {
             .with_blocks_per_level(1)
             .with_heads(4)
             .with_text_dim(text_dim)
+            .with_input_skip(Some(true))
     }
 
     /// The default preset.
@@ -66,6 +72,7 @@ impl PoseUNetConfig {
             .with_blocks_per_level(2)
             .with_heads(8)
             .with_text_dim(text_dim)
+            .with_input_skip(Some(true))
     }
 
     /// The most levels a U-Net may have.
@@ -141,12 +148,21 @@ impl PoseUNetConfig {
             }
         }
         q += ch * self.out_dim() as u64;
+        if self.has_input_skip() {
+            q += self.pose_dim as u64 * self.out_dim() as u64;
+            s += temb * self.out_dim() as u64;
+        }
         // q and out projections and the scores and sum per query; k and v on every token.
         for c in attn_ch {
             q += 2 * c * c + 2 * l * c;
             s += 2 * l * td * c;
         }
         (q, s)
+    }
+
+    /// Whether the network has the [`InputSkip`] path.
+    pub fn has_input_skip(&self) -> bool {
+        self.input_skip == Some(true)
     }
 
     /// Checks the sizes fit together.
@@ -252,6 +268,12 @@ impl PoseUNetConfig {
             out: Conv2dConfig::new([ch, self.out_dim()], [1, 1])
                 .with_initializer(Initializer::Zeros)
                 .init(device),
+            input_skip: self.has_input_skip().then(|| InputSkip {
+                proj: LinearConfig::new(self.pose_dim, self.out_dim()).init(device),
+                gain: LinearConfig::new(temb, self.out_dim())
+                    .with_initializer(Initializer::Zeros)
+                    .init(device),
+            }),
             time_width: w0,
         })
     }
@@ -451,6 +473,32 @@ impl ResBlock {
     }
 }
 
+/// A linear path from the noised input to the output, `g ⊙ (W x_t + b)`, its gain `g` per
+/// output channel a linear function of the conditioning (timestep + pooled text), zero at
+/// initialisation so that the path starts closed. Without it the network's output hardly
+/// depended on its input: for unit-variance data v = √ᾱ ε − √(1−ᾱ) x₀ is uncorrelated with x_t
+/// channel by channel, so nothing pulls the deep path towards the input early on, and a trained
+/// tiny run's v moved 0.03 per unit of x_t where denoising needs √ᾱ/√(1−ᾱ) (4 at t = 150).
+/// With it, stage 2's temporal convolution after the head can filter the input itself over
+/// frames (docs/motion.md, "A fifth look"). Not in Make-An-Animation's description.
+#[derive(Module, Debug)]
+pub(crate) struct InputSkip {
+    /// Noised pose → output channels.
+    proj: Linear,
+    /// Conditioning → a gain per output channel (zero-initialised).
+    gain: Linear,
+}
+
+impl InputSkip {
+    /// `x` `[B·F, pose_dim]`, `emb` the conditioning of the `B` samples → `[B·F, out, 1, 1]`.
+    fn forward(&self, x: Tensor<2>, emb: Tensor<2>, frames: usize) -> Tensor<4> {
+        let g = per_frame(self.gain.forward(silu(emb)), frames);
+        let y = g * self.proj.forward(x);
+        let [bf, c] = y.dims();
+        y.reshape([bf, c, 1, 1])
+    }
+}
+
 /// Cross-attention from the pose features (one query) to the text tokens.
 #[derive(Module, Debug)]
 pub(crate) struct AttnBlock {
@@ -535,6 +583,8 @@ pub struct PoseUNet {
     up: Vec<Level>,
     /// Final projection (zero-initialised, so the untrained model predicts 0).
     out: Conv2d,
+    /// The gated path from the input to the head (absent in older runs).
+    input_skip: Option<InputSkip>,
     /// Width of the sinusoidal features.
     time_width: usize,
 }
@@ -621,6 +671,7 @@ impl PoseUNet {
         let mask = || text.mask.clone();
         let mut kv = text.kv.iter();
         let mut next = || kv.next().expect("one key/value pair per attention block");
+        let x_in = self.input_skip.as_ref().map(|_| x.clone());
         let mut h = conv_then(&self.input, x.reshape([bf, d, 1, 1]), hook);
         let mut skips = Vec::with_capacity(self.down.len());
         for level in &self.down {
@@ -643,7 +694,11 @@ impl PoseUNet {
         }
         // No norm before the head: with a 1×1 "image", a norm would divide out each sample's
         // feature scale, which the v target depends on.
-        let out = conv_then(&self.out, silu(h), hook);
+        let mut out = conv1x1(&self.out, silu(h));
+        if let (Some(skip), Some(x)) = (&self.input_skip, x_in) {
+            out = out + skip.forward(x, emb, frames);
+        }
+        let out = hook(Site::Conv, out);
         let [_, c, _, _] = out.dims();
         out.reshape([bf, c])
     }
@@ -802,6 +857,7 @@ mod tests {
                 .with_heads(4)
                 .with_groups(4)
                 .with_text_dim(24),
+            small().with_text_dim(24).with_input_skip(Some(true)),
         ] {
             let net = cfg.init(&device).expect("valid");
             let mut c = Count {
@@ -819,6 +875,32 @@ mod tests {
                 + *cfg.widths.last().expect("a level") as u64;
             assert_eq!(cfg.forward_macs(7), c.macs + 2 * 7 * attn_ch, "{cfg:?}");
         }
+    }
+
+    #[test]
+    fn the_input_skip_starts_closed_and_older_configs_have_none() {
+        let device = Device::flex();
+        let (x, t, tokens, mask, pooled) = inputs(&device, 3);
+        let cfg = small().with_input_skip(Some(true));
+        let net = cfg.init(&device).expect("valid");
+        // Both the head and the skip's gain start at zero: the untrained model predicts 0.
+        let out = net.forward(x.clone(), &t, tokens.clone(), mask.clone(), pooled.clone());
+        assert_eq!(out.abs().max().into_scalar::<f32>(), 0.0);
+        // Opened, the output follows the input linearly (here the head is still zero).
+        let mut open = net;
+        let skip = open.input_skip.as_mut().expect("on");
+        skip.gain = LinearConfig::new(cfg.time_dim(), cfg.out_dim()).init(&device);
+        let a = open.forward(x.clone(), &t, tokens.clone(), mask.clone(), pooled.clone());
+        let b = open.forward(x.clone() * 2.0, &t, tokens.clone(), mask.clone(), pooled.clone());
+        let z = open.forward(x.clone() * 0.0, &t, tokens, mask, pooled);
+        let lin = ((b - z.clone()) - (a.clone() - z) * 2.0).abs().max().into_scalar::<f32>();
+        assert!(a.abs().max().into_scalar::<f32>() > 1e-3 && lin < 1e-4, "not linear: {lin}");
+        // A config.json written before the field existed: no skip, so its weights still load.
+        let mut old = serde_json::to_value(small().with_input_skip(Some(true))).expect("json");
+        old.as_object_mut().expect("object").remove("input_skip");
+        let old: PoseUNetConfig = serde_json::from_value(old).expect("reads");
+        assert!(!old.has_input_skip() && old.init(&device).expect("valid").input_skip.is_none());
+        assert!(PoseUNetConfig::tiny(384).has_input_skip() && PoseUNetConfig::base(384).has_input_skip());
     }
 
     #[test]
