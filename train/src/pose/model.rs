@@ -891,16 +891,31 @@ mod tests {
         let skip = open.input_skip.as_mut().expect("on");
         skip.gain = LinearConfig::new(cfg.time_dim(), cfg.out_dim()).init(&device);
         let a = open.forward(x.clone(), &t, tokens.clone(), mask.clone(), pooled.clone());
-        let b = open.forward(x.clone() * 2.0, &t, tokens.clone(), mask.clone(), pooled.clone());
+        let b = open.forward(
+            x.clone() * 2.0,
+            &t,
+            tokens.clone(),
+            mask.clone(),
+            pooled.clone(),
+        );
         let z = open.forward(x.clone() * 0.0, &t, tokens, mask, pooled);
-        let lin = ((b - z.clone()) - (a.clone() - z) * 2.0).abs().max().into_scalar::<f32>();
-        assert!(a.abs().max().into_scalar::<f32>() > 1e-3 && lin < 1e-4, "not linear: {lin}");
+        let lin = ((b - z.clone()) - (a.clone() - z) * 2.0)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(
+            a.abs().max().into_scalar::<f32>() > 1e-3 && lin < 1e-4,
+            "not linear: {lin}"
+        );
         // A config.json written before the field existed: no skip, so its weights still load.
         let mut old = serde_json::to_value(small().with_input_skip(Some(true))).expect("json");
         old.as_object_mut().expect("object").remove("input_skip");
         let old: PoseUNetConfig = serde_json::from_value(old).expect("reads");
         assert!(!old.has_input_skip() && old.init(&device).expect("valid").input_skip.is_none());
-        assert!(PoseUNetConfig::tiny(384).has_input_skip() && PoseUNetConfig::base(384).has_input_skip());
+        assert!(
+            PoseUNetConfig::tiny(384).has_input_skip()
+                && PoseUNetConfig::base(384).has_input_skip()
+        );
     }
 
     #[test]
