@@ -7,7 +7,7 @@
 # motion data in the AMASS + HumanML3D layouts (scripts/make_demo_motions.py: eight kinds of
 # captioned motion; AMASS itself may not be redistributed) imported into motion shards
 # (example/motions), a tiny stage-2 run of 1,000 steps from that stage-1 run (example/run2:
-# about 3.5 minutes; at 300 the figure shuffles in place, at 1,000 it walks), and a sampled
+# 187 s on 2 cores; at 300 the figure shuffles in place, at 1,000 it walks), and a sampled
 # motion (example/motion.npz, .bvh, .gif, .png). The models are synthetic and the data drawn:
 # this shows the commands, the files and that training learns what the captions say, not a
 # useful model of people.
