@@ -3,7 +3,8 @@
 //! every block is conditioned on the timestep embedding plus the pooled text embedding
 //! (scale-shift), and every level has cross-attention from the pose features to the text
 //! tokens (padding masked). The output has 2 × 135 channels: v, then the raw variance
-//! interpolation of [`crate::diffusion::Schedule::model_log_variance`].
+//! interpolation of [`crate::diffusion::Schedule::model_log_variance`]. The presets add a
+//! gated linear path from the noised input to the head ([`InputSkip`]), not in the paper.
 //!
 //! The same network runs on motions ([`PoseUNet::forward_frames`]: `F` frames of each sample as
 //! rows `b·F + f`, every frame attending to its sample's text) with a hook called after every
