@@ -445,6 +445,12 @@ pub struct MotionSetup {
 /// batch 2, `--json -q`), plus `extra`.
 #[allow(dead_code)] // not every test file trains stage 2
 pub fn train_motion(run: &Path, extra: &[&str]) -> std::process::Output {
+    train_motion_from(&motion_setup().stage1, run, extra)
+}
+
+/// [`train_motion`] from the stage-1 run `init`.
+#[allow(dead_code)] // not every test file trains stage 2
+pub fn train_motion_from(init: &Path, run: &Path, extra: &[&str]) -> std::process::Output {
     let st = motion_setup();
     let mut args = vec![
         "train",
@@ -452,7 +458,7 @@ pub fn train_motion(run: &Path, extra: &[&str]) -> std::process::Output {
         "--data",
         p(&st.motions),
         "--init",
-        p(&st.stage1),
+        p(init),
         "--out",
         p(run),
         "--frames",

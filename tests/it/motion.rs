@@ -35,11 +35,22 @@ impl Tree {
         extra: &[&str],
         env: &[(&str, &str)],
     ) -> std::process::Output {
+        self.import_gta("gta/npz", out, extra, env)
+    }
+
+    /// [`Tree::import_with`] with `--gta` at `gta` (relative to the tree).
+    fn import_gta(
+        &self,
+        gta: &str,
+        out: &Path,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> std::process::Output {
         let mut args: Vec<String> = vec!["motion".into(), "import".into()];
         for (flag, rel) in [
             ("--amass", "amass"),
             ("--humanml3d", "humanml3d"),
-            ("--gta", "gta/npz"),
+            ("--gta", gta),
         ] {
             args.push(flag.into());
             args.push(self.p(rel).display().to_string());
@@ -250,18 +261,7 @@ fn a_second_import_replaces_the_first_with_the_same_bytes_and_a_foreign_folder_i
 fn gta_given_as_raw_pickles_is_refused_with_what_to_do_instead_of_importing_none_of_it() {
     let t = Tree::new();
     let out = t.p("motions");
-    let o = Command::new(env!("CARGO_BIN_EXE_tpp"))
-        .args(["motion", "import", "--amass"])
-        .arg(t.p("amass"))
-        .arg("--humanml3d")
-        .arg(t.p("humanml3d"))
-        .arg("--gta")
-        .arg(t.p("gta/annotations"))
-        .arg("--out")
-        .arg(&out)
-        .arg("-q")
-        .output_bounded()
-        .expect("run tpp");
+    let o = t.import_gta("gta/annotations", &out, &[], &[]);
     expect_code(&o, 1);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(

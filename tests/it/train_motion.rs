@@ -396,27 +396,7 @@ fn a_killed_motion_run_resumes_bit_identical_and_sigterm_stops_it_at_a_checkpoin
         ]),
         0,
     );
-    let o = Command::new(env!("CARGO_BIN_EXE_tpp"))
-        .args([
-            "train",
-            "motion",
-            "--data",
-            s(&st.motions),
-            "--init",
-            s(&other),
-        ])
-        .args([
-            "--out",
-            s(&killed_run),
-            "--frames",
-            "16",
-            "--batch-size",
-            "2",
-            "-q",
-        ])
-        .args(["--config", s(&toml)])
-        .output_bounded()
-        .expect("run tpp");
+    let o = train_motion_from(&other, &killed_run, &["--config", s(&toml)]);
     expect_code(&o, 1);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("is not the stage-1 run"), "{err}");

@@ -457,8 +457,9 @@ fn captions_that_decide_motions_are_learned() {
         "real clips of one caption: median {real:.1}° apart; samples {:.1}° from their own",
         r.median_angle_deg
     );
-    // Measured: 11.7° against 7.3° between real clips (13.1° without the input skip). With the EMA at 0.999 from
-    // step 0 the evaluation loss above barely moves (1.013 → 0.981) and this test fails there.
+    // Measured: 11.7° against 7.3° between real clips (13.1° without the input skip). With the
+    // EMA at 0.999 from step 0 the evaluation loss above barely moves (1.013 → 0.981) and this
+    // test fails there.
     assert!(r.r1 >= 0.9, "R@1 {r:?}");
     assert!(
         r.median_angle_deg <= 2.0 * real as f64,

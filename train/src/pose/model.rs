@@ -672,7 +672,11 @@ impl PoseUNet {
         let mask = || text.mask.clone();
         let mut kv = text.kv.iter();
         let mut next = || kv.next().expect("one key/value pair per attention block");
-        let x_in = self.input_skip.as_ref().map(|_| x.clone());
+        // The input skip reads x before the U-Net consumes it; added to the head below.
+        let skip = self
+            .input_skip
+            .as_ref()
+            .map(|s| s.forward(x.clone(), emb.clone(), frames));
         let mut h = conv_then(&self.input, x.reshape([bf, d, 1, 1]), hook);
         let mut skips = Vec::with_capacity(self.down.len());
         for level in &self.down {
@@ -696,8 +700,8 @@ impl PoseUNet {
         // No norm before the head: with a 1×1 "image", a norm would divide out each sample's
         // feature scale, which the v target depends on.
         let mut out = conv1x1(&self.out, silu(h));
-        if let (Some(skip), Some(x)) = (&self.input_skip, x_in) {
-            out = out + skip.forward(x, emb, frames);
+        if let Some(s) = skip {
+            out = out + s;
         }
         let out = hook(Site::Conv, out);
         let [_, c, _, _] = out.dims();
