@@ -202,6 +202,95 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
 }
 
 #[test]
+fn a_motion_run_recorded_before_the_ground_velocity_resumes_and_samples_with_positions() {
+    let st = motion_setup();
+    let run = st.root.join("positions");
+    let j = expect_code(&train_motion(&run, &["--steps", "2"]), 0);
+    assert_eq!(j["ground"], "velocity");
+    // What a stage-2 run of the previous tpp recorded: no ground choice.
+    let path = run.join("motion.json");
+    let mut rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).expect("motion.json")).expect("json");
+    rec["config"]
+        .as_object_mut()
+        .expect("object")
+        .remove("ground");
+    std::fs::write(&path, rec.to_string()).expect("write");
+    let out = tpp(&[
+        "train",
+        "motion",
+        "--data",
+        s(&st.motions),
+        "--init",
+        s(&st.stage1),
+        "--out",
+        s(&run),
+        "--frames",
+        "16",
+        "--batch-size",
+        "2",
+        "--steps",
+        "3",
+        "--json",
+    ]);
+    let j = expect_code(&out, 0);
+    assert_eq!(
+        (j["resumed_at"].as_u64(), j["ground"].as_str()),
+        (Some(2), Some("position"))
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("recorded before the ground velocity"),
+        "{stderr}"
+    );
+    // The same network sampled as positions and, with the record changed, as velocities: the
+    // seed fixes the noise, so only the decoding differs, and the second's ground path is the
+    // running sum of the first's values (checked by NumPy).
+    let sample = |name: &str| {
+        let npz = st.root.join(name);
+        let out = tpp(&[
+            "sample",
+            "motion",
+            "--run",
+            s(&run),
+            "--prompt",
+            "a person walks",
+            "--frames",
+            "8",
+            "--seed",
+            "5",
+            "--out",
+            s(&npz),
+            "-q",
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        npz
+    };
+    let positions = sample("ground-positions.npz");
+    rec["config"]["ground"] = serde_json::json!("velocity");
+    std::fs::write(&path, rec.to_string()).expect("write");
+    let velocities = sample("ground-velocities.npz");
+    let check = "import sys, numpy as np\n\
+a = np.load(sys.argv[1])['pose6d'].astype(np.float64)\n\
+b = np.load(sys.argv[2])['pose6d'].astype(np.float64)\n\
+assert a.shape == b.shape == (8, 135), (a.shape, b.shape)\n\
+np.testing.assert_allclose(b[:, :132], a[:, :132], atol=1e-6)\n\
+np.testing.assert_allclose(b[:, 133], a[:, 133], atol=1e-6)\n\
+np.testing.assert_allclose(b[:, [132, 134]], np.cumsum(a[:, [132, 134]], 0), atol=1e-5)\n\
+assert np.abs(b[1:, 134] - a[1:, 134]).max() > 1e-4, 'the decodings do not differ'\n";
+    let o = Command::new(python())
+        .args(["-c", check])
+        .args([&positions, &velocities])
+        .output_bounded()
+        .expect("python");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
 fn bad_input_is_named_and_writes_nothing() {
     let st = motion_setup();
     let run = st.root.join("never");

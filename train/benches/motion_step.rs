@@ -167,6 +167,7 @@ fn main() {
                 &MotionTrainConfig {
                     frames,
                     unconditional_share: 0.0,
+                    ..MotionTrainConfig::default()
                 },
                 Some(&text),
                 train::run::Job {

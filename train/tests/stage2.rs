@@ -252,6 +252,7 @@ fn motion_cfg() -> MotionTrainConfig {
     MotionTrainConfig {
         frames: FRAMES,
         unconditional_share: 0.25,
+        ..MotionTrainConfig::default()
     }
 }
 
@@ -318,9 +319,21 @@ fn eval_loss(stage1: &Path, run: &Path, trained: bool) -> f64 {
     let mut x = Vec::with_capacity(b * f * 135);
     let mut prompts = Vec::new();
     let mut t = Vec::new();
+    // The run's ground translation, as training sees it: each frame's step (by hand here).
+    let motion_json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("motion.json")).expect("motion"))
+            .expect("json");
+    let velocity = motion_json["config"]["ground"] == "velocity";
     for (k, p) in PROMPTS.iter().enumerate() {
         for &s in &steps {
-            for frame in motion(k) {
+            let m = motion(k);
+            for (i, frame) in m.iter().enumerate() {
+                let mut frame = *frame;
+                if velocity && i > 0 {
+                    for c in [132, 134] {
+                        frame[c] -= m[i - 1][c];
+                    }
+                }
                 x.extend_from_slice(&norm.apply(&frame));
             }
             prompts.push(*p);
@@ -528,6 +541,25 @@ fn captions_that_decide_motions_are_learned() {
     }
     // "Most": at least 7 of 9, by the mean per-frame L2 distance over the 135 channels.
     assert!(right >= 7, "{right}/9 nearest their own prompt: {report:?}");
+    // The walks go forward: the clip's 1.3 m/s, about 1.5 m over the window, and every frame a
+    // step ahead (the ground velocity; with ground positions a window's distance is where its
+    // frame sits, which the network cannot see).
+    let z = pose::TRANSLATION.start + 2;
+    let clip = motion(1);
+    let real = clip[FRAMES - 1][z] - clip[0][z];
+    for s in &samples[3..6] {
+        let travel = s[FRAMES - 1][z] - s[0][z];
+        let ahead = s.windows(2).filter(|w| w[1][z] > w[0][z]).count();
+        let path: Vec<f32> = s.iter().map(|p| p[z]).collect();
+        eprintln!(
+            "walk sample: {travel:.2} m (the clip {real:.2} m), {ahead}/{} steps ahead: {path:.2?}",
+            FRAMES - 1
+        );
+        assert!(
+            travel > 0.5 * real && travel < 3.0 * real && ahead >= FRAMES - 4,
+            "a walk sample moves {travel} m ({ahead} steps ahead) against the clip's {real} m: {path:?}"
+        );
+    }
 }
 
 #[test]

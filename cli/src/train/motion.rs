@@ -136,6 +136,30 @@ pub(crate) fn motion_shards(paths: &[PathBuf], fresh: bool, flag: &str) -> Resul
     Ok(out)
 }
 
+/// The stage-2 settings: the flags, and for a resumed run what they do not set from its
+/// `motion.json` (with a note when that is the ground positions of a run recorded before the
+/// ground velocity).
+fn motion_config(a: &TrainMotionArgs, quiet: bool) -> Result<train::motion::MotionTrainConfig> {
+    let mut mcfg = train::motion::MotionTrainConfig {
+        frames: a.frames,
+        unconditional_share: a.unconditional_share,
+        ..Default::default()
+    };
+    let saved =
+        train::motion::recorded_config(&a.out).map_err(|e| UserError(dataset::error_chain(&e)))?;
+    if let Some(saved) = saved {
+        mcfg.ground = saved.ground;
+        if saved.ground == train::motion::GroundTranslation::Position && !quiet {
+            eprintln!(
+                "tpp: note: {} was recorded before the ground velocity: it resumes with the \
+                 root's ground positions (a new run learns the root's velocity)",
+                a.out.display()
+            );
+        }
+    }
+    Ok(mcfg)
+}
+
 /// Runs `tpp train motion` (on every rank of a data-parallel job).
 pub fn train_motion(a: &TrainMotionArgs) -> Result<()> {
     let world = launch_world()?;
@@ -160,10 +184,7 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
     {
         eprintln!("tpp: note: {n}");
     }
-    let mcfg = train::motion::MotionTrainConfig {
-        frames: a.frames,
-        unconditional_share: a.unconditional_share,
-    };
+    let mcfg = motion_config(a, quiet)?;
     let base = crate::device::open_for(a.device.device, world)?;
     let device = base.clone().autodiff();
     let (summary, interrupted) = with_progress(!quiet, cfg.steps, |on_log| {
@@ -192,6 +213,7 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
         loss_png,
         interrupted,
         frames: a.frames,
+        ground: mcfg.ground,
         batch_size: cfg.batch_size,
     };
     if !a.report.quiet {
@@ -222,6 +244,9 @@ pub struct MotionTrainReport {
     pub interrupted: bool,
     /// The longest window, frames.
     pub frames: usize,
+    /// How the root's ground translation was learnt (`velocity`; `position` in a run recorded
+    /// before that).
+    pub ground: train::motion::GroundTranslation,
     /// Motions per step.
     pub batch_size: usize,
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use pose::frame::Frame;
 use pose::{POSE_DIM, Pose, TRANSLATION};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::data::{Normalization, ShardRows, ShardStream, SkippedRow};
 use crate::error::TrainError;
@@ -161,7 +161,7 @@ pub(crate) fn scan_motions(
     frame: Frame,
     share: f64,
     examples: usize,
-    window_len: usize,
+    mcfg: &MotionTrainConfig,
 ) -> Result<MotionScan, TrainError> {
     let mut clips = std::collections::BTreeSet::new();
     for s in shards {
@@ -179,7 +179,7 @@ pub(crate) fn scan_motions(
         .map(|(i, k)| (k.as_str(), i))
         .collect();
     let mut chosen: Vec<Option<MotionRow>> = vec![None; rank.len()];
-    let norm = motion_normalization(stage1, shards, enc, frame, window_len, |row| {
+    let norm = motion_normalization(stage1, shards, enc, frame, mcfg, |row| {
         if let Some(&i) = rank.get(row.clip.as_str())
             && chosen[i].as_ref().is_none_or(|c| row.key < c.key)
             && !row.captions.is_empty()
@@ -193,6 +193,53 @@ pub(crate) fn scan_motions(
         split,
         held_out: chosen.into_iter().flatten().collect(),
     })
+}
+
+/// How a window's ground translation (x and z of the training frame) reaches the network; the
+/// height (y) is a position in both. Recorded in `motion.json` (its `config`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundTranslation {
+    /// Where the root is, from the window's start (runs recorded before this choice was). A
+    /// frame's value then depends on where it sits in the window, which the network cannot
+    /// see (its temporal positions are relative): on the demo's walks, samples jumped 1.3 m
+    /// forward in four frames and then walked on the spot.
+    Position,
+    /// How far the root moved since the frame before (0 at the window's first frame), in the
+    /// training frame: HumanML3D's root linear velocity (which it takes in the root's heading;
+    /// here the world's, so that a sampled heading's error does not bend the path). It is the
+    /// same at every frame of a steady walk, and sampling sums it back up.
+    Velocity,
+}
+
+impl GroundTranslation {
+    /// What a run recorded before the choice existed used.
+    pub(crate) fn recorded_before() -> Self {
+        GroundTranslation::Position
+    }
+
+    /// A window's frames (ground positions from its start, as [`window`] gives them) as the
+    /// network sees them.
+    pub(crate) fn encode(self, w: &mut [Pose]) {
+        if self == GroundTranslation::Velocity {
+            for f in (1..w.len()).rev() {
+                for k in [TRANSLATION.start, TRANSLATION.start + 2] {
+                    w[f][k] -= w[f - 1][k];
+                }
+            }
+        }
+    }
+
+    /// The inverse of [`GroundTranslation::encode`]: a sampled motion's ground positions.
+    pub(crate) fn decode(self, m: &mut [Pose]) {
+        if self == GroundTranslation::Velocity {
+            for f in 1..m.len() {
+                for k in [TRANSLATION.start, TRANSLATION.start + 2] {
+                    m[f][k] += m[f - 1][k];
+                }
+            }
+        }
+    }
 }
 
 /// Frames `start..start + len` of a motion, moved over the ground so that the window starts
@@ -216,6 +263,18 @@ pub(crate) fn window(frames: &[Pose], start: usize, len: usize) -> Vec<Pose> {
         .collect()
 }
 
+/// [`window`], as the network sees it under `ground`.
+pub(crate) fn encoded_window(
+    frames: &[Pose],
+    start: usize,
+    len: usize,
+    ground: GroundTranslation,
+) -> Vec<Pose> {
+    let mut w = window(frames, start, len);
+    ground.encode(&mut w);
+    w
+}
+
 /// The stage-1 normalisation adapted to the motions: the translation channels' mean and std
 /// taken over every frame of the motions; each rotation channel keeps the stage-1 mean, and its
 /// std widens to the motions' RMS distance from that mean where that is larger, so that a
@@ -231,7 +290,7 @@ fn motion_normalization(
     shards: &[PathBuf],
     enc: &TextEncoder,
     frame: Frame,
-    window_len: usize,
+    mcfg: &MotionTrainConfig,
     mut held_out: impl FnMut(&MotionRow) -> bool,
 ) -> Result<Normalization, TrainError> {
     let (mut sum, mut sq, mut n) = (vec![0f64; POSE_DIM], vec![0f64; POSE_DIM], 0f64);
@@ -240,9 +299,9 @@ fn motion_normalization(
             if held_out(&row) {
                 continue;
             }
-            // Windows as training draws them (translation from each window's start), at up
+            // Windows as training draws them (translation from each window's start, encoded), at up
             // to eight evenly spaced starts per clip.
-            let len = row.frames.len().min(window_len.max(1));
+            let len = row.frames.len().min(mcfg.frames.max(1));
             let last = row.frames.len() - len;
             let starts = (last + 1).min(8);
             for i in 0..starts {
@@ -251,7 +310,7 @@ fn motion_normalization(
                 } else {
                     i * last / (starts - 1)
                 };
-                for p in window(&row.frames, start, len) {
+                for p in encoded_window(&row.frames, start, len, mcfg.ground) {
                     for (k, &v) in p.iter().enumerate() {
                         sum[k] += v as f64;
                         sq[k] += v as f64 * v as f64;
@@ -415,7 +474,7 @@ impl Draw {
             let n = row.frames.len();
             let len = n.min(mcfg.frames);
             let start = self.rng.below(n - len + 1);
-            windows.push(window(&row.frames, start, len));
+            windows.push(encoded_window(&row.frames, start, len, mcfg.ground));
             captions.push(caption);
         }
         let frames = windows.iter().map(Vec::len).max().unwrap_or(1);
@@ -478,6 +537,55 @@ mod tests {
         }
         assert!(window(&frames, 0, 0).is_empty());
         assert!(window(&[], 0, 0).is_empty());
+    }
+
+    #[test]
+    fn the_ground_velocity_is_each_frames_step_and_decodes_to_the_positions() {
+        let frames: Vec<Pose> = [(0.0, 0.0), (0.5, 1.0), (0.5, 3.0), (-1.0, 3.5)]
+            .iter()
+            .map(|&(x, z)| {
+                let mut p = pose::skeleton::rest_pose();
+                p[TRANSLATION].copy_from_slice(&[x, 0.9, z]);
+                p
+            })
+            .collect();
+        // Steps by hand: x 0, 0.5, 0, -1.5; z 0, 1, 2, 0.5; the height is kept.
+        let mut v = frames.clone();
+        GroundTranslation::Velocity.encode(&mut v);
+        let got: Vec<[f32; 3]> = v
+            .iter()
+            .map(|p| {
+                [
+                    p[TRANSLATION.start],
+                    p[TRANSLATION.start + 1],
+                    p[TRANSLATION.start + 2],
+                ]
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [
+                [0.0, 0.9, 0.0],
+                [0.5, 0.9, 1.0],
+                [0.0, 0.9, 2.0],
+                [-1.5, 0.9, 0.5]
+            ]
+        );
+        for (a, b) in v.iter().zip(&frames) {
+            assert_eq!(&a[..TRANSLATION.start], &b[..TRANSLATION.start]);
+        }
+        GroundTranslation::Velocity.decode(&mut v);
+        assert_eq!(v, frames);
+        let mut p = frames.clone();
+        GroundTranslation::Position.encode(&mut p);
+        assert_eq!(p, frames);
+        GroundTranslation::Position.decode(&mut p);
+        assert_eq!(p, frames);
+        // Encoded windows: from the window's start, then stepped.
+        let w = encoded_window(&frames, 1, 3, GroundTranslation::Velocity);
+        assert_eq!(w[0][TRANSLATION.start + 2], 0.0);
+        assert_eq!(w[1][TRANSLATION.start + 2], 2.0);
+        assert_eq!(w[2][TRANSLATION.start], -1.5);
     }
 
     #[test]

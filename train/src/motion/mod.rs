@@ -8,7 +8,7 @@ pub mod sampler;
 pub mod trainer;
 pub(crate) mod validate;
 
-pub use data::MotionData;
+pub use data::{GroundTranslation, MotionData};
 pub use model::{MotionUNet, MotionUNetConfig};
 pub use sampler::MotionRun;
-pub use trainer::{MotionTrainConfig, train_motion};
+pub use trainer::{MotionTrainConfig, recorded_config, train_motion};

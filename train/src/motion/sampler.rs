@@ -10,8 +10,9 @@ use pose::{POSE_DIM, Pose};
 use crate::data::Normalization;
 use crate::diffusion::Schedule;
 use crate::error::TrainError;
+use crate::motion::data::GroundTranslation;
 use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
-use crate::motion::trainer::build;
+use crate::motion::trainer::{MotionRunRecord, build};
 use crate::params;
 use crate::rng::Rng;
 use crate::run::files::is_motion_run;
@@ -24,6 +25,7 @@ pub struct MotionRun {
     model: MotionUNet,
     cfg: MotionUNetConfig,
     norm: Normalization,
+    ground: GroundTranslation,
     schedule: Schedule,
     encoder: TextEncoder,
 }
@@ -49,6 +51,7 @@ impl MotionRun {
         let cfg: MotionUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
         cfg.validate()?;
         let (norm, schedule) = run_settings(run)?;
+        let record: MotionRunRecord = read_json(&run.join(crate::run::files::MOTION))?;
         let model = params::load(
             build(&cfg, device)?,
             &run.join(crate::run::files::EMA),
@@ -59,6 +62,7 @@ impl MotionRun {
             model,
             cfg,
             norm,
+            ground: record.config.ground,
             schedule,
             encoder: load_encoder(run, text_dir, device)?,
         })
@@ -109,13 +113,7 @@ impl MotionRun {
         for batch in texts.chunks(Self::BATCH) {
             let data = self.sample_batch(batch, frames, cfg, &mut rng, device)?;
             let data = self.norm.invert(&data);
-            for m in data.chunks_exact(frames * POSE_DIM) {
-                out.push(
-                    m.chunks_exact(POSE_DIM)
-                        .map(|c| std::array::from_fn::<f32, POSE_DIM, _>(|k| c[k]))
-                        .collect(),
-                );
-            }
+            out.extend(decode_motions(&data, frames, self.ground));
         }
         Ok(out)
     }
@@ -143,6 +141,24 @@ impl MotionRun {
             device,
         )
     }
+}
+
+/// De-normalised samples `[b × frames × 135]` as motions, their ground positions decoded.
+pub(crate) fn decode_motions(
+    data: &[f32],
+    frames: usize,
+    ground: GroundTranslation,
+) -> Vec<Vec<Pose>> {
+    data.chunks_exact(frames * POSE_DIM)
+        .map(|m| {
+            let mut m: Vec<Pose> = m
+                .chunks_exact(POSE_DIM)
+                .map(|c| std::array::from_fn::<f32, POSE_DIM, _>(|k| c[k]))
+                .collect();
+            ground.decode(&mut m);
+            m
+        })
+        .collect()
 }
 
 /// Guided samples of `model`, one motion per row of `cond` (`null`: the null text) of

@@ -31,7 +31,9 @@ use crate::collective::World;
 use crate::data::Normalization;
 use crate::diffusion::{Schedule, default_vb_weight, hybrid_loss};
 use crate::error::TrainError;
-use crate::motion::data::{Draw, MotionBatch, MotionData, MotionRow, scan_motions};
+use crate::motion::data::{
+    Draw, GroundTranslation, MotionBatch, MotionData, MotionRow, scan_motions,
+};
 use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::params;
 use crate::pose::model::PoseUNetConfig;
@@ -55,6 +57,11 @@ pub struct MotionTrainConfig {
     pub frames: usize,
     /// Share of each batch drawn from the unconditional set, when there is one.
     pub unconditional_share: f64,
+    /// How the ground translation reaches the network: a new run's is
+    /// [`GroundTranslation::Velocity`]; a run recorded without it used positions, and resumes
+    /// and samples with them.
+    #[serde(default = "GroundTranslation::recorded_before")]
+    pub ground: GroundTranslation,
 }
 
 impl MotionTrainConfig {
@@ -88,6 +95,7 @@ impl Default for MotionTrainConfig {
         Self {
             frames: Self::FRAMES,
             unconditional_share: Self::UNCONDITIONAL_SHARE,
+            ground: GroundTranslation::Velocity,
         }
     }
 }
@@ -103,6 +111,17 @@ pub(crate) struct MotionRunRecord {
     pub config: MotionTrainConfig,
     /// Whether an unconditional set was given.
     pub unconditional: bool,
+}
+
+/// The stage-2 settings a run in `run` was started with, when it has a checkpoint to resume
+/// from (`None`: a new run). A resumed run keeps what its flags do not set (its
+/// [`MotionTrainConfig::ground`]).
+pub fn recorded_config(run: &Path) -> Result<Option<MotionTrainConfig>, TrainError> {
+    if !(run.join(crate::run::files::CHECKPOINT).is_file() && is_motion_run(run)) {
+        return Ok(None);
+    }
+    let r: MotionRunRecord = read_json(&run.join(crate::run::files::MOTION))?;
+    Ok(Some(r.config))
 }
 
 /// The files of a stage-1 run that stage 2 starts from, checked to be there.
@@ -191,7 +210,7 @@ impl Opening<'_> {
             self.stage1.frame()?,
             share,
             examples,
-            self.mcfg.frames,
+            self.mcfg,
         )
     }
 }
@@ -565,5 +584,18 @@ mod tests {
             let e = c.validate(1024).expect_err(want).to_string();
             assert!(e.contains(want), "{want}: {e}");
         }
+    }
+
+    #[test]
+    fn a_motion_record_without_the_ground_choice_reads_as_positions_and_a_new_one_is_velocity() {
+        let old = r#"{"frames": 24, "unconditional_share": 0.25}"#;
+        let c: MotionTrainConfig = serde_json::from_str(old).expect("reads");
+        assert_eq!(c.ground, GroundTranslation::Position);
+        let new = MotionTrainConfig::default();
+        assert_eq!(new.ground, GroundTranslation::Velocity);
+        let json = serde_json::to_string(&new).expect("writes");
+        assert!(json.contains(r#""ground":"velocity""#), "{json}");
+        let back: MotionTrainConfig = serde_json::from_str(&json).expect("reads");
+        assert_eq!(back, new);
     }
 }

@@ -16,7 +16,7 @@ use pose::{POSE_DIM, Pose};
 use crate::TrainError;
 use crate::data::Normalization;
 use crate::diffusion::{Schedule, hybrid_terms};
-use crate::motion::data::MotionRow;
+use crate::motion::data::{GroundTranslation, MotionRow};
 use crate::motion::model::{FrameMask, MotionUNet};
 use crate::motion::sampler::{MotionRun, sample_motions};
 use crate::motion::trainer::MotionTrainConfig;
@@ -31,7 +31,7 @@ use crate::validation::{self, Validation};
 /// The fixed batch and the retrieval set of a stage-2 run.
 pub(crate) struct MotionValidation {
     device: Device,
-    /// The motions (run frame), each cut to the window.
+    /// The motions (run frame, ground positions from the start), each cut to the window.
     motions: Vec<Vec<Pose>>,
     /// Normalised and padded to `frames`: `[n × frames × 135]`.
     x0: Vec<f32>,
@@ -46,6 +46,7 @@ pub(crate) struct MotionValidation {
     /// Why there is no retrieval.
     absent: Option<String>,
     norm: Normalization,
+    ground: GroundTranslation,
     t_total: usize,
 }
 
@@ -68,6 +69,8 @@ impl MotionValidation {
         let n = motions.len();
         let mut x0 = vec![0f32; n * frames * POSE_DIM];
         for (b, m) in motions.iter().enumerate() {
+            let mut m = m.clone();
+            mcfg.ground.encode(&mut m);
             for (f, p) in m.iter().enumerate() {
                 let at = (b * frames + f) * POSE_DIM;
                 x0[at..at + POSE_DIM].copy_from_slice(&norm.apply(p));
@@ -106,6 +109,7 @@ impl MotionValidation {
             galleries,
             absent,
             norm: norm.clone(),
+            ground: mcfg.ground,
             t_total: cfg.diffusion_steps,
         })
     }
@@ -182,14 +186,14 @@ impl MotionValidation {
             )?;
             let x = self.norm.invert(&x);
             for (i, &len) in lens.iter().enumerate() {
-                samples.push(
-                    (0..len)
-                        .map(|k| {
-                            let at = (i * f + k) * POSE_DIM;
-                            std::array::from_fn(|j| x[at + j])
-                        })
-                        .collect(),
-                );
+                let mut m: Vec<Pose> = (0..len)
+                    .map(|k| {
+                        let at = (i * f + k) * POSE_DIM;
+                        std::array::from_fn(|j| x[at + j])
+                    })
+                    .collect();
+                self.ground.decode(&mut m);
+                samples.push(m);
             }
         }
         Ok(samples)
