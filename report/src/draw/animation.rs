@@ -1,7 +1,8 @@
 //! An animated GIF of a motion (`tpp sample motion --gif`): one GIF frame per pose at the
 //! motion's rate, the stick figure from the front (a viewer at +z) beside the side view, under
-//! the title and the time. Figures are root-relative; the header gives the root's distance
-//! travelled on the floor, so that a walk reads as one. Looping forever. Encoded with the
+//! the title and the time. Figures are root-relative; the side view's floor carries marks fixed
+//! to the ground, which scroll back as the figure travels, and the header gives the root's
+//! distance travelled on the floor. Looping forever. Encoded with the
 //! `image` crate's GIF codec; nothing here writes files.
 
 use image::codecs::gif::{GifEncoder, Repeat};
@@ -10,7 +11,7 @@ use opencv::core::{self as cv, Mat, Rect};
 use opencv::imgproc;
 use opencv::prelude::*;
 
-use super::canvas::{View, colors, figure, sc, text, viewed_joints};
+use super::canvas::{Ground, View, colors, figure, sc, text, viewed_joints};
 
 /// Geometry of an animation frame: a header over a front view and a side view.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -59,7 +60,13 @@ pub enum AnimationError {
 }
 
 /// One frame, BGR.
-fn draw(title: &str, frames: &[pose::Pose], i: usize, fps: f32) -> opencv::Result<Mat> {
+fn draw(
+    title: &str,
+    frames: &[pose::Pose],
+    ground: Option<&Ground>,
+    i: usize,
+    fps: f32,
+) -> opencv::Result<Mat> {
     let (w, h) = AnimationLayout::size();
     let mut canvas = Mat::new_rows_cols_with_default(h, w, cv::CV_8UC3, sc(colors::BACKGROUND))?;
     imgproc::rectangle(
@@ -89,6 +96,9 @@ fn draw(title: &str, frames: &[pose::Pose], i: usize, fps: f32) -> opencv::Resul
     match viewed_joints(p, pose::frame::Frame::Training) {
         Some(cam) => {
             figure(&mut canvas, &cam, AnimationLayout::view(false), "front")?;
+            if let Some(g) = ground {
+                g.draw(&mut canvas, AnimationLayout::view(true), i)?;
+            }
             figure(&mut canvas, &cam, AnimationLayout::view(true), "side")?;
         }
         None => text(
@@ -111,8 +121,9 @@ pub fn animation(title: &str, frames: &[pose::Pose], fps: f32) -> Result<Vec<u8>
         enc.set_repeat(Repeat::Infinite)
             .map_err(AnimationError::Encode)?;
         let delay = Delay::from_numer_denom_ms(1000, fps.max(1e-3).round().max(1.0) as u32);
+        let ground = Ground::of(frames, pose::frame::Frame::Training);
         for i in 0..frames.len() {
-            let bgr = draw(title, frames, i, fps)
+            let bgr = draw(title, frames, ground.as_ref(), i, fps)
                 .map_err(|source| AnimationError::Draw { frame: i, source })?;
             let (w, h) = AnimationLayout::size();
             let data = bgr
@@ -159,6 +170,58 @@ mod tests {
         assert!(
             near(px[0], c.2) && near(px[1], c.1) && near(px[2], c.0),
             "head pixel {px:?}"
+        );
+    }
+
+    #[test]
+    fn the_side_views_floor_marks_stay_put_on_the_ground_as_the_figure_travels() {
+        let t = pose::TRANSLATION.start;
+        let frames: Vec<pose::Pose> = (0..3)
+            .map(|i| {
+                let mut p = pose::skeleton::rest_pose();
+                p[t + 1] = 0.9;
+                p[t + 2] = 0.3 * i as f32;
+                p
+            })
+            .collect();
+        let ground = Ground::of(&frames, pose::frame::Frame::Training).expect("decodes");
+        let v = AnimationLayout::view(true);
+        // The floor is under the feet: the lowest joint's row.
+        let cam = viewed_joints(&frames[0], pose::frame::Frame::Training).expect("fk");
+        let lowest = cam.iter().map(|j| v.point(*j).1).max().expect("joints");
+        let mut seen = Vec::new();
+        for (i, p) in frames.iter().enumerate() {
+            let (y, cols) = ground.marks(v, i).expect("the floor is in the panel");
+            assert!((y - lowest).abs() <= 1, "floor row {y}, feet at {lowest}");
+            assert!(cols.len() >= 3, "{cols:?}");
+            // Each mark, put back where the root is, lands on a whole number of spacings:
+            // the marks are fixed to the floor, not to the figure.
+            let root =
+                pose::frame::convert(p, pose::frame::Frame::Training, pose::frame::Frame::Camera)
+                    [t + 2];
+            let cx = v.x0 as f32 + v.size as f32 / 2.0;
+            for &x in &cols {
+                let at = (x as f32 - cx) / v.metre as f32 + root;
+                let k = at / Ground::MARK;
+                assert!((k - k.round()).abs() < 0.03, "frame {i}: mark at {at} m");
+            }
+            seen.push(cols);
+        }
+        assert_ne!(seen[0], seen[1], "the marks scroll as the root moves 0.3 m");
+        // And they are drawn: a mark's pixel, away from the figure, in the GIF's second frame.
+        let gif = animation("a person walks", &frames, 20.0).expect("encodes");
+        let dec = GifDecoder::new(std::io::Cursor::new(&gif)).expect("a GIF");
+        let decoded: Vec<_> = dec.into_frames().collect::<Result<_, _>>().expect("frames");
+        let (y, cols) = ground.marks(v, 1).expect("floor");
+        let cx = v.x0 + v.size / 2;
+        let x = *cols
+            .iter()
+            .max_by_key(|&&x| (x - cx).abs())
+            .expect("a mark");
+        let px = decoded[1].buffer().get_pixel(x as u32, (y + 4) as u32);
+        assert!(
+            px[0].abs_diff(150) < 30 && px[1].abs_diff(150) < 30,
+            "mark pixel {px:?}"
         );
     }
 }

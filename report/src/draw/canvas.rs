@@ -82,6 +82,76 @@ pub fn viewed_joints(pose: &pose::Pose, frame: pose::frame::Frame) -> Option<[[f
     ))
 }
 
+/// The floor under a motion's root-centred figures, for its side views: each frame's root in
+/// the camera coordinates the views draw, and the lowest point a joint reaches over the
+/// motion. Marks fixed to the floor every [`Ground::MARK`] metres scroll back as the figure
+/// moves forward, so that a walk is seen to travel and a walk on the spot to stand.
+pub(crate) struct Ground {
+    roots: Vec<Option<[f32; 3]>>,
+    floor: f32,
+}
+
+impl Ground {
+    /// Metres between floor marks.
+    pub(crate) const MARK: f32 = 0.5;
+    const COLOR: (u8, u8, u8) = (150, 150, 150);
+
+    /// The floor of `frames` (given in `frame`); `None` when no frame decodes.
+    pub(crate) fn of(frames: &[pose::Pose], frame: pose::frame::Frame) -> Option<Ground> {
+        let t = pose::TRANSLATION.start;
+        let mut floor = f32::NEG_INFINITY;
+        let roots = frames
+            .iter()
+            .map(|p| {
+                let cam = pose::frame::convert(p, frame, pose::frame::Frame::Camera);
+                let rel = root_relative_joints(&cam)?;
+                let root = [cam[t], cam[t + 1], cam[t + 2]];
+                // Camera y points down: the lowest point is the largest y.
+                floor = rel.iter().map(|j| j[1] + root[1]).fold(floor, f32::max);
+                Some(root)
+            })
+            .collect();
+        floor.is_finite().then_some(Ground { roots, floor })
+    }
+
+    /// Frame `i`'s floor in the side view `v`: its row, and the columns of the marks inside the
+    /// panel (`None`: the frame does not decode, or the floor is outside the panel).
+    pub(crate) fn marks(&self, v: View, i: usize) -> Option<(i32, Vec<i32>)> {
+        let root = self.roots.get(i).copied().flatten()?;
+        let (_, y) = v.point([0.0, self.floor - root[1], 0.0]);
+        if y <= v.y0 || y >= v.y0 + v.size {
+            return None;
+        }
+        let half = v.size as f32 / 2.0 / v.metre as f32;
+        let first = ((root[2] - half) / Self::MARK).ceil() as i64;
+        let last = ((root[2] + half) / Self::MARK).floor() as i64;
+        let cols = (first..=last)
+            .map(|k| v.point([0.0, 0.0, k as f32 * Self::MARK - root[2]]).0)
+            .filter(|&x| x > v.x0 && x < v.x0 + v.size)
+            .collect();
+        Some((y, cols))
+    }
+
+    /// Draws frame `i`'s floor line and marks into the side view `v` (nothing where
+    /// [`Ground::marks`] has none).
+    pub(crate) fn draw(&self, canvas: &mut Mat, v: View, i: usize) -> opencv::Result<()> {
+        let Some((y, cols)) = self.marks(v, i) else {
+            return Ok(());
+        };
+        let c = sc(Self::COLOR);
+        let (a, b) = (Point::new(v.x0 + 1, y), Point::new(v.x0 + v.size - 2, y));
+        imgproc::line(canvas, a, b, c, 1, imgproc::LINE_8, 0)?;
+        for x in cols {
+            let (top, bottom) = (
+                Point::new(x, y),
+                Point::new(x, (y + 8).min(v.y0 + v.size - 2)),
+            );
+            imgproc::line(canvas, top, bottom, c, 2, imgproc::LINE_8, 0)?;
+        }
+        Ok(())
+    }
+}
+
 /// Draws the panel frame, its title and the figure's bones and joints.
 pub(crate) fn figure(
     canvas: &mut Mat,

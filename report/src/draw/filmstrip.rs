@@ -5,7 +5,7 @@
 use opencv::core::{self as cv, Mat, Rect};
 use opencv::imgproc;
 
-use super::canvas::{View, colors, figure, sc, text, viewed_joints};
+use super::canvas::{Ground, View, colors, figure, sc, text, viewed_joints};
 
 /// Geometry of a filmstrip: `panels` columns, a front row and a side row under a header.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -86,6 +86,7 @@ pub fn filmstrip(
         36,
         0.42,
     )?;
+    let ground = Ground::of(frames, pose::frame::Frame::Training);
     for (i, &f) in lay.frames(frames.len()).iter().enumerate() {
         let Some(cam) = viewed_joints(&frames[f], pose::frame::Frame::Training) else {
             text(
@@ -104,6 +105,9 @@ pub fn filmstrip(
             lay.view(i, false),
             &format!("{f} ({t:.1} s)"),
         )?;
+        if let Some(g) = &ground {
+            g.draw(&mut canvas, lay.view(i, true), f)?;
+        }
         figure(&mut canvas, &cam, lay.view(i, true), "side")?;
     }
     Ok((canvas, lay))
