@@ -245,7 +245,7 @@ fn a_motion_run_recorded_before_the_ground_velocity_resumes_and_samples_with_pos
     );
     // The same network sampled as positions and, with the record changed, as velocities: the
     // seed fixes the noise, so only the decoding differs, and the second's ground path is the
-    // running sum of the first's values (checked by NumPy).
+    // running sum of the first's values from the origin (checked by NumPy).
     let sample = |name: &str| {
         let npz = st.root.join(name);
         let out = tpp(&[
@@ -280,7 +280,9 @@ b = np.load(sys.argv[2])['pose6d'].astype(np.float64)\n\
 assert a.shape == b.shape == (8, 135), (a.shape, b.shape)\n\
 np.testing.assert_allclose(b[:, :132], a[:, :132], atol=1e-6)\n\
 np.testing.assert_allclose(b[:, 133], a[:, 133], atol=1e-6)\n\
-np.testing.assert_allclose(b[:, [132, 134]], np.cumsum(a[:, [132, 134]], 0), atol=1e-5)\n\
+g = a[:, [132, 134]].copy()\n\
+g[0] = 0\n\
+np.testing.assert_allclose(b[:, [132, 134]], np.cumsum(g, 0), atol=1e-5)\n\
 assert np.abs(b[1:, 134] - a[1:, 134]).max() > 1e-4, 'the decodings do not differ'\n";
     let o = Command::new(python())
         .args(["-c", check])

@@ -230,9 +230,15 @@ impl GroundTranslation {
         }
     }
 
-    /// The inverse of [`GroundTranslation::encode`]: a sampled motion's ground positions.
+    /// The inverse of [`GroundTranslation::encode`]: a sampled motion's ground positions, its
+    /// first frame above the origin as every window's is (the sampled step there, which
+    /// training always saw as 0, is the sampler's error).
     pub(crate) fn decode(self, m: &mut [Pose]) {
         if self == GroundTranslation::Velocity {
+            if let Some(first) = m.first_mut() {
+                first[TRANSLATION.start] = 0.0;
+                first[TRANSLATION.start + 2] = 0.0;
+            }
             for f in 1..m.len() {
                 for k in [TRANSLATION.start, TRANSLATION.start + 2] {
                     m[f][k] += m[f - 1][k];
@@ -574,6 +580,12 @@ mod tests {
         for (a, b) in v.iter().zip(&frames) {
             assert_eq!(&a[..TRANSLATION.start], &b[..TRANSLATION.start]);
         }
+        GroundTranslation::Velocity.decode(&mut v);
+        assert_eq!(v, frames);
+        // A sampled first step (training only ever saw 0 there) is not carried into the path.
+        GroundTranslation::Velocity.encode(&mut v);
+        v[0][TRANSLATION.start] = -0.2;
+        v[0][TRANSLATION.start + 2] = 0.3;
         GroundTranslation::Velocity.decode(&mut v);
         assert_eq!(v, frames);
         let mut p = frames.clone();
