@@ -1,6 +1,7 @@
 //! Stage 2's data: motion shards read into [`MotionRow`]s (rows that cannot train skipped with
 //! their reason), the scan before a run (validation split by clip, the normalisation), windows
-//! and the batches of padded windows. Reads shards; writes nothing and knows no model.
+//! (their ground translation as position or velocity, [`GroundTranslation`]) and the batches of
+//! padded windows. Reads shards; writes nothing and knows no model.
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,7 @@
 //! Sampling motions from a stage-2 run: every frame of a motion denoised at once (not one
 //! after another), with stage 1's guidance and samplers (`crate::sampling::denoise`). Returns
-//! frames in the run's body frame, de-normalised; writing files is the caller's.
+//! frames in the run's body frame, de-normalised, the root's ground steps summed back into a
+//! path (`GroundTranslation::decode`); writing files is the caller's.
 
 use std::path::Path;
 

@@ -3,9 +3,11 @@
 //! (text-conditional: one of an example's captions at random each time, dropped to the null
 //! text at `cond_drop`) and, in the same batches, on an unconditional motion set such as
 //! GTA-Human (always the null text). Each example is a random window of at most
-//! [`MotionTrainConfig::frames`] frames, moved to start above the origin; a batch is padded to its longest window and padded
-//! frames are masked (see [`crate::motion::model`]) and left out of the loss, which is stage 1's
-//! hybrid loss over every real frame. All frames are denoised at once.
+//! [`MotionTrainConfig::frames`] frames, moved to start above the origin, its ground
+//! translation given as the step from the frame before ([`MotionTrainConfig::ground`]); a
+//! batch is padded to its longest window and padded frames are masked (see
+//! [`crate::motion::model`]) and left out of the loss, which is stage 1's hybrid loss over
+//! every real frame. All frames are denoised at once.
 //!
 //! Everything else is stage 1's: AdamW with warm-up and cosine decay, EMA, NaN steps skipped
 //! and counted, checkpoints with optimiser state from which a resumed run ends bit-identical
