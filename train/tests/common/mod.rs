@@ -49,17 +49,19 @@ pub fn shards_with(
         .collect()
 }
 
+/// [`three_poses`]: the prompts, their noise-free poses, the (caption, pose) rows.
+#[allow(dead_code)] // not every includer uses it
+pub type ThreePoses = (
+    [&'static str; 3],
+    [[f32; 135]; 3],
+    Vec<(String, [f32; 135])>,
+);
+
 /// The learnability data: three captions, each its own distinct body pose, 128 rows of each
 /// with 5° of noise on every body joint (each joint turned by 5° about a random axis); in the
 /// training frame. Returns the prompts, their noise-free poses and the rows.
 #[allow(dead_code)] // not every includer uses it
-pub fn three_poses(
-    per_prompt: usize,
-) -> (
-    [&'static str; 3],
-    [[f32; 135]; 3],
-    Vec<(String, [f32; 135])>,
-) {
+pub fn three_poses(per_prompt: usize) -> ThreePoses {
     use pose::rotation::{axis_angle_to_matrix, matrix_to_6d, sixd_to_matrix};
     let prompts = [
         "a person raises both arms",
