@@ -632,7 +632,7 @@ mod tests {
     fn no_npy_header_makes_the_reader_panic() {
         let npy_with = |header: &str, body: &[u8]| {
             let mut h = header.to_string();
-            while (10 + h.len() + 1) % 64 != 0 {
+            while !(10 + h.len() + 1).is_multiple_of(64) {
                 h.push(' ');
             }
             h.push('\n');
@@ -677,7 +677,7 @@ mod tests {
                     _ => 0,
                 };
             }
-            if next() % 5 == 0 {
+            if next().is_multiple_of(5) {
                 b.truncate((next() as usize) % b.len());
             }
             let _ = parse_npy(&b);
@@ -726,7 +726,7 @@ mod tests {
                     _ => 0,
                 };
             }
-            if next() % 7 == 0 {
+            if next().is_multiple_of(7) {
                 b.truncate(next() as usize % b.len());
             }
             std::fs::write(&path, &b).expect("write");
