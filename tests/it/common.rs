@@ -451,8 +451,24 @@ pub fn train_motion(run: &Path, extra: &[&str]) -> std::process::Output {
 /// [`train_motion`] from the stage-1 run `init`.
 #[allow(dead_code)] // not every test file trains stage 2
 pub fn train_motion_from(init: &Path, run: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = motion_args(init, run);
+    args.push("-q");
+    args.extend_from_slice(extra);
+    tpp(&args)
+}
+
+/// [`train_motion`] without `-q`: its notes and progress on stderr.
+#[allow(dead_code)] // not every test file trains stage 2
+pub fn train_motion_verbose(run: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = motion_args(&motion_setup().stage1, run);
+    args.extend_from_slice(extra);
+    tpp(&args)
+}
+
+/// `train motion` on [`motion_setup`]'s data from `init` into `run`, 16 frames, batch 2, `--json`.
+fn motion_args<'a>(init: &'a Path, run: &'a Path) -> Vec<&'a str> {
     let st = motion_setup();
-    let mut args = vec![
+    vec![
         "train",
         "motion",
         "--data",
@@ -466,10 +482,7 @@ pub fn train_motion_from(init: &Path, run: &Path, extra: &[&str]) -> std::proces
         "--batch-size",
         "2",
         "--json",
-        "-q",
-    ];
-    args.extend_from_slice(extra);
-    tpp(&args)
+    ]
 }
 
 pub fn motion_setup() -> &'static MotionSetup {

@@ -15,6 +15,31 @@ fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
 
+/// `tpp sample motion --run RUN --prompt PROMPT --frames FRAMES --out OUT -q`, plus `extra`.
+fn sample_motion(
+    run: &Path,
+    prompt: &str,
+    frames: &str,
+    out: &Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut args = vec![
+        "sample",
+        "motion",
+        "--run",
+        s(run),
+        "--prompt",
+        prompt,
+        "--frames",
+        frames,
+        "--out",
+        s(out),
+        "-q",
+    ];
+    args.extend_from_slice(extra);
+    tpp(&args)
+}
+
 fn first_shard(dir: &Path) -> PathBuf {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir.join("shards"))
         .expect("shards")
@@ -73,28 +98,23 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
         st.root.join("walk.png"),
     );
     let j = expect_code(
-        &tpp(&[
-            "sample",
-            "motion",
-            "--run",
-            s(&run),
-            "--prompt",
+        &sample_motion(
+            &run,
             "a person walks",
-            "--frames",
             "12",
-            "--steps",
-            "3",
-            "--out",
-            s(&out),
-            "--bvh",
-            s(&bvh),
-            "--gif",
-            s(&gif),
-            "--png",
-            s(&png),
-            "--json",
-            "-q",
-        ]),
+            &out,
+            &[
+                "--steps",
+                "3",
+                "--bvh",
+                s(&bvh),
+                "--gif",
+                s(&gif),
+                "--png",
+                s(&png),
+                "--json",
+            ],
+        ),
         0,
     );
     assert_eq!(j["samples"].as_array().expect("samples").len(), 1);
@@ -169,28 +189,23 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
     // Two prompts × two samples: numbered files, prompt-major.
     let many = st.root.join("many.npz");
     let j = expect_code(
-        &tpp(&[
-            "sample",
-            "motion",
-            "--run",
-            s(&run),
-            "--prompt",
+        &sample_motion(
+            &run,
             "a person walks",
-            "--prompt",
-            "a person waves",
-            "--num",
-            "2",
-            "--frames",
             "8",
-            "--steps",
-            "2",
-            "--sampler",
-            "ddim",
-            "--out",
-            s(&many),
-            "--json",
-            "-q",
-        ]),
+            &many,
+            &[
+                "--prompt",
+                "a person waves",
+                "--num",
+                "2",
+                "--steps",
+                "2",
+                "--sampler",
+                "ddim",
+                "--json",
+            ],
+        ),
         0,
     );
     let samples = j["samples"].as_array().expect("samples");
@@ -216,23 +231,7 @@ fn a_motion_run_recorded_before_the_ground_velocity_resumes_and_samples_with_pos
         .expect("object")
         .remove("ground");
     std::fs::write(&path, rec.to_string()).expect("write");
-    let out = tpp(&[
-        "train",
-        "motion",
-        "--data",
-        s(&st.motions),
-        "--init",
-        s(&st.stage1),
-        "--out",
-        s(&run),
-        "--frames",
-        "16",
-        "--batch-size",
-        "2",
-        "--steps",
-        "3",
-        "--json",
-    ]);
+    let out = train_motion_verbose(&run, &["--steps", "3"]);
     let j = expect_code(&out, 0);
     assert_eq!(
         (j["resumed_at"].as_u64(), j["ground"].as_str()),
@@ -248,21 +247,7 @@ fn a_motion_run_recorded_before_the_ground_velocity_resumes_and_samples_with_pos
     // running sum of the first's values from the origin (checked by NumPy).
     let sample = |name: &str| {
         let npz = st.root.join(name);
-        let out = tpp(&[
-            "sample",
-            "motion",
-            "--run",
-            s(&run),
-            "--prompt",
-            "a person walks",
-            "--frames",
-            "8",
-            "--seed",
-            "5",
-            "--out",
-            s(&npz),
-            "-q",
-        ]);
+        let out = sample_motion(&run, "a person walks", "8", &npz, &["--seed", "5"]);
         assert!(
             out.status.success(),
             "{}",
@@ -340,19 +325,7 @@ fn bad_input_is_named_and_writes_nothing() {
     );
     let sampled = st.root.join("x.npz");
     refused(
-        tpp(&[
-            "sample",
-            "motion",
-            "--run",
-            s(&st.root.join("nowhere")),
-            "--prompt",
-            "walks",
-            "--frames",
-            "8",
-            "--out",
-            s(&sampled),
-            "-q",
-        ]),
+        sample_motion(&st.root.join("nowhere"), "walks", "8", &sampled, &[]),
         "nowhere: no such run folder; a run folder is what `tpp train motion",
     );
     assert!(!sampled.exists());
@@ -379,34 +352,10 @@ fn bad_input_is_named_and_writes_nothing() {
     );
     // A stage-1 run is not a motion run to sample, and a prompt without tokens is named.
     let out = st.root.join("never.npz");
-    let o = tpp(&[
-        "sample",
-        "motion",
-        "--run",
-        s(&st.stage1),
-        "--prompt",
-        "a person walks",
-        "--frames",
-        "8",
-        "--out",
-        s(&out),
-        "-q",
-    ]);
+    let o = sample_motion(&st.stage1, "a person walks", "8", &out, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("is not a stage-2 run"));
-    let o = tpp(&[
-        "sample",
-        "motion",
-        "--run",
-        s(&st.stage1),
-        "--prompt",
-        "  ",
-        "--frames",
-        "8",
-        "--out",
-        s(&out),
-        "-q",
-    ]);
+    let o = sample_motion(&st.stage1, "  ", "8", &out, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--prompt is empty"));
     assert!(!out.exists());
