@@ -78,6 +78,10 @@ class UNet(nn.Module):
                                               Attn(w, heads, groups)]))
                 ch = w
         self.out = nn.Conv2d(ch, 2 * pose, 1)
+        # InputSkip: g(emb) * (W x + b) added to the head's output, before its hook.
+        self.skip_proj, self.skip_gain = nn.Linear(pose, 2 * pose), nn.Linear(temb, 2 * pose)
+        nn.init.zeros_(self.skip_gain.weight)
+        nn.init.zeros_(self.skip_gain.bias)
 
     def forward(self, x, t, tokens, pad, pooled, frames=1, hook=lambda kind, h: h):
         half = self.w0 // 2
@@ -86,6 +90,7 @@ class UNet(nn.Module):
         emb = self.time2(F.silu(self.time1(torch.cat([arg.cos(), arg.sin()], 1)))) \
             + self.text_pool(pooled)
         emb = emb.repeat_interleave(frames, 0)  # per motion -> per frame
+        skip = self.skip_gain(F.silu(emb)) * self.skip_proj(x)
         h = hook("conv", self.input(x[:, :, None, None]))
         hs = []
         for res, attn in self.down:
@@ -94,7 +99,7 @@ class UNet(nn.Module):
         h = self.mid[2](self.mid[1](self.mid[0](h, emb, hook), tokens, pad, frames, hook), emb, hook)
         for res, attn in self.up:
             h = attn(res(torch.cat([h, hs.pop()], 1), emb, hook), tokens, pad, frames, hook)
-        return hook("conv", self.out(F.silu(h))).flatten(1)
+        return hook("conv", self.out(F.silu(h)) + skip[:, :, None, None]).flatten(1)
 
 
 class TemporalConv(nn.Module):
@@ -184,14 +189,18 @@ def forward_macs(widths, blocks, pose=135, tokens=TOKENS):
         for _ in range(blocks):
             macs += res(ch + skips.pop(), w) + attn(w)
             ch = w
-    return macs + ch * 2 * pose
+    # InputSkip: the projection per pose, the gain per sample.
+    return macs + ch * 2 * pose + pose * 2 * pose + temb * 2 * pose
 
 
 def seconds_per_step(net, x, loss_inputs, steps):
     """The steady-state seconds of one AdamW step of `net` on the v MSE plus a bound-like term
-    on the variance half (elementwise; both halves get gradients, as in the hybrid loss), after
-    one warm-up step. `loss_inputs()` gives the forward's arguments after x, t fresh each step."""
+    on the variance half (elementwise; both halves get gradients, as in the hybrid loss), with
+    gradient clipping and an EMA of the weights as tpp's step has, after one warm-up step.
+    `loss_inputs()` gives the forward's arguments after x, t fresh each step."""
     opt = torch.optim.AdamW(net.parameters(), lr=1e-4, weight_decay=0.0)
+    params = [p for p in net.parameters()]
+    ema = [p.detach().clone() for p in params]
 
     def step():
         out = net(x, *loss_inputs())
@@ -201,6 +210,8 @@ def seconds_per_step(net, x, loss_inputs, steps):
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
         opt.step()
+        with torch.no_grad():  # the EMA of the weights, as tpp's step keeps one
+            torch._foreach_lerp_(ema, params, 1e-3)
 
     step()
     t0 = time.perf_counter()
@@ -229,7 +240,7 @@ def motion(a, say, rows):
             inputs = lambda: (torch.randint(0, 1000, (batch,)), tok, pad, pooled, frames)
             s = seconds_per_step(net, x, inputs, a.steps)
             say(f"{name:<30} {frames:>6} {params / 1e6:>8.1f}M {s:>10.3f} {batch / s:>10.2f}")
-            rows.append([f"{key}-{frames}", batch / s])
+            rows.append([f"{key}-{frames}", batch / s, params])
 
 
 def main():
@@ -237,10 +248,10 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--json", action="store_true",
-                    help="print [[model, samples/s], ...] on stdout instead of the table")
+                    help="print [[model, samples/s, parameters], ...] on stdout instead of the table")
     ap.add_argument("--motion", action="store_true",
                     help="stage 2 (motion_step's network) instead of stage 1")
-    ap.add_argument("--sizes", default="tiny,base", help="with --motion: tiny, base or both")
+    ap.add_argument("--sizes", default="tiny,base", help="tiny, base or both")
     ap.add_argument("--tokens", type=int, default=15, help="with --motion: caption tokens")
     a = ap.parse_args()
     say = (lambda *x: None) if a.json else print
@@ -254,8 +265,11 @@ def main():
         return
     say(f"PyTorch {torch.__version__}, {a.threads} threads, batch {BATCH}, {TOKENS} tokens x {TEXT}")
     say(f"{'model':<34} {'params':>9} {'s/step':>10} {'samples/s':>10} {'GFLOP/s':>12}")
-    for name, widths, blocks, heads in [("widths 128,256 x 1 block", [128, 256], 1, 4),
-                                        ("widths 256,512,1024 x 2 blocks", [256, 512, 1024], 2, 8)]:
+    for key, name, widths, blocks, heads in [
+            ("tiny", "tiny (128,256 x 1)", [128, 256], 1, 4),
+            ("base", "base (256,512,1024 x 2)", [256, 512, 1024], 2, 8)]:
+        if key not in a.sizes.split(","):
+            continue
         net = UNet(widths, blocks, heads)
         x = torch.randn(BATCH, 135)
         tokens = torch.randn(BATCH, TOKENS, TEXT)
@@ -266,7 +280,7 @@ def main():
         params = sum(p.numel() for p in net.parameters())
         flops = 3 * 2 * forward_macs(widths, blocks) * BATCH / s
         say(f"{name:<34} {params / 1e6:>8.1f}M {s:>10.3f} {BATCH / s:>10.1f} {flops / 1e9:>12.1f}")
-        rows.append([name, BATCH / s])
+        rows.append([key, BATCH / s, params])
     if a.json:
         print(json.dumps(rows))
 

@@ -65,6 +65,7 @@ fn child() {
         train::run::Job {
             device: &device,
             world: &world,
+            threads: 1,
             on_log: &mut |_| ControlFlow::Continue(()),
         },
     );

@@ -139,6 +139,7 @@ fn main() {
             train::run::Job {
                 device: &device,
                 world: &train::collective::World::single(),
+                threads: common::threads(),
                 on_log: &mut stop,
             },
         )
@@ -151,7 +152,9 @@ fn main() {
             .iter()
             .map(|b| format!("{}–{}: {:.3}", b.t_from, b.t_to - 1, b.ema.mse))
             .collect();
-        let sampler = Run::load(&run, None, &Device::flex()).expect("loads");
+        let sampler = Run::load(&run, None, &Device::flex())
+            .expect("loads")
+            .with_threads(common::threads());
         let sc = SampleConfig {
             num: 32,
             ..SampleConfig::default()

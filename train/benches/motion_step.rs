@@ -10,7 +10,9 @@
 //!
 //! `cargo bench -p train --bench motion_step`. Environment: `TPP_BENCH_STEPS` (timed steps,
 //! default 2), `TPP_BENCH_SAMPLE_STEPS` (denoising steps, default 50), `TPP_BENCH_SIZES`
-//! (`tiny`, `base` or `tiny,base`, the default), `TPP_PEAK_GFLOPS`, `BURN_DEVICE`.
+//! (`tiny`, `base` or `tiny,base`, the default), `TPP_BENCH_THREADS` (both sides' threads,
+//! default every core), `TPP_BENCH_TORCH=0` and `TPP_BENCH_SAMPLE=0` (skip PyTorch's step, the
+//! sampling), `TPP_PEAK_GFLOPS`.
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -81,7 +83,8 @@ fn motions(path: &std::path::Path) {
 fn main() {
     let timed = env("TPP_BENCH_STEPS", 2);
     let sample_steps = env("TPP_BENCH_SAMPLE_STEPS", 50);
-    let sizes = std::env::var("TPP_BENCH_SIZES").unwrap_or_else(|_| "tiny,base".into());
+    let sizes = cpu::sizes().join(",");
+    let threads = cpu::threads();
     let text = train::text::installed_minilm().expect("scripts/setup.sh installs MiniLM");
     let device = Device::flex();
     let enc = train::text::TextEncoder::load(&text, &device).expect("MiniLM");
@@ -98,7 +101,7 @@ fn main() {
     let (peak, _) = cpu::nominal_peak();
     let gemm = cpu::matmul_rate(&device);
     println!(
-        "stage-2 training on this CPU (burn flex, {}), batch {BATCH} motions, {tokens} tokens × 384; nominal peak {:.0} GFLOP/s, measured 1024³ matmul {:.1} GFLOP/s",
+        "stage-2 training on this CPU (burn flex, {}, {threads} threads), batch {BATCH} motions, {tokens} tokens × 384; nominal peak {:.0} GFLOP/s, measured 1024³ matmul {:.1} GFLOP/s",
         cpu::model_name(),
         peak / 1e9,
         gemm / 1e9
@@ -134,6 +137,7 @@ fn main() {
             train::run::Job {
                 device: &device.clone().autodiff(),
                 world: &train::collective::World::single(),
+                threads: threads,
                 on_log: &mut |_| ControlFlow::Continue(()),
             },
         )
@@ -147,10 +151,13 @@ fn main() {
         for frames in [64usize, 196] {
             let run = dir.path().join(format!("{key}-{frames}"));
             let cfg = TrainConfig {
-                steps: 1 + timed,
+                // Step 1 warms up; the last validates (every run does), so neither is timed.
+                steps: 2 + timed,
                 batch_size: BATCH,
                 log_every: 1,
-                checkpoint_every: 1 + timed,
+                checkpoint_every: 2 + timed,
+                eval_every: Some(2 + timed),
+                eval_captions: Some(0),
                 warmup: Some(1),
                 shuffle_buffer: 64,
                 ..TrainConfig::default()
@@ -173,6 +180,7 @@ fn main() {
                 train::run::Job {
                     device: &device.clone().autodiff(),
                     world: &train::collective::World::single(),
+                    threads: threads,
                     on_log: &mut |l| {
                         windows.push(l.samples_per_s);
                         ControlFlow::Continue(())
@@ -180,8 +188,10 @@ fn main() {
                 },
             )
             .expect("trains");
-            // Step 1 warms up (text embeddings, buffers); the rest is the steady state.
-            let steady: f64 = windows[1..].iter().map(|s| 1.0 / s).sum::<f64>() / timed as f64;
+            // Step 1 warms up (text embeddings, buffers); the steps up to the last (which
+            // validates) are the steady state.
+            let steady: f64 =
+                windows[1..=timed].iter().map(|s| 1.0 / s).sum::<f64>() / timed as f64;
             let mps = 1.0 / steady;
             let flops = 3.0 * 2.0 * mcfg.forward_macs(frames, tokens, &sites) as f64 * mps;
             println!(
@@ -196,22 +206,36 @@ fn main() {
                 100.0 * flops / peak,
                 100.0 * flops / gemm
             );
-            runs.push((name, key, frames, run, mps));
+            runs.push((name, key, frames, run, mps, params));
         }
     }
     println!();
     // PyTorch's step of the same network (scripts/bench_torch.py --motion), same run.
     let n = tokens.to_string();
-    match cpu::torch_yardstick(timed, &["--motion", "--sizes", &sizes, "--tokens", &n]) {
+    let torch = match cpu::part_on("TORCH") {
+        true => cpu::torch_yardstick(timed, &["--motion", "--sizes", &sizes, "--tokens", &n]),
+        false => Err("TPP_BENCH_TORCH=0".into()),
+    };
+    match torch {
         Ok(torch) => {
-            println!("PyTorch (scripts/bench_torch.py --motion), same threads, same run:");
+            println!("PyTorch (scripts/bench_torch.py --motion), {threads} threads, same run:");
             println!(
                 "{:<30} {:>6} {:>18} {:>14}",
                 "model", "frames", "PyTorch motions/s", "tpp / PyTorch"
             );
-            for (name, key, frames, _, mps) in &runs {
+            for (name, key, frames, _, mps, params) in &runs {
                 match torch.get(&format!("{key}-{frames}")) {
-                    Some(t) => println!("{name:<30} {frames:>6} {t:>18.2} {:>14.2}", mps / t),
+                    Some(t) => {
+                        println!(
+                            "{name:<30} {frames:>6} {:>18.2} {:>14.2}",
+                            t.per_s,
+                            mps / t.per_s
+                        );
+                        assert_eq!(
+                            t.params, *params,
+                            "PyTorch's {key} network must have tpp's parameters"
+                        );
+                    }
                     None => println!("{name:<30} {frames:>6} {:>18}", "not measured"),
                 }
             }
@@ -219,12 +243,17 @@ fn main() {
         Err(why) => println!("PyTorch: not measured ({why})"),
     }
     println!();
+    if !cpu::part_on("SAMPLE") {
+        return;
+    }
     println!(
         "guided DDPM sampling, {sample_steps} steps (2 forward passes per step), text encoding included"
     );
     println!("{:<30} {:>6} {:>14}", "model", "frames", "per motion");
-    for (name, _, frames, run, _) in runs {
-        let r = MotionRun::load(&run, Some(&text), &device).expect("loads");
+    for (name, _, frames, run, _, _) in runs {
+        let r = MotionRun::load(&run, Some(&text), &device)
+            .expect("loads")
+            .with_threads(threads);
         let cfg = SampleConfig {
             guidance: 3.0,
             steps: sample_steps,

@@ -7,7 +7,10 @@
 //! per pose of guided DDPM sampling (50 steps) from each trained run.
 //!
 //! `cargo bench -p train --bench train_step`. Environment: `TPP_BENCH_STEPS` (timed steps,
-//! default 4), `TPP_PEAK_GFLOPS` (override the nominal peak), `BURN_DEVICE` as usual.
+//! default 4), `TPP_BENCH_THREADS` (both sides' threads, default every core),
+//! `TPP_BENCH_SIZES` (`tiny`, `base` or `tiny,base`), `TPP_BENCH_TORCH=0` and
+//! `TPP_BENCH_SAMPLE=0` (skip PyTorch's step, the sampling), `TPP_PEAK_GFLOPS` (override the
+//! nominal peak).
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -66,6 +69,7 @@ fn main() {
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(4);
+    let threads = cpu::threads();
     let text = train::text::installed_minilm().expect("scripts/setup.sh installs MiniLM");
     let device = Device::flex();
     let enc = TextEncoder::load(&text, &device).expect("MiniLM");
@@ -76,7 +80,7 @@ fn main() {
     let (peak, peak_text) = cpu::nominal_peak();
     let gemm = cpu::matmul_rate(&device);
     println!(
-        "stage-1 training on this CPU (burn flex), batch {BATCH}, {TOKENS} tokens × 384; {}",
+        "stage-1 training on this CPU (burn flex), batch {BATCH}, {TOKENS} tokens × 384; {}, {threads} threads",
         cpu::model_name()
     );
     println!("nominal peak: {peak_text}");
@@ -86,30 +90,28 @@ fn main() {
         "{:<34} {:>9} {:>10} {:>10} {:>12} {:>8} {:>9}",
         "model", "params", "s/step", "samples/s", "GFLOP/s", "MFU", "MFU(mm)"
     );
-    let sizes = [
-        (
-            "widths 128,256 × 1 block",
-            PoseUNetConfig::new(vec![128, 256])
-                .with_blocks_per_level(1)
-                .with_heads(4),
-        ),
-        (
-            "widths 256,512,1024 × 2 blocks",
-            PoseUNetConfig::new(vec![256, 512, 1024])
-                .with_blocks_per_level(2)
-                .with_heads(8),
-        ),
+    // The presets users train (`--preset tiny|base`).
+    let all = [
+        ("tiny (128,256 × 1)", "tiny", PoseUNetConfig::tiny(384)),
+        ("base (256,512,1024 × 2)", "base", PoseUNetConfig::base(384)),
     ];
+    let sizes = cpu::sizes();
     let mut runs = Vec::new();
-    for (name, model) in sizes {
+    for (name, key, model) in all {
+        if !sizes.iter().any(|s| s == key) {
+            continue;
+        }
         let run = dir.path().join(name.replace([' ', ',', '×'], "_"));
         // Step 1 is the warm-up (text embeddings computed and cached, buffers allocated);
-        // the second log window is the steady state.
+        // the windows after it are the steady state, up to the last (which validates).
         let cfg = TrainConfig {
-            steps: 1 + timed,
+            // Step 1 warms up; the last validates (every run does), so neither is timed.
+            steps: 2 + timed,
             batch_size: BATCH,
             log_every: 1,
-            checkpoint_every: 1 + timed,
+            checkpoint_every: 2 + timed,
+            eval_every: Some(2 + timed),
+            eval_captions: Some(0),
             warmup: Some(1),
             shuffle_buffer: 1024,
             ..TrainConfig::default()
@@ -124,6 +126,7 @@ fn main() {
             train::run::Job {
                 device: &device.clone().autodiff(),
                 world: &train::collective::World::single(),
+                threads: threads,
                 on_log: &mut |l| {
                     windows.push(l.samples_per_s);
                     ControlFlow::Continue(())
@@ -131,7 +134,7 @@ fn main() {
             },
         )
         .expect("trains");
-        let steady: f64 = windows[1..].iter().map(|s| 1.0 / s).sum::<f64>() / timed as f64;
+        let steady: f64 = windows[1..=timed].iter().map(|s| 1.0 / s).sum::<f64>() / timed as f64;
         let sps = 1.0 / steady;
         let flops = 3.0 * 2.0 * model.forward_macs(TOKENS) as f64 * sps;
         let params = {
@@ -148,21 +151,30 @@ fn main() {
             100.0 * flops / peak,
             100.0 * flops / gemm
         );
-        runs.push((name, run, sps));
+        runs.push((name, key, run, sps, params));
     }
     println!();
     // PyTorch's step of the same networks, same threads, same machine, same run.
-    match cpu::torch_yardstick(timed, &[]) {
+    let torch = match cpu::part_on("TORCH") {
+        true => cpu::torch_yardstick(timed, &["--sizes", &sizes.join(",")]),
+        false => Err("TPP_BENCH_TORCH=0".into()),
+    };
+    match torch {
         Ok(torch) => {
-            println!("PyTorch (scripts/bench_torch.py), same threads, same run:");
+            println!("PyTorch (scripts/bench_torch.py), {threads} threads, same run:");
             println!(
-                "{:<34} {:>16} {:>10}",
+                "{:<34} {:>16} {:>13}",
                 "model", "PyTorch samples/s", "tpp / PyTorch"
             );
-            for (name, _, sps) in &runs {
-                let key = name.replace('×', "x");
-                match torch.get(&key) {
-                    Some(t) => println!("{:<34} {:>16.1} {:>13.2}", name, t, sps / t),
+            for (name, key, _, sps, params) in &runs {
+                match torch.get(*key) {
+                    Some(t) => {
+                        println!("{:<34} {:>16.1} {:>13.2}", name, t.per_s, sps / t.per_s);
+                        assert_eq!(
+                            t.params, *params,
+                            "PyTorch's {key} network must have tpp's parameters"
+                        );
+                    }
                     None => println!("{name:<34} {:>16}", "not measured"),
                 }
             }
@@ -170,12 +182,17 @@ fn main() {
         Err(why) => println!("PyTorch: not measured ({why})"),
     }
     println!();
+    if !cpu::part_on("SAMPLE") {
+        return;
+    }
     println!(
         "guided DDPM sampling, 50 steps (2 forward passes per step), MiniLM text encoding included"
     );
     println!("{:<34} {:>14} {:>14}", "model", "1 pose", "64 poses");
-    for (name, run, _) in runs {
-        let r = Run::load(&run, Some(&text), &device).expect("loads");
+    for (name, _, run, _, _) in runs {
+        let r = Run::load(&run, Some(&text), &device)
+            .expect("loads")
+            .with_threads(threads);
         let mut per = Vec::new();
         for num in [1usize, 64] {
             let cfg = SampleConfig {

@@ -119,6 +119,15 @@ impl World {
         }
     }
 
+    /// The processes on this node (they share its cores).
+    pub fn local_size(&self) -> usize {
+        match &self.inner {
+            Inner::Single => 1,
+            #[cfg(feature = "mpi")]
+            Inner::Mpi(m) => m.local_size,
+        }
+    }
+
     /// Rank 0: the one that reads and writes the run folder.
     pub fn is_root(&self) -> bool {
         self.rank() == 0
@@ -216,6 +225,7 @@ mod mpi_world {
         pub(super) rank: usize,
         pub(super) size: usize,
         pub(super) local_rank: usize,
+        pub(super) local_size: usize,
     }
 
     impl Mpi {
@@ -228,13 +238,15 @@ mod mpi_world {
             let rank = comm.rank() as usize;
             let size = comm.size() as usize;
             // The ranks sharing this node's memory, numbered from 0: the local rank.
-            let local_rank = comm.split_shared(comm.rank()).rank() as usize;
+            let node = comm.split_shared(comm.rank());
+            let (local_rank, local_size) = (node.rank() as usize, node.size() as usize);
             Ok(Mpi {
                 _universe: universe,
                 comm,
                 rank,
                 size,
                 local_rank,
+                local_size,
             })
         }
 

@@ -120,6 +120,63 @@ pub(crate) fn run_settings(run: &Path) -> Result<(Normalization, Schedule), Trai
     Ok((norm, Schedule::cosine(train.diffusion_steps)))
 }
 
+/// A guided prediction `predict` over `x2` (the rows of `units` samples of `unit_rows` rows
+/// each, twice over: the conditional text's rows, then the null text's) run as the samples'
+/// `ranges` at once on the CPU's threads: part `j` gets its samples' rows of both halves
+/// (conditional first) and returns their outputs in the same order; the parts' outputs are
+/// laid out again as `x2`'s rows. One range is one call on all of `x2`.
+pub(crate) fn guided_parts(
+    x2: Tensor<2>,
+    units: usize,
+    unit_rows: usize,
+    ranges: &[std::ops::Range<usize>],
+    predict: &(dyn Fn(usize, Tensor<2>) -> Tensor<2> + Sync),
+) -> Tensor<2> {
+    if ranges.len() <= 1 {
+        return predict(0, x2);
+    }
+    use rayon::prelude::*;
+    let [_, w] = x2.dims();
+    let half = units * unit_rows;
+    let outs: Vec<Tensor<2>> = ranges
+        .par_iter()
+        .enumerate()
+        .map(|(j, r)| {
+            let rows = r.start * unit_rows..r.end * unit_rows;
+            let cond = x2.clone().slice([rows.clone(), 0..w]);
+            let null = x2.clone().slice([half + rows.start..half + rows.end, 0..w]);
+            predict(j, Tensor::cat(vec![cond, null], 0))
+        })
+        .collect();
+    let (mut cond, mut null) = (Vec::new(), Vec::new());
+    for (out, r) in outs.into_iter().zip(ranges) {
+        let [_, wo] = out.dims();
+        let k = r.len() * unit_rows;
+        cond.push(out.clone().slice([0..k, 0..wo]));
+        null.push(out.slice([k..2 * k, 0..wo]));
+    }
+    cond.extend(null);
+    Tensor::cat(cond, 0)
+}
+
+/// The rows of the samples `r` in a guided batch of `units` samples of `unit_rows` rows each
+/// (its conditional half, then its null half), as indices: what [`guided_parts`] hands part
+/// `r`, for selecting its text.
+pub(crate) fn guided_rows(
+    units: usize,
+    unit_rows: usize,
+    r: &std::ops::Range<usize>,
+    device: &Device,
+) -> Tensor<1, Int> {
+    let half = (units * unit_rows) as i64;
+    let rows: Vec<i64> = (r.start * unit_rows..r.end * unit_rows)
+        .map(|i| i as i64)
+        .chain((r.start * unit_rows..r.end * unit_rows).map(|i| half + i as i64))
+        .collect();
+    let n = rows.len();
+    Tensor::from_data(TensorData::new(rows, [n]), device)
+}
+
 /// The denoising loop of every sampler: `rows` rows of pose channels from noise, where
 /// `predict(x2, s)` runs the model once at step `s` on `x2`, the rows twice over (`2 × rows`:
 /// the conditional text's rows first, then the null text's, as [`TextBatch::stack`] lays the

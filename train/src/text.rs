@@ -92,6 +92,16 @@ pub struct TextBatch {
 }
 
 impl TextBatch {
+    /// The rows `r` of the batch (the whole token axis: a row's padding stays masked).
+    pub fn rows(&self, r: std::ops::Range<usize>) -> TextBatch {
+        let [_, l, d] = self.tokens.dims();
+        TextBatch {
+            tokens: self.tokens.clone().slice([r.clone(), 0..l, 0..d]),
+            mask: self.mask.clone().slice([r.clone(), 0..l]),
+            pooled: self.pooled.clone().slice([r, 0..d]),
+        }
+    }
+
     /// `self`'s rows, then `other`'s, as one batch: the shorter token axis padded (zero
     /// tokens, masked), so that attention over it gives each row what it gave alone.
     pub fn stack(self, other: TextBatch) -> TextBatch {

@@ -53,6 +53,7 @@ fn train_logged(
         train::run::Job {
             device: &Device::flex().autodiff(),
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut |l| {
                 logs.push(l.clone());
                 ControlFlow::Continue(())
@@ -342,6 +343,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         train::run::Job {
             device: &device,
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut |_| ControlFlow::Continue(()),
         },
     )
@@ -364,6 +366,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         train::run::Job {
             device: &device,
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut stop_at_4,
         },
     )
@@ -378,6 +381,7 @@ fn a_stopped_run_resumed_from_its_checkpoint_ends_where_an_unbroken_one_does() {
         train::run::Job {
             device: &device,
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut |_| ControlFlow::Continue(()),
         },
     )

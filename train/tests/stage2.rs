@@ -215,6 +215,7 @@ fn data() -> &'static Data {
             train::run::Job {
                 device: &Device::flex().autodiff(),
                 world: &train::collective::World::single(),
+                threads: common::threads(),
                 on_log: &mut |_| ControlFlow::Continue(()),
             },
         )
@@ -276,6 +277,7 @@ fn stage2(
         train::run::Job {
             device: &Device::flex().autodiff(),
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut |l| {
                 logs.push(l.clone());
                 if stop_at.is_some_and(|s| l.step >= s) {
@@ -600,6 +602,7 @@ fn a_stopped_motion_run_resumed_from_its_checkpoint_ends_bit_identical() {
         train::run::Job {
             device: &Device::flex().autodiff(),
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut |_| ControlFlow::Continue(()),
         },
     )
@@ -624,6 +627,7 @@ fn bad_input_is_refused_before_anything_is_written() {
             train::run::Job {
                 device: &Device::flex().autodiff(),
                 world: &train::collective::World::single(),
+                threads: common::threads(),
                 on_log: &mut |_| ControlFlow::Continue(()),
             },
         )
@@ -685,6 +689,7 @@ fn bad_input_is_refused_before_anything_is_written() {
         train::run::Job {
             device: &Device::flex().autodiff(),
             world: &train::collective::World::single(),
+            threads: common::threads(),
             on_log: &mut |_| ControlFlow::Continue(()),
         },
     )

@@ -41,18 +41,58 @@ pub fn model_name() -> String {
     cpuinfo("model name").unwrap_or_else(|| "unknown CPU".into())
 }
 
-/// PyTorch's samples/s for the same networks on the same threads, from `scripts/bench_torch.py`
+/// The threads both sides of a bench run on: `TPP_BENCH_THREADS`, else every core. tpp's
+/// (rayon's global pool, which burn's CPU backend and tpp's batch split use) is set here, once,
+/// before anything runs; PyTorch's is passed to `scripts/bench_torch.py --threads`.
+pub fn threads() -> usize {
+    let n = std::env::var("TPP_BENCH_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    // Already built (a second call): the pool keeps its size.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global();
+    n
+}
+
+/// Whether `TPP_BENCH_{name}` is unset or not `0` (`TORCH`, `SAMPLE`: parts a quick run skips).
+pub fn part_on(name: &str) -> bool {
+    std::env::var(format!("TPP_BENCH_{name}")).map_or(true, |v| v != "0")
+}
+
+/// The sizes `TPP_BENCH_SIZES` names (`tiny`, `base` or `tiny,base`, the default).
+pub fn sizes() -> Vec<String> {
+    std::env::var("TPP_BENCH_SIZES")
+        .unwrap_or_else(|_| "tiny,base".into())
+        .split(',')
+        .map(str::to_string)
+        .collect()
+}
+
+/// What PyTorch measured of one network: samples (stage 2: motions) per second, and its
+/// parameter count, which must equal tpp's for the comparison to hold.
+#[derive(Debug, Clone, Copy)]
+pub struct Torch {
+    /// Samples per second.
+    pub per_s: f64,
+    /// Parameters of PyTorch's network.
+    pub params: usize,
+}
+
+/// PyTorch's step of the same networks on [`threads`] threads, from `scripts/bench_torch.py`
 /// (with `extra` arguments: `--motion` for stage 2) run with the set-up's Python, by model
-/// name; `Err` says why there is none (torch not importable, the script failed).
+/// key; `Err` says why there is none (torch not importable, the script failed).
 pub fn torch_yardstick(
     steps: usize,
     extra: &[&str],
-) -> Result<std::collections::HashMap<String, f64>, String> {
+) -> Result<std::collections::HashMap<String, Torch>, String> {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let python = std::env::var_os("TPP_PYTHON")
         .map(std::path::PathBuf::from)
         .unwrap_or_else(|| root.join(".cache/venv/bin/python"));
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = threads();
     let out = std::process::Command::new(&python)
         .arg(root.join("scripts/bench_torch.py"))
         .args([
@@ -69,9 +109,12 @@ pub fn torch_yardstick(
         let err = String::from_utf8_lossy(&out.stderr);
         return Err(err.lines().last().unwrap_or("failed").to_string());
     }
-    let rows: Vec<(String, f64)> =
+    let rows: Vec<(String, f64, usize)> =
         serde_json::from_slice(&out.stdout).map_err(|e| format!("bench_torch.py --json: {e}"))?;
-    Ok(rows.into_iter().collect())
+    Ok(rows
+        .into_iter()
+        .map(|(k, per_s, params)| (k, Torch { per_s, params }))
+        .collect())
 }
 
 /// FLOP/s of a 1024³ matmul on `device` (best of 5).

@@ -15,10 +15,14 @@ use crate::motion::data::GroundTranslation;
 use crate::motion::model::{FrameMask, MotionUNet, MotionUNetConfig};
 use crate::motion::trainer::{MotionRunRecord, build};
 use crate::params;
+use crate::pose::model::TextContext;
 use crate::rng::Rng;
 use crate::run::files::is_motion_run;
 use crate::run::files::read_json;
-use crate::sampling::{SampleConfig, denoise, load_encoder, run_settings};
+use crate::run::split;
+use crate::sampling::{
+    SampleConfig, denoise, guided_parts, guided_rows, load_encoder, run_settings,
+};
 use crate::text::{TextBatch, TextEncoder};
 
 /// A trained stage-2 run, loaded for sampling.
@@ -29,6 +33,7 @@ pub struct MotionRun {
     ground: GroundTranslation,
     schedule: Schedule,
     encoder: TextEncoder,
+    threads: usize,
 }
 
 impl MotionRun {
@@ -66,7 +71,18 @@ impl MotionRun {
             ground: record.config.ground,
             schedule,
             encoder: load_encoder(run, text_dir, device)?,
+            threads: 1,
         })
+    }
+
+    /// The run sampling each batch in parts across `threads` of the CPU at once (1, the
+    /// default: one pass; on a GPU, keep 1). The motions agree with one pass's up to float
+    /// rounding.
+    pub fn with_threads(self, threads: usize) -> Self {
+        Self {
+            threads: threads.max(1),
+            ..self
+        }
     }
 
     /// The longest motion the model takes.
@@ -134,12 +150,11 @@ impl MotionRun {
         sample_motions(
             &self.model,
             &self.schedule,
-            cond,
-            null,
+            (cond, null),
             &lengths,
             cfg,
             rng,
-            device,
+            (device, self.threads),
         )
     }
 }
@@ -164,17 +179,16 @@ pub(crate) fn decode_motions(
 
 /// Guided samples of `model`, one motion per row of `cond` (`null`: the null text) of
 /// `lengths[i]` frames, padded to the longest (padded frames masked, their values noise):
-/// `[b × F × 135]`, normalised. What `tpp sample motion` and validation both run.
-#[allow(clippy::too_many_arguments)]
+/// `[b × F × 135]`, normalised. What `tpp sample motion` and validation both run, its forward
+/// passes cut by motions across `threads` ([`guided_parts`]).
 pub(crate) fn sample_motions(
     model: &MotionUNet,
     schedule: &Schedule,
-    cond: TextBatch,
-    null: TextBatch,
+    (cond, null): (TextBatch, TextBatch),
     lengths: &[usize],
     cfg: &SampleConfig,
     rng: &mut Rng,
-    device: &Device,
+    (device, threads): (&Device, usize),
 ) -> Result<Vec<f32>, TrainError> {
     let b = lengths.len();
     let frames = lengths.iter().copied().max().unwrap_or(1);
@@ -182,9 +196,24 @@ pub(crate) fn sample_motions(
     // ones first), their rows `b·F + f` then those of the same motions again.
     let both = cond.stack(null);
     let kv = model.text_context(both.tokens, both.mask);
-    let twice: Vec<usize> = lengths.iter().chain(lengths).copied().collect();
-    let mask = FrameMask::new(&twice, frames, device);
+    let ranges = split::parts(b, frames, threads);
+    let parts: Vec<(TextContext, Tensor<2>, FrameMask)> = ranges
+        .iter()
+        .map(|r| {
+            let mine = &lengths[r.clone()];
+            let twice: Vec<usize> = mine.iter().chain(mine).copied().collect();
+            let mask = FrameMask::new(&twice, frames, device);
+            if ranges.len() == 1 {
+                return (kv.clone(), both.pooled.clone(), mask);
+            }
+            let idx = guided_rows(b, 1, r, device);
+            (kv.select(&idx), both.pooled.clone().select(0, idx), mask)
+        })
+        .collect();
     denoise(schedule, cfg, b * frames, rng, device, |x2, s| {
-        model.forward(x2, &mask, &vec![s; 2 * b], &kv, both.pooled.clone())
+        guided_parts(x2, b, frames, &ranges, &|j, x| {
+            let (kv, pooled, mask) = &parts[j];
+            model.forward(x, mask, &vec![s; mask.batch], kv, pooled.clone())
+        })
     })
 }

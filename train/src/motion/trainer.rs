@@ -22,6 +22,7 @@
 //! motions' windows (stage 1's are image-space camera translations, which say nothing about a walk's
 //! metres).
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
@@ -49,6 +50,7 @@ use crate::run::files::{
     Checkpoint, SkippedLog, TextEncoderRecord, is_motion_run, load_checkpoint_weights, read_json,
     recorded_ema_sha256, write_json,
 };
+use crate::run::split::{self, Part};
 use crate::text::{TextBatch, TextEncoder};
 
 /// Stage-2 settings beside [`TrainConfig`]; recorded in `motion.json`.
@@ -392,7 +394,9 @@ pub(crate) fn build(cfg: &MotionUNetConfig, device: &Device) -> Result<MotionUNe
 
 /// One optimiser step on this rank's share (`env.part`) of a motion batch; `None` when the
 /// loss is not finite (no update). Timesteps and noise are drawn for the whole global batch
-/// and sliced, as in stage 1.
+/// and sliced, as in stage 1. The share is cut across `env.threads` by motions
+/// ([`crate::run::split`]), each part padded only to its own longest motion: no real frame's
+/// output depends on padding, and the loss sees real frames only.
 fn step(
     mut st: RunState<MotionUNet>,
     env: &StepEnv<'_>,
@@ -405,34 +409,52 @@ fn step(
     let t: Vec<usize> = (0..g).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
     let noise: Vec<f32> = (0..g * f * POSE_DIM).map(|_| st.rng.normal()).collect();
     let part = env.part.clone();
-    let t = t[part.clone()].to_vec();
-    let noise = noise[part.start * f * POSE_DIM..part.end * f * POSE_DIM].to_vec();
-    let t_rows: Vec<usize> = t.iter().flat_map(|&s| std::iter::repeat_n(s, f)).collect();
-    let x0 = Tensor::<2>::from_data(TensorData::new(batch.x, [b * f, POSE_DIM]), device);
-    let noise = Tensor::<2>::from_data(TensorData::new(noise, [b * f, POSE_DIM]), device);
-    let mask = FrameMask::new(&batch.lengths, f, device);
-    let xt = schedule.q_sample(x0.clone(), &t_rows, noise.clone());
-    let ctx = st.model.text_context(text.tokens, text.mask);
-    let out = st.model.forward(xt.clone(), &mask, &t, &ctx, text.pooled);
-    // The loss sees real frames only.
-    let real = FrameMask::real_rows(&batch.lengths, f);
-    let real_t: Vec<usize> = real.iter().map(|&r| t_rows[r as usize]).collect();
-    let n = real.len();
-    let idx = Tensor::<1, Int>::from_data(TensorData::new(real, [n]), device);
-    let pick = |x: Tensor<2>| x.select(0, idx.clone());
+    let t = &t[part.clone()];
+    let noise = &noise[part.start * f * POSE_DIM..part.end * f * POSE_DIM];
     let vb_weight = cfg
         .vb_weight
         .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
-    let terms = hybrid_loss(
-        schedule,
-        pick(out),
-        pick(x0),
-        pick(xt),
-        pick(noise),
-        &real_t,
-        vb_weight,
-    );
-    update(st, terms, done, env, n)
+    // The first `pf` frames of each motion in `r`, `[|r|·pf, 135]`.
+    let frames_of = |v: &[f32], r: &Range<usize>, pf: usize| {
+        let mut out = Vec::with_capacity(r.len() * pf * POSE_DIM);
+        for m in r.clone() {
+            out.extend_from_slice(&v[m * f * POSE_DIM..(m * f + pf) * POSE_DIM]);
+        }
+        Tensor::<2>::from_data(TensorData::new(out, [r.len() * pf, POSE_DIM]), device)
+    };
+    let loss_of = |model: &MotionUNet, r: Range<usize>| {
+        let lengths = &batch.lengths[r.clone()];
+        let pf = lengths.iter().copied().max().unwrap_or(1).clamp(1, f);
+        let t = &t[r.clone()];
+        let t_rows: Vec<usize> = t.iter().flat_map(|&s| std::iter::repeat_n(s, pf)).collect();
+        let (x0, noise) = (frames_of(&batch.x, &r, pf), frames_of(noise, &r, pf));
+        let mask = FrameMask::new(lengths, pf, device);
+        let text = text.rows(r.clone());
+        let xt = schedule.q_sample(x0.clone(), &t_rows, noise.clone());
+        let ctx = model.text_context(text.tokens, text.mask);
+        let out = model.forward(xt.clone(), &mask, t, &ctx, text.pooled);
+        // The loss sees real frames only.
+        let real = FrameMask::real_rows(lengths, pf);
+        let real_t: Vec<usize> = real.iter().map(|&r| t_rows[r as usize]).collect();
+        let n = real.len();
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(real, [n]), device);
+        let pick = |x: Tensor<2>| x.select(0, idx.clone());
+        Part {
+            terms: hybrid_loss(
+                schedule,
+                pick(out),
+                pick(x0),
+                pick(xt),
+                pick(noise),
+                &real_t,
+                vb_weight,
+            ),
+            rows: n,
+        }
+    };
+    let ranges = split::parts(b, f, env.threads);
+    let local = split::gradients(&st.model, &ranges, &loss_of)?;
+    update(st, local, done, env)
 }
 
 /// Everything checked before a run starts, on every rank: the inputs, the settings (stage 2's
@@ -481,6 +503,7 @@ pub fn train_motion(
     let Job {
         device,
         world,
+        threads,
         on_log,
     } = job;
     let (cfg, text_dir, encoder, model_cfg) =
@@ -502,13 +525,14 @@ pub fn train_motion(
     draw.replay(st.start, &encoder, &st.norm, cfg, mcfg)?;
     let mut cache = TextCache::new(cfg.text_cache);
     let skipped_rows = SkippedLog::for_rank(&run.join(crate::run::files::SKIPPED_ROWS), world)?;
-    let env = StepEnv::new(&schedule, cfg, device, world);
+    let env = StepEnv::new(&schedule, cfg, device, world, threads);
     let mut validate = match held {
-        Some((split, rows)) if split.absent.is_none() => {
-            Some(crate::motion::validate::MotionValidation::new(
+        Some((split, rows)) if split.absent.is_none() => Some(
+            crate::motion::validate::MotionValidation::new(
                 rows, &st.norm, &encoder, cfg, mcfg, device,
-            )?)
-        }
+            )?
+            .with_threads(env.threads),
+        ),
         _ => None,
     };
     let sched = &schedule;
@@ -532,7 +556,7 @@ pub fn train_motion(
             &RunState<MotionUNet>,
         ) -> Result<crate::validation::Validation, TrainError>
     });
-    drive(
+    let summary = drive(
         run,
         cfg,
         st,
@@ -542,7 +566,11 @@ pub fn train_motion(
         evaluator,
         &split,
         on_log,
-    )
+    )?;
+    Ok(TrainSummary {
+        threads: env.threads,
+        ..summary
+    })
 }
 
 #[cfg(test)]

@@ -48,9 +48,16 @@ pub(crate) struct MotionValidation {
     norm: Normalization,
     ground: GroundTranslation,
     t_total: usize,
+    /// The threads retrieval's sampling is cut across.
+    threads: usize,
 }
 
 impl MotionValidation {
+    /// Retrieval's sampling cut across `threads` of the CPU (1: one pass).
+    pub(crate) fn with_threads(self, threads: usize) -> Self {
+        Self { threads, ..self }
+    }
+
     /// The validation of the held-out examples `rows`.
     pub(crate) fn new(
         rows: Vec<MotionRow>,
@@ -111,6 +118,7 @@ impl MotionValidation {
             norm: norm.clone(),
             ground: mcfg.ground,
             t_total: cfg.diffusion_steps,
+            threads: 1,
         })
     }
 
@@ -177,12 +185,11 @@ impl MotionValidation {
             let x = sample_motions(
                 ema,
                 schedule,
-                cond.clone(),
-                null.clone(),
+                (cond.clone(), null.clone()),
                 lens,
                 &sc,
                 &mut rng,
-                &self.device,
+                (&self.device, self.threads),
             )?;
             let x = self.norm.invert(&x);
             for (i, &len) in lens.iter().enumerate() {

@@ -9,10 +9,13 @@ use crate::data::Normalization;
 use crate::diffusion::Schedule;
 use crate::error::TrainError;
 use crate::params;
-use crate::pose::model::{PoseUNet, PoseUNetConfig};
+use crate::pose::model::{PoseUNet, PoseUNetConfig, TextContext};
 use crate::rng::Rng;
 use crate::run::files::read_json;
-use crate::sampling::{SampleConfig, denoise, load_encoder, run_settings};
+use crate::run::split;
+use crate::sampling::{
+    SampleConfig, denoise, guided_parts, guided_rows, load_encoder, run_settings,
+};
 use crate::text::{TextBatch, TextEncoder};
 use pose::POSE_DIM;
 
@@ -22,6 +25,7 @@ pub struct Run {
     norm: Normalization,
     schedule: Schedule,
     encoder: TextEncoder,
+    threads: usize,
 }
 
 impl Run {
@@ -49,7 +53,18 @@ impl Run {
             norm,
             schedule,
             encoder,
+            threads: 1,
         })
+    }
+
+    /// The run sampling each batch in parts across `threads` of the CPU at once (1, the
+    /// default: one pass; on a GPU, keep 1). The poses agree with one pass's up to float
+    /// rounding.
+    pub fn with_threads(self, threads: usize) -> Self {
+        Self {
+            threads: threads.max(1),
+            ..self
+        }
     }
 
     /// The body frame the run trained in, which its samples are in.
@@ -97,27 +112,51 @@ impl Run {
         let n = texts.len();
         let cond = self.encoder.encode(texts, false, device)?;
         let null = self.encoder.encode(&vec![""; n], false, device)?;
-        sample_guided(&self.model, &self.schedule, cond, null, cfg, rng, device)
+        sample_guided(
+            &self.model,
+            &self.schedule,
+            (cond, null),
+            cfg,
+            rng,
+            device,
+            self.threads,
+        )
     }
 }
 
 /// Guided samples of `model`, one per row of `cond` (`null`: the null text, as many rows),
-/// normalised; what `tpp sample pose` and validation both run.
+/// normalised; what `tpp sample pose` and validation both run, its forward passes cut across
+/// `threads` ([`guided_parts`]).
 pub(crate) fn sample_guided(
     model: &PoseUNet,
     schedule: &Schedule,
-    cond: TextBatch,
-    null: TextBatch,
+    (cond, null): (TextBatch, TextBatch),
     cfg: &SampleConfig,
     rng: &mut Rng,
     device: &Device,
+    threads: usize,
 ) -> Result<Vec<f32>, TrainError> {
     let n = cond.pooled.dims()[0];
     // Both texts in one batch, so each step is one forward pass of 2n rows (the conditional
     // ones first); their keys and values do not change between steps: projected once.
     let both = cond.stack(null);
     let kv = model.text_context(both.tokens, both.mask);
+    let ranges = split::parts(n, 1, threads);
+    let parts: Vec<(TextContext, Tensor<2>)> = match ranges.len() {
+        1 => vec![(kv, both.pooled)],
+        _ => ranges
+            .iter()
+            .map(|r| {
+                let idx = guided_rows(n, 1, r, device);
+                (kv.select(&idx), both.pooled.clone().select(0, idx))
+            })
+            .collect(),
+    };
     denoise(schedule, cfg, n, rng, device, |x2, s| {
-        model.forward_with(x2, &vec![s; 2 * n], &kv, both.pooled.clone())
+        guided_parts(x2, n, 1, &ranges, &|j, x| {
+            let (kv, pooled) = &parts[j];
+            let rows = x.dims()[0];
+            model.forward_with(x, &vec![s; rows], kv, pooled.clone())
+        })
     })
 }

@@ -13,6 +13,7 @@
 //! to nothing, a non-finite pose). The data stream is [`crate::data`], the run folder's other
 //! files [`crate::run::files`].
 
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use burn::prelude::*;
@@ -31,6 +32,7 @@ use crate::run::driver::{
     check_resumed_config, drive, load_optimizer, optimizer, share_split, share_state, update,
 };
 use crate::run::files::{Checkpoint, SkippedLog, TextEncoderRecord, read_json, write_json};
+use crate::run::split::{self, Part};
 use crate::text::{TextBatch, TextEncoder};
 use crate::validation::{Split, Validation};
 
@@ -193,7 +195,8 @@ fn draw_batch(
 /// step changes nothing), else the loss, v MSE and bound term.
 /// `batch` holds this rank's share (`env.part`) of the global batch; the timesteps and noise
 /// are drawn for the whole global batch (so every rank's generator stays alike, and a world of
-/// any size trains on what one process would) and sliced.
+/// any size trains on what one process would) and sliced. The share is cut across
+/// `env.threads` ([`crate::run::split`]).
 fn step(
     mut st: RunState<PoseUNet>,
     env: &StepEnv<'_>,
@@ -206,20 +209,29 @@ fn step(
     let t: Vec<usize> = (0..g).map(|_| st.rng.below(cfg.diffusion_steps)).collect();
     let noise: Vec<f32> = (0..g * POSE_DIM).map(|_| st.rng.normal()).collect();
     let part = env.part.clone();
-    let b = part.len();
-    let t = t[part.clone()].to_vec();
-    let noise = noise[part.start * POSE_DIM..part.end * POSE_DIM].to_vec();
-    let x0 = Tensor::<2>::from_data(TensorData::new(poses, [b, POSE_DIM]), device);
-    let noise = Tensor::<2>::from_data(TensorData::new(noise, [b, POSE_DIM]), device);
-    let xt = schedule.q_sample(x0.clone(), &t, noise.clone());
-    let out = st
-        .model
-        .forward(xt.clone(), &t, text.tokens, text.mask, text.pooled);
+    let t = &t[part.clone()];
+    let noise = &noise[part.start * POSE_DIM..part.end * POSE_DIM];
     let vb_weight = cfg
         .vb_weight
         .unwrap_or_else(|| default_vb_weight(cfg.diffusion_steps));
-    let terms = hybrid_loss(schedule, out, x0, xt, noise, &t, vb_weight);
-    update(st, terms, done, env, b)
+    let rows = |v: &[f32], r: &Range<usize>| {
+        let v = v[r.start * POSE_DIM..r.end * POSE_DIM].to_vec();
+        Tensor::<2>::from_data(TensorData::new(v, [r.len(), POSE_DIM]), device)
+    };
+    let loss_of = |model: &PoseUNet, r: Range<usize>| {
+        let (x0, noise) = (rows(&poses, &r), rows(noise, &r));
+        let t = &t[r.clone()];
+        let text = text.rows(r.clone());
+        let xt = schedule.q_sample(x0.clone(), t, noise.clone());
+        let out = model.forward(xt.clone(), t, text.tokens, text.mask, text.pooled);
+        Part {
+            terms: hybrid_loss(schedule, out, x0, xt, noise, t, vb_weight),
+            rows: r.len(),
+        }
+    };
+    let ranges = split::parts(part.len(), 1, env.threads);
+    let local = split::gradients(&st.model, &ranges, &loss_of)?;
+    update(st, local, done, env)
 }
 
 /// The stream of training rows (the held-out ones left out), advanced past what the steps
@@ -264,6 +276,7 @@ pub fn train(
     let Job {
         device,
         world,
+        threads,
         on_log,
     } = job;
     let cfg = &cfg.with_default_lr(model_cfg.default_lr());
@@ -287,10 +300,11 @@ pub fn train(
     let mut stream = pose_stream(shards, cfg, &st, &split, &encoder)?;
     let mut cache = TextCache::new(cfg.text_cache);
     let skipped_rows = SkippedLog::for_rank(&run.join(crate::run::files::SKIPPED_ROWS), world)?;
-    let env = StepEnv::new(&schedule, cfg, device, world);
+    let env = StepEnv::new(&schedule, cfg, device, world, threads);
     let mut validate = match held {
         Some((split, rows)) if split.absent.is_none() => Some(
-            crate::pose::validate::PoseValidation::new(rows, &st.norm, &encoder, cfg, device)?,
+            crate::pose::validate::PoseValidation::new(rows, &st.norm, &encoder, cfg, device)?
+                .with_threads(env.threads),
         ),
         _ => None,
     };
@@ -313,7 +327,7 @@ pub fn train(
     let evaluator = evaluate
         .as_mut()
         .map(|e| e as &mut dyn FnMut(&RunState<PoseUNet>) -> Result<Validation, TrainError>);
-    drive(
+    let summary = drive(
         run,
         cfg,
         st,
@@ -323,7 +337,11 @@ pub fn train(
         evaluator,
         &split,
         on_log,
-    )
+    )?;
+    Ok(TrainSummary {
+        threads: env.threads,
+        ..summary
+    })
 }
 
 #[cfg(test)]
@@ -368,7 +386,7 @@ mod tests {
         let before = params::collect(&st.model).expect("read back");
         let schedule = Schedule::cosine(cfg.diffusion_steps);
         let world = World::single();
-        let env = StepEnv::new(&schedule, &cfg, &device, &world);
+        let env = StepEnv::new(&schedule, &cfg, &device, &world, 1);
         let mut poisoned = vec![0.1f32; 4 * POSE_DIM];
         poisoned[7] = f32::NAN;
         let (st, terms) = step(st, &env, (poisoned, text()), 0).expect("steps");

@@ -67,9 +67,16 @@ pub(crate) struct PoseValidation {
     galleries: Vec<Vec<usize>>,
     norm: Normalization,
     t_total: usize,
+    /// The threads retrieval's sampling is cut across.
+    threads: usize,
 }
 
 impl PoseValidation {
+    /// Retrieval's sampling cut across `threads` of the CPU (1: one pass).
+    pub(crate) fn with_threads(self, threads: usize) -> Self {
+        Self { threads, ..self }
+    }
+
     /// The validation of the held-out `rows` (smallest hash first), normalised by `norm`,
     /// their captions embedded once by `encoder` on `device` (the training device).
     pub(crate) fn new(
@@ -122,6 +129,7 @@ impl PoseValidation {
             galleries,
             norm: norm.clone(),
             t_total: cfg.diffusion_steps,
+            threads: 1,
         })
     }
 
@@ -174,11 +182,11 @@ impl PoseValidation {
             let x = sample_guided(
                 &ema,
                 schedule,
-                cond.clone(),
-                null.clone(),
+                (cond.clone(), null.clone()),
                 &sc,
                 &mut rng,
                 &self.device,
+                self.threads,
             )?;
             let samples: Vec<Pose> = self
                 .norm

@@ -74,6 +74,8 @@ pub struct TrainSummary {
     pub last_loss: Option<f64>,
     /// Processes that trained (data-parallel ranks; 1 for one process).
     pub world_size: usize,
+    /// The threads each step's batch was cut across in this process ([`Job::threads`]).
+    pub threads: usize,
     /// Checkpoints at which a rank's weights had drifted from rank 0's and were reset to them
     /// (0 in a healthy run: every rank applies the same update to the same weights).
     pub replica_resyncs: usize,
@@ -338,17 +340,20 @@ pub(crate) struct StepEnv<'a> {
     pub(crate) world: &'a World,
     /// The rows of the global batch this rank trains on ([`TrainConfig::share`]).
     pub(crate) part: std::ops::Range<usize>,
+    /// The threads this rank's share is cut across ([`Job::threads`]).
+    pub(crate) threads: usize,
     /// The last step's gradient exchange (data-parallel runs).
     pub(crate) sync: std::cell::Cell<SyncTime>,
 }
 
 impl<'a> StepEnv<'a> {
-    /// The environment of `world`'s rank.
+    /// The environment of `world`'s rank, its share cut across `threads`.
     pub(crate) fn new(
         schedule: &'a Schedule,
         cfg: &'a TrainConfig,
         device: &'a Device,
         world: &'a World,
+        threads: usize,
     ) -> Self {
         StepEnv {
             schedule,
@@ -356,6 +361,7 @@ impl<'a> StepEnv<'a> {
             device,
             world,
             part: cfg.share(world),
+            threads: threads.max(1),
             sync: Default::default(),
         }
     }
@@ -373,39 +379,21 @@ pub(crate) struct Losses {
     pub(crate) vb: f64,
 }
 
-/// The update of step `done` (0-based) from its loss: `None` (and nothing changed) when the
-/// loss is not finite, else AdamW on the gradients at the step's learning rate, the EMA at the
-/// step's decay, and the loss, v MSE and bound term. In a
-/// data-parallel world the gradients and terms are first averaged over the ranks, each
-/// weighted by the `rows` its loss is a mean over; a non-finite loss on any rank skips the
-/// step on all of them.
+/// The update of step `done` (0-based) from this rank's gradients and loss terms (`local`,
+/// from [`crate::run::split::gradients`]; `None` when its loss was not finite): AdamW on the
+/// gradients at the step's learning rate, the EMA at the step's decay, and the loss, v MSE and
+/// bound term; `None` (and nothing changed) for a skipped step. In a data-parallel world the
+/// gradients and terms are first averaged over the ranks, each weighted by the rows its loss
+/// is a mean over; a non-finite loss on any rank skips the step on all of them.
 pub(crate) fn update<M: Module>(
     mut st: RunState<M>,
-    terms: crate::diffusion::LossTerms,
+    local: Option<(GradientsParams, Share)>,
     done: usize,
     env: &StepEnv<'_>,
-    rows: usize,
 ) -> Result<(RunState<M>, Option<Losses>), TrainError> {
     let cfg = env.cfg;
     let (lr, decay) = (cfg.lr_at(done), cfg.ema_decay_at(done));
-    let loss = terms.loss.clone().into_scalar::<f32>() as f64;
     if env.world.is_parallel() {
-        let local = if loss.is_finite() {
-            let share = Share {
-                rows: rows as f64,
-                terms: Losses {
-                    loss,
-                    mse: terms.mse.into_scalar::<f32>() as f64,
-                    vb: terms.vb.into_scalar::<f32>() as f64,
-                },
-            };
-            Some((
-                GradientsParams::from_grads(terms.loss.backward(), &st.model),
-                share,
-            ))
-        } else {
-            None
-        };
         let (reduced, time) = replicas::all_reduce(env.world, &st.model, local);
         env.sync.set(time);
         let Some((grads, terms)) = reduced? else {
@@ -418,18 +406,12 @@ pub(crate) fn update<M: Module>(
         }
         return Ok((st, Some(terms)));
     }
-    if !loss.is_finite() {
+    let Some((grads, share)) = local else {
         return Ok((st, None));
-    }
-    let grads = GradientsParams::from_grads(terms.loss.backward(), &st.model);
+    };
     st.model = st.optim.step(lr, st.model, grads);
     st.ema = params::ema_update(st.ema, &st.model, decay);
-    let terms = Losses {
-        loss,
-        mse: terms.mse.into_scalar::<f32>() as f64,
-        vb: terms.vb.into_scalar::<f32>() as f64,
-    };
-    Ok((st, Some(terms)))
+    Ok((st, Some(share.terms)))
 }
 
 /// The metrics log: means over the steps since the last line.
@@ -563,13 +545,18 @@ pub(crate) fn share_split(world: &World, root: Option<&Split>) -> Result<Split, 
 pub(crate) type Advanced = (Option<Losses>, Vec<crate::data::SkippedRow>, SyncTime);
 
 /// Where and how a training run runs, beside what it trains: the device, the data-parallel
-/// world, and the callback that sees every metrics line (and may stop the run after a
-/// checkpoint by returning `Break`).
+/// world, the threads a step is cut across, and the callback that sees every metrics line (and
+/// may stop the run after a checkpoint by returning `Break`).
 pub struct Job<'a> {
     /// The autodiff device to train on.
     pub device: &'a Device,
     /// This process's place in the data-parallel job (one process: `World::single()`).
     pub world: &'a World,
+    /// The threads each step's batch is cut across on the CPU, its parts' forward and backward
+    /// passes run at once (`run::split`): the cores this process may use; 1 on a GPU, whose
+    /// ops are parallel already. Losses and weights agree with an uncut step's up to float
+    /// rounding; a run resumed with the same threads ends bit-identical to an unbroken one.
+    pub threads: usize,
     /// Sees every metrics line.
     pub on_log: &'a mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 }
@@ -653,6 +640,7 @@ pub(crate) fn drive<M: Module>(
         first_loss: metrics.first_loss,
         last_loss: metrics.last_loss,
         world_size: world.size(),
+        threads: 1,
         replica_resyncs: resyncs,
         warmup: cfg.warmup_steps(),
         ema_schedule: cfg.ema_schedule,

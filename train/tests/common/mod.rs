@@ -112,3 +112,9 @@ pub fn three_poses(per_prompt: usize) -> ThreePoses {
     }
     (prompts, targets, rows)
 }
+
+/// The threads a test's training steps are cut across: every core, as `tpp train` does.
+#[allow(dead_code)] // not every includer uses it
+pub fn threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
