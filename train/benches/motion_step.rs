@@ -108,8 +108,17 @@ fn main() {
     );
     println!();
     println!(
-        "{:<30} {:>6} {:>8} {:>9} {:>9} {:>10} {:>10} {:>7} {:>8}",
-        "model", "frames", "params", "s/step", "motions/s", "frames/s", "GFLOP/s", "MFU", "MFU(mm)"
+        "{:<30} {:>6} {:>8} {:>9} {:>9} {:>10} {:>10} {:>7} {:>8} {:>9}",
+        "model",
+        "frames",
+        "params",
+        "s/step",
+        "motions/s",
+        "frames/s",
+        "GFLOP/s",
+        "MFU",
+        "MFU(mm)",
+        "CPU/wall"
     );
     let all = [
         ("tiny (128,256 × 1)", "tiny", PoseUNetConfig::tiny(384)),
@@ -163,6 +172,7 @@ fn main() {
                 ..TrainConfig::default()
             };
             let mut windows = Vec::new();
+            let mut marks = Vec::new();
             train_motion(
                 &MotionData {
                     shards: vec![shard.clone()],
@@ -183,6 +193,7 @@ fn main() {
                     threads: threads,
                     on_log: &mut |l| {
                         windows.push(l.samples_per_s);
+                        marks.push((cpu::process_seconds(), std::time::Instant::now()));
                         ControlFlow::Continue(())
                     },
                 },
@@ -195,7 +206,7 @@ fn main() {
             let mps = 1.0 / steady;
             let flops = 3.0 * 2.0 * mcfg.forward_macs(frames, tokens, &sites) as f64 * mps;
             println!(
-                "{:<30} {:>6} {:>7.1}M {:>9.2} {:>9.2} {:>10.0} {:>10.1} {:>6.1}% {:>7.1}%",
+                "{:<30} {:>6} {:>7.1}M {:>9.2} {:>9.2} {:>10.0} {:>10.1} {:>6.1}% {:>7.1}% {:>9.2}",
                 name,
                 frames,
                 params as f64 / 1e6,
@@ -204,7 +215,8 @@ fn main() {
                 mps * frames as f64,
                 flops / 1e9,
                 100.0 * flops / peak,
-                100.0 * flops / gemm
+                100.0 * flops / gemm,
+                cpu::busy(&marks, timed)
             );
             runs.push((name, key, frames, run, mps, params));
         }

@@ -87,8 +87,8 @@ fn main() {
     println!("measured 1024³ matmul on flex: {:.1} GFLOP/s", gemm / 1e9);
     println!();
     println!(
-        "{:<34} {:>9} {:>10} {:>10} {:>12} {:>8} {:>9}",
-        "model", "params", "s/step", "samples/s", "GFLOP/s", "MFU", "MFU(mm)"
+        "{:<34} {:>9} {:>10} {:>10} {:>12} {:>8} {:>9} {:>9}",
+        "model", "params", "s/step", "samples/s", "GFLOP/s", "MFU", "MFU(mm)", "CPU/wall"
     );
     // The presets users train (`--preset tiny|base`).
     let all = [
@@ -117,6 +117,7 @@ fn main() {
             ..TrainConfig::default()
         };
         let mut windows = Vec::new();
+        let mut marks = Vec::new();
         train(
             shards.clone(),
             &run,
@@ -129,6 +130,7 @@ fn main() {
                 threads: threads,
                 on_log: &mut |l| {
                     windows.push(l.samples_per_s);
+                    marks.push((cpu::process_seconds(), std::time::Instant::now()));
                     ControlFlow::Continue(())
                 },
             },
@@ -142,14 +144,15 @@ fn main() {
             net.num_params()
         };
         println!(
-            "{:<34} {:>8.1}M {:>10.3} {:>10.1} {:>12.1} {:>7.1}% {:>8.1}%",
+            "{:<34} {:>8.1}M {:>10.3} {:>10.1} {:>12.1} {:>7.1}% {:>8.1}% {:>9.2}",
             name,
             params as f64 / 1e6,
             BATCH as f64 / sps,
             sps,
             flops / 1e9,
             100.0 * flops / peak,
-            100.0 * flops / gemm
+            100.0 * flops / gemm,
+            cpu::busy(&marks, timed)
         );
         runs.push((name, key, run, sps, params));
     }

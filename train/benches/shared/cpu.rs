@@ -5,8 +5,10 @@ use std::time::Instant;
 
 use burn::prelude::*;
 
-/// The nominal FP32 peak: cores × clock × 32 FLOP/cycle (two 256-bit FMA pipes, as on AMD
-/// Zen 3/4 and most AVX2 x86 cores), unless TPP_PEAK_GFLOPS says otherwise.
+/// The nominal FP32 peak: the bench's threads × clock × FLOP/cycle, unless TPP_PEAK_GFLOPS says otherwise.
+/// FLOP/cycle: 64 with AVX-512 (two 512-bit FMA pipes: AMD Zen 5, Intel's server cores),
+/// except on AMD Zen 4 (family 25, which runs 512-bit FMAs in two halves), else 32 (two
+/// 256-bit FMA pipes: AVX2 cores).
 pub fn nominal_peak() -> (f64, String) {
     if let Some(g) = std::env::var("TPP_PEAK_GFLOPS")
         .ok()
@@ -14,15 +16,20 @@ pub fn nominal_peak() -> (f64, String) {
     {
         return (g * 1e9, format!("{g} GFLOP/s (TPP_PEAK_GFLOPS)"));
     }
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // The bench's threads (`threads()` sizes the pool first), not the machine's cores.
+    let cores = rayon::current_num_threads();
     let mhz = cpuinfo("cpu MHz")
         .and_then(|v| v.parse::<f64>().ok())
         .unwrap_or(2000.0);
-    let peak = cores as f64 * mhz * 1e6 * 32.0;
+    let avx512 = cpuinfo("flags").is_some_and(|f| f.split(' ').any(|x| x == "avx512f"));
+    let zen4 = cpuinfo("vendor_id").as_deref() == Some("AuthenticAMD")
+        && cpuinfo("cpu family").as_deref() == Some("25");
+    let per_cycle = if avx512 && !zen4 { 64.0 } else { 32.0 };
+    let peak = cores as f64 * mhz * 1e6 * per_cycle;
     (
         peak,
         format!(
-            "{:.0} GFLOP/s = {cores} cores × {:.2} GHz × 32 FLOP/cycle",
+            "{:.0} GFLOP/s = {cores} cores × {:.2} GHz × {per_cycle} FLOP/cycle",
             peak / 1e9,
             mhz / 1e3
         ),
@@ -55,6 +62,28 @@ pub fn threads() -> usize {
         .num_threads(n)
         .build_global();
     n
+}
+
+/// CPU seconds this process has used so far, all threads, user and system
+/// (`/proc/self/stat`, in clock ticks of 1/100 s): over a window of steps, divided by the wall
+/// time, the cores the step kept busy.
+pub fn process_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // The command name may hold spaces: the fields counted from after its ')'.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    f.iter().sum::<f64>() / 100.0
+}
+
+/// Cores kept busy from the first of `marks` (CPU seconds, wall instant) to the `n`-th after it.
+pub fn busy(marks: &[(f64, std::time::Instant)], n: usize) -> f64 {
+    let ((c0, w0), (c1, w1)) = (marks[0], marks[n]);
+    (c1 - c0) / (w1 - w0).as_secs_f64()
 }
 
 /// Whether `TPP_BENCH_{name}` is unset or not `0` (`TORCH`, `SAMPLE`: parts a quick run skips).
