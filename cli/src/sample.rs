@@ -95,7 +95,7 @@ pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
         out: a.out.clone(),
         png: a.png.clone(),
         text_encoder: a.text_encoder.clone(),
-        device: a.device.device,
+        device: a.device,
         cfg: train::sampling::SampleConfig {
             guidance: a.guidance,
             steps: a.steps,
@@ -140,7 +140,7 @@ pub struct SampleRequest {
     /// Sampler settings.
     pub cfg: SampleConfig,
     /// The device.
-    pub device: crate::device::DeviceArg,
+    pub device: crate::device::DeviceFlag,
 }
 
 /// What was written.
@@ -178,8 +178,10 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
     let mut ins: Vec<(&str, &Path)> = vec![("the run folder", &req.run)];
     ins.extend(req.text_encoder.as_deref().map(|p| ("the text encoder", p)));
     crate::outputs::check(&outs, &ins)?;
-    let device = crate::device::open(req.device)?;
-    let run = Run::load(&req.run, req.text_encoder.as_deref(), &device)?;
+    let opened = crate::device::open(&req.device, false)?;
+    let device = opened.device;
+    let run =
+        Run::load(&req.run, req.text_encoder.as_deref(), &device)?.with_threads(opened.threads);
     let prompts: Vec<&str> = req.prompts.iter().map(String::as_str).collect();
     let clock = Instant::now();
     let poses = run.sample(&prompts, &req.cfg, &device)?;

@@ -164,8 +164,10 @@ fn check_request(a: &SampleMotionArgs) -> Result<SampleConfig> {
 /// Runs `tpp sample motion`.
 pub fn sample_motion(a: &SampleMotionArgs) -> Result<()> {
     let cfg = check_request(a)?;
-    let device = crate::device::open(a.device.device)?;
-    let run = MotionRun::load(&a.run, a.text_encoder.as_deref(), &device)?;
+    let opened = crate::device::open(&a.device, a.report.quiet)?;
+    let device = opened.device;
+    let run =
+        MotionRun::load(&a.run, a.text_encoder.as_deref(), &device)?.with_threads(opened.threads);
     let prompts: Vec<&str> = a.prompts.iter().map(String::as_str).collect();
     let clock = Instant::now();
     let motions = run.sample(&prompts, a.frames, &cfg, &device)?;

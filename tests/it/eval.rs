@@ -23,23 +23,23 @@ fn oracle(args: &[&std::ffi::OsStr]) -> Output {
     o
 }
 
-struct Tree {
+pub(crate) struct Tree {
     dir: tempfile::TempDir,
     expected: serde_json::Value,
 }
 
 impl Tree {
-    fn new() -> Tree {
+    pub(crate) fn new() -> Tree {
         let dir = tempfile::tempdir().expect("tmp");
         let o = oracle(&["make".as_ref(), dir.path().as_os_str()]);
         let expected = serde_json::from_slice(&o.stdout).expect("oracle json");
         Tree { dir, expected }
     }
-    fn p(&self, rel: &str) -> PathBuf {
+    pub(crate) fn p(&self, rel: &str) -> PathBuf {
         self.dir.path().join(rel)
     }
     /// `tpp eval motion --evaluator … --humanml3d …` and `more`, with small replications.
-    fn eval(&self, more: &[&str]) -> Output {
+    pub(crate) fn eval(&self, more: &[&str]) -> Output {
         let (ev, hml) = (self.p("evaluator"), self.p("HumanML3D"));
         let mut args: Vec<&std::ffi::OsStr> = vec![
             "eval".as_ref(),
@@ -481,7 +481,7 @@ fn write_amass(path: &Path, frames: &[pose::frame::SmplFrame]) {
     .expect("write npz");
 }
 
-fn embeddings(path: &Path) -> (Vec<String>, Vec<f64>) {
+pub(crate) fn embeddings(path: &Path) -> (Vec<String>, Vec<f64>) {
     let a = dataset::npz::read(path, 1 << 30).expect("embeddings");
     let keys = match &a["key"].values {
         dataset::npz::Values::Str(k) => k.clone(),

@@ -7,6 +7,8 @@ mod common;
 
 mod e2e;
 mod eval;
+#[cfg(feature = "gpu")]
+mod gpu;
 mod help;
 mod inspect;
 mod interop;

@@ -281,7 +281,13 @@ fn trains_on_a_build_resumes_plots_and_samples() {
     );
     // The fixture was built with the demo models, and the run says so.
     assert_eq!(summary["demo_models"], true);
-    assert_eq!(summary["device"], "the CPU (flex)");
+    let device = summary["device"].as_str().expect("the device, in words");
+    assert!(device.starts_with("the CPU (flex, "), "{device}");
+    // The step was cut across the CPU's threads (every core unless --threads says otherwise).
+    assert_eq!(
+        summary["threads"],
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
     for file in [
         "config.json",
         "train.json",
@@ -546,9 +552,19 @@ fn bad_input_is_named() {
         err.contains("BURN_DEVICE=cuda") && err.contains("flex"),
         "{err}"
     );
-    // --device: a GPU backend this binary lacks is refused by name, never replaced by the CPU,
-    // and nothing is written.
-    for (device, needle) in [("wgpu", "--features wgpu"), ("cuda:0", "--device wgpu")] {
+    // --device: a GPU backend this binary lacks, or a GPU this machine lacks (a CPU Vulkan
+    // adapter is not one), is refused by name, never replaced by the CPU, and nothing is
+    // written.
+    let no_gpu = if cfg!(feature = "gpu") {
+        "no GPU among"
+    } else {
+        "--features gpu"
+    };
+    for (device, needle) in [
+        ("gpu", no_gpu),
+        ("wgpu:0", no_gpu),
+        ("cuda:0", "--device gpu"),
+    ] {
         let out = train(&f.out(), &run, &["--steps", "1", "--device", device]);
         expect_code(&out, 1);
         let err = String::from_utf8_lossy(&out.stderr);
@@ -560,7 +576,7 @@ fn bad_input_is_named() {
     }
     let out = train(&f.out(), &run, &["--steps", "1", "--device", "tpu"]);
     expect_code(&out, 1);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("expected cpu, wgpu"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected auto, cpu, gpu"));
 
     // A Parquet file of another schema.
     let bad = f.path("other.parquet");

@@ -498,6 +498,36 @@ pub(crate) fn ema_update<M: Module>(ema: M, model: &M, decay: f32) -> M {
     })
 }
 
+/// A module built by `build` with its initial weights drawn on the host — burn's CPU backend,
+/// seeded with `seed` — and moved to `device`, so that a run starts from the same weights
+/// whatever device it trains on (each backend's own generator draws other numbers from the
+/// same seed). On the CPU itself this is `build(device)` after seeding it.
+pub(crate) fn init_on_host<M: Module>(
+    seed: u64,
+    device: &Device,
+    build: impl FnOnce(&Device) -> Result<M, crate::TrainError>,
+) -> Result<M, crate::TrainError> {
+    let host = match device.is_autodiff() {
+        true => Device::flex().autodiff(),
+        false => Device::flex(),
+    };
+    host.seed(seed);
+    if host == *device {
+        return build(device);
+    }
+    /// Reads every parameter once: burn draws a parameter's initial values when it is first
+    /// read, on the device it is then on.
+    struct Draw;
+    impl ModuleVisitor for Draw {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let _ = param.val();
+        }
+    }
+    let m = build(&host)?;
+    m.visit(&mut Draw);
+    Ok(m.fork(device))
+}
+
 /// FNV-1a's offset basis: the hash of no bytes.
 pub(crate) const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
 

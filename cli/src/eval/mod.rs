@@ -315,7 +315,7 @@ fn evaluated(
     a: &EvalMotionArgs,
     root: &Path,
     examples: &[eval::humanml3d::Example],
-    device: &burn::prelude::Device,
+    (device, threads): (&burn::prelude::Device, usize),
 ) -> Result<Evaluated> {
     match (&a.motions, &a.run, &a.generated) {
         (Some(d), _, _) => {
@@ -341,7 +341,7 @@ fn evaluated(
             })
         }
         (None, Some(run_dir), Some(dir)) => {
-            let run = train::motion::MotionRun::load(run_dir, None, device)?;
+            let run = train::motion::MotionRun::load(run_dir, None, device)?.with_threads(threads);
             let g = generate::Generation {
                 run: std::path::absolute(run_dir).unwrap_or_else(|_| run_dir.clone()),
                 ema_sha256: train::run::files::recorded_ema_sha256(run_dir)?,
@@ -397,7 +397,8 @@ fn emit(a: &EvalMotionArgs, report: &EvalReport) -> Result<()> {
 /// `tpp eval motion`.
 pub fn eval_motion(a: &EvalMotionArgs) -> Result<()> {
     let settings = check_request(a)?;
-    let device = crate::device::open(a.device.device)?;
+    let opened = crate::device::open(&a.device, a.report.quiet)?;
+    let device = opened.device.clone();
     let ev = eval::weights::Evaluator::load(&a.evaluator, &device)
         .with_context(|| format!("loading the evaluator {}", a.evaluator.display()))?;
     let root = &humanml3d::folder(&a.humanml3d, "--humanml3d")?;
@@ -407,7 +408,7 @@ pub fn eval_motion(a: &EvalMotionArgs) -> Result<()> {
         motions::truth_motions(a, t, root, &mut examples, a.report.quiet)?;
     }
     let sentences = protocol::sentences(&ev, &examples, &root.join("texts"))?;
-    let given = evaluated(a, root, &examples, &device)?;
+    let given = evaluated(a, root, &examples, (&device, opened.threads))?;
     let name = a.name.clone().unwrap_or_else(|| {
         a.motions
             .as_deref()
@@ -432,7 +433,7 @@ pub fn eval_motion(a: &EvalMotionArgs) -> Result<()> {
             root.display(),
             a.split,
             &ev.sha256[..12],
-            crate::train::describe(&device)
+            opened.name
         );
     }
     let clock = Instant::now();

@@ -255,15 +255,6 @@ pub(super) fn with_progress(
     Ok((s, stopped))
 }
 
-/// The device in plain words, for summaries: "the CPU (flex)" or "a GPU (wgpu)".
-pub fn describe(d: &burn::prelude::Device) -> String {
-    match d.as_dispatch() {
-        burn_dispatch::DispatchDevice::Flex(_) => "the CPU (flex)".into(),
-        // The only other backend this binary can be built with (`--features wgpu`).
-        _ => "a GPU (wgpu)".into(),
-    }
-}
-
 /// The all-MiniLM-L6-v2 folder that `scripts/setup.sh` installs.
 pub fn default_text_encoder() -> Option<PathBuf> {
     train::text::installed_minilm()

@@ -9,8 +9,8 @@ use train::collective::World;
 use train::run::TrainSummary;
 
 use super::{
-    describe, finish_rank, global_batch, launch_world, plot_losses, print_summary, ranked,
-    training_config, with_progress,
+    finish_rank, global_batch, launch_world, plot_losses, print_summary, ranked, training_config,
+    with_progress,
 };
 use crate::exit::{Interrupted, UserError};
 
@@ -185,8 +185,8 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
         eprintln!("tpp: note: {n}");
     }
     let mcfg = motion_config(a, quiet)?;
-    let base = crate::device::open_for(a.device.device, world)?;
-    let device = base.clone().autodiff();
+    let opened = crate::device::open_for(&a.device, world, quiet)?;
+    let device = opened.device.clone().autodiff();
     let (summary, interrupted) = with_progress(!quiet, cfg.steps, |on_log| {
         train::motion::train_motion(
             &data,
@@ -198,6 +198,7 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
             train::run::Job {
                 device: &device,
                 world,
+                threads: opened.threads,
                 on_log,
             },
         )
@@ -208,7 +209,7 @@ fn motion_on(a: &TrainMotionArgs, world: &World) -> Result<()> {
     let loss_png = plot_losses(&a.out)?;
     let report = MotionTrainReport {
         summary,
-        device: describe(&base),
+        device: opened.name.clone(),
         init: a.init.clone(),
         loss_png,
         interrupted,

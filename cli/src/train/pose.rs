@@ -8,8 +8,8 @@ use clap::Args;
 use train::collective::World;
 
 use super::{
-    describe, finish_rank, global_batch, launch_world, plot_losses, print_summary, ranked,
-    training_config, with_progress,
+    finish_rank, global_batch, launch_world, plot_losses, print_summary, ranked, training_config,
+    with_progress,
 };
 use crate::exit::{Interrupted, UserError};
 use train::pose::PoseUNetConfig;
@@ -78,7 +78,7 @@ fn pose_on(a: &TrainPoseArgs, world: &World) -> Result<()> {
         batch_size: global_batch(a.batch_size, a.batch_per_rank, world),
         text_encoder: a.text_encoder.clone(),
         progress: !a.report.quiet && world.is_root(),
-        device: a.device.device,
+        device: a.device,
     };
     let Some(s) = run(&req, world)? else {
         return Ok(());
@@ -141,7 +141,7 @@ pub struct TrainRequest {
     /// Progress bar on stderr.
     pub progress: bool,
     /// The device.
-    pub device: crate::device::DeviceArg,
+    pub device: crate::device::DeviceFlag,
 }
 
 /// The dataset's shards, each checked against what its manifest records: the size always, the
@@ -243,8 +243,8 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
     let text_dim = train::text::TextEncoder::width_of(&text)
         .map_err(|e| UserError(dataset::error_chain(&e)))?;
     let model = req.preset.config(text_dim);
-    let base = crate::device::open_for(req.device, world)?;
-    let device = base.clone().autodiff();
+    let opened = crate::device::open_for(&req.device, world, !req.progress)?;
+    let device = opened.device.clone().autodiff();
     let (s, interrupted) = with_progress(req.progress, cfg.steps, |on_log| {
         train::pose::train(
             shards,
@@ -255,6 +255,7 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
             train::run::Job {
                 device: &device,
                 world,
+                threads: opened.threads,
                 on_log,
             },
         )
@@ -267,7 +268,7 @@ pub fn run(req: &TrainRequest, world: &World) -> Result<Option<TrainReport>> {
     Ok(Some(TrainReport {
         interrupted,
         summary: s,
-        device: describe(&base),
+        device: opened.name.clone(),
         text_encoder: text,
         loss_png,
         demo_models,

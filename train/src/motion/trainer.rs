@@ -286,14 +286,20 @@ fn open_fresh(
     write_json(&run.join(crate::run::files::TRAIN), cfg)?;
     write_json(&run.join(crate::run::files::MOTION), &o.record)?;
     crate::run::files::DataRecord::write(run, &o.all, &scan.split)?;
-    let spatial = params::load(
-        o.model_cfg.spatial.init(device)?,
-        &o.init.join(crate::run::files::EMA),
-        recorded_ema_sha256(o.init)?.as_deref(),
-        device,
-    )?;
-    device.seed(cfg.seed);
-    let model = params::name_ids(MotionUNet::new(spatial, &o.model_cfg, device)?);
+    // The temporal layers' initial weights are drawn on the host, whatever the device.
+    let ema_sha = recorded_ema_sha256(o.init)?;
+    let model = params::init_on_host(cfg.seed, device, |d| {
+        let spatial = params::load(
+            o.model_cfg.spatial.init(d)?,
+            &o.init.join(crate::run::files::EMA),
+            ema_sha.as_deref(),
+            d,
+        )?;
+        // Seeded after the load, as runs before the host rule were.
+        d.seed(cfg.seed);
+        MotionUNet::new(spatial, &o.model_cfg, d)
+    })?;
+    let model = params::name_ids(model);
     Ok((
         RunState {
             norm,

@@ -96,9 +96,10 @@ fn open_fresh(
     write_json(&run.join(crate::run::files::CONFIG), model_cfg)?;
     write_json(&run.join(crate::run::files::TRAIN), cfg)?;
     crate::run::files::DataRecord::write(run, shards, &scan.split)?;
-    // The initial weights come from the seed too.
-    device.seed(cfg.seed);
-    let model = params::name_ids(model_cfg.init(device)?);
+    // The initial weights come from the seed too, drawn on the host whatever the device.
+    let model = params::name_ids(params::init_on_host(cfg.seed, device, |d| {
+        model_cfg.init(d)
+    })?);
     let ema = model.clone();
     let st = RunState {
         norm: scan.norm,
