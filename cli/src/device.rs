@@ -77,6 +77,8 @@ impl FromStr for DeviceArg {
 /// How the driver classes a Vulkan adapter.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
 #[serde(rename_all = "snake_case")]
+// Only the GPU backend lists adapters; without it `choose` still reasons over the kinds (its tests).
+#[cfg_attr(not(feature = "gpu"), allow(dead_code))]
 pub enum AdapterKind {
     /// A discrete GPU.
     Discrete,

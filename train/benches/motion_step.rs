@@ -146,7 +146,7 @@ fn main() {
             train::run::Job {
                 device: &device.clone().autodiff(),
                 world: &train::collective::World::single(),
-                threads: threads,
+                threads,
                 on_log: &mut |_| ControlFlow::Continue(()),
             },
         )
@@ -190,7 +190,7 @@ fn main() {
                 train::run::Job {
                     device: &device.clone().autodiff(),
                     world: &train::collective::World::single(),
-                    threads: threads,
+                    threads,
                     on_log: &mut |l| {
                         windows.push(l.samples_per_s);
                         marks.push((cpu::process_seconds(), std::time::Instant::now()));

@@ -159,6 +159,8 @@ impl ModuleVisitor for Sum {
 }
 
 #[cfg(test)]
+// A one-range slice is a step that is not cut: the case under test.
+#[allow(clippy::single_range_in_vec_init)]
 mod tests {
     use super::*;
     use burn::tensor::{Distribution, TensorData};
