@@ -472,11 +472,11 @@ fn motion_args<'a>(init: &'a Path, run: &'a Path) -> Vec<&'a str> {
         "train",
         "motion",
         "--data",
-        p(&st.motions),
+        s(&st.motions),
         "--init",
-        p(init),
+        s(init),
         "--out",
-        p(run),
+        s(run),
         "--frames",
         "16",
         "--batch-size",
@@ -497,9 +497,9 @@ pub fn motion_setup() -> &'static MotionSetup {
                 "train",
                 "pose",
                 "--data",
-                p(&f.out()),
+                s(&f.out()),
                 "--out",
-                p(&stage1),
+                s(&stage1),
                 "--steps",
                 "3",
                 "--batch-size",
@@ -517,13 +517,13 @@ pub fn motion_setup() -> &'static MotionSetup {
                 "motion",
                 "import",
                 "--amass",
-                p(&tree.join("amass")),
+                s(&tree.join("amass")),
                 "--humanml3d",
-                p(&tree.join("humanml3d")),
+                s(&tree.join("humanml3d")),
                 "--gta",
-                p(&tree.join("gta/npz")),
+                s(&tree.join("gta/npz")),
                 "--out",
-                p(&motions),
+                s(&motions),
                 "--json",
                 "-q",
             ]),
@@ -540,8 +540,27 @@ pub fn motion_setup() -> &'static MotionSetup {
     })
 }
 
-fn p(path: &Path) -> &str {
+/// A path as the `&str` a `tpp` argument list takes (the tests' paths are UTF-8).
+pub fn s(path: &Path) -> &str {
     path.to_str().expect("utf8 path")
+}
+
+/// Python on the set-up's venv: `code` run with `args`, checked to succeed, the one JSON value it
+/// prints.
+#[allow(dead_code)] // not every test file reads Python's answers
+pub fn py_json(code: &str, args: &[&Path]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg("-c")
+        .arg(code)
+        .args(args)
+        .output_bounded()
+        .expect("python");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("json")
 }
 
 /// Writes the generated AMASS + HumanML3D + GTA-Human tree into `dir`

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use crate::common::{Bounded, assert_plain, python, root, tpp};
+use crate::common::{Bounded, assert_plain, python, root, s, tpp};
 
 fn oracle(args: &[&std::ffi::OsStr]) -> Output {
     let o = Command::new(python())
@@ -69,10 +69,6 @@ fn refused(o: &Output, needles: &[&str]) {
         assert!(err.contains(n), "`{n}` not in: {err}");
     }
     assert_plain(&err);
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
 }
 
 #[test]

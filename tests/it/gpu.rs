@@ -13,13 +13,9 @@
 //! 100–1000× for other drivers. On a cold kernel cache the three tests take about 10 minutes
 //! on 2 cores (lavapipe compiles and autotune times every kernel once), on a warm one 3.5.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::common::*;
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
 
 /// `tpp ARGS --device DEVICE -q --json`, checked to succeed, its JSON summary.
 fn run_on(device: &str, args: &[&str]) -> serde_json::Value {
@@ -34,26 +30,21 @@ fn run_on(device: &str, args: &[&str]) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).expect("a JSON summary")
 }
 
-/// Python on the set-up's venv, printing one JSON value.
-fn py(code: &str, args: &[&Path]) -> serde_json::Value {
-    let out = std::process::Command::new(python())
-        .arg("-c")
-        .arg(code)
-        .args(args)
-        .output_bounded()
-        .expect("python");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("json")
+/// `tpp ARGS --out DIR/NAME-DEVICE.npz` on the CPU and on Vulkan: the two files written.
+fn sampled_on_both(dir: &Path, name: &str, args: &[&str]) -> [PathBuf; 2] {
+    ["cpu", "vulkan-cpu"].map(|d| {
+        let out = dir.join(format!("{name}-{d}.npz"));
+        let mut all = args.to_vec();
+        all.extend(["--out", s(&out)]);
+        run_on(d, &all);
+        out
+    })
 }
 
 /// How far two safetensors files of the same tensors are apart: the largest absolute
 /// difference, and the share of values that differ by more than 1e-5.
 fn weights_apart(a: &Path, b: &Path) -> (f64, f64) {
-    let v = py(
+    let v = py_json(
         "import sys, json, numpy as np\n\
          from safetensors.numpy import load_file\n\
          a, b = load_file(sys.argv[1]), load_file(sys.argv[2])\n\
@@ -67,7 +58,7 @@ fn weights_apart(a: &Path, b: &Path) -> (f64, f64) {
 
 /// The largest absolute difference between array `key` of two `.npz` files.
 fn npz_apart(a: &Path, b: &Path, key: &str) -> f64 {
-    let v = py(
+    let v = py_json(
         &format!(
             "import sys, json, numpy as np\n\
              a, b = np.load(sys.argv[1])['{key}'], np.load(sys.argv[2])['{key}']\n\
@@ -130,30 +121,22 @@ fn stage_1_on_vulkan_trains_and_samples_as_it_does_on_the_cpu() {
         "weights apart by {max} ({share} of them)"
     );
     // Sampling one run on both devices with the same seed: the same poses.
-    let outs: Vec<_> = ["cpu", "vulkan-cpu"]
-        .iter()
-        .map(|d| {
-            let out = f.path(&format!("samples-{d}.npz"));
-            run_on(
-                d,
-                &[
-                    "sample",
-                    "pose",
-                    "--run",
-                    s(cpu),
-                    "--prompt",
-                    "a person raises both arms",
-                    "--num",
-                    "2",
-                    "--steps",
-                    "4",
-                    "--out",
-                    s(&out),
-                ],
-            );
-            out
-        })
-        .collect();
+    let outs = sampled_on_both(
+        f.dir.path(),
+        "samples",
+        &[
+            "sample",
+            "pose",
+            "--run",
+            s(cpu),
+            "--prompt",
+            "a person raises both arms",
+            "--num",
+            "2",
+            "--steps",
+            "4",
+        ],
+    );
     let apart = npz_apart(&outs[0], &outs[1], "pose6d");
     eprintln!("stage 1 samples (pose6d) apart by {apart}");
     assert!(apart < 1e-4, "samples apart by {apart}");
@@ -181,7 +164,6 @@ fn stage_1_on_vulkan_trains_and_samples_as_it_does_on_the_cpu() {
 
 #[test]
 fn stage_2_trains_and_samples_on_vulkan_and_its_checkpoints_move_to_the_cpu() {
-    let st = motion_setup();
     let dir = tempfile::tempdir().expect("tmp");
     let run = dir.path().join("motion-vk");
     let out = train_motion(&run, &["--steps", "1", "--device", "vulkan-cpu"]);
@@ -192,30 +174,22 @@ fn stage_2_trains_and_samples_on_vulkan_and_its_checkpoints_move_to_the_cpu() {
     );
     let first: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert!(first["first_loss"].as_f64().expect("loss").is_finite());
-    let samples: Vec<_> = ["cpu", "vulkan-cpu"]
-        .iter()
-        .map(|d| {
-            let out = dir.path().join(format!("walk-{d}.npz"));
-            run_on(
-                d,
-                &[
-                    "sample",
-                    "motion",
-                    "--run",
-                    s(&run),
-                    "--prompt",
-                    "a person walks",
-                    "--frames",
-                    "8",
-                    "--steps",
-                    "3",
-                    "--out",
-                    s(&out),
-                ],
-            );
-            out
-        })
-        .collect();
+    let samples = sampled_on_both(
+        dir.path(),
+        "walk",
+        &[
+            "sample",
+            "motion",
+            "--run",
+            s(&run),
+            "--prompt",
+            "a person walks",
+            "--frames",
+            "8",
+            "--steps",
+            "3",
+        ],
+    );
     let apart = npz_apart(&samples[0], &samples[1], "pose6d");
     eprintln!("stage 2 samples (pose6d) apart by {apart}");
     assert!(apart < 1e-4, "motions apart by {apart}");
@@ -228,7 +202,6 @@ fn stage_2_trains_and_samples_on_vulkan_and_its_checkpoints_move_to_the_cpu() {
     );
     let resumed: serde_json::Value = serde_json::from_slice(&out.stdout).expect("json");
     assert_eq!(resumed["resumed_at"], 1);
-    let _ = st;
 }
 
 #[test]

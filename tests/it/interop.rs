@@ -5,14 +5,9 @@
 //! people keep them — a plain folder of `.parquet` files, a glob, several `--data` — with the
 //! run's `data.json` naming exactly the files, and a resume with another set refused.
 
-use std::path::Path;
 use std::process::Command;
 
 use crate::common::*;
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
 
 #[test]
 fn shards_rewritten_by_duckdb_polars_pandas_and_hf_datasets_verify_and_train() {

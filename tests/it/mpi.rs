@@ -11,10 +11,6 @@ use std::process::{Command, Stdio};
 
 use crate::common::*;
 
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
-
 /// `mpirun -np 2` on localhost, as root if need be, each rank running `tpp` with `args`.
 fn mpirun(args: &[&str]) -> Command {
     let mut c = Command::new("mpirun");

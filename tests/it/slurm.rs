@@ -9,10 +9,6 @@ use std::process::Command;
 
 use crate::common::*;
 
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
-
 /// Starts the one-node cluster; `false` (with the reason on stderr) where it cannot run here.
 fn slurm() -> bool {
     let out = Command::new("bash")

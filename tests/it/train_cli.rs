@@ -19,10 +19,6 @@ fn json_file(p: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
-
 /// `tpp train pose --data DATA --out RUN --batch-size 4 --json -q` and `extra`.
 fn train(data: &Path, run: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
@@ -89,18 +85,7 @@ print(json.dumps({
 "#;
 
 fn read_npz(path: &Path) -> serde_json::Value {
-    let out = std::process::Command::new(python())
-        .arg("-c")
-        .arg(NPZ_CHECK)
-        .arg(path)
-        .output_bounded()
-        .expect("run numpy");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_slice(&out.stdout).expect("json")
+    py_json(NPZ_CHECK, &[path])
 }
 
 fn imread(path: &Path) -> opencv::core::Mat {

@@ -11,10 +11,6 @@ use std::process::Command;
 
 use crate::common::*;
 
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
-
 /// `tpp sample motion --run RUN --prompt PROMPT --frames FRAMES --out OUT -q`, plus `extra`.
 fn sample_motion(
     run: &Path,
