@@ -41,8 +41,14 @@ pub fn match_batch(texts: &[Embedding], motions: &[Embedding]) -> ([usize; 3], f
         let row = &d[i * n..(i + 1) * n];
         let own = row[i];
         sum += own;
-        // The rank of its own motion in `argsort`: how many are strictly nearer.
-        let rank = row.iter().filter(|&&x| x < own).count();
+        // The rank of its own motion in the reference's `np.argsort`, which keeps tied
+        // distances in index order: those strictly nearer, and the tied ones before it. (Counting
+        // only the strictly nearer ones would score one motion for every prompt as 1.0.)
+        let rank = row
+            .iter()
+            .enumerate()
+            .filter(|&(j, &x)| x < own || (x == own && j < i))
+            .count();
         for (k, h) in hits.iter_mut().enumerate() {
             if rank <= k {
                 *h += 1;
@@ -244,6 +250,16 @@ mod tests {
         let (hits, sum) = match_batch(&texts, &motions);
         assert_eq!(hits, [2, 3, 4]);
         assert!((sum - (0.0 + 0.6 + 1.8 + 7.0)).abs() < 1e-6, "{sum}");
+    }
+
+    #[test]
+    fn r_precision_ranks_tied_motions_in_index_order() {
+        // One motion for every prompt: every distance in a row ties, so text i's own motion is
+        // at rank i (a stable argsort), and only texts 0, 0–1, 0–2 hit at k = 1, 2, 3.
+        let motions = vec![emb(&[1.0, 2.0]); 32];
+        let texts: Vec<Embedding> = (0..32).map(|i| emb(&[i as f32, -3.0])).collect();
+        let (hits, _) = match_batch(&texts, &motions);
+        assert_eq!(hits, [1, 2, 3]);
     }
 
     #[test]

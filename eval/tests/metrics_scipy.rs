@@ -27,16 +27,19 @@ def fid(m1, s1, m2, s2, eps=1e-6):
         covmean = covmean.real
     d = m1 - m2
     return float(d.dot(d) + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean))
+def top3(t, m):
+    d = np.sqrt(-2 * t @ m.T + (t * t).sum(1, keepdims=True) + (m * m).sum(1))
+    order = np.argsort(d, axis=1)
+    return [int((order[:, :k + 1] == np.arange(32)[:, None]).any(1).sum()) for k in range(3)], d
 hits, msum = np.zeros(3, int), 0.0
 for s in range(0, len(a) // 32 * 32, 32):
-    t, m = a[s:s + 32], b[s:s + 32]
-    d = np.sqrt(-2 * t @ m.T + (t * t).sum(1, keepdims=True) + (m * m).sum(1))
+    h, d = top3(a[s:s + 32], b[s:s + 32])
+    hits += h
     msum += float(np.trace(d))
-    order = np.argsort(d, axis=1)
-    for k in range(3):
-        hits[k] += int((order[:, :k + 1] == np.arange(32)[:, None]).any(1).sum())
+# One motion for every prompt: every distance in a row ties.
+tied, _ = top3(a[:32], np.repeat(b[:1], 32, 0))
 print(json.dumps({"fid": fid(*stats(a), *stats(b)), "self": fid(*stats(a), *stats(a)),
-                  "hits": hits.tolist(), "msum": msum}))
+                  "hits": hits.tolist(), "msum": msum, "tied": tied}))
 "#;
 
 /// `n` embeddings with correlated coordinates (a random 8-d latent mixed into all 512) and a
@@ -115,4 +118,9 @@ fn fid_r_precision_and_mm_dist_equal_the_scipy_reference() {
     assert!(hits[2] > 0, "some hits, or the check shows nothing");
     let msum = want["msum"].as_f64().expect("msum");
     assert!((sum - msum).abs() < 1e-6 * msum, "{sum} vs {msum}");
+    // The reference's tie rule: the same motion for all 32 prompts.
+    let same = vec![b[0]; 32];
+    let (tied, _) = metrics::match_batch(&a[..32], &same);
+    let ref_tied: Vec<usize> = serde_json::from_value(want["tied"].clone()).expect("tied");
+    assert_eq!(tied.to_vec(), ref_tied, "tied distances ranked as the reference does");
 }
