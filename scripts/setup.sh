@@ -44,7 +44,8 @@ stamp="$venv/.tpp-requirements"
 wanted="$(cat "$root/scripts/requirements.txt" "$root/scripts/requirements-nodeps.txt") gpu=$gpu"
 if [ "$wanted" != "$(cat "$stamp" 2>/dev/null)" ]; then
   echo "setup: installing Python packages into $venv" >&2
-  pip=("$venv/bin/pip" -q --disable-pip-version-check)
+  # No wheel cache: torch and its CUDA wheels are 5.7 GB unpacked, and a cached copy doubles it.
+  pip=("$venv/bin/pip" -q --disable-pip-version-check --no-cache-dir)
   ort_version="$(sed -n 's/^onnxruntime==//p' "$root/scripts/requirements.txt")"
   # One ONNX Runtime at a time: both wheels ship onnxruntime/capi/libonnxruntime.so.
   if [ "$gpu" = 1 ]; then
