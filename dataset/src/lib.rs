@@ -10,6 +10,7 @@ mod manifest;
 pub mod motion;
 mod motion_manifest;
 pub mod npz;
+pub mod own;
 pub mod paths;
 mod reader;
 pub mod rng;
@@ -22,7 +23,8 @@ pub use dataset_manifest::{
 };
 pub use manifest::{
     BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, MAX_JSON_BYTES, Part, ToolInfo,
-    json_value, key_hash, part_of, read_json, read_manifest, read_regular, tidy_floats, write_json,
+    json_value, key_hash, part_of, read_json, read_manifest, read_own, read_regular, tidy_floats,
+    write_json,
     write_manifest,
 };
 pub use motion_manifest::{
@@ -63,6 +65,7 @@ impl Error {
     pub fn is_bad_input(&self) -> bool {
         match self {
             Error::Invalid { .. }
+            | Error::Busy { .. }
             | Error::Json {
                 op: JsonOp::Parse, ..
             } => true,
@@ -159,5 +162,15 @@ pub enum Error {
         /// The JSON error.
         #[source]
         source: serde_json::Error,
+    },
+    /// Another process holds the output folder's lock.
+    #[error("another {who} is writing to {folder} (it holds {lock}); wait for it to finish or stop it")]
+    Busy {
+        /// The command that takes the lock ("tpp train").
+        who: &'static str,
+        /// The output folder.
+        folder: PathBuf,
+        /// The lock file.
+        lock: PathBuf,
     },
 }

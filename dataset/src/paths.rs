@@ -30,6 +30,33 @@ impl PathProblem {
     }
 }
 
+/// `p` made absolute with its symlinks resolved, even where its last components do not exist
+/// yet (the nearest existing ancestor is canonicalised, the rest resolved by name): where an
+/// output folder given as `p` will be once it is created, for overlap checks.
+pub fn as_created(p: &Path) -> PathBuf {
+    let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
+    let parts: Vec<Component> = abs.components().collect();
+    // The longest prefix that exists, with its links resolved; what follows does not exist yet
+    // and is created as plain folders, so its `..` and `.` are resolved by name
+    // (`A/../IMAGES/out` with `A` missing is inside IMAGES).
+    for k in (1..=parts.len()).rev() {
+        let prefix: PathBuf = parts[..k].iter().collect();
+        if let Ok(mut real) = prefix.canonicalize() {
+            for c in &parts[k..] {
+                match c {
+                    Component::ParentDir => {
+                        real.pop();
+                    }
+                    Component::Normal(name) => real.push(name),
+                    _ => {}
+                }
+            }
+            return real;
+        }
+    }
+    abs
+}
+
 /// Resolves `rel` under `root` (already canonical), the `what`. The file is not opened.
 pub fn resolve(root: &Path, rel: &str, what: &str) -> Result<PathBuf, PathProblem> {
     if rel.is_empty() {
@@ -140,6 +167,17 @@ pub fn read_bounded(file: File, max_bytes: u64) -> Result<Vec<u8>, PathProblem> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_output_path_is_resolved_as_it_will_be_created() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let root = dir.path().canonicalize().expect("real");
+        std::fs::create_dir(root.join("images")).expect("mkdir");
+        let p = root.join("missing/../images/./out");
+        assert_eq!(as_created(&p), root.join("images/out"));
+        std::os::unix::fs::symlink(root.join("images"), root.join("link")).expect("ln");
+        assert_eq!(as_created(&root.join("link/new")), root.join("images/new"));
+    }
 
     #[test]
     fn paths_inside_outside_and_missing() {

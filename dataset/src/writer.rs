@@ -238,8 +238,8 @@ impl ShardWriter {
         metadata: Vec<(String, String)>,
         written: Vec<FileInfo>,
     ) -> Result<Self, Error> {
-        let dir = out.join("shards");
-        fs::create_dir_all(&dir).map_err(io("create directory", &dir))?;
+        // `shards` is tpp's name: a link or file planted there is refused, not written through.
+        let dir = crate::own::subfolder(out, "shards")?;
         Ok(Self {
             dir,
             prefix: PathBuf::from("shards"),
