@@ -57,7 +57,11 @@ pub fn write_dataset_manifest(out: &Path, m: &DatasetManifest) -> Result<(), Err
 
 /// Reads `dataset.json` from `out`.
 pub fn read_dataset_manifest(out: &Path) -> Result<DatasetManifest, Error> {
-    read_json(&out.join("dataset.json"), "dataset manifest")
+    let path = out.join("dataset.json");
+    let m: DatasetManifest = read_json(&path, "dataset manifest")?;
+    let listed = m.shards.iter().chain(&m.rejected).map(|f| f.path.as_str());
+    crate::manifest::check_listed(out, &path, listed, crate::manifest::Listed::Relative)?;
+    Ok(m)
 }
 
 /// What a dataset path turned out to be.

@@ -150,6 +150,20 @@ pub const MAX_JSON_BYTES: u64 = 256 << 20;
 /// Reads a whole regular file of at most `max_bytes`. A FIFO or device is refused without
 /// blocking (`O_NONBLOCK` on open) and without reading it; a larger file, before reading it.
 pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>, Error> {
+    read_opened(path, max_bytes, libc::O_NONBLOCK | libc::O_CLOEXEC)
+}
+
+/// [`read_regular`] for a file tpp wrote under its own name inside its own output (a run's
+/// `metrics.jsonl`, a build's checkpoint): a symbolic link there is refused, not followed.
+pub fn read_own(path: &Path, max_bytes: u64) -> Result<Vec<u8>, Error> {
+    read_opened(
+        path,
+        max_bytes,
+        libc::O_NONBLOCK | libc::O_CLOEXEC | libc::O_NOFOLLOW,
+    )
+}
+
+fn read_opened(path: &Path, max_bytes: u64, flags: i32) -> Result<Vec<u8>, Error> {
     use std::io::Read;
     use std::os::unix::fs::OpenOptionsExt;
     let io = |op| {
@@ -159,11 +173,21 @@ pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>, Error> {
             source,
         }
     };
-    let mut f = std::fs::OpenOptions::new()
+    let mut f = match std::fs::OpenOptions::new()
         .read(true)
-        .custom_flags(libc::O_NONBLOCK | libc::O_CLOEXEC)
+        .custom_flags(flags)
         .open(path)
-        .map_err(io("read"))?;
+    {
+        Ok(f) => f,
+        Err(e) if e.raw_os_error() == Some(libc::ELOOP) => {
+            return Err(Error::Invalid {
+                path: path.to_path_buf(),
+                detail: "is a symbolic link where tpp wrote a regular file; it is not followed"
+                    .into(),
+            });
+        }
+        Err(e) => return Err(io("read")(e)),
+    };
     let meta = f.metadata().map_err(io("read"))?;
     let invalid = |detail: String| Error::Invalid {
         path: path.to_path_buf(),
@@ -249,7 +273,64 @@ pub fn write_manifest(out: &Path, m: &BuildManifest) -> Result<(), Error> {
 
 /// Reads `manifest.json` from `out`.
 pub fn read_manifest(out: &Path) -> Result<BuildManifest, Error> {
-    read_json(&out.join("manifest.json"), "manifest")
+    let path = out.join("manifest.json");
+    let m: BuildManifest = read_json(&path, "manifest")?;
+    let listed = m.shards.iter().chain(std::iter::once(&m.rejected));
+    check_listed(out, &path, listed.map(|f| f.path.as_str()), Listed::Inside)?;
+    Ok(m)
+}
+
+/// Where the files a manifest lists may be.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Listed {
+    /// Inside the manifest's folder (a build's, an import's): relative, no `..` out of it, no
+    /// link out of it.
+    Inside,
+    /// Relative to the manifest's folder, anywhere (a merge without `--move` lists its parts'
+    /// files as `../part/shards/...`); never absolute.
+    Relative,
+}
+
+/// Checks the files a manifest at `manifest` in `dir` lists (`rels`), before any is opened: as
+/// `within` allows, and each one that is there a regular file (a FIFO listed as a shard would
+/// block its reader). A listed file that is missing is left to the reader to report.
+pub(crate) fn check_listed<'a>(
+    dir: &Path,
+    manifest: &Path,
+    rels: impl IntoIterator<Item = &'a str>,
+    within: Listed,
+) -> Result<(), Error> {
+    let bad = |rel: &str, detail: &str| Error::Invalid {
+        path: manifest.to_path_buf(),
+        detail: format!("lists `{rel}`, which tpp does not read: {detail}"),
+    };
+    let root = match within {
+        Listed::Inside => Some(dir.canonicalize().map_err(|source| Error::Io {
+            op: "resolve",
+            path: dir.to_path_buf(),
+            source,
+        })?),
+        Listed::Relative => None,
+    };
+    for rel in rels {
+        match &root {
+            Some(root) => match crate::paths::resolve(root, rel, "folder of its manifest") {
+                Ok(_) | Err(crate::paths::PathProblem::Absent) => {}
+                Err(p) => return Err(bad(rel, p.detail())),
+            },
+            None => {
+                if rel.is_empty() || Path::new(rel).is_absolute() {
+                    return Err(bad(rel, "an empty or absolute path"));
+                }
+                if let Ok(m) = std::fs::metadata(dir.join(rel))
+                    && !m.is_file()
+                {
+                    return Err(bad(rel, "not a regular file"));
+                }
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A 128-bit digest of a key (the first half of its sha256), for sets of seen keys.

@@ -148,6 +148,21 @@ impl MotionManifest {
     /// Reads `dir`'s manifest; an error when it is missing, unreadable, or not a motion
     /// import's (another kind, or a format this version does not know).
     pub fn read(dir: &Path) -> Result<Self, Error> {
+        let m = Self::read_unlisted(dir)?;
+        let listed = m.shards.iter().chain(std::iter::once(&m.rejected));
+        crate::manifest::check_listed(
+            dir,
+            &Self::path_in(dir),
+            listed.map(|f| f.path.as_str()),
+            crate::manifest::Listed::Inside,
+        )?;
+        Ok(m)
+    }
+
+    /// [`MotionManifest::read`] without checking the files it lists: for an import reclaiming
+    /// its own folder, which acts only on the names an import gives (`is_own_file`), whatever
+    /// the manifest lists. Readers of the data use [`MotionManifest::read`].
+    pub fn read_unlisted(dir: &Path) -> Result<Self, Error> {
         let path = Self::path_in(dir);
         let value: serde_json::Value = read_json(&path, "manifest")?;
         if !Self::is_motions(&value) {
