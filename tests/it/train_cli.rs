@@ -452,7 +452,13 @@ fn a_t5_text_encoder_trains_and_samples_and_another_encoder_is_refused() {
     let out = sample(
         &run,
         &npz,
-        &["--prompt", "a person waves", "--text-encoder", s(&minilm)],
+        &[
+            "--prompt",
+            "a person waves",
+            "--text-encoder",
+            s(&minilm),
+            "--overwrite",
+        ],
     );
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
@@ -703,6 +709,21 @@ fn bad_input_is_named() {
     let out = sample(&run, Path::new("/dev/null"), &["--prompt", "fine"]);
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("is a device"));
+    // A file that exists may not be tpp's (`--out my/captions.csv`): refused, kept as it was,
+    // and replaced only with --overwrite.
+    let mine = f.path("captions.csv");
+    std::fs::write(&mine, b"file,caption\n").expect("write");
+    let out = sample(&run, &mine, &["--prompt", "fine"]);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("already exists") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read(&mine).expect("read"), b"file,caption\n");
+    let out = sample(&run, &mine, &["--prompt", "fine", "--overwrite"]);
+    expect_code(&out, 0);
+    assert!(std::fs::read(&mine).expect("read").starts_with(b"PK"), "now the .npz");
 
     // Weights changed after the run wrote them (one bit of one value) are refused by the
     // digest checkpoint.json records, by sampling and by a resume.
@@ -732,6 +753,85 @@ fn bad_input_is_named() {
     expect_code(&out, 1);
     assert!(String::from_utf8_lossy(&out.stderr).contains("sha256"));
     std::fs::write(&step_ema, &good).expect("restore");
+}
+
+#[test]
+fn a_run_folders_own_names_are_trusted_by_kind_and_the_folder_is_locked() {
+    let f = built();
+    let run = f.path("run");
+    expect_code(&train(&f.out(), &run, &["--steps", "2"]), 0);
+    let refused = |run: &Path, want: &[&str]| {
+        let out = train(&f.out(), run, &["--steps", "3"]);
+        expect_code(&out, 1);
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        for w in want {
+            assert!(err.contains(w), "want {w:?} in:\n{err}");
+        }
+    };
+    // Another run's checkpoints behind a `checkpoints` link: refused, nothing of theirs pruned.
+    let victim = f.path("victim/checkpoints/step-00000001");
+    std::fs::create_dir_all(&victim).expect("mkdir");
+    std::fs::write(victim.join("ema.safetensors"), b"theirs").expect("write");
+    let planted = f.path("planted");
+    std::fs::create_dir_all(&planted).expect("mkdir");
+    std::os::unix::fs::symlink(f.path("victim/checkpoints"), planted.join("checkpoints"))
+        .expect("ln");
+    refused(&planted, &["checkpoints", "symbolic link"]);
+    assert!(victim.join("ema.safetensors").is_file(), "their checkpoint stays");
+
+    // Logs the run appends to, as links (one to /dev/zero) or a FIFO: refused at once, nothing
+    // appended through them, no memory spent, no wait.
+    for (name, target) in [
+        ("metrics.jsonl", PathBuf::from("/dev/zero")),
+        ("skipped_rows.jsonl", f.path("victim.txt")),
+    ] {
+        let own = run.join(name);
+        let kept = std::fs::read(&own).unwrap_or_default();
+        std::fs::write(f.path("victim.txt"), b"theirs").expect("write");
+        std::fs::remove_file(&own).ok();
+        std::os::unix::fs::symlink(&target, &own).expect("ln");
+        refused(&run, &[name, "symbolic link"]);
+        assert_eq!(std::fs::read(f.path("victim.txt")).expect("read"), b"theirs");
+        std::fs::remove_file(&own).expect("rm");
+        let made = std::process::Command::new("mkfifo").arg(&own).status();
+        assert!(made.expect("mkfifo").success());
+        refused(&run, &[name, "FIFO"]);
+        std::fs::remove_file(&own).expect("rm");
+        std::fs::write(&own, kept).expect("restore");
+    }
+
+    // A second writer: refused while another process holds the run's lock.
+    let lock = std::fs::File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(run.join(".tpp-lock"))
+        .expect("lock file");
+    lock.try_lock().expect("the test takes the lock");
+    refused(&run, &["another tpp train is writing to"]);
+    drop(lock);
+
+    // checkpoint.json naming a folder out of the run, and an optimiser state changed after the
+    // run wrote it (one bit): refused, naming the file.
+    let ck_path = run.join("checkpoint.json");
+    let ck = std::fs::read(&ck_path).expect("read");
+    let mut moved: serde_json::Value = serde_json::from_slice(&ck).expect("json");
+    moved["dir"] = serde_json::json!("../victim/checkpoints/step-00000001");
+    std::fs::write(&ck_path, serde_json::to_vec(&moved).expect("json")).expect("write");
+    refused(&run, &["checkpoint.json", "`dir`"]);
+    std::fs::write(&ck_path, &ck).expect("restore");
+    let opt = run.join("checkpoints/step-00000002/optimizer.bin");
+    let state = std::fs::read(&opt).expect("read");
+    let mut flipped = state.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 1;
+    std::fs::write(&opt, &flipped).expect("write");
+    refused(&run, &["optimizer.bin", "sha256"]);
+    std::fs::write(&opt, &state).expect("restore");
+
+    // Restored, the run resumes.
+    let j = expect_code(&train(&f.out(), &run, &["--steps", "3"]), 0);
+    assert_eq!(j["resumed_at"], 2, "{j}");
 }
 
 /// Steps and losses of a run's metrics log.

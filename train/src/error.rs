@@ -35,7 +35,7 @@ pub enum TrainError {
     #[error(transparent)]
     RunFile(#[from] dataset::Error),
     /// The optimiser's state could not be saved or loaded.
-    #[error("failed to {op} the optimiser state {path}")]
+    #[error("failed to {op} the optimiser state {path}: {detail}")]
     Optimizer {
         /// Saving or loading.
         op: OptimizerOp,

@@ -14,8 +14,9 @@ use train::validation::Validation;
 /// path, or `None` when there is nothing to plot yet.
 pub fn plot_losses(run: &Path) -> Result<Option<PathBuf>> {
     let metrics = run.join(train::run::files::METRICS);
-    let text = std::fs::read_to_string(&metrics)
+    let bytes = dataset::read_own(&metrics, train::run::files::MAX_METRICS_BYTES)
         .with_context(|| format!("reading {}", metrics.display()))?;
+    let text = String::from_utf8_lossy(&bytes);
     let logs: Vec<StepLog> = text
         .lines()
         .filter_map(|l| serde_json::from_str(l).ok())

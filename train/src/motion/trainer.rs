@@ -258,7 +258,6 @@ fn open_run(
             .cloned()
             .collect(),
     };
-    crate::run::files::claim_run(run)?;
     if run.join(crate::run::files::CHECKPOINT).exists() {
         if !is_motion_run(run) {
             return Err(TrainError::Config(format!(
@@ -356,7 +355,7 @@ fn open_resumed(
         )));
     }
     let ck: Checkpoint =
-        dataset::read_json(&run.join(crate::run::files::CHECKPOINT), "checkpoint")?;
+        crate::run::files::read_checkpoint(run)?;
     let net = build(&saved, o.device)?;
     let dir = run.join(&ck.dir);
     let (model, ema) = load_checkpoint_weights(net, run, &ck, o.device)?;
@@ -380,7 +379,7 @@ fn open_resumed(
             norm: read_json(&run.join(crate::run::files::NORMALIZATION))?,
             model,
             ema,
-            optim: load_optimizer(optimizer(o.cfg), &dir)?,
+            optim: load_optimizer(optimizer(o.cfg), &dir, ck.optimizer_sha256())?,
             rng: ck.rng,
             start: ck.step,
             skipped: ck.skipped,
@@ -515,6 +514,12 @@ pub fn train_motion(
     let (cfg, text_dir, encoder, model_cfg) =
         prepare(data, init, run, cfg, mcfg, text_dir, device, world)?;
     let cfg = &cfg;
+    // Rank 0 alone writes the run: it claims the folder (locked, resolved once) for the run.
+    let own = match world.is_root() {
+        true => Some(crate::run::files::claim_run(run)?),
+        false => None,
+    };
+    let run = own.as_ref().map_or(run, |o| o.path());
     let (root, held) = match world.is_root() {
         true => {
             let (st, held) = open_run(run, init, data, cfg, mcfg, &encoder, &text_dir, device)?;
@@ -563,7 +568,7 @@ pub fn train_motion(
         ) -> Result<crate::validation::Validation, TrainError>
     });
     let summary = drive(
-        run,
+        own.as_ref(),
         cfg,
         st,
         skipped_rows,

@@ -59,7 +59,6 @@ fn open_run(
     text_dir: &Path,
     device: &Device,
 ) -> Result<(RunState<PoseUNet>, Held), TrainError> {
-    crate::run::files::claim_run(run)?;
     let text_record = TextEncoderRecord::of(text_dir, encoder)?;
     let text_path = run.join(crate::run::files::TEXT_ENCODER);
     if text_path.exists() {
@@ -126,7 +125,7 @@ fn open_resumed(
     let split = crate::run::files::DataRecord::check(run, shards)?;
     check_resumed_config(run, cfg)?;
     let ck: Checkpoint =
-        dataset::read_json(&run.join(crate::run::files::CHECKPOINT), "checkpoint")?;
+        crate::run::files::read_checkpoint(run)?;
     let saved: PoseUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
     if &saved != model_cfg {
         return Err(TrainError::Config(format!(
@@ -153,7 +152,7 @@ fn open_resumed(
     let net = model_cfg.init(device)?;
     let dir = run.join(&ck.dir);
     let (model, ema) = crate::run::files::load_checkpoint_weights(net, run, &ck, device)?;
-    let optim = load_optimizer(optimizer(cfg), &dir)?;
+    let optim = load_optimizer(optimizer(cfg), &dir, ck.optimizer_sha256())?;
     let st = RunState {
         norm,
         model,
@@ -286,6 +285,12 @@ pub fn train(
     agree(world, &(cfg, model_cfg, &shards, text_dir, run))?;
     let encoder = TextEncoder::load(text_dir, device)?;
     check_encoder(model_cfg.text_dim, &encoder, text_dir)?;
+    // Rank 0 alone writes the run: it claims the folder (locked, resolved once) for the run.
+    let own = match world.is_root() {
+        true => Some(crate::run::files::claim_run(run)?),
+        false => None,
+    };
+    let run = own.as_ref().map_or(run, |o| o.path());
     let (root, held) = match world.is_root() {
         true => {
             let (st, held) = open_run(run, &shards, model_cfg, cfg, &encoder, text_dir, device)?;
@@ -329,7 +334,7 @@ pub fn train(
         .as_mut()
         .map(|e| e as &mut dyn FnMut(&RunState<PoseUNet>) -> Result<Validation, TrainError>);
     let summary = drive(
-        run,
+        own.as_ref(),
         cfg,
         st,
         skipped_rows,

@@ -180,6 +180,9 @@ pub(crate) struct RunState<M> {
     pub(crate) skipped: usize,
 }
 
+/// The most an optimiser state may weigh, in multiples of its model's weights file.
+pub(crate) const MAX_OPTIMIZER_RATIO: u64 = 4;
+
 /// The AdamW of every run: decoupled weight decay, clipping by the global gradient norm.
 pub(crate) fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
     AdamWConfig::new()
@@ -188,12 +191,42 @@ pub(crate) fn optimizer(cfg: &TrainConfig) -> ModuleOptimizer {
         .init()
 }
 
-/// Loads the optimiser state saved in checkpoint folder `dir`.
+/// Loads the optimiser state saved in checkpoint folder `dir`, checked first: a regular file
+/// (a link or FIFO is refused, not read), at most [`MAX_OPTIMIZER_RATIO`] times the size of the
+/// step's model weights (AdamW keeps two moments a weight), and of the sha256 the checkpoint
+/// records (`sha256`; `None` for runs written before it was recorded).
 pub(crate) fn load_optimizer(
     optim: ModuleOptimizer,
     dir: &Path,
+    sha256: Option<&str>,
 ) -> Result<ModuleOptimizer, TrainError> {
     let opt_path = dir.join(files::OPTIMIZER);
+    let bad = |detail: String| TrainError::Optimizer {
+        op: crate::error::OptimizerOp::Load,
+        path: opt_path.clone(),
+        detail,
+    };
+    let file = dataset::own::open_read(&opt_path)?
+        .ok_or_else(|| bad("it is missing from its checkpoint folder".into()))?;
+    let bytes = file.metadata().map_err(io("stat", &opt_path))?.len();
+    let weights = std::fs::metadata(dir.join(files::MODEL)).map_or(0, |m| m.len());
+    let most = weights
+        .saturating_mul(MAX_OPTIMIZER_RATIO)
+        .saturating_add(1 << 20);
+    if bytes > most {
+        return Err(bad(format!(
+            "it is {bytes} bytes, more than the {most} an optimiser state of these weights              can take ({MAX_OPTIMIZER_RATIO}× model.safetensors + 1 MiB)"
+        )));
+    }
+    if let Some(want) = sha256 {
+        let (_, got) = dataset::hash_file(&opt_path)?;
+        if got != want {
+            return Err(bad(format!(
+                "its sha256 is {got}, but checkpoint.json records {want}: the file changed                  after the run wrote it"
+            )));
+        }
+    }
+    drop(file);
     optim.load(&opt_path).map_err(|e| TrainError::Optimizer {
         op: crate::error::OptimizerOp::Load,
         path: opt_path.clone(),
@@ -433,12 +466,7 @@ impl Metrics {
         let path = run.join(files::METRICS);
         let file = if write {
             truncate_metrics(&path, start)?;
-            let f = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&path)
-                .map_err(io("open", &path))?;
-            Some(f)
+            Some(dataset::own::append(&path)?)
         } else {
             None
         };
@@ -451,6 +479,19 @@ impl Metrics {
             last_loss: None,
             clock: Instant::now(),
         })
+    }
+
+    /// The metrics of a rank other than 0: counted, not written.
+    fn counting() -> Self {
+        Self {
+            path: PathBuf::new(),
+            file: None,
+            window: Vec::new(),
+            sync: Vec::new(),
+            first_loss: None,
+            last_loss: None,
+            clock: Instant::now(),
+        }
     }
 
     /// Writes the line of step `done` (with its validation, if any) and starts a new window.
@@ -501,7 +542,7 @@ impl Metrics {
 
 /// Writes the checkpoint of step `done`, trained by `world_size` processes.
 fn checkpoint<M: Module>(
-    run: &Path,
+    run: &dataset::own::OwnFolder,
     st: &RunState<M>,
     done: usize,
     world_size: usize,
@@ -510,7 +551,7 @@ fn checkpoint<M: Module>(
         step: done,
         rng: st.rng,
         skipped: st.skipped,
-        dir: PathBuf::from(format!("checkpoints/step-{done:08}")),
+        dir: files::step_dir(done),
         world_size,
         sha256: None,
     };
@@ -574,7 +615,7 @@ pub(crate) type Evaluator<'a, M> =
 /// any that drifted), and rank 0 alone writes.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn drive<M: Module>(
-    run: &Path,
+    run: Option<&dataset::own::OwnFolder>,
     cfg: &TrainConfig,
     st: RunState<M>,
     mut skipped_rows: SkippedLog,
@@ -584,7 +625,10 @@ pub(crate) fn drive<M: Module>(
     split: &Split,
     on_log: &mut dyn FnMut(&StepLog) -> std::ops::ControlFlow<()>,
 ) -> Result<TrainSummary, TrainError> {
-    let mut metrics = Metrics::open(run, st.start, world.is_root())?;
+    let mut metrics = match run {
+        Some(own) => Metrics::open(own.path(), st.start, world.is_root())?,
+        None => Metrics::counting(),
+    };
     let mut resyncs = 0;
     let mut last_validation = None;
     let mut done = st.start;
@@ -623,8 +667,8 @@ pub(crate) fn drive<M: Module>(
                 st.model = replicas::broadcast(world, st.model.clone())?;
                 resyncs += 1;
             }
-            if world.is_root() {
-                checkpoint(run, st, done, world.size())?;
+            if let Some(own) = run {
+                checkpoint(own, st, done, world.size())?;
             }
         }
         if stop {

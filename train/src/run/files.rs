@@ -36,20 +36,60 @@ pub(crate) struct Checkpoint {
     pub sha256: Option<WeightsSha256>,
 }
 
-/// The digests of a checkpoint's two weight files.
+impl Checkpoint {
+    /// The digest recorded for the step's `optimizer.bin`, if any.
+    pub(crate) fn optimizer_sha256(&self) -> Option<&str> {
+        self.sha256.as_ref()?.optimizer.as_deref()
+    }
+}
+
+/// The digests of a checkpoint's weight files and optimiser state.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub(crate) struct WeightsSha256 {
     /// `model.safetensors`.
     pub model: String,
     /// `ema.safetensors`.
     pub ema: String,
+    /// `optimizer.bin`; absent in runs written before the field, whose state is then loaded
+    /// unchecked.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub optimizer: Option<String>,
 }
 
 /// The digest `checkpoint.json` in `run` records for the EMA weights (what sampling and `--init`
 /// load), for [`params::load`]; `None` for a run written before digests were.
 pub fn recorded_ema_sha256(run: &Path) -> Result<Option<String>, TrainError> {
-    let ck: Checkpoint = dataset::read_json(&run.join(CHECKPOINT), "checkpoint")?;
-    Ok(ck.sha256.map(|s| s.ema))
+    Ok(read_checkpoint(run)?.sha256.map(|s| s.ema))
+}
+
+/// `run`'s `checkpoint.json`, read as tpp wrote it (a link there is refused) and checked: its
+/// `dir` is the step's own folder, `checkpoints/step-NNNNNNNN`, never a path out of the run.
+pub(crate) fn read_checkpoint(run: &Path) -> Result<Checkpoint, TrainError> {
+    let path = run.join(CHECKPOINT);
+    let bytes = dataset::read_own(&path, dataset::MAX_JSON_BYTES)?;
+    let ck: Checkpoint =
+        serde_json::from_slice(&bytes).map_err(|source| dataset::Error::Json {
+            op: dataset::JsonOp::Parse,
+            what: "checkpoint",
+            path: path.clone(),
+            source,
+        })?;
+    let own = step_dir(ck.step);
+    if ck.dir != own {
+        return Err(TrainError::Config(format!(
+            "{}: `dir` is {}, but a checkpoint of step {} is in {} (tpp reads no other folder)",
+            path.display(),
+            ck.dir.display(),
+            ck.step,
+            own.display()
+        )));
+    }
+    Ok(ck)
+}
+
+/// The folder of step `step`'s checkpoint, relative to the run.
+pub(crate) fn step_dir(step: usize) -> PathBuf {
+    Path::new(CHECKPOINTS).join(format!("step-{step:08}"))
 }
 
 /// The model and EMA weights of checkpoint `ck` of `run`, loaded into copies of `net` and
@@ -105,6 +145,10 @@ pub(crate) const OPTIMIZER: &str = "optimizer.bin";
 pub(crate) const SKIPPED_ROWS: &str = "skipped_rows.jsonl";
 /// The text encoder the run trained with ([`TextEncoderRecord`]).
 pub(crate) const TEXT_ENCODER: &str = "text_encoder.json";
+/// The lock a training run holds on its folder (an OS file lock: released when it dies).
+pub(crate) const LOCK: &str = ".tpp-lock";
+/// The largest `metrics.jsonl` a resume reads back (a line every step of a 2M-step run).
+pub const MAX_METRICS_BYTES: u64 = 1 << 30;
 /// The training settings.
 pub const TRAIN: &str = "train.json";
 
@@ -115,6 +159,7 @@ pub(crate) const RUN_FILES: &[&str] = &[
     CONFIG,
     DATA,
     EMA,
+    LOCK,
     LOSS_PNG,
     METRICS,
     MODEL,
@@ -135,11 +180,30 @@ fn is_step_folder(name: &str) -> bool {
 /// files ([`RUN_FILES`], their `.tmp`s, `checkpoints/step-NNNNNNNN`), which the caller then
 /// resumes or, without a checkpoint, starts over. A folder with anything else in it is
 /// refused, naming what is there, before anything is written: a run never writes over or
-/// deletes a file it did not write.
-pub(crate) fn claim_run(run: &Path) -> Result<(), TrainError> {
+/// deletes a file it did not write. Each of the run's names must hold what the run puts there
+/// (a link, FIFO or device is refused, not followed); the folder is locked for the run (a
+/// second `tpp train` into it is refused) and resolved once: the run writes to the returned
+/// folder's path, checked to be the same folder at every checkpoint.
+pub(crate) fn claim_run(run: &Path) -> Result<dataset::own::OwnFolder, TrainError> {
     if let Some(why) = dataset::not_a_folder(run) {
         return Err(TrainError::Config(why));
     }
+    check_contents(run)?;
+    let own = dataset::own::OwnFolder::claim(run, LOCK, "tpp train")?;
+    let real = own.path();
+    for name in RUN_FILES.iter().filter(|&&n| n != LOCK) {
+        dataset::own::expect_kind(&real.join(name), *name == CHECKPOINTS)?;
+    }
+    if let Ok(steps) = std::fs::read_dir(real.join(CHECKPOINTS)) {
+        for e in steps.flatten() {
+            dataset::own::expect_kind(&e.path(), true)?;
+        }
+    }
+    Ok(own)
+}
+
+/// [`claim_run`]'s check that `run` holds only a run's names (made, empty, when missing).
+fn check_contents(run: &Path) -> Result<(), TrainError> {
     let entries = match std::fs::read_dir(run) {
         Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
@@ -156,7 +220,11 @@ pub(crate) fn claim_run(run: &Path) -> Result<(), TrainError> {
             foreign.push(name.into_owned());
         }
     }
-    if let Ok(steps) = std::fs::read_dir(run.join(CHECKPOINTS)) {
+    let checkpoints = run.join(CHECKPOINTS);
+    // Listed only as a folder: a link there is refused by `claim_run`, never listed through.
+    if std::fs::symlink_metadata(&checkpoints).is_ok_and(|m| m.is_dir())
+        && let Ok(steps) = std::fs::read_dir(&checkpoints)
+    {
         for e in steps.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
             if !is_step_folder(&name) {
@@ -183,30 +251,49 @@ pub(crate) fn claim_run(run: &Path) -> Result<(), TrainError> {
 }
 
 pub(crate) fn write_checkpoint<M: burn::module::Module>(
-    run: &Path,
+    run: &dataset::own::OwnFolder,
     ck: &Checkpoint,
     model: &M,
     ema: &M,
     save_optimizer: impl FnOnce(&Path) -> Result<(), TrainError>,
 ) -> Result<(), TrainError> {
+    // Nothing is written through a run folder that was moved or swapped since it was claimed.
+    run.check_same()?;
+    let all = dataset::own::subfolder(run.path(), CHECKPOINTS)?;
+    let run = run.path();
     let dir = run.join(&ck.dir);
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir).map_err(io("remove", &dir))?;
+    if std::fs::symlink_metadata(&dir).is_ok() {
+        // Its own step folder, or a link there (removed, never followed).
+        std::fs::remove_dir_all(&dir)
+            .or_else(|_| std::fs::remove_file(&dir))
+            .map_err(io("remove", &dir))?;
     }
-    std::fs::create_dir_all(&dir).map_err(io("create", &dir))?;
+    std::fs::create_dir(&dir).map_err(io("create", &dir))?;
     let model = params::save(model, &dir.join(MODEL))?;
     let ema = params::save(ema, &dir.join(EMA))?;
-    save_optimizer(&dir.join(OPTIMIZER))?;
+    let opt_path = dir.join(OPTIMIZER);
+    save_optimizer(&opt_path)?;
+    let optimizer = Some(dataset::hash_file(&opt_path)?.1);
     let ck = Checkpoint {
-        sha256: Some(WeightsSha256 { model, ema }),
+        sha256: Some(WeightsSha256 {
+            model,
+            ema,
+            optimizer,
+        }),
         ..ck.clone()
     };
     dataset::write_json(&run.join(CHECKPOINT), &ck, "checkpoint")?;
-    let all = run.join(CHECKPOINTS);
-    // Older checkpoint folders go; nothing else under checkpoints/ is the run's to delete.
+    // Older checkpoint folders go; nothing else under checkpoints/ is the run's to delete, and
+    // a link at a step folder's name goes as a link (its target is not touched).
     for e in std::fs::read_dir(&all).map_err(io("list", &all))?.flatten() {
         if e.path() != dir && is_step_folder(&e.file_name().to_string_lossy()) {
-            std::fs::remove_dir_all(e.path()).map_err(io("remove", &e.path()))?;
+            let is_dir = e.file_type().is_ok_and(|t| t.is_dir());
+            let gone = if is_dir {
+                std::fs::remove_dir_all(e.path())
+            } else {
+                std::fs::remove_file(e.path())
+            };
+            gone.map_err(io("remove", &e.path()))?;
         }
     }
     for f in [MODEL, EMA] {
@@ -218,7 +305,7 @@ pub(crate) fn write_checkpoint<M: burn::module::Module>(
 
 /// Keeps the metrics lines of steps up to `step` (a resumed run logs the later ones again).
 pub(crate) fn truncate_metrics(path: &Path, step: usize) -> Result<(), TrainError> {
-    let Ok(text) = std::fs::read_to_string(path) else {
+    let Some(text) = read_own_text(path, MAX_METRICS_BYTES)? else {
         return Ok(());
     };
     let kept: String = text
@@ -305,20 +392,18 @@ pub(crate) struct SkippedLog {
 impl SkippedLog {
     pub(crate) fn open(path: &Path) -> Result<Self, TrainError> {
         let mut seen = HashSet::new();
-        if let Ok(text) = std::fs::read_to_string(path) {
-            // A line cut short by a kill is dropped; the row is recorded again when next read.
-            for r in text
-                .lines()
-                .filter_map(|l| serde_json::from_str::<SkippedRow>(l).ok())
-            {
-                seen.insert((r.shard, r.row));
+        if let Some(file) = dataset::own::open_read(path)? {
+            use std::io::BufRead;
+            // Line by line: memory goes with the rows recorded, not the file. A line cut short
+            // by a kill is dropped; the row is recorded again when next read.
+            for line in std::io::BufReader::new(file).split(b'\n') {
+                let line = line.map_err(io("read", path))?;
+                if let Ok(r) = serde_json::from_slice::<SkippedRow>(&line) {
+                    seen.insert((r.shard, r.row));
+                }
             }
         }
-        let file = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(path)
-            .map_err(io("open", path))?;
+        let file = dataset::own::append(path)?;
         Ok(Self {
             path: path.to_path_buf(),
             seen,
@@ -365,6 +450,21 @@ impl SkippedLog {
             }
         }
         Ok(())
+    }
+}
+
+/// The text of a log tpp wrote in its run (`metrics.jsonl`, `skipped_rows.jsonl`), `None` when
+/// it is not there yet: read as tpp's own file (a link, FIFO or device is refused), within
+/// `max_bytes`; invalid UTF-8 (a line cut by a kill) is replaced, not fatal.
+fn read_own_text(path: &Path, max_bytes: u64) -> Result<Option<String>, TrainError> {
+    match dataset::read_own(path, max_bytes) {
+        Ok(bytes) => Ok(Some(String::from_utf8_lossy(&bytes).into_owned())),
+        Err(dataset::Error::Io { source, .. })
+            if source.kind() == std::io::ErrorKind::NotFound =>
+        {
+            Ok(None)
+        }
+        Err(e) => Err(e.into()),
     }
 }
 
