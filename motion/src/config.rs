@@ -63,11 +63,41 @@ impl ImportConfig {
                 )));
             }
         }
-        if !self.humanml3d.join("index.csv").is_file() {
-            return Err(Error::User(format!(
-                "--humanml3d {} has no index.csv (it is in the HumanML3D repository)",
-                self.humanml3d.display()
-            )));
+        let index = self.humanml3d.join("index.csv");
+        match std::fs::metadata(&index) {
+            Ok(m) if m.is_file() => {}
+            Ok(_) => {
+                return Err(Error::User(format!(
+                    "{} is not a regular file (a folder, FIFO or device); give the index.csv of \
+                     the HumanML3D repository",
+                    index.display()
+                )));
+            }
+            Err(_) => {
+                return Err(Error::User(format!(
+                    "--humanml3d {} has no index.csv (it is in the HumanML3D repository)",
+                    self.humanml3d.display()
+                )));
+            }
+        }
+        // The output never lands among the inputs, nor holds one (links and `..` resolved).
+        let out = dataset::paths::as_created(&self.out);
+        for (flag, dir) in [
+            ("--amass", Some(&self.amass)),
+            ("--humanml3d", Some(&self.humanml3d)),
+            ("--gta", self.gta.as_ref()),
+        ] {
+            if let Some(d) = dir
+                && let Ok(real) = d.canonicalize()
+                && (out.starts_with(&real) || real.starts_with(&out))
+            {
+                return Err(Error::User(format!(
+                    "--out {} and {flag} {} overlap: an import never writes among its inputs; \
+                     choose an output folder outside it (and not above it)",
+                    self.out.display(),
+                    d.display()
+                )));
+            }
         }
         Ok(())
     }

@@ -210,8 +210,7 @@ pub fn run_import(cfg: &ImportConfig, on_progress: &dyn Fn(&Progress)) -> Result
     let roots = Roots::of(cfg)?;
     let inputs = read_inputs(cfg, &roots)?;
     let _lock = claim(&cfg.out)?;
-    std::fs::create_dir_all(cfg.out.join("shards"))
-        .map_err(io("create", &cfg.out.join("shards")))?;
+    dataset::own::subfolder(&cfg.out, "shards")?;
     let index_sha256 = dataset::hex(&Sha256::digest(&inputs.index_bytes));
     let mut shards = Shards::new(cfg, &index_sha256);
     let mut tally = Tally::default();

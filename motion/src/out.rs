@@ -36,11 +36,21 @@ pub(crate) fn remove_own(out: &Path, rel: &str) -> Result<()> {
 /// is never deleted, and one named like a shard that no import of this folder wrote is refused.
 pub(crate) fn claim(out: &Path) -> Result<ImportLock> {
     let names = listed_or_created(out)?;
+    // tpp's own names hold what an import puts there, or it is refused before it removes or
+    // writes anything through them (a `shards` link to another dataset, a FIFO as the marker).
+    for (name, folder) in [
+        ("shards", true),
+        ("manifest.json", false),
+        ("rejected.parquet", false),
+        (IMPORT_MARKER, false),
+    ] {
+        dataset::own::expect_kind(&out.join(name), folder)?;
+    }
     let killed = names.iter().any(|n| n == IMPORT_MARKER);
     // A killed import's files go by their names, whatever its manifest (if any) says.
     let manifest = match names.is_empty() || killed {
         true => None,
-        false => Some(MotionManifest::read(out).map_err(|_| {
+        false => Some(MotionManifest::read_unlisted(out).map_err(|_| {
             Error::User(format!(
                 "--out {} is not empty and is not a tpp motion import; use a new or empty folder",
                 out.display()
@@ -124,25 +134,8 @@ fn listed_or_created(out: &Path) -> Result<Vec<String>> {
 
 /// Creates (or opens) `out`'s [`IMPORT_MARKER`] and locks it, or says another import holds it.
 pub(crate) fn lock(out: &Path) -> Result<ImportLock> {
-    use std::os::unix::fs::OpenOptionsExt;
-    let path = out.join(IMPORT_MARKER);
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_CLOEXEC)
-        .open(&path)
-        .map_err(io("create", &path))?;
-    match file.try_lock() {
-        Ok(()) => Ok(ImportLock { _file: file }),
-        Err(std::fs::TryLockError::WouldBlock) => Err(Error::User(format!(
-            "another tpp motion import is writing to {} (it holds {}); wait for it to finish or \
-             stop it",
-            out.display(),
-            path.display()
-        ))),
-        Err(std::fs::TryLockError::Error(e)) => Err(io("lock", &path)(e)),
-    }
+    let file = dataset::own::lock_file(&out.join(IMPORT_MARKER), out, "tpp motion import")?;
+    Ok(ImportLock { _file: file })
 }
 
 /// Writes examples into shards of `shard_rows`.

@@ -119,6 +119,8 @@ fn keys_of(path: &Path, each: &mut dyn FnMut(&str) -> Result<()>) -> Result<()> 
 
 /// The journal of a `--move` merge, in the dataset folder until `dataset.json` is written.
 pub const JOURNAL: &str = ".tpp-merge.json";
+/// The lock a merge holds on its folder while it writes (an OS file lock).
+pub const LOCK: &str = ".tpp-merge.lock";
 /// Test hook: `TPP_FAULT_MERGE_AFTER_MOVES=N` aborts a `--move` merge after N moves.
 pub const FAULT_ENV: &str = "TPP_FAULT_MERGE_AFTER_MOVES";
 /// Version of the journal's layout.
@@ -458,6 +460,12 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
             "tpp merge needs the parts' output folders".into(),
         ));
     }
+    // One merge at a time into a folder: the lock is taken as soon as the folder exists (a
+    // journal to finish), or when this merge creates it.
+    let mut lock = match out.is_dir() {
+        true => Some(dataset::own::lock_file(&out.join(LOCK), out, "tpp merge")?),
+        false => None,
+    };
     if let Some(s) = resume_journal(inputs, out)? {
         return Ok(s);
     }
@@ -472,6 +480,10 @@ pub fn run_merge(inputs: &[PathBuf], out: &Path, move_files: bool) -> Result<Mer
     check_integrity(&parts)?;
 
     std::fs::create_dir_all(out).map_err(Error::io("create", out))?;
+    if lock.is_none() {
+        lock = Some(dataset::own::lock_file(&out.join(LOCK), out, "tpp merge")?);
+    }
+    let _lock = lock;
     let out_abs = out.canonicalize().map_err(Error::io("resolve", out))?;
     let (manifest, moves) = place_files(&parts, &out_abs, move_files, common);
     if !move_files {

@@ -46,26 +46,12 @@ pub struct Lock {
     _file: File,
 }
 
-/// Takes the output folder's lock, or explains who has it.
+/// Takes the output folder's lock, or explains who has it. `.tpp` and its `lock` are tpp's
+/// names: a link, FIFO or file of the wrong kind there is refused, never followed or waited on.
 pub fn lock(out: &Path) -> Result<Lock> {
-    let dir = out.join(STATE_DIR);
-    std::fs::create_dir_all(&dir).map_err(Error::io("create", &dir))?;
-    let path = dir.join("lock");
-    let file = File::options()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&path)
-        .map_err(Error::io("open the lock file", &path))?;
-    match file.try_lock() {
-        Ok(()) => Ok(Lock { _file: file }),
-        Err(std::fs::TryLockError::WouldBlock) => Err(Error::User(format!(
-            "another tpp build is writing to {} (it holds {}); wait for it to finish or stop it",
-            out.display(),
-            path.display()
-        ))),
-        Err(std::fs::TryLockError::Error(e)) => Err(Error::io("lock", &path)(e)),
-    }
+    let dir = dataset::own::subfolder(out, STATE_DIR)?;
+    let file = dataset::own::lock_file(&dir.join("lock"), out, "tpp build")?;
+    Ok(Lock { _file: file })
 }
 
 /// The checkpoint file.
@@ -76,7 +62,8 @@ pub(crate) fn state_path(out: &Path) -> PathBuf {
 /// Reads the checkpoint, if there is one.
 pub(crate) fn read_state(out: &Path) -> Result<Option<State>> {
     let path = state_path(out);
-    match std::fs::read(&path) {
+    // tpp's own file: a link, FIFO or device there is refused, not followed or waited on.
+    match dataset::read_own(&path, dataset::MAX_JSON_BYTES) {
         Ok(bytes) => {
             let s: State = serde_json::from_slice(&bytes).map_err(|e| {
                 Error::User(format!(
@@ -86,8 +73,12 @@ pub(crate) fn read_state(out: &Path) -> Result<Option<State>> {
             })?;
             Ok(Some(s))
         }
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(Error::io("read the checkpoint", &path)(e)),
+        Err(dataset::Error::Io { source, .. })
+            if source.kind() == std::io::ErrorKind::NotFound =>
+        {
+            Ok(None)
+        }
+        Err(e) => Err(e.into()),
     }
 }
 

@@ -275,6 +275,43 @@ fn gta_given_as_raw_pickles_is_refused_with_what_to_do_instead_of_importing_none
 }
 
 #[test]
+fn gta_to_npz_converts_plain_pickles_and_refuses_one_that_would_run_code() {
+    let t = Tree::new();
+    let marker = t.p("ran-code");
+    let r = py_json(
+        r#"
+import json, os, pickle, shutil, subprocess, sys
+ann, script, work, marker = sys.argv[1:5]
+class Payload:
+    def __reduce__(self):
+        return (os.system, ("touch " + marker,))
+src, out = work + "/annotations", work + "/npz"
+os.makedirs(src)
+shutil.copy(ann + "/seq_00000001.pkl", src)
+with open(src + "/seq_00000009.pkl", "wb") as f:
+    pickle.dump({"global_orient": Payload()}, f)
+r = subprocess.run([sys.executable, script, src, out], capture_output=True, text=True)
+print(json.dumps({"rc": r.returncode, "stderr": r.stderr, "out": sorted(os.listdir(out)),
+                  "ran": os.path.exists(marker)}))
+"#,
+        &[
+            &t.p("gta/annotations"),
+            &root().join("scripts/gta_to_npz.py"),
+            &t.p("evil"),
+            &marker,
+        ],
+    );
+    assert_eq!(r["ran"], false, "no code of the pickle ran: {r}");
+    assert_eq!(r["rc"], 1, "{r}");
+    assert_eq!(r["out"], serde_json::json!(["seq_00000001.npz"]), "{r}");
+    let err = r["stderr"].as_str().unwrap_or_default();
+    assert!(
+        err.contains("seq_00000009.pkl") && err.contains("system") && err.contains("1 of 2"),
+        "{err}"
+    );
+}
+
+#[test]
 fn a_killed_import_is_started_over_and_two_imports_never_share_a_folder() {
     let t = Tree::new();
     let read = |p: &Path| std::fs::read(p).expect("read");
@@ -328,6 +365,34 @@ fn a_killed_import_is_started_over_and_two_imports_never_share_a_folder() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("another tpp motion import"), "{err}");
     assert_eq!(read(&out.join("manifest.json")), before);
+    drop(held);
+    // tpp's own names as links or FIFOs: a `shards` link to another import's shards, a FIFO
+    // as the marker. Refused at once; nothing of the other import is removed or replaced.
+    std::fs::remove_file(out.join(".tpp-import")).expect("rm");
+    let theirs = read(&clean.join("shards/motions-00000.parquet"));
+    std::fs::rename(out.join("shards"), t.p("moved-shards")).expect("mv");
+    std::os::unix::fs::symlink(clean.join("shards"), out.join("shards")).expect("ln");
+    let o = t.import(&out, &["--shard-rows", "2"]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("shards") && err.contains("symbolic link"), "{err}");
+    assert_eq!(read(&clean.join("shards/motions-00000.parquet")), theirs);
+    std::fs::remove_file(out.join("shards")).expect("rm");
+    std::fs::rename(t.p("moved-shards"), out.join("shards")).expect("mv");
+    let made = Command::new("mkfifo").arg(out.join(".tpp-import")).status();
+    assert!(made.expect("mkfifo").success());
+    let o = t.import(&out, &[]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(".tpp-import") && err.contains("FIFO"), "{err}");
+    // An --out inside an input folder (through `..` too) is refused before it is created.
+    for inside in [t.p("amass/out"), t.p("humanml3d/none/../out")] {
+        let o = t.import(&inside, &[]);
+        expect_code(&o, 1);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("overlap"), "{err}");
+    }
+    assert!(!t.p("amass/out").exists() && !t.p("humanml3d/out").exists());
 }
 
 #[test]

@@ -101,6 +101,45 @@ fn beside_other_files_a_build_and_its_overwrite_touch_only_their_own() {
 }
 
 #[test]
+fn a_builds_own_names_as_links_or_fifos_are_refused_before_anything_is_removed() {
+    let f = two_rows();
+    let theirs = f.path("theirs");
+    let r = build_into(&f, &theirs, &["--shard-rows", "1"]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    let their_shard = std::fs::read(theirs.join("shards/shard-00000.parquet")).expect("read");
+    let out = f.out();
+    let r = build_into(&f, &out, &["--shard-rows", "1"]);
+    assert_eq!(r.status.code(), Some(0), "{}", stderr(&r));
+    // `shards` swapped for a link to another build's: an overwrite would remove and replace
+    // their shards by number. Refused, theirs untouched.
+    std::fs::remove_dir_all(out.join("shards")).expect("rm");
+    std::os::unix::fs::symlink(theirs.join("shards"), out.join("shards")).expect("ln");
+    let r = build_into(&f, &out, &["--overwrite", "--shard-rows", "2"]);
+    assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
+    assert!(
+        stderr(&r).contains("shards") && stderr(&r).contains("symbolic link"),
+        "{}",
+        stderr(&r)
+    );
+    assert_eq!(
+        std::fs::read(theirs.join("shards/shard-00000.parquet")).expect("theirs stays"),
+        their_shard
+    );
+    assert!(theirs.join("shards/shard-00001.parquet").is_file());
+    // A FIFO as the state folder's lock: refused at once, never waited on.
+    std::fs::remove_file(out.join("shards")).expect("rm");
+    std::fs::create_dir_all(out.join(".tpp")).expect("mkdir");
+    std::fs::remove_file(out.join(".tpp/lock")).ok();
+    let made = std::process::Command::new("mkfifo")
+        .arg(out.join(".tpp/lock"))
+        .status();
+    assert!(made.expect("mkfifo").success());
+    let r = build_into(&f, &out, &["--overwrite"]);
+    assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
+    assert!(stderr(&r).contains("FIFO"), "{}", stderr(&r));
+}
+
+#[test]
 fn an_output_folder_overlapping_the_images_is_refused_before_anything_is_written() {
     let f = two_rows();
     let inside = f.images.join("out");
@@ -123,6 +162,13 @@ fn an_output_folder_overlapping_the_images_is_refused_before_anything_is_written
     assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
     assert!(f.images.join("a.png").is_file() && f.images.join("b.png").is_file());
     assert!(!inside.exists() && !f.images.join(".tpp").exists());
+    // Through `..` after a folder that does not exist yet: `missing/../images/out`.
+    let name = f.images.file_name().expect("images folder name");
+    let sneaky = f.path("missing").join("..").join(name).join("out");
+    let r = build_into(&f, &sneaky, &[]);
+    assert_eq!(r.status.code(), Some(1), "{}", stderr(&r));
+    assert!(stderr(&r).contains("overlap"), "{}", stderr(&r));
+    assert!(!inside.exists() && !f.path("missing").exists());
 }
 
 #[test]

@@ -279,6 +279,16 @@ fn three_parts_merged_are_the_unsplit_build() {
         merged.display().to_string(),
         "--json".into(),
     ]);
+    // While another merge holds the folder's lock, a merge is refused and writes nothing.
+    std::fs::create_dir_all(&merged).expect("mkdir");
+    let lock = std::fs::File::create(merged.join(".tpp-merge.lock")).expect("lock file");
+    lock.try_lock().expect("the test takes the lock");
+    let out = tpp(&args);
+    expect_code(&out, 1);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("another tpp merge is writing to"), "{err}");
+    assert!(!merged.join("dataset.json").exists());
+    drop(lock);
     let out = tpp(&args);
     let summary = expect_code(&out, 0);
     assert_eq!(summary["parts"], 3);

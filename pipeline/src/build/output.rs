@@ -29,6 +29,14 @@ const TOP_FILES: [&str; 4] = [
     "rejected.parquet.tmp",
 ];
 
+/// The names a build keeps at the top of its output, and whether each is a folder.
+const OWN_NAMES: [(&str, bool); 4] = [
+    ("shards", true),
+    (STATE_DIR, true),
+    ("manifest.json", false),
+    ("rejected.parquet", false),
+];
+
 fn remove(p: &Path) -> Result<()> {
     match std::fs::remove_file(p) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io("remove", p)(e)),
@@ -44,26 +52,6 @@ fn shard_files(out: &Path, i: usize) -> [PathBuf; 2] {
     [p, PathBuf::from(tmp)]
 }
 
-/// `p` made absolute with its symlinks resolved, even where its last components do not exist
-/// yet (the nearest existing ancestor is canonicalised).
-fn resolved(p: &Path) -> PathBuf {
-    let abs = std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf());
-    let mut rest = Vec::new();
-    let mut cur = abs.as_path();
-    loop {
-        if let Ok(real) = cur.canonicalize() {
-            return rest.iter().rev().fold(real, |acc, c| acc.join(c));
-        }
-        match (cur.parent(), cur.file_name()) {
-            (Some(parent), Some(name)) => {
-                rest.push(name.to_os_string());
-                cur = parent;
-            }
-            _ => return abs,
-        }
-    }
-}
-
 /// Whether `out` already is a tpp build folder (its state folder, or a manifest).
 fn is_ours(out: &Path) -> bool {
     out.join(STATE_DIR).is_dir() || dataset::read_manifest(out).is_ok()
@@ -73,7 +61,7 @@ fn is_ours(out: &Path) -> bool {
 /// one that overlaps the images folder, a file, or a non-empty folder that is not a tpp build
 /// (unless `allow_non_empty`, and then only if none of the names tpp writes are taken).
 pub(super) fn claim(out: &Path, images: &Path, allow_non_empty: bool) -> Result<()> {
-    let real = resolved(out);
+    let real = dataset::paths::as_created(out);
     if real.starts_with(images) || images.starts_with(&real) {
         return Err(Error::User(format!(
             "--out {} and --images {} overlap; a build never writes among its input images: \
@@ -89,6 +77,11 @@ pub(super) fn claim(out: &Path, images: &Path, allow_non_empty: bool) -> Result<
     };
     if let Some(why) = dataset::not_a_folder(out) {
         return Err(Error::User(why));
+    }
+    // tpp's own names hold what tpp puts there, or the build is refused before it removes or
+    // writes anything through them (a `shards` link to another dataset, a FIFO as the manifest).
+    for (name, folder) in OWN_NAMES {
+        dataset::own::expect_kind(&out.join(name), folder)?;
     }
     if is_ours(out) {
         return Ok(());
