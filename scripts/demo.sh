@@ -23,7 +23,7 @@ echo "demo: shards in example/out/shards, rejected rows in example/out/rejected.
 rm -rf example/run
 $tpp train pose --data example/out --out example/run --preset tiny --steps 300 --batch-size 16
 $tpp sample pose --run example/run --prompt "a person raises both arms" \
-    --prompt "a person sits on the floor" --num 4 --out example/samples.npz --png example/samples.png
+    --prompt "a person sits on the floor" --num 4 --out example/samples.npz --png example/samples.png --overwrite
 echo "demo: training run in example/run (loss and validation curves example/run/loss.png), samples in example/samples.npz and example/samples.png" >&2
 rm -rf example/motion-src example/motions example/run2
 .cache/venv/bin/python scripts/make_demo_motions.py example/motion-src
@@ -32,5 +32,6 @@ $tpp motion import --amass example/motion-src/amass --humanml3d example/motion-s
 $tpp train motion --data example/motions --init example/run --out example/run2 \
     --frames 24 --steps 1000 --batch-size 8
 $tpp sample motion --run example/run2 --prompt "a person walks" --frames 48 \
-    --out example/motion.npz --bvh example/motion.bvh --gif example/motion.gif --png example/motion.png
+    --out example/motion.npz --bvh example/motion.bvh --gif example/motion.gif --png example/motion.png \
+    --overwrite
 echo "demo: motion data in example/motions, stage-2 run in example/run2, a sampled motion in example/motion.{npz,bvh,gif,png}" >&2

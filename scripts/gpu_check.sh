@@ -84,10 +84,10 @@ for d in "${devices[@]}"; do
   printf '%-12s %-8s %-24s %12s motions/s\n' "$d" "stage 2" "tiny, 32 × 64 frames" "$(steady <"$run2/metrics.jsonl")"
   t0="$(now)"
   "$tpp" sample pose --run "$work/run-$d-tiny" --prompt "a person raises both arms" --num 1 \
-    --steps 50 --out "$work/pose-$d.npz" --device "$d" -q
+    --steps 50 --out "$work/pose-$d.npz" --overwrite --device "$d" -q
   t1="$(now)"
   "$tpp" sample motion --run "$run2" --prompt "a person walks" --frames 64 --steps 50 \
-    --out "$work/motion-$d.npz" --device "$d" -q
+    --out "$work/motion-$d.npz" --overwrite --device "$d" -q
   t2="$(now)"
   printf '%-12s %-8s %-24s %12s s (whole command)\n' "$d" "sample" "1 pose, 50 steps" "$(minus "$t1" "$t0")"
   printf '%-12s %-8s %-24s %12s s (whole command)\n' "$d" "sample" "1 motion × 64, 50 steps" "$(minus "$t2" "$t1")"
@@ -95,7 +95,7 @@ done
 if [ "${#devices[@]}" -gt 1 ]; then
   for d in "${devices[0]}" cpu; do
     "$tpp" sample pose --run "$work/run-cpu-tiny" --prompt "a person raises both arms" --num 4 \
-      --steps 50 --seed 7 --out "$work/agree-$d.npz" --device "$d" -q
+      --steps 50 --seed 7 --out "$work/agree-$d.npz" --overwrite --device "$d" -q
   done
   "$py" -c 'import sys, numpy as np
 a, b = np.load(sys.argv[1])["pose6d"], np.load(sys.argv[2])["pose6d"]

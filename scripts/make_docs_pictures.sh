@@ -12,6 +12,6 @@ tpp="$root/target/release/tpp"
 cp example/samples.png docs/samples.png
 cp example/run/loss.png docs/loss.png
 cp example/motion.png docs/motion.png
-"$tpp" inspect example/out --render arms_up-01.png --out docs/render.png
-"$tpp" inspect example/motions --render M000000 --out docs/filmstrip.png
+"$tpp" inspect example/out --render arms_up-01.png --out docs/render.png --overwrite
+"$tpp" inspect example/motions --render M000000 --out docs/filmstrip.png --overwrite
 echo "make_docs_pictures: docs/samples.png, docs/loss.png, docs/motion.png, docs/render.png, docs/filmstrip.png" >&2

@@ -43,6 +43,9 @@ pub struct InspectArgs {
     /// Largest image --render decodes, in megapixels.
     #[arg(long, default_value_t = pipeline::BuildConfig::MAX_PIXELS as f64 / 1e6)]
     max_megapixels: f64,
+    /// Replace the PNG of --out or --plot if it exists (else it is refused: it may not be tpp's).
+    #[arg(long)]
+    overwrite: bool,
     /// JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -63,7 +66,11 @@ impl InspectArgs {
 fn check_out(args: &InspectArgs, flag: &str, out: &std::path::Path) -> Result<()> {
     let mut inputs: Vec<(&str, &std::path::Path)> = vec![("the inspected data", &args.path)];
     inputs.extend(args.images.as_deref().map(|p| ("the images folder", p)));
-    crate::outputs::check(&[(flag, out)], &inputs)
+    crate::outputs::check(
+        &[(flag, out)],
+        &inputs,
+        crate::outputs::Existing::from_flag(args.overwrite),
+    )
 }
 
 fn write_png(path: &std::path::Path, img: &opencv::core::Mat) -> Result<()> {

@@ -1,6 +1,6 @@
 //! The rule every command's output files follow, checked before any work is done: an output
-//! is a new file, or a regular file that tpp replaces atomically (`dataset::write_atomically`);
-//! never a folder, FIFO, device, socket or symbolic link; never one of the command's inputs or
+//! is a new file, or — with `--overwrite` — a regular file that tpp replaces atomically
+//! (`dataset::write_atomically`); never a folder, FIFO, device, socket or symbolic link; never one of the command's inputs or
 //! a file inside an input folder; never the same file as another output of the same command.
 //! This module checks; it writes nothing.
 
@@ -39,9 +39,34 @@ fn not_a_file(path: &Path) -> Option<&'static str> {
     }
 }
 
+/// What an output that already exists as a regular file gets: a file tpp did not write may
+/// sit there (`--out my/captions.csv`), so replacing one takes the user's word for it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Existing {
+    /// Refused, naming `--overwrite` (the default).
+    Refuse,
+    /// Replaced atomically (`--overwrite`).
+    Replace,
+}
+
+impl Existing {
+    /// From the command's `--overwrite` flag.
+    pub(crate) fn from_flag(overwrite: bool) -> Self {
+        if overwrite {
+            Existing::Replace
+        } else {
+            Existing::Refuse
+        }
+    }
+}
+
 /// Checks `outputs` (flag, path) against the rule above, with `inputs` (what, path: a file or
 /// folder the command reads); the first problem is a user error naming both paths.
-pub(crate) fn check(outputs: &[(&str, &Path)], inputs: &[(&str, &Path)]) -> Result<()> {
+pub(crate) fn check(
+    outputs: &[(&str, &Path)],
+    inputs: &[(&str, &Path)],
+    existing: Existing,
+) -> Result<()> {
     let inputs: Vec<(&str, &Path, PathBuf)> = inputs
         .iter()
         .filter_map(|&(what, p)| p.canonicalize().ok().map(|real| (what, p, real)))
@@ -75,6 +100,13 @@ pub(crate) fn check(outputs: &[(&str, &Path)], inputs: &[(&str, &Path)]) -> Resu
                 .into());
             }
         }
+        if existing == Existing::Refuse && std::fs::symlink_metadata(path).is_ok() {
+            return Err(UserError(format!(
+                "{flag} {} already exists: tpp replaces a file only with --overwrite",
+                path.display()
+            ))
+            .into());
+        }
         if let Some((other, _)) = seen.iter().find(|(_, p)| *p == real) {
             return Err(UserError(format!(
                 "{flag} {} is also {other}: each output needs its own file",
@@ -100,17 +132,22 @@ mod tests {
         std::fs::write(run.join("ema.safetensors"), b"w").expect("write");
         std::fs::write(d.join("old.npz"), b"x").expect("write");
         let err = |outs: &[(&str, &Path)]| {
-            check(outs, &[("the run folder", &run)])
+            check(outs, &[("the run folder", &run)], Existing::Replace)
                 .expect_err("refused")
                 .to_string()
         };
+        let outs = [("--out", d.join("new.npz")), ("--png", d.join("old.npz"))];
+        let outs: Vec<(&str, &Path)> = outs.iter().map(|(f, p)| (*f, p.as_path())).collect();
+        assert!(check(&outs, &[], Existing::Replace).is_ok());
+        // An existing file (maybe not tpp's) only with --overwrite; a new one either way.
+        let e = check(&outs, &[], Existing::Refuse)
+            .expect_err("refused")
+            .to_string();
         assert!(
-            check(
-                &[("--out", &d.join("new.npz")), ("--png", &d.join("old.npz"))],
-                &[]
-            )
-            .is_ok()
+            e.contains("--png") && e.contains("already exists") && e.contains("--overwrite"),
+            "{e}"
         );
+        assert!(check(&outs[..1], &[], Existing::Refuse).is_ok());
         let e = err(&[("--gif", &run.join("ema.safetensors"))]);
         assert!(e.contains("into the run folder"), "{e}");
         let e = err(&[("--out", &run)]);

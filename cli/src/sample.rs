@@ -65,6 +65,9 @@ pub struct SamplePoseArgs {
     /// Text encoder folder [default: the one recorded in RUN/text_encoder.json].
     #[arg(long)]
     text_encoder: Option<PathBuf>,
+    /// Replace output files that already exist (else they are refused: one may not be tpp's).
+    #[arg(long)]
+    overwrite: bool,
     #[command(flatten)]
     device: crate::device::DeviceFlag,
     #[command(flatten)]
@@ -95,6 +98,7 @@ pub fn sample_pose(a: &SamplePoseArgs) -> Result<()> {
         out: a.out.clone(),
         png: a.png.clone(),
         text_encoder: a.text_encoder.clone(),
+        existing: crate::outputs::Existing::from_flag(a.overwrite),
         device: a.device,
         cfg: train::sampling::SampleConfig {
             guidance: a.guidance,
@@ -137,6 +141,8 @@ pub struct SampleRequest {
     pub png: Option<PathBuf>,
     /// Text encoder folder, when not the one the run records.
     pub text_encoder: Option<PathBuf>,
+    /// Whether existing output files are replaced (`--overwrite`).
+    pub existing: crate::outputs::Existing,
     /// Sampler settings.
     pub cfg: SampleConfig,
     /// The device.
@@ -177,7 +183,7 @@ pub fn run(req: &SampleRequest) -> Result<SampleSummary> {
     outs.extend(req.png.as_deref().map(|p| ("--png", p)));
     let mut ins: Vec<(&str, &Path)> = vec![("the run folder", &req.run)];
     ins.extend(req.text_encoder.as_deref().map(|p| ("the text encoder", p)));
-    crate::outputs::check(&outs, &ins)?;
+    crate::outputs::check(&outs, &ins, req.existing)?;
     let opened = crate::device::open(&req.device, false)?;
     let device = opened.device;
     let run =

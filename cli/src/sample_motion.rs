@@ -70,6 +70,9 @@ pub struct SampleMotionArgs {
     /// Text encoder folder [default: the one recorded in RUN/text_encoder.json].
     #[arg(long)]
     text_encoder: Option<PathBuf>,
+    /// Replace output files that already exist (else they are refused: one may not be tpp's).
+    #[arg(long)]
+    overwrite: bool,
     #[command(flatten)]
     device: crate::device::DeviceFlag,
     #[command(flatten)]
@@ -134,7 +137,10 @@ fn check_request(a: &SampleMotionArgs) -> Result<SampleConfig> {
         &a.run,
         "tpp train motion --data MOTIONS --init STAGE1_RUN --out RUN",
     )?;
-    let outs: Vec<(&str, &Path)> = [
+    // Every file that will be written, under its numbered name: `walk-001.npz` is as much an
+    // output as `walk.npz`.
+    let total = a.prompts.len().saturating_mul(a.num);
+    let files: Vec<(&str, PathBuf)> = [
         ("--out", Some(a.out.as_path())),
         ("--bvh", a.bvh.as_deref()),
         ("--gif", a.gif.as_deref()),
@@ -142,10 +148,16 @@ fn check_request(a: &SampleMotionArgs) -> Result<SampleConfig> {
     ]
     .into_iter()
     .filter_map(|(flag, p)| p.map(|p| (flag, p)))
+    .flat_map(|(flag, p)| (0..total).map(move |i| (flag, numbered(p, i, total))))
     .collect();
+    let outs: Vec<(&str, &Path)> = files.iter().map(|(f, p)| (*f, p.as_path())).collect();
     let mut ins: Vec<(&str, &Path)> = vec![("the run folder", &a.run)];
     ins.extend(a.text_encoder.as_deref().map(|p| ("the text encoder", p)));
-    crate::outputs::check(&outs, &ins)?;
+    crate::outputs::check(
+        &outs,
+        &ins,
+        crate::outputs::Existing::from_flag(a.overwrite),
+    )?;
     if a.prompts.iter().any(|p| p.trim().is_empty()) {
         return Err(UserError(
             "--prompt is empty (an unconditional sample is --guidance 0 with any prompt)".into(),

@@ -210,6 +210,24 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
     for i in 0..4 {
         assert!(st.root.join(format!("many-{i:03}.npz")).is_file());
     }
+    // Every numbered name is checked before sampling: one existing file is refused without
+    // --overwrite, and a link at one is refused even with it.
+    let again = |extra: &[&str]| {
+        let mut args = vec!["--prompt", "a person waves", "--num", "2", "--steps", "2"];
+        args.extend_from_slice(extra);
+        sample_motion(&run, "a person walks", "8", &many, &args)
+    };
+    let o = again(&[]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("many-000.npz already exists"), "{err}");
+    std::fs::remove_file(st.root.join("many-002.npz")).expect("rm");
+    std::os::unix::fs::symlink(st.root.join("victim"), st.root.join("many-002.npz")).expect("ln");
+    let o = again(&["--overwrite"]);
+    expect_code(&o, 1);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("many-002.npz is a symbolic link"), "{err}");
+    assert!(!st.root.join("victim").exists(), "nothing written through the link");
 }
 
 #[test]

@@ -86,11 +86,21 @@ fn units(examples: &[Example], g: &Generation, seed: u64) -> (Vec<Vec<Unit>>, Ve
 }
 
 /// `--generated`: a new or empty folder, or one this generation wrote (its `settings.json`
-/// equal to `g`); anything else is refused before a motion is generated.
-fn claim(dir: &Path, g: &Generation) -> Result<()> {
+/// equal to `g`); anything else is refused before a motion is generated. The folder is locked
+/// for the evaluation (`.tpp-lock`): a second one generating into it is refused.
+fn claim(dir: &Path, g: &Generation) -> Result<dataset::own::OwnFolder> {
     let settings = dir.join("settings.json");
+    dataset::own::expect_kind(&settings, false)?;
     if settings.is_file() {
-        let old: Generation = dataset::read_json(&settings, "generation settings")?;
+        let own = dataset::own::OwnFolder::claim(dir, LOCK, "tpp eval motion")?;
+        let bytes = dataset::read_own(&settings, dataset::MAX_JSON_BYTES)?;
+        let old: Generation =
+            serde_json::from_slice(&bytes).map_err(|source| dataset::Error::Json {
+                op: dataset::JsonOp::Parse,
+                what: "generation settings",
+                path: settings.clone(),
+                source,
+            })?;
         if &old != g {
             return Err(UserError(format!(
                 "--generated {} holds motions made with other settings ({}); give another \
@@ -101,7 +111,7 @@ fn claim(dir: &Path, g: &Generation) -> Result<()> {
             ))
             .into());
         }
-        return Ok(());
+        return Ok(own);
     }
     match std::fs::read_dir(dir) {
         Ok(mut entries) => {
@@ -119,9 +129,13 @@ fn claim(dir: &Path, g: &Generation) -> Result<()> {
         }
         Err(e) => return Err(e).with_context(|| format!("reading {}", dir.display())),
     }
+    let own = dataset::own::OwnFolder::claim(dir, LOCK, "tpp eval motion")?;
     dataset::write_json(&settings, g, "generation settings")?;
-    Ok(())
+    Ok(own)
 }
+
+/// The lock an evaluation holds on its `--generated` folder.
+const LOCK: &str = ".tpp-lock";
 
 /// Generates what is missing; returns the features per example and caption, and the
 /// MultiModality groups.
@@ -135,7 +149,7 @@ pub(super) fn generate(
     device: &burn::prelude::Device,
     quiet: bool,
 ) -> Result<(Vec<Vec<Vec<f32>>>, Vec<Vec<Vec<f32>>>)> {
-    claim(dir, g)?;
+    let _own = claim(dir, g)?;
     let (main, mm) = units(examples, g, g.sample.seed);
     let mut all: Vec<&Unit> = main.iter().chain(&mm).flatten().collect();
     all.sort_by(|a, b| (a.frames, &a.key).cmp(&(b.frames, &b.key)));
@@ -186,7 +200,8 @@ pub(super) fn generate(
     pb.finish_and_clear();
     let load = |u: &Unit| -> Result<Vec<f32>> {
         let p = file(dir, &u.key);
-        let bytes = dataset::read_regular(&p, 64 << 20)?;
+        // tpp's own file in its own folder: a link out of it is refused, not followed.
+        let bytes = dataset::read_own(&p, 64 << 20)?;
         Ok(eval::humanml3d::features_of(&p, &bytes)?.1)
     };
     let read = |groups: &[Vec<Unit>]| -> Result<Vec<Vec<Vec<f32>>>> {
@@ -208,7 +223,8 @@ mod tests {
         Example {
             id: id.into(),
             line: None,
-            features: Vec::new(),
+            clip: Vec::new().into(),
+            frames: 0..0,
             len,
             texts: (0..captions)
                 .map(|line| TextLine {

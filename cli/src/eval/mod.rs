@@ -121,6 +121,9 @@ pub struct EvalMotionArgs {
     /// shards (keys are HumanML3D names, `<id>@<from>-<to>` for a caption's sub-range).
     #[arg(long)]
     truth_motions: Option<PathBuf>,
+    /// Replace --out or --embeddings if it exists (else it is refused: it may not be tpp's).
+    #[arg(long)]
+    overwrite: bool,
     #[command(flatten)]
     device: crate::device::DeviceFlag,
     #[command(flatten)]
@@ -253,6 +256,9 @@ fn check_request(a: &EvalMotionArgs) -> Result<Settings> {
     if let Some(m) = &a.motions {
         ins.push(("the --motions folder", m));
     }
+    if let Some(t) = &a.target_skeleton {
+        ins.push(("the --target-skeleton file", t));
+    }
     match (a.protocol, &a.truth_motions) {
         (ProtocolArg::Maa, None) => {
             return Err(UserError(
@@ -282,8 +288,14 @@ fn check_request(a: &EvalMotionArgs) -> Result<Settings> {
     }
     if let Some(g) = &a.generated {
         outside_inputs(g, &ins)?;
+        // The report and embeddings stay out of the generated folder, which holds only motions.
+        ins.push(("the --generated folder", g));
     }
-    crate::outputs::check(&outs, &ins)?;
+    crate::outputs::check(
+        &outs,
+        &ins,
+        crate::outputs::Existing::from_flag(a.overwrite),
+    )?;
     if a.replications == 0 || a.batch_size < 2 || a.diversity_pairs == 0 {
         return Err(UserError(
             "--replications and --diversity-pairs must be at least 1, --batch-size at least 2"

@@ -131,7 +131,9 @@ pub(super) fn truth_motions(
         .into());
     }
     for (e, f) in examples.iter_mut().zip(found) {
-        e.features = f.expect("checked above");
+        let f = f.expect("checked above");
+        e.frames = 0..f.len() / eval::FEATURES;
+        e.clip = f.into();
         e.len = eval::MAX_MOTION_LEN;
     }
     Ok(())
