@@ -46,8 +46,11 @@ pub struct Example {
     pub id: String,
     /// The text line of a sub-range example; `None` for the whole clip.
     pub line: Option<usize>,
-    /// `[len, 263]` features, row-major, unnormalised.
-    pub features: Vec<f32>,
+    /// The clip's `[T, 263]` features, row-major, unnormalised, shared by every example of the
+    /// clip: a caption's sub-range costs no copy of them.
+    pub clip: std::sync::Arc<[f32]>,
+    /// This example's frames of `clip`.
+    pub frames: std::ops::Range<usize>,
     /// Frames.
     pub len: usize,
     /// Its captions (one for a sub-range example).
@@ -55,6 +58,11 @@ pub struct Example {
 }
 
 impl Example {
+    /// Its `[len, 263]` features: its frames of the clip.
+    pub fn features(&self) -> &[f32] {
+        &self.clip[self.frames.start * FEATURES..self.frames.end * FEATURES]
+    }
+
     /// `<id>` for a whole clip, `<id>#<line>` for a sub-range example: how `--motions` files and
     /// `--embeddings` keys name it.
     pub fn name(&self) -> String {
@@ -121,8 +129,20 @@ pub fn split_ids(root: &Path, split: &str) -> Result<Vec<String>, Error> {
         .filter(|l| !l.is_empty())
         .map(str::to_string)
         .collect();
-    for id in &ids {
+    let mut seen = std::collections::HashMap::new();
+    for (n, id) in ids.iter().enumerate() {
         checked_id(root, &path, id)?;
+        if let Some(first) = seen.insert(id.as_str(), n) {
+            // HumanML3D's splits name each clip once; a repeat would be evaluated twice.
+            return Err(Error::invalid(
+                &path,
+                format!(
+                    "names clip {id} twice (clips {} and {} of the split)",
+                    first + 1,
+                    n + 1
+                ),
+            ));
+        }
     }
     if ids.is_empty() {
         return Err(Error::invalid(&path, "names no clip"));
@@ -195,6 +215,7 @@ pub fn examples(root: &Path, ids: &[String]) -> Result<(Vec<Example>, Left), Err
     let in_range = |n: usize| (MIN_LEN..MAX_LEN).contains(&n);
     for id in ids {
         let (len, feats) = features(root, id)?;
+        let feats: std::sync::Arc<[f32]> = feats.into();
         let lines = texts(root, id)?;
         if !in_range(len) {
             left.clips_out_of_range += 1;
@@ -217,7 +238,8 @@ pub fn examples(root: &Path, ids: &[String]) -> Result<(Vec<Example>, Left), Err
             out.push(Example {
                 id: id.clone(),
                 line: Some(t.line),
-                features: feats[a * FEATURES..b * FEATURES].to_vec(),
+                clip: feats.clone(),
+                frames: a..b,
                 len: n,
                 texts: vec![t],
             });
@@ -228,7 +250,8 @@ pub fn examples(root: &Path, ids: &[String]) -> Result<(Vec<Example>, Left), Err
             out.push(Example {
                 id: id.clone(),
                 line: None,
-                features: feats,
+                clip: feats,
+                frames: 0..len,
                 len,
                 texts: whole,
             });

@@ -92,7 +92,8 @@ mod tests {
         Example {
             id: id.into(),
             line,
-            features: Vec::new(),
+            clip: Vec::new().into(),
+            frames: 0..0,
             len: 0,
             texts: vec![TextLine {
                 line: line.unwrap_or(0),

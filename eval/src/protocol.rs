@@ -249,7 +249,7 @@ fn replicate(
 ) -> Result<Replication, Error> {
     let lens: Vec<usize> = inp.examples.iter().map(|e| e.len).collect();
     let texts: Vec<usize> = inp.examples.iter().map(|e| e.texts.len()).collect();
-    let truth = |it: &Item| inp.examples[it.example].features.as_slice();
+    let truth = |it: &Item| inp.examples[it.example].features();
     let crop = s.protocol.truth_crop();
     let batches = pass(&lens, &texts, s.batch_size, crop, rng);
     let real = inp.matched(ev, &batches, crop, &truth, tick)?;
@@ -385,7 +385,7 @@ pub fn pairs(ev: &Evaluator, inp: &Inputs, batch: usize) -> Result<Vec<Pair>, Er
             start: 0,
             len: 0,
         }),
-        None => inp.examples[e].features.as_slice(),
+        None => inp.examples[e].features(),
     };
     let mut out = Vec::with_capacity(all.len());
     for chunk in all.chunks(batch.max(1)) {

@@ -164,6 +164,7 @@ fn another_models_motions_are_read_by_example_name() {
         "1",
         "--embeddings",
         s(&emb),
+        "--overwrite",
         "--json",
     ]));
     assert_eq!(r["rows"][1]["name"], "joints");
@@ -230,7 +231,7 @@ json.dump(m, open(d + "/manifest.json", "w"))
             r#"
 import subprocess, sys, torch
 p = sys.argv[1] + "/text_mot_match/model/finest.tar"
-ck = torch.load(p, weights_only=False); del ck["motion_encoder"]; torch.save(ck, p)
+ck = torch.load(p, weights_only=True); del ck["motion_encoder"]; torch.save(ck, p)
 r = subprocess.run([sys.executable, sys.argv[2], "--t2m", sys.argv[1], "--glove", sys.argv[3],
                     "--out", sys.argv[4]], capture_output=True, text=True)
 print(r.returncode, r.stderr)
@@ -248,6 +249,48 @@ print(r.returncode, r.stderr)
         "{said}{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    // Inputs that would run code when unpickled (a harmless `touch`): a checkpoint with a
+    // pickled object beside its tensors, a GloVe index with one. Each refused, exit 1, naming
+    // what it asked for; nothing of either runs.
+    let marker = t.p("ran-code");
+    let r = crate::common::py_json(
+        r#"
+import json, os, pickle, shutil, subprocess, sys, torch
+t2m, script, glove, out, marker = sys.argv[1:6]
+class Payload:
+    def __reduce__(self):
+        return (os.system, ("touch " + marker,))
+def run(t, g):
+    r = subprocess.run([sys.executable, script, "--t2m", t, "--glove", g, "--out", out],
+                       capture_output=True, text=True)
+    return [r.returncode, r.stderr]
+evil_t2m, evil_glove = out + "-t2m", out + "-glove"
+shutil.copytree(t2m, evil_t2m)
+shutil.copytree(glove, evil_glove)
+p = evil_t2m + "/text_mot_match/model/finest.tar"
+ck = torch.load(p, weights_only=True)
+ck["epoch"] = Payload()
+torch.save(ck, p)
+with open(evil_glove + "/our_vab_idx.pkl", "wb") as f:
+    pickle.dump({"walk": Payload()}, f)
+print(json.dumps({"tar": run(evil_t2m, glove), "pkl": run(t2m, evil_glove),
+                  "ran": os.path.exists(marker)}))
+"#,
+        &[
+            &t2m,
+            &crate::common::root().join("scripts/t2m_to_safetensors.py"),
+            &t.p("glove"),
+            &t.p("evaluator-3"),
+            &marker,
+        ],
+    );
+    assert_eq!(r["ran"], false, "no code of the pickles ran: {r}");
+    for (what, said) in [("tar", "finest.tar holds more than weights"), ("pkl", "our_vab")] {
+        assert_eq!(r[what][0], 1, "{r}");
+        let err = r[what][1].as_str().unwrap_or_default();
+        assert!(err.contains(said) && err.contains("system"), "{what}: {err}");
+    }
+    assert!(!t.p("evaluator-3").join("manifest.json").exists());
     // A file altered after conversion: its sha256 no longer matches.
     std::fs::write(t.p("evaluator/std.npy"), b"not the file").expect("write");
     refused(
@@ -271,7 +314,15 @@ print(r.returncode, r.stderr)
 
     let t = Tree::new();
     let split = t.p("HumanML3D/test.txt");
-    let mut ids = std::fs::read_to_string(&split).expect("split");
+    let original = std::fs::read_to_string(&split).expect("split");
+    // A clip named twice (a split naming one clip 2M times held 2M copies of its features).
+    let first = original.lines().next().expect("a clip").to_string();
+    std::fs::write(&split, format!("{original}{first}\n")).expect("write");
+    refused(
+        &t.eval(&["--reference"]),
+        &["test.txt", &format!("names clip {first} twice")],
+    );
+    let mut ids = original.clone();
     ids.push_str("999999\n");
     std::fs::write(&split, ids).expect("write");
     refused(&t.eval(&["--reference"]), &["new_joint_vecs/999999.npy"]);
@@ -284,6 +335,22 @@ print(r.returncode, r.stderr)
         &t.eval(&["--reference", "--out", s(&t.p("HumanML3D/report.md"))]),
         &["outputs never land on inputs"],
     );
+    // Every input is protected from the outputs: --out as the --target-skeleton file.
+    std::fs::write(&split, &original).expect("restore");
+    let skeleton = t.p("skeleton.npy");
+    std::fs::write(&skeleton, b"kept").expect("write");
+    refused(
+        &t.eval(&[
+            "--reference",
+            "--target-skeleton",
+            s(&skeleton),
+            "--out",
+            s(&skeleton),
+            "--overwrite",
+        ]),
+        &["over the --target-skeleton file"],
+    );
+    assert_eq!(std::fs::read(&skeleton).expect("read"), b"kept");
 }
 
 #[test]
@@ -376,6 +443,22 @@ fn a_stage2_run_is_generated_once_per_caption_resumed_and_scored_with_multimodal
     let into_run = run.join("gen");
     inside[3] = s(&into_run);
     refused(&t.eval(&inside), &["overlaps the run folder"]);
+    // A second evaluation generating into the folder while one holds it: refused.
+    let lock = std::fs::File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(generated.join(".tpp-lock"))
+        .expect("lock file");
+    lock.try_lock().expect("the test takes the lock");
+    refused(&t.eval(&args), &["another tpp eval motion is writing to"]);
+    drop(lock);
+    // A generated file replaced by a link out of the folder: refused, not followed.
+    let (victim, _) = &kept[0];
+    std::fs::remove_file(victim).expect("rm");
+    std::os::unix::fs::symlink(t.p("HumanML3D/new_joint_vecs").join(format!("{id}.npy")), victim)
+        .expect("ln");
+    refused(&t.eval(&args), &["symbolic link"]);
 }
 
 /// One example of the generated tree: its `--motions` name, the key `tpp motion import` gives
