@@ -6,8 +6,9 @@
 
 Each `seq_XXXXXXXX.pkl` becomes `OUT_DIR/seq_XXXXXXXX.npz` with `global_orient` [n, 3],
 `body_pose` [n, 69], `transl` [n, 3], `betas` [n, 10] (float64), as GTA-Human's README lists
-them; other keys are dropped. Unpickling runs code from the file: convert only annotations
-you downloaded from GTA-Human's own distribution.
+them; other keys are dropped. The pickles are read with a reader that allows no global but
+NumPy's array reconstruction (scripts/safe_pickle.py): a file that asks for anything else (code
+to run) is refused, named, and the others are converted.
 """
 
 import sys
@@ -15,11 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+import safe_pickle
+
 KEYS = {"global_orient": 3, "body_pose": 69, "transl": 3, "betas": 10}
 
 
 def convert(src, dst):
-    ann = dict(np.load(src, allow_pickle=True))
+    ann = safe_pickle.load(src)
+    if not isinstance(ann, dict):
+        raise ValueError(f"{src}: not a dict of arrays (a {type(ann).__name__})")
     out = {}
     for key, width in KEYS.items():
         if key not in ann:
@@ -40,7 +45,7 @@ def main(src_dir, out_dir):
         try:
             convert(f, out_dir / (f.stem + ".npz"))
         except Exception as e:  # one bad file never stops the others
-            print(f"gta_to_npz: {e}", file=sys.stderr)
+            print(f"gta_to_npz: {f}: {e}", file=sys.stderr)
             failed += 1
     print(f"gta_to_npz: {len(files) - failed} of {len(files)} converted into {out_dir}", file=sys.stderr)
     return 1 if failed else 0

@@ -11,8 +11,11 @@ to check):
 Writes --out (a new or empty folder): the three encoders' state dicts as safetensors with their
 original PyTorch key names (float32), the word → row map as JSON, the vectors and the evaluator's
 feature statistics copied byte for byte, and manifest.json with the sha256 of every file written
-and of every source read. Opening finest.tar needs `torch` (pip install torch): whoever has that
-file has it; tpp itself never unpickles anything. Exit 1 naming the missing or malformed input.
+and of every source read. Opening finest.tar needs `torch` (pip install torch). Nothing read runs
+code: finest.tar is opened with `torch.load(weights_only=True)` (tensors, dicts and numbers, which
+is all text-to-motion saves) and the GloVe pickles with a reader that allows no global but NumPy's
+array reconstruction (scripts/safe_pickle.py); a file that asks for more is refused, exit 1.
+Exit 1 also names a missing or malformed input.
 
 Usage: t2m_to_safetensors.py --t2m CHECKPOINTS/t2m --glove GLOVE_DIR --out EVAL_DIR
 """
@@ -22,6 +25,8 @@ import json
 import os
 import pickle
 import sys
+
+import safe_pickle
 
 import numpy as np
 
@@ -52,7 +57,17 @@ def load_checkpoint(path):
         import torch
     except ImportError:
         fail("opening finest.tar needs torch (pip install torch)")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        # weights_only: tensors, dicts, lists and numbers only; a pickled object that would run
+        # code is refused by torch before anything of it runs.
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        # torch's own text suggests weights_only=False; name only what the file asked for.
+        asked = [l for l in str(e).splitlines() if "GLOBAL" in l or "global" in l]
+        fail(f"{path} holds more than weights and numbers (it may run code), refused without "
+             f"running it{': ' + asked[0].strip() if asked else ''}")
+    if not isinstance(ck, dict):
+        fail(f"{path} is not a checkpoint dict (a {type(ck).__name__})")
     missing = [k for k in ENCODERS if k not in ck]
     if missing:
         fail(f"{path} has no {', '.join(missing)} (keys: {', '.join(map(str, ck))})")
@@ -109,8 +124,18 @@ def main():
     data = {k: read(p) for k, p in src.items()}
     sources = {k: sha256(v) for k, v in data.items()}
     # WordVectorizer's vocabulary: the words of our_vab_words.pkl, at their rows in the index.
-    idx = pickle.loads(data["our_vab_idx.pkl"])
-    words = pickle.loads(data["our_vab_words.pkl"])
+    def unpickle(name):
+        try:
+            return safe_pickle.loads(data[name])
+        except pickle.UnpicklingError as e:
+            fail(f"{src[name]}: {e}")
+        except Exception as e:  # a truncated or foreign file
+            fail(f"{src[name]} is not a pickle of plain data: {e}")
+
+    idx = unpickle("our_vab_idx.pkl")
+    words = unpickle("our_vab_words.pkl")
+    if not isinstance(idx, dict) or not isinstance(words, list):
+        fail(f"{a.glove}: our_vab_idx.pkl must hold a dict and our_vab_words.pkl a list")
     unknown = [w for w in words if w not in idx]
     if unknown:
         fail(f"our_vab_idx.pkl has no row for {len(unknown)} words of our_vab_words.pkl ({unknown[:3]})")
