@@ -459,6 +459,13 @@ fn a_stage2_run_is_generated_once_per_caption_resumed_and_scored_with_multimodal
     std::os::unix::fs::symlink(t.p("HumanML3D/new_joint_vecs").join(format!("{id}.npy")), victim)
         .expect("ln");
     refused(&t.eval(&args), &["symbolic link"]);
+    // A file as --generated is the user's mistake (exit 1), not a failure while running.
+    let file = t.p("a-file");
+    std::fs::write(&file, b"mine").expect("write");
+    let mut on_file = args.to_vec();
+    on_file[3] = s(&file);
+    refused(&t.eval(&on_file), &["is not a folder"]);
+    assert_eq!(std::fs::read(&file).expect("read"), b"mine");
 }
 
 /// One example of the generated tree: its `--motions` name, the key `tpp motion import` gives

@@ -89,6 +89,13 @@ fn units(examples: &[Example], g: &Generation, seed: u64) -> (Vec<Vec<Unit>>, Ve
 /// equal to `g`); anything else is refused before a motion is generated. The folder is locked
 /// for the evaluation (`.tpp-lock`): a second one generating into it is refused.
 fn claim(dir: &Path, g: &Generation) -> Result<dataset::own::OwnFolder> {
+    if std::fs::metadata(dir).is_ok_and(|m| !m.is_dir()) {
+        return Err(UserError(format!(
+            "--generated {} is not a folder (a file, FIFO or device); give a new or empty folder",
+            dir.display()
+        ))
+        .into());
+    }
     let settings = dir.join("settings.json");
     dataset::own::expect_kind(&settings, false)?;
     if settings.is_file() {
