@@ -23,9 +23,8 @@ pub use dataset_manifest::{
 };
 pub use manifest::{
     BuildManifest, Counts, FileInfo, MANIFEST_FORMAT_VERSION, MAX_JSON_BYTES, Part, ToolInfo,
-    json_value, key_hash, part_of, read_json, read_manifest, read_own, read_regular, tidy_floats,
-    write_json,
-    write_manifest,
+    json_value, key_hash, part_of, read_json, read_manifest, read_own, read_own_json, read_regular,
+    tidy_floats, write_json, write_manifest,
 };
 pub use motion_manifest::{
     MOTION_MANIFEST_FORMAT_VERSION, MOTIONS_KIND, MotionCounts, MotionInputs, MotionManifest,
@@ -164,7 +163,9 @@ pub enum Error {
         source: serde_json::Error,
     },
     /// Another process holds the output folder's lock.
-    #[error("another {who} is writing to {folder} (it holds {lock}); wait for it to finish or stop it")]
+    #[error(
+        "another {who} is writing to {folder} (it holds {lock}); wait for it to finish or stop it"
+    )]
     Busy {
         /// The command that takes the lock ("tpp train").
         who: &'static str,

@@ -257,8 +257,24 @@ pub fn read_json<T: serde::de::DeserializeOwned>(
     path: &Path,
     what: &'static str,
 ) -> Result<T, Error> {
-    let text = read_regular(path, MAX_JSON_BYTES)?;
-    serde_json::from_slice(&text).map_err(|source| Error::Json {
+    parse_json(path, what, &read_regular(path, MAX_JSON_BYTES)?)
+}
+
+/// [`read_json`] for a JSON file tpp wrote under its own name in its own output
+/// ([`read_own`]: a symbolic link there is refused, not followed).
+pub fn read_own_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    what: &'static str,
+) -> Result<T, Error> {
+    parse_json(path, what, &read_own(path, MAX_JSON_BYTES)?)
+}
+
+fn parse_json<T: serde::de::DeserializeOwned>(
+    path: &Path,
+    what: &'static str,
+    text: &[u8],
+) -> Result<T, Error> {
+    serde_json::from_slice(text).map_err(|source| Error::Json {
         op: crate::JsonOp::Parse,
         what,
         path: path.to_path_buf(),

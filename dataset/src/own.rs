@@ -128,16 +128,10 @@ impl OwnFolder {
 /// second writer gets [`Error::Busy`]. The lock lasts as long as the returned file.
 pub fn lock_file(path: &Path, folder: &Path, who: &'static str) -> Result<File, Error> {
     expect_kind(path, false)?;
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
-        .open(path)
-        .map_err(io("open the lock file", path))?;
-    if !file.metadata().map_err(io("stat", path))?.is_file() {
-        return Err(invalid(path, "is not a regular file where tpp keeps its lock"));
-    }
+    let mut options = std::fs::OpenOptions::new();
+    options.create(true).truncate(false).write(true);
+    let file = open_own(path, &mut options, "open the lock file")?
+        .ok_or_else(|| io("open the lock file", path)(std::io::ErrorKind::NotFound.into()))?;
     match file.try_lock() {
         Ok(()) => Ok(file),
         Err(std::fs::TryLockError::WouldBlock) => Err(Error::Busy {
@@ -173,39 +167,28 @@ pub fn subfolder(parent: &Path, name: &str) -> Result<PathBuf, Error> {
 /// a link there is refused (`O_NOFOLLOW`), a FIFO or device neither blocks the open
 /// (`O_NONBLOCK`) nor is written (it must be a regular file).
 pub fn append(path: &Path) -> Result<File, Error> {
-    let file = match std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
-        .open(path)
-    {
-        Ok(f) => f,
-        Err(e) if e.raw_os_error() == Some(libc::ELOOP) => {
-            return Err(invalid(
-                path,
-                "is a symbolic link where tpp keeps a regular file; it is not followed (remove it)",
-            ));
-        }
-        // A FIFO with no reader: ENXIO on a non-blocking open for writing.
-        Err(e) if e.raw_os_error() == Some(libc::ENXIO) => {
-            return Err(invalid(path, "is a FIFO where tpp keeps a regular file"));
-        }
-        Err(e) => return Err(io("open", path)(e)),
-    };
-    if !file.metadata().map_err(io("stat", path))?.is_file() {
-        return Err(invalid(
-            path,
-            "is not a regular file where tpp keeps one (a FIFO, device or folder)",
-        ));
-    }
-    Ok(file)
+    let opened = open_own(
+        path,
+        std::fs::OpenOptions::new().create(true).append(true),
+        "open",
+    )?;
+    opened.ok_or_else(|| io("open", path)(std::io::ErrorKind::NotFound.into()))
 }
 
 /// Opens `path` (a file tpp wrote under its own name) for reading, `None` when it is not there:
 /// a link is refused (`O_NOFOLLOW`), a FIFO or device neither blocks the open nor is read.
 pub fn open_read(path: &Path) -> Result<Option<File>, Error> {
-    let file = match std::fs::OpenOptions::new()
-        .read(true)
+    open_own(path, std::fs::OpenOptions::new().read(true), "open")
+}
+
+/// Opens `path` with `options`, never following a link there nor blocking on a FIFO, and
+/// checks that what it opened is a regular file; `None` when nothing is there.
+fn open_own(
+    path: &Path,
+    options: &mut std::fs::OpenOptions,
+    op: &'static str,
+) -> Result<Option<File>, Error> {
+    let file = match options
         .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK | libc::O_CLOEXEC)
         .open(path)
     {
@@ -217,7 +200,11 @@ pub fn open_read(path: &Path) -> Result<Option<File>, Error> {
                 "is a symbolic link where tpp keeps a regular file; it is not followed (remove it)",
             ));
         }
-        Err(e) => return Err(io("open", path)(e)),
+        // A FIFO with no reader: ENXIO on a non-blocking open for writing.
+        Err(e) if e.raw_os_error() == Some(libc::ENXIO) => {
+            return Err(invalid(path, "is a FIFO where tpp keeps a regular file"));
+        }
+        Err(e) => return Err(io(op, path)(e)),
     };
     if !file.metadata().map_err(io("stat", path))?.is_file() {
         return Err(invalid(
@@ -250,7 +237,11 @@ mod tests {
         assert!(made.expect("mkfifo").success());
         assert!(append(&fifo).is_err());
         assert!(open_read(&fifo).is_err());
-        assert!(open_read(&d.join("absent")).expect("absent is fine").is_none());
+        assert!(
+            open_read(&d.join("absent"))
+                .expect("absent is fine")
+                .is_none()
+        );
         assert!(crate::read_own(&fifo, 100).is_err());
         let e = subfolder(d, "fifo").expect_err("a fifo").to_string();
         assert!(e.contains("a FIFO"), "{e}");
@@ -263,7 +254,10 @@ mod tests {
         assert!(subfolder(d, "plain").is_err());
         // read_own refuses a link; a regular file reads.
         assert!(crate::read_own(&d.join("log"), 100).is_err());
-        assert_eq!(crate::read_own(&other.join("log"), 100).expect("read"), b"theirs");
+        assert_eq!(
+            crate::read_own(&other.join("log"), 100).expect("read"),
+            b"theirs"
+        );
         let mut f = append(&d.join("new-log")).expect("a new log");
         std::io::Write::write_all(&mut f, b"a\n").expect("write");
     }
@@ -276,7 +270,10 @@ mod tests {
         let held = OwnFolder::claim(&run, ".tpp-lock", "tpp train").expect("claimed");
         let e = OwnFolder::claim(&run, ".tpp-lock", "tpp train").expect_err("busy");
         assert!(matches!(e, Error::Busy { .. }), "{e}");
-        assert!(e.to_string().contains("another tpp train is writing to"), "{e}");
+        assert!(
+            e.to_string().contains("another tpp train is writing to"),
+            "{e}"
+        );
         held.check_same().expect("the same folder");
         // Moved away and replaced by a link to another folder: refused.
         let other = dir.path().join("other");
@@ -292,6 +289,9 @@ mod tests {
         std::os::unix::fs::symlink(other.join("x"), other.join(".tpp-lock")).expect("ln");
         let e = OwnFolder::claim(&other, ".tpp-lock", "tpp train").expect_err("a link");
         assert!(e.to_string().contains("symbolic link"), "{e}");
-        assert!(!other.join("x").exists(), "nothing created through the link");
+        assert!(
+            !other.join("x").exists(),
+            "nothing created through the link"
+        );
     }
 }

@@ -122,5 +122,9 @@ fn fid_r_precision_and_mm_dist_equal_the_scipy_reference() {
     let same = vec![b[0]; 32];
     let (tied, _) = metrics::match_batch(&a[..32], &same);
     let ref_tied: Vec<usize> = serde_json::from_value(want["tied"].clone()).expect("tied");
-    assert_eq!(tied.to_vec(), ref_tied, "tied distances ranked as the reference does");
+    assert_eq!(
+        tied.to_vec(),
+        ref_tied,
+        "tied distances ranked as the reference does"
+    );
 }

@@ -73,9 +73,7 @@ pub(crate) fn read_state(out: &Path) -> Result<Option<State>> {
             })?;
             Ok(Some(s))
         }
-        Err(dataset::Error::Io { source, .. })
-            if source.kind() == std::io::ErrorKind::NotFound =>
-        {
+        Err(dataset::Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
             Ok(None)
         }
         Err(e) => Err(e.into()),

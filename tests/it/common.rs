@@ -548,6 +548,19 @@ pub fn s(path: &Path) -> &str {
 /// Python on the set-up's venv: `code` run with `args`, checked to succeed, the one JSON value it
 /// prints.
 #[allow(dead_code)] // not every test file reads Python's answers
+/// Takes the OS lock on `path` (created if missing, kept as it is) as another tpp process
+/// would hold it; released when the returned file is dropped.
+pub fn hold_lock(path: &Path) -> std::fs::File {
+    let file = std::fs::File::options()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    file.try_lock().expect("the test takes the lock");
+    file
+}
+
 pub fn py_json(code: &str, args: &[&Path]) -> serde_json::Value {
     let out = Command::new(python())
         .arg("-c")

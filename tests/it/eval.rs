@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use crate::common::{Bounded, assert_plain, python, root, s, tpp};
+use crate::common::{Bounded, assert_plain, hold_lock, python, root, s, tpp};
 
 fn oracle(args: &[&std::ffi::OsStr]) -> Output {
     let o = Command::new(python())
@@ -285,10 +285,16 @@ print(json.dumps({"tar": run(evil_t2m, glove), "pkl": run(t2m, evil_glove),
         ],
     );
     assert_eq!(r["ran"], false, "no code of the pickles ran: {r}");
-    for (what, said) in [("tar", "finest.tar holds more than weights"), ("pkl", "our_vab")] {
+    for (what, said) in [
+        ("tar", "finest.tar holds more than weights"),
+        ("pkl", "our_vab"),
+    ] {
         assert_eq!(r[what][0], 1, "{r}");
         let err = r[what][1].as_str().unwrap_or_default();
-        assert!(err.contains(said) && err.contains("system"), "{what}: {err}");
+        assert!(
+            err.contains(said) && err.contains("system"),
+            "{what}: {err}"
+        );
     }
     assert!(!t.p("evaluator-3").join("manifest.json").exists());
     // A file altered after conversion: its sha256 no longer matches.
@@ -444,20 +450,17 @@ fn a_stage2_run_is_generated_once_per_caption_resumed_and_scored_with_multimodal
     inside[3] = s(&into_run);
     refused(&t.eval(&inside), &["overlaps the run folder"]);
     // A second evaluation generating into the folder while one holds it: refused.
-    let lock = std::fs::File::options()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(generated.join(".tpp-lock"))
-        .expect("lock file");
-    lock.try_lock().expect("the test takes the lock");
+    let lock = hold_lock(&generated.join(".tpp-lock"));
     refused(&t.eval(&args), &["another tpp eval motion is writing to"]);
     drop(lock);
     // A generated file replaced by a link out of the folder: refused, not followed.
     let (victim, _) = &kept[0];
     std::fs::remove_file(victim).expect("rm");
-    std::os::unix::fs::symlink(t.p("HumanML3D/new_joint_vecs").join(format!("{id}.npy")), victim)
-        .expect("ln");
+    std::os::unix::fs::symlink(
+        t.p("HumanML3D/new_joint_vecs").join(format!("{id}.npy")),
+        victim,
+    )
+    .expect("ln");
     refused(&t.eval(&args), &["symbolic link"]);
     // A file as --generated is the user's mistake (exit 1), not a failure while running.
     let file = t.p("a-file");

@@ -91,19 +91,35 @@ fn a_manifest_listing_files_outside_its_folder_is_refused_by_every_reader() {
     let manifest = out.join("manifest.json");
     let original = std::fs::read(&manifest).expect("read");
     // Copied outside the build, then listed by `..`, by an absolute path, and as a FIFO.
-    std::fs::copy(out.join("shards/shard-00000.parquet"), f.path("outside.parquet")).expect("cp");
+    std::fs::copy(
+        out.join("shards/shard-00000.parquet"),
+        f.path("outside.parquet"),
+    )
+    .expect("cp");
     let made = std::process::Command::new("mkfifo")
         .arg(out.join("shards/fifo.parquet"))
         .status();
     assert!(made.expect("mkfifo").success());
     let absolute = f.path("outside.parquet").display().to_string();
-    for listed in ["../outside.parquet", absolute.as_str(), "shards/fifo.parquet"] {
+    for listed in [
+        "../outside.parquet",
+        absolute.as_str(),
+        "shards/fifo.parquet",
+    ] {
         let mut m: serde_json::Value = serde_json::from_slice(&original).expect("json");
         m["shards"][0]["path"] = serde_json::json!(listed);
         std::fs::write(&manifest, serde_json::to_vec(&m).expect("json")).expect("write");
         for o in [
             inspect(&[s(&out)]),
-            tpp(&["train", "pose", "--data", s(&out), "--out", s(&f.path("run")), "-q"]),
+            tpp(&[
+                "train",
+                "pose",
+                "--data",
+                s(&out),
+                "--out",
+                s(&f.path("run")),
+                "-q",
+            ]),
         ] {
             expect_code(&o, 1);
             let err = String::from_utf8_lossy(&o.stderr);
@@ -113,7 +129,10 @@ fn a_manifest_listing_files_outside_its_folder_is_refused_by_every_reader() {
             );
         }
     }
-    assert!(!f.path("run").join("checkpoint.json").exists(), "nothing trained");
+    assert!(
+        !f.path("run").join("checkpoint.json").exists(),
+        "nothing trained"
+    );
 }
 
 #[test]

@@ -352,13 +352,7 @@ fn a_killed_import_is_started_over_and_two_imports_never_share_a_folder() {
     assert_eq!(read(&out.join("notes.txt")), b"mine");
     assert!(!out.join(".tpp-import").exists());
     // While an import holds the folder's lock, another is refused and changes nothing.
-    let held = std::fs::File::options()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(out.join(".tpp-import"))
-        .expect("marker");
-    held.try_lock().expect("lock");
+    let held = hold_lock(&out.join(".tpp-import"));
     let before = read(&out.join("manifest.json"));
     let o = t.import(&out, &[]);
     expect_code(&o, 1);
@@ -375,7 +369,10 @@ fn a_killed_import_is_started_over_and_two_imports_never_share_a_folder() {
     let o = t.import(&out, &["--shard-rows", "2"]);
     expect_code(&o, 1);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("shards") && err.contains("symbolic link"), "{err}");
+    assert!(
+        err.contains("shards") && err.contains("symbolic link"),
+        "{err}"
+    );
     assert_eq!(read(&clean.join("shards/motions-00000.parquet")), theirs);
     std::fs::remove_file(out.join("shards")).expect("rm");
     std::fs::rename(t.p("moved-shards"), out.join("shards")).expect("mv");

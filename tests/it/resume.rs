@@ -217,8 +217,7 @@ fn a_second_build_on_the_same_output_is_refused_while_the_first_runs() {
     let f = Fixture::new();
     corpus(&f, 6);
     std::fs::create_dir_all(f.out().join(".tpp")).expect("mkdir");
-    let lock = std::fs::File::create(f.out().join(".tpp/lock")).expect("lock file");
-    lock.try_lock().expect("the test takes the lock");
+    let lock = hold_lock(&f.out().join(".tpp/lock"));
     let out = f.build(&[]);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);
@@ -281,8 +280,7 @@ fn three_parts_merged_are_the_unsplit_build() {
     ]);
     // While another merge holds the folder's lock, a merge is refused and writes nothing.
     std::fs::create_dir_all(&merged).expect("mkdir");
-    let lock = std::fs::File::create(merged.join(".tpp-merge.lock")).expect("lock file");
-    lock.try_lock().expect("the test takes the lock");
+    let lock = hold_lock(&merged.join(".tpp-merge.lock"));
     let out = tpp(&args);
     expect_code(&out, 1);
     let err = String::from_utf8_lossy(&out.stderr);

@@ -723,7 +723,10 @@ fn bad_input_is_named() {
     assert_eq!(std::fs::read(&mine).expect("read"), b"file,caption\n");
     let out = sample(&run, &mine, &["--prompt", "fine", "--overwrite"]);
     expect_code(&out, 0);
-    assert!(std::fs::read(&mine).expect("read").starts_with(b"PK"), "now the .npz");
+    assert!(
+        std::fs::read(&mine).expect("read").starts_with(b"PK"),
+        "now the .npz"
+    );
 
     // Weights changed after the run wrote them (one bit of one value) are refused by the
     // digest checkpoint.json records, by sampling and by a resume.
@@ -777,7 +780,10 @@ fn a_run_folders_own_names_are_trusted_by_kind_and_the_folder_is_locked() {
     std::os::unix::fs::symlink(f.path("victim/checkpoints"), planted.join("checkpoints"))
         .expect("ln");
     refused(&planted, &["checkpoints", "symbolic link"]);
-    assert!(victim.join("ema.safetensors").is_file(), "their checkpoint stays");
+    assert!(
+        victim.join("ema.safetensors").is_file(),
+        "their checkpoint stays"
+    );
 
     // Logs the run appends to, as links (one to /dev/zero) or a FIFO: refused at once, nothing
     // appended through them, no memory spent, no wait.
@@ -791,7 +797,10 @@ fn a_run_folders_own_names_are_trusted_by_kind_and_the_folder_is_locked() {
         std::fs::remove_file(&own).ok();
         std::os::unix::fs::symlink(&target, &own).expect("ln");
         refused(&run, &[name, "symbolic link"]);
-        assert_eq!(std::fs::read(f.path("victim.txt")).expect("read"), b"theirs");
+        assert_eq!(
+            std::fs::read(f.path("victim.txt")).expect("read"),
+            b"theirs"
+        );
         std::fs::remove_file(&own).expect("rm");
         let made = std::process::Command::new("mkfifo").arg(&own).status();
         assert!(made.expect("mkfifo").success());
@@ -801,13 +810,7 @@ fn a_run_folders_own_names_are_trusted_by_kind_and_the_folder_is_locked() {
     }
 
     // A second writer: refused while another process holds the run's lock.
-    let lock = std::fs::File::options()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(run.join(".tpp-lock"))
-        .expect("lock file");
-    lock.try_lock().expect("the test takes the lock");
+    let lock = hold_lock(&run.join(".tpp-lock"));
     refused(&run, &["another tpp train is writing to"]);
     drop(lock);
 

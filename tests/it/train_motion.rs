@@ -227,7 +227,10 @@ fn trains_on_imported_motions_and_samples_amass_bvh_gif_and_png() {
     expect_code(&o, 1);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("many-002.npz is a symbolic link"), "{err}");
-    assert!(!st.root.join("victim").exists(), "nothing written through the link");
+    assert!(
+        !st.root.join("victim").exists(),
+        "nothing written through the link"
+    );
 }
 
 #[test]

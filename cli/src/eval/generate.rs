@@ -100,14 +100,7 @@ fn claim(dir: &Path, g: &Generation) -> Result<dataset::own::OwnFolder> {
     dataset::own::expect_kind(&settings, false)?;
     if settings.is_file() {
         let own = dataset::own::OwnFolder::claim(dir, LOCK, "tpp eval motion")?;
-        let bytes = dataset::read_own(&settings, dataset::MAX_JSON_BYTES)?;
-        let old: Generation =
-            serde_json::from_slice(&bytes).map_err(|source| dataset::Error::Json {
-                op: dataset::JsonOp::Parse,
-                what: "generation settings",
-                path: settings.clone(),
-                source,
-            })?;
+        let old: Generation = dataset::read_own_json(&settings, "generation settings")?;
         if &old != g {
             return Err(UserError(format!(
                 "--generated {} holds motions made with other settings ({}); give another \

@@ -354,8 +354,7 @@ fn open_resumed(
             }
         )));
     }
-    let ck: Checkpoint =
-        crate::run::files::read_checkpoint(run)?;
+    let ck: Checkpoint = crate::run::files::read_checkpoint(run)?;
     let net = build(&saved, o.device)?;
     let dir = run.join(&ck.dir);
     let (model, ema) = load_checkpoint_weights(net, run, &ck, o.device)?;

@@ -124,8 +124,7 @@ fn open_resumed(
 ) -> Result<(RunState<PoseUNet>, Held), TrainError> {
     let split = crate::run::files::DataRecord::check(run, shards)?;
     check_resumed_config(run, cfg)?;
-    let ck: Checkpoint =
-        crate::run::files::read_checkpoint(run)?;
+    let ck: Checkpoint = crate::run::files::read_checkpoint(run)?;
     let saved: PoseUNetConfig = read_json(&run.join(crate::run::files::CONFIG))?;
     if &saved != model_cfg {
         return Err(TrainError::Config(format!(

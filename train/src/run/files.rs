@@ -66,14 +66,7 @@ pub fn recorded_ema_sha256(run: &Path) -> Result<Option<String>, TrainError> {
 /// `dir` is the step's own folder, `checkpoints/step-NNNNNNNN`, never a path out of the run.
 pub(crate) fn read_checkpoint(run: &Path) -> Result<Checkpoint, TrainError> {
     let path = run.join(CHECKPOINT);
-    let bytes = dataset::read_own(&path, dataset::MAX_JSON_BYTES)?;
-    let ck: Checkpoint =
-        serde_json::from_slice(&bytes).map_err(|source| dataset::Error::Json {
-            op: dataset::JsonOp::Parse,
-            what: "checkpoint",
-            path: path.clone(),
-            source,
-        })?;
+    let ck: Checkpoint = dataset::read_own_json(&path, "checkpoint")?;
     let own = step_dir(ck.step);
     if ck.dir != own {
         return Err(TrainError::Config(format!(
@@ -459,9 +452,7 @@ impl SkippedLog {
 fn read_own_text(path: &Path, max_bytes: u64) -> Result<Option<String>, TrainError> {
     match dataset::read_own(path, max_bytes) {
         Ok(bytes) => Ok(Some(String::from_utf8_lossy(&bytes).into_owned())),
-        Err(dataset::Error::Io { source, .. })
-            if source.kind() == std::io::ErrorKind::NotFound =>
-        {
+        Err(dataset::Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
             Ok(None)
         }
         Err(e) => Err(e.into()),
